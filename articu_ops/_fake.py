@@ -1,0 +1,54 @@
+"""Fake (meta) kernels: output shapes and dtypes, so torch.compile can trace the ops."""
+import torch
+
+
+def _check_depth(op: str, depth, reduced_ok: bool):
+    torch._check(depth.dim() == 4 and depth.size(1) == 1, lambda: f"{op}: 'depth' must be (B, 1, H, W)")
+    allowed = (torch.float32, torch.float64) + ((torch.float16, torch.bfloat16) if reduced_ok else ())
+    torch._check(depth.dtype in allowed, lambda: f"{op}: 'depth' has unsupported dtype {depth.dtype}")
+
+
+def _check_matrix(op: str, name: str, t, depth, rows: int, cols: int):
+    torch._check(
+        t.dim() == 3 and t.size(0) == depth.size(0) and t.size(1) == rows and t.size(2) == cols,
+        lambda: f"{op}: '{name}' must be (B, {rows}, {cols})",
+    )
+    torch._check(t.dtype == depth.dtype, lambda: f"{op}: '{name}' must have the dtype of 'depth'")
+
+
+@torch.library.register_fake("articu::depth_to_normals")
+def _depth_to_normals_fake(depth, K_inv):
+    _check_depth("articu::depth_to_normals", depth, reduced_ok=True)
+    _check_matrix("articu::depth_to_normals", "K_inv", K_inv, depth, 3, 3)
+    B, _, H, W = depth.shape
+    return depth.new_empty((B, 3, H, W))
+
+
+@torch.library.register_fake("articu::_depth_to_normals_backward")
+def _depth_to_normals_backward_fake(grad_normals, depth, K_inv, need_K_inv_grad):
+    return torch.empty_like(depth, memory_format=torch.contiguous_format), K_inv.new_empty(K_inv.shape)
+
+
+@torch.library.register_fake("articu::reproject")
+def _reproject_fake(depth, K_tgt_inv, src_T_tgt, K_src, eps=1e-3):
+    op = "articu::reproject"
+    _check_depth(op, depth, reduced_ok=False)
+    _check_matrix(op, "K_tgt_inv", K_tgt_inv, depth, 3, 3)
+    _check_matrix(op, "src_T_tgt", src_T_tgt, depth, 4, 4)
+    _check_matrix(op, "K_src", K_src, depth, 3, 3)
+    B, _, H, W = depth.shape
+    return (
+        depth.new_empty((B, H, W, 2)),
+        depth.new_empty((B, 1, H, W)),
+        depth.new_empty((B, 1, H, W), dtype=torch.bool),
+    )
+
+
+@torch.library.register_fake("articu::_reproject_backward")
+def _reproject_backward_fake(grad_coords, grad_z_src, depth, K_tgt_inv, src_T_tgt, K_src, eps, need_param_grads):
+    return (
+        torch.empty_like(depth, memory_format=torch.contiguous_format),
+        K_tgt_inv.new_empty(K_tgt_inv.shape),
+        src_T_tgt.new_empty(src_T_tgt.shape),
+        K_src.new_empty(K_src.shape),
+    )

@@ -1,0 +1,39 @@
+// Public C++ API of articu_ops. Every function goes through the dispatcher, so
+// C++ callers get the same CPU/CUDA kernels and autograd as torch.ops.articu.*.
+#pragma once
+
+#include <ATen/core/Tensor.h>
+
+#include <string>
+#include <tuple>
+
+namespace articu {
+
+// Unit surface normals (B,3,H,W) of depth (B,1,H,W) under K^-1 (B,3,3); zero
+// where undefined. See articu_ops.depth_to_normals for the full contract.
+at::Tensor depth_to_normals(const at::Tensor& depth, const at::Tensor& K_inv);
+
+// Source-pixel coordinates (B,H,W,2), source z-depth (B,1,H,W) and validity
+// (B,1,H,W, bool) of every target pixel. See articu_ops.reproject.
+std::tuple<at::Tensor, at::Tensor, at::Tensor> reproject(const at::Tensor& depth,
+                                                         const at::Tensor& K_tgt_inv,
+                                                         const at::Tensor& src_T_tgt,
+                                                         const at::Tensor& K_src,
+                                                         double eps = 1e-3);
+
+// "torch=<version>;cuda=<version or none>" of the build. Calling it also keeps
+// the op registrations linked into executables that use the library.
+std::string build_info();
+
+namespace detail {
+// Argument validation, shared by the CPU and CUDA kernels of each op.
+void check_depth_to_normals_args(const at::Tensor& depth, const at::Tensor& K_inv);
+void check_reproject_args(const at::Tensor& depth, const at::Tensor& K_tgt_inv,
+                          const at::Tensor& src_T_tgt, const at::Tensor& K_src, double eps);
+// Splits the (B, 30) parameter-gradient totals of the reproject backward into
+// (grad_K_tgt_inv, grad_src_T_tgt, grad_K_src) of `dtype`.
+std::tuple<at::Tensor, at::Tensor, at::Tensor> split_reproject_param_grads(const at::Tensor& totals,
+                                                                           at::ScalarType dtype);
+}  // namespace detail
+
+}  // namespace articu

@@ -1,0 +1,29 @@
+// Deterministic reduction of per-pixel parameter gradients (dL/dK, dL/dT):
+// each image row writes its own partial sums into a (B, H, N) buffer, which
+// is then summed over rows. No atomics, the same order on every run and on
+// both backends.
+#pragma once
+
+#include <ATen/core/Tensor.h>
+#include <ATen/ops/zeros.h>
+
+namespace articu {
+
+class RowPartials {
+ public:
+  RowPartials(int64_t B, int64_t H, int64_t n, at::TensorOptions options, bool enabled)
+      : B_(B), n_(n), options_(options) {
+    if (enabled) buffer_ = at::zeros({B, H, n}, options);
+  }
+  // nullptr when disabled: kernels then skip the parameter gradients.
+  void* data() { return buffer_.defined() ? buffer_.data_ptr() : nullptr; }
+  // Row sums (B, N); zeros when disabled.
+  at::Tensor totals() const { return buffer_.defined() ? buffer_.sum(1) : at::zeros({B_, n_}, options_); }
+
+ private:
+  int64_t B_, n_;
+  at::TensorOptions options_;
+  at::Tensor buffer_;
+};
+
+}  // namespace articu

@@ -1,0 +1,76 @@
+"""Builds articu_ops._C with torch.utils.cpp_extension (ninja).
+
+Environment switches (all optional):
+  ARTICU_WITH_CUDA=0/1     force the CUDA kernels off/on (default: on when nvcc is found)
+  TORCH_CUDA_ARCH_LIST     CUDA architectures (default "9.0", Hopper)
+  ARTICU_DEBUG=1           -O0 -g
+  NVCC_FLAGS               extra nvcc flags
+  MAX_JOBS                 parallel compile jobs (torch's ninja setting)
+"""
+import os
+import shutil
+from pathlib import Path
+
+from setuptools import find_packages, setup
+from torch.utils.cpp_extension import BuildExtension, CppExtension, CUDAExtension, CUDA_HOME
+
+ROOT = Path(__file__).resolve().parent
+
+
+def read_sources():
+    sections, current = {"cpu": [], "cuda": []}, None
+    for line in (ROOT / "csrc" / "SOURCES").read_text().splitlines():
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        if line.startswith("["):
+            current = line.strip("[]")
+        else:
+            sections[current].append(line)
+    return sections
+
+
+def want_cuda():
+    flag = os.environ.get("ARTICU_WITH_CUDA")
+    if flag is not None:
+        return flag == "1"
+    return CUDA_HOME is not None and shutil.which(os.path.join(CUDA_HOME, "bin", "nvcc")) is not None
+
+
+def extension():
+    sources = read_sources()
+    debug = os.environ.get("ARTICU_DEBUG") == "1"
+    opt = ["-O0", "-g"] if debug else ["-O3"]
+    cxx = opt + ["-std=c++17", "-fopenmp", "-DAT_PARALLEL_OPENMP"]
+    include_dirs = [str(ROOT / "csrc" / "include"), str(ROOT / "csrc")]
+    files = sources["cpu"] + ["csrc/python_module.cpp"]
+    with_cuda = want_cuda()
+    os.environ.setdefault("TORCH_CUDA_ARCH_LIST", "9.0")
+    if with_cuda:
+        nvcc = opt + ["-std=c++17", "--expt-relaxed-constexpr", "-lineinfo", "-DARTICU_WITH_CUDA"]
+        nvcc += os.environ.get("NVCC_FLAGS", "").split()
+        cxx.append("-DARTICU_WITH_CUDA")
+        print(f"articu_ops: CUDA on, arch {os.environ['TORCH_CUDA_ARCH_LIST']}, nvcc flags {nvcc}")
+        return CUDAExtension(
+            "articu_ops._C",
+            files + sources["cuda"],
+            include_dirs=include_dirs,
+            extra_compile_args={"cxx": cxx, "nvcc": nvcc},
+            extra_link_args=["-fopenmp"],
+        )
+    print("articu_ops: CUDA off (no nvcc or ARTICU_WITH_CUDA=0)")
+    return CppExtension(
+        "articu_ops._C", files, include_dirs=include_dirs, extra_compile_args={"cxx": cxx},
+        extra_link_args=["-fopenmp"],
+    )
+
+
+setup(
+    name="articu_ops",
+    version="0.1.0",
+    description="Fused, tested torch ops for self-supervised surround-view depth (ArticuSurDepth)",
+    packages=find_packages(include=["articu_ops", "articu_ops.*"]),
+    ext_modules=[extension()],
+    cmdclass={"build_ext": BuildExtension.with_options(use_ninja=True)},
+    python_requires=">=3.10",
+)
