@@ -97,8 +97,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> split_reproject_param_grads(const
   auto t = totals.to(dtype);
   auto grad_pose = at::zeros({B, 4, 4}, t.options());
   grad_pose.narrow(1, 0, 3).copy_(t.narrow(1, kReprojectGradPose, 12).view({B, 3, 4}));
-  return {t.narrow(1, kReprojectGradKtgtInv, 9).reshape({B, 3, 3}), grad_pose,
-          t.narrow(1, kReprojectGradKsrc, 9).reshape({B, 3, 3})};
+  // Clones: outputs of an op must not share storage.
+  return {t.narrow(1, kReprojectGradKtgtInv, 9).reshape({B, 3, 3}).clone(), grad_pose,
+          t.narrow(1, kReprojectGradKsrc, 9).reshape({B, 3, 3}).clone()};
 }
 }  // namespace detail
 

@@ -1,0 +1,102 @@
+"""CLI: python -m benchmarks.run --device cpu|cuda [--ops a,b] [--quick] [--out DIR]."""
+import argparse
+import importlib
+import json
+import os
+import time
+
+import torch
+
+from benchmarks import harness
+
+ALL_OPS = ("depth_to_normals", "reproject")
+BUDGETS = {  # (device, quick) -> per-(impl, pass) timing budget
+    ("cpu", False): harness.Budget(warmup=1, min_repeats=5, max_repeats=50, seconds=1.5),
+    ("cpu", True): harness.Budget(warmup=1, min_repeats=3, max_repeats=10, seconds=0.2),
+    ("cuda", False): harness.Budget(warmup=10, min_repeats=20, max_repeats=200, seconds=1.0),
+    ("cuda", True): harness.Budget(warmup=3, min_repeats=5, max_repeats=20, seconds=0.2),
+}
+
+
+def _fmt(x, spec):
+    return "–" if x is None else format(x, spec)
+
+
+def render(rows, env) -> str:
+    cuda = env["device"] == "cuda"
+    head = ["op", "shape", "pass", "impl", "median ms", "min ms", "p90 ms"]
+    head += ["peak MiB"] if cuda else []
+    head += ["articu speedup"]
+    lines = [
+        f"**{env['device_name']}** · torch {env['torch']} · CUDA {env['cuda']} · threads {env['threads']}"
+        f" · {env['date']} · commit {env['git_commit']}",
+        f"load avg start/end {env['loadavg_start'][0]:.2f}/{env['loadavg_end'][0]:.2f} · wall {env['wall_s']:.0f}s",
+        "",
+        "| " + " | ".join(head) + " |",
+        "|" + "|".join("---" for _ in head) + "|",
+    ]
+    for r in rows:
+        cells = [r["op"], r["shape"], r["pass"], r["impl"]]
+        if "error" in r or "skipped" in r:
+            msg = f"error: {r['error']}" if "error" in r else "skipped (--quick / --no-compile)"
+            cells += [msg.replace("|", "/")] + [""] * (len(head) - 5)
+        else:
+            cells += [_fmt(r["median_ms"], ".3f"), _fmt(r["min_ms"], ".3f"), _fmt(r["p90_ms"], ".3f")]
+            cells += [_fmt(r["peak_mib"], ".1f")] if cuda else []
+            if r["impl"] == "articu":
+                sp = [f"{r[k]:.2f}x vs {k[11:]}" for k in ("speedup_vs_eager", "speedup_vs_compiled") if k in r]
+                cells.append(", ".join(sp) or "–")
+            else:
+                cells.append(_fmt(r.get("articu_speedup"), ".2f") + ("x" if "articu_speedup" in r else ""))
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += ["", "articu speedup = impl median / articu median (>1: articu faster)."]
+    if cuda:
+        lines.append("peak MiB = " + env["peak_memory_note"] + ".")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--device", choices=("cpu", "cuda"), required=True)
+    p.add_argument("--ops", default=",".join(ALL_OPS), help="comma-separated op names")
+    p.add_argument("--quick", action="store_true", help="small shapes, few repeats, no torch.compile")
+    p.add_argument("--no-compile", action="store_true", help="skip the torch.compile baseline")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: os.cpu_count())")
+    p.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results"))
+    a = p.parse_args(argv)
+    if a.device == "cuda" and not torch.cuda.is_available():
+        p.error("--device cuda but torch.cuda.is_available() is False")
+    ops = [o.strip() for o in a.ops.split(",") if o.strip()]
+    if unknown := set(ops) - set(ALL_OPS):
+        p.error(f"unknown ops: {sorted(unknown)}")
+
+    harness.set_threads(a.threads)
+    torch.manual_seed(0)
+    env = harness.env_header(a.device)
+    budget = BUDGETS[(a.device, a.quick)]
+    # Compile is skipped under --quick: inductor's first CPU compile alone takes longer than the smoke budget.
+    compile_ = not (a.quick or a.no_compile)
+
+    t0 = time.perf_counter()
+    rows = []
+    for op in ops:
+        for case in importlib.import_module(f"benchmarks.{op}").cases(a.device, a.quick):
+            print(f"[{time.perf_counter() - t0:6.1f}s] {op} {case.shape}", flush=True)
+            rows += harness.run_case(case, a.device, budget, compile_)
+    env["wall_s"] = time.perf_counter() - t0
+    env["loadavg_end"] = os.getloadavg()
+    env["quick"] = a.quick
+
+    os.makedirs(a.out, exist_ok=True)
+    stem = os.path.join(a.out, harness.device_slug(a.device) + ("-quick" if a.quick else ""))
+    with open(stem + ".json", "w") as f:
+        json.dump({"env": env, "rows": rows}, f, indent=1)
+    md = render(rows, env)
+    with open(stem + ".md", "w") as f:
+        f.write(md)
+    print(md)
+    print(f"wrote {stem}.json, {stem}.md ({env['wall_s']:.1f}s)")
+
+
+if __name__ == "__main__":
+    main()
