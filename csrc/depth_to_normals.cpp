@@ -2,6 +2,7 @@
 #include "articu/checks.h"
 #include "articu/ops.h"
 
+#include <ATen/OpMathType.h>
 #include <ATen/core/dispatch/Dispatcher.h>
 #include <torch/autograd.h>
 #include <torch/library.h>
@@ -55,13 +56,25 @@ at::Tensor depth_to_normals_autograd(const at::Tensor& depth, const at::Tensor& 
 }  // namespace
 
 namespace detail {
-void check_depth_to_normals_args(const at::Tensor& depth, const at::Tensor& K_inv) {
+NormalsInputs depth_to_normals_inputs(const at::Tensor& depth, const at::Tensor& K_inv) {
   TORCH_CHECK(depth.defined() && depth.dim() == 4 && depth.size(1) == 1, kOp,
               ": argument 'depth' must have shape (B, 1, H, W), got ",
               depth.defined() ? c10::str(depth.sizes()) : "undefined");
   check_floating(kOp, "depth", depth, /*allow_reduced_precision=*/true);
   check_arg(kOp, "K_inv", K_inv, {depth.size(0), 3, 3}, "(B, 3, 3) with B of 'depth'", depth, "depth");
   check_index_range(kOp, depth);
+  return {depth.contiguous(), K_inv.to(at::toOpMathType(depth.scalar_type())).contiguous(), at::Tensor(),
+          depth.size(0), depth.size(2), depth.size(3)};
+}
+
+NormalsInputs depth_to_normals_backward_inputs(const at::Tensor& grad_normals, const at::Tensor& depth,
+                                               const at::Tensor& K_inv) {
+  auto in = depth_to_normals_inputs(depth, K_inv);
+  TORCH_CHECK(grad_normals.sizes() == at::IntArrayRef({in.B, 3, in.H, in.W}),
+              "articu::_depth_to_normals_backward: 'grad_normals' must have shape (B, 3, H, W), got ",
+              grad_normals.sizes());
+  in.grad_normals = grad_normals.to(depth.scalar_type()).contiguous();
+  return in;
 }
 }  // namespace detail
 

@@ -4,6 +4,8 @@
 #include "articu/reproject.h"
 
 #include <ATen/core/dispatch/Dispatcher.h>
+#include <ATen/ops/empty.h>
+#include <ATen/ops/empty_like.h>
 #include <ATen/ops/zeros.h>
 #include <torch/autograd.h>
 #include <torch/library.h>
@@ -76,8 +78,8 @@ Outputs reproject_autograd(const at::Tensor& depth, const at::Tensor& K_tgt_inv,
 }  // namespace
 
 namespace detail {
-void check_reproject_args(const at::Tensor& depth, const at::Tensor& K_tgt_inv, const at::Tensor& src_T_tgt,
-                          const at::Tensor& K_src, double eps) {
+ReprojectInputs reproject_inputs(const at::Tensor& depth, const at::Tensor& K_tgt_inv, const at::Tensor& src_T_tgt,
+                                 const at::Tensor& K_src, double eps) {
   TORCH_CHECK(depth.defined() && depth.dim() == 4 && depth.size(1) == 1, kOp,
               ": argument 'depth' must have shape (B, 1, H, W), got ",
               depth.defined() ? c10::str(depth.sizes()) : "undefined");
@@ -89,6 +91,25 @@ void check_reproject_args(const at::Tensor& depth, const at::Tensor& K_tgt_inv, 
   check_arg(kOp, "K_src", K_src, {B, 3, 3}, "(B, 3, 3) with B of 'depth'", depth, "depth");
   TORCH_CHECK(eps >= 0, kOp, ": argument 'eps' must be >= 0, got ", eps);
   check_index_range(kOp, depth);
+  return {depth.contiguous(), K_tgt_inv.contiguous(), src_T_tgt.contiguous(), K_src.contiguous(),
+          at::Tensor(), at::Tensor(), B, depth.size(2), depth.size(3)};
+}
+
+ReprojectInputs reproject_backward_inputs(const at::Tensor& grad_coords, const at::Tensor& grad_z,
+                                          const at::Tensor& depth, const at::Tensor& K_tgt_inv,
+                                          const at::Tensor& src_T_tgt, const at::Tensor& K_src, double eps) {
+  auto in = reproject_inputs(depth, K_tgt_inv, src_T_tgt, K_src, eps);
+  TORCH_CHECK(grad_coords.sizes() == at::IntArrayRef({in.B, in.H, in.W, 2}) && grad_z.sizes() == depth.sizes(),
+              "articu::_reproject_backward: 'grad_coords' and 'grad_z_src' must have shapes (B, H, W, 2) and "
+              "(B, 1, H, W), got ", grad_coords.sizes(), " and ", grad_z.sizes());
+  in.grad_coords = grad_coords.to(depth.scalar_type()).contiguous();
+  in.grad_z = grad_z.to(depth.scalar_type()).contiguous();
+  return in;
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> empty_reproject_outputs(const ReprojectInputs& in) {
+  return {at::empty({in.B, in.H, in.W, 2}, in.depth.options()), at::empty_like(in.depth),
+          at::empty({in.B, 1, in.H, in.W}, in.depth.options().dtype(at::kBool))};
 }
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> split_reproject_param_grads(const at::Tensor& totals,

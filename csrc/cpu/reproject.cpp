@@ -16,14 +16,13 @@ namespace {
 std::tuple<at::Tensor, at::Tensor, at::Tensor> reproject_cpu(const at::Tensor& depth_in, const at::Tensor& K_tgt_inv_in,
                                                              const at::Tensor& src_T_tgt_in, const at::Tensor& K_src_in,
                                                              double eps) {
-  detail::check_reproject_args(depth_in, K_tgt_inv_in, src_T_tgt_in, K_src_in, eps);
-  const auto depth = depth_in.contiguous(), K_tgt_inv = K_tgt_inv_in.contiguous(),
-             src_T_tgt = src_T_tgt_in.contiguous(), K_src = K_src_in.contiguous();
-  const int64_t B = depth.size(0), H = depth.size(2), W = depth.size(3);
-  auto coords = at::empty({B, H, W, 2}, depth.options());
-  auto z_src = at::empty_like(depth);
-  auto valid = at::empty({B, 1, H, W}, depth.options().dtype(at::kBool));
-  if (depth.numel() == 0) return {coords, z_src, valid};
+  const auto in = detail::reproject_inputs(depth_in, K_tgt_inv_in, src_T_tgt_in, K_src_in, eps);
+  const auto &depth = in.depth, &K_tgt_inv = in.K_tgt_inv, &src_T_tgt = in.src_T_tgt, &K_src = in.K_src;
+  const int64_t B = in.B, H = in.H, W = in.W;
+  auto outputs = detail::empty_reproject_outputs(in);
+  // Named references, not structured bindings: lambdas may capture them in C++17.
+  at::Tensor &coords = std::get<0>(outputs), &z_src = std::get<1>(outputs), &valid = std::get<2>(outputs);
+  if (depth.numel() == 0) return outputs;
   AT_DISPATCH_FLOATING_TYPES(depth.scalar_type(), "reproject_cpu", [&] {
     const scalar_t* d = depth.data_ptr<scalar_t>();
     const scalar_t *ki = K_tgt_inv.data_ptr<scalar_t>(), *T = src_T_tgt.data_ptr<scalar_t>(),
@@ -43,21 +42,18 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> reproject_cpu(const at::Tensor& d
       }
     });
   });
-  return {coords, z_src, valid};
+  return outputs;
 }
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> reproject_backward_cpu(
     const at::Tensor& grad_coords_in, const at::Tensor& grad_z_in, const at::Tensor& depth_in,
     const at::Tensor& K_tgt_inv_in, const at::Tensor& src_T_tgt_in, const at::Tensor& K_src_in, double eps,
     bool need_param_grads) {
-  detail::check_reproject_args(depth_in, K_tgt_inv_in, src_T_tgt_in, K_src_in, eps);
-  const auto depth = depth_in.contiguous(), K_tgt_inv = K_tgt_inv_in.contiguous(),
-             src_T_tgt = src_T_tgt_in.contiguous(), K_src = K_src_in.contiguous();
-  const int64_t B = depth.size(0), H = depth.size(2), W = depth.size(3);
-  const auto grad_coords = grad_coords_in.to(depth.scalar_type()).contiguous();
-  const auto grad_z = grad_z_in.to(depth.scalar_type()).contiguous();
-  TORCH_CHECK(grad_coords.sizes() == at::IntArrayRef({B, H, W, 2}) && grad_z.sizes() == depth.sizes(),
-              "articu::_reproject_backward: gradients must have shapes (B, H, W, 2) and (B, 1, H, W)");
+  const auto in = detail::reproject_backward_inputs(grad_coords_in, grad_z_in, depth_in, K_tgt_inv_in,
+                                                    src_T_tgt_in, K_src_in, eps);
+  const auto &depth = in.depth, &K_tgt_inv = in.K_tgt_inv, &src_T_tgt = in.src_T_tgt, &K_src = in.K_src;
+  const auto &grad_coords = in.grad_coords, &grad_z = in.grad_z;
+  const int64_t B = in.B, H = in.H, W = in.W;
   auto grad_depth = at::empty_like(depth);
   RowPartials partials(B, H, kReprojectNumParamGrads, depth.options(), need_param_grads && depth.numel() > 0);
   if (depth.numel() > 0) {

@@ -45,13 +45,12 @@ __global__ void depth_to_normals_backward_kernel(const scalar_t* __restrict__ gr
 }
 
 at::Tensor depth_to_normals_cuda(const at::Tensor& depth_in, const at::Tensor& K_inv_in) {
-  detail::check_depth_to_normals_args(depth_in, K_inv_in);
+  const auto in = detail::depth_to_normals_inputs(depth_in, K_inv_in);
   const c10::cuda::CUDAGuard guard(depth_in.device());
-  const auto depth = depth_in.contiguous();
-  const int64_t B = depth.size(0), H = depth.size(2), W = depth.size(3);
+  const auto &depth = in.depth, &K_inv = in.K_inv;
+  const int64_t B = in.B, H = in.H, W = in.W;
   auto normals = at::empty({B, 3, H, W}, depth.options());
   if (normals.numel() == 0) return normals;
-  const auto K_inv = K_inv_in.to(at::toOpMathType(depth.scalar_type())).contiguous();
   const int64_t n = depth.numel();
   auto stream = at::cuda::getCurrentCUDAStream();
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, depth.scalar_type(), "depth_to_normals_cuda", [&] {
@@ -65,15 +64,11 @@ at::Tensor depth_to_normals_cuda(const at::Tensor& depth_in, const at::Tensor& K
 
 std::tuple<at::Tensor, at::Tensor> depth_to_normals_backward_cuda(const at::Tensor& grad_in, const at::Tensor& depth_in,
                                                                   const at::Tensor& K_inv_in, bool need_K_inv_grad) {
-  detail::check_depth_to_normals_args(depth_in, K_inv_in);
+  const auto in = detail::depth_to_normals_backward_inputs(grad_in, depth_in, K_inv_in);
   const c10::cuda::CUDAGuard guard(depth_in.device());
-  const auto depth = depth_in.contiguous();
-  const auto grad = grad_in.to(depth.scalar_type()).contiguous();
-  const int64_t B = depth.size(0), H = depth.size(2), W = depth.size(3);
-  TORCH_CHECK(grad.sizes() == at::IntArrayRef({B, 3, H, W}),
-              "articu::_depth_to_normals_backward: 'grad_normals' must have shape (B, 3, H, W)");
-  const auto acc_type = at::toOpMathType(depth.scalar_type());
-  const auto K_inv = K_inv_in.to(acc_type).contiguous();
+  const auto &depth = in.depth, &K_inv = in.K_inv, &grad = in.grad_normals;
+  const int64_t B = in.B, H = in.H, W = in.W;
+  const auto acc_type = K_inv.scalar_type();
   auto grad_depth = at::empty_like(depth);
   RowPartials partials(B, H, 9, depth.options().dtype(acc_type), need_K_inv_grad && depth.numel() > 0);
   if (depth.numel() > 0) {

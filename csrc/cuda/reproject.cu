@@ -57,15 +57,14 @@ __global__ void reproject_backward_kernel(const scalar_t* __restrict__ grad_coor
 std::tuple<at::Tensor, at::Tensor, at::Tensor> reproject_cuda(const at::Tensor& depth_in, const at::Tensor& K_tgt_inv_in,
                                                               const at::Tensor& src_T_tgt_in, const at::Tensor& K_src_in,
                                                               double eps) {
-  detail::check_reproject_args(depth_in, K_tgt_inv_in, src_T_tgt_in, K_src_in, eps);
+  const auto in = detail::reproject_inputs(depth_in, K_tgt_inv_in, src_T_tgt_in, K_src_in, eps);
   const c10::cuda::CUDAGuard guard(depth_in.device());
-  const auto depth = depth_in.contiguous(), K_tgt_inv = K_tgt_inv_in.contiguous(),
-             src_T_tgt = src_T_tgt_in.contiguous(), K_src = K_src_in.contiguous();
-  const int64_t B = depth.size(0), H = depth.size(2), W = depth.size(3), n = depth.numel();
-  auto coords = at::empty({B, H, W, 2}, depth.options());
-  auto z_src = at::empty_like(depth);
-  auto valid = at::empty({B, 1, H, W}, depth.options().dtype(at::kBool));
-  if (n == 0) return {coords, z_src, valid};
+  const auto &depth = in.depth, &K_tgt_inv = in.K_tgt_inv, &src_T_tgt = in.src_T_tgt, &K_src = in.K_src;
+  const int64_t H = in.H, W = in.W, n = depth.numel();
+  auto outputs = detail::empty_reproject_outputs(in);
+  // Named references, not structured bindings: lambdas may capture them in C++17.
+  at::Tensor &coords = std::get<0>(outputs), &z_src = std::get<1>(outputs), &valid = std::get<2>(outputs);
+  if (n == 0) return outputs;
   auto stream = at::cuda::getCurrentCUDAStream();
   AT_DISPATCH_FLOATING_TYPES(depth.scalar_type(), "reproject_cuda", [&] {
     reproject_kernel<scalar_t><<<cuda::grid_for(n), cuda::kThreads, 0, stream>>>(
@@ -74,22 +73,19 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> reproject_cuda(const at::Tensor& 
         n, H, W, static_cast<scalar_t>(eps));
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   });
-  return {coords, z_src, valid};
+  return outputs;
 }
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> reproject_backward_cuda(
     const at::Tensor& grad_coords_in, const at::Tensor& grad_z_in, const at::Tensor& depth_in,
     const at::Tensor& K_tgt_inv_in, const at::Tensor& src_T_tgt_in, const at::Tensor& K_src_in, double eps,
     bool need_param_grads) {
-  detail::check_reproject_args(depth_in, K_tgt_inv_in, src_T_tgt_in, K_src_in, eps);
+  const auto in = detail::reproject_backward_inputs(grad_coords_in, grad_z_in, depth_in, K_tgt_inv_in,
+                                                    src_T_tgt_in, K_src_in, eps);
   const c10::cuda::CUDAGuard guard(depth_in.device());
-  const auto depth = depth_in.contiguous(), K_tgt_inv = K_tgt_inv_in.contiguous(),
-             src_T_tgt = src_T_tgt_in.contiguous(), K_src = K_src_in.contiguous();
-  const int64_t B = depth.size(0), H = depth.size(2), W = depth.size(3);
-  const auto grad_coords = grad_coords_in.to(depth.scalar_type()).contiguous();
-  const auto grad_z = grad_z_in.to(depth.scalar_type()).contiguous();
-  TORCH_CHECK(grad_coords.sizes() == at::IntArrayRef({B, H, W, 2}) && grad_z.sizes() == depth.sizes(),
-              "articu::_reproject_backward: gradients must have shapes (B, H, W, 2) and (B, 1, H, W)");
+  const auto &depth = in.depth, &K_tgt_inv = in.K_tgt_inv, &src_T_tgt = in.src_T_tgt, &K_src = in.K_src;
+  const auto &grad_coords = in.grad_coords, &grad_z = in.grad_z;
+  const int64_t B = in.B, H = in.H, W = in.W;
   auto grad_depth = at::empty_like(depth);
   RowPartials partials(B, H, kReprojectNumParamGrads, depth.options(), need_param_grads && depth.numel() > 0);
   if (depth.numel() > 0) {

@@ -26,10 +26,27 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> reproject(const at::Tensor& depth
 std::string build_info();
 
 namespace detail {
-// Argument validation, shared by the CPU and CUDA kernels of each op.
-void check_depth_to_normals_args(const at::Tensor& depth, const at::Tensor& K_inv);
-void check_reproject_args(const at::Tensor& depth, const at::Tensor& K_tgt_inv,
-                          const at::Tensor& src_T_tgt, const at::Tensor& K_src, double eps);
+// Checked, contiguous inputs of an op, shared by its CPU and CUDA kernels.
+// K_inv is in the op's maths type (float for half/bfloat16 depth).
+struct NormalsInputs {
+  at::Tensor depth, K_inv, grad_normals;
+  int64_t B, H, W;
+};
+NormalsInputs depth_to_normals_inputs(const at::Tensor& depth, const at::Tensor& K_inv);
+NormalsInputs depth_to_normals_backward_inputs(const at::Tensor& grad_normals, const at::Tensor& depth,
+                                               const at::Tensor& K_inv);
+
+struct ReprojectInputs {
+  at::Tensor depth, K_tgt_inv, src_T_tgt, K_src, grad_coords, grad_z;
+  int64_t B, H, W;
+};
+ReprojectInputs reproject_inputs(const at::Tensor& depth, const at::Tensor& K_tgt_inv, const at::Tensor& src_T_tgt,
+                                 const at::Tensor& K_src, double eps);
+ReprojectInputs reproject_backward_inputs(const at::Tensor& grad_coords, const at::Tensor& grad_z,
+                                          const at::Tensor& depth, const at::Tensor& K_tgt_inv,
+                                          const at::Tensor& src_T_tgt, const at::Tensor& K_src, double eps);
+// Uninitialised (coords, z_src, valid) for `in`.
+std::tuple<at::Tensor, at::Tensor, at::Tensor> empty_reproject_outputs(const ReprojectInputs& in);
 // Splits the (B, 30) parameter-gradient totals of the reproject backward into
 // (grad_K_tgt_inv, grad_src_T_tgt, grad_K_src) of `dtype`.
 std::tuple<at::Tensor, at::Tensor, at::Tensor> split_reproject_param_grads(const at::Tensor& totals,
