@@ -11,6 +11,7 @@ import re
 import statistics
 import subprocess
 import time
+import traceback
 from dataclasses import dataclass, field
 from typing import Callable, Dict, List, Optional, Sequence
 
@@ -60,6 +61,18 @@ def _git_commit() -> Optional[str]:
         return None
 
 
+def _so_mtime() -> Optional[str]:
+    import glob
+
+    import articu_ops
+
+    hits = glob.glob(os.path.join(os.path.dirname(articu_ops.__file__), "_C*.so"))
+    if not hits:
+        return None
+    t = datetime.datetime.fromtimestamp(os.path.getmtime(hits[0]), datetime.timezone.utc)
+    return t.isoformat(timespec="seconds")
+
+
 def env_header(device: str) -> dict:
     import articu_ops
 
@@ -69,6 +82,8 @@ def env_header(device: str) -> dict:
         "torch": torch.__version__,
         "cuda": torch.version.cuda,
         "articu_build": articu_ops.build_info(),
+        # The tree may be rebuilt in place between runs; the binary's mtime tells which build was timed.
+        "articu_so_mtime": _so_mtime(),
         "python": platform.python_version(),
         "threads": torch.get_num_threads(),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
@@ -169,40 +184,45 @@ def _make_callable(fn, case: Case, pass_: str):
     return step
 
 
+def _err(e: Exception) -> str:
+    first = str(e).strip().splitlines()[0] if str(e).strip() else ""
+    return f"{type(e).__name__}: {first}"[:300]
+
+
 def run_case(case: Case, device: str, budget: Budget, compile_: bool = True) -> List[dict]:
     impls = dict(case.impls)
-    errors: Dict[str, str] = {}
-    compile_s: Dict[str, float] = {}
     if compile_:
         torch._dynamo.reset()  # fresh caches per case: static shapes, no recompile-limit carry-over
         impls["compiled"] = torch.compile(case.impls["eager"])
-    else:
-        errors["compiled"] = "skipped"
 
-    with torch.no_grad():
-        diff = case.check(case.impls["articu"](*case.inputs), case.impls["eager"](*case.inputs))
+    try:
+        with torch.no_grad():
+            diff = case.check(case.impls["articu"](*case.inputs), case.impls["eager"](*case.inputs))
+    except Exception as e:  # noqa: BLE001
+        diff = _err(e)
 
     rows = []
     for pass_ in PASSES:
         for impl in IMPLS:
             row = {"op": case.op, "shape": case.shape, "pass": pass_, "impl": impl, **case.extra}
-            if impl in errors:
-                rows.append({**row, ("skipped" if errors[impl] == "skipped" else "error"): errors[impl]})
+            if impl not in impls:
+                rows.append({**row, "skipped": "--quick / --no-compile"})
                 continue
             fn = _make_callable(impls[impl], case, pass_)
-            if impl == "compiled":
-                # First call compiles this pass's graph; not timed, but its duration is recorded.
-                t = time.perf_counter()
-                try:
+            # Any failure (a compile error above all, but also OOM or an op bug) becomes an error
+            # row, so one batched GPU run still reports everything else.
+            try:
+                if impl == "compiled":
+                    # First call compiles this pass's graph: not timed, its duration is recorded.
+                    t = time.perf_counter()
                     fn()
                     _sync(device)
-                except Exception as e:  # noqa: BLE001 - any compile failure becomes a result row
-                    msg = f"{type(e).__name__}: {str(e).strip().splitlines()[0] if str(e).strip() else ''}"
-                    rows.append({**row, "error": msg[:300]})
-                    continue
-                row["compile_s"] = time.perf_counter() - t
-            row.update(time_fn(fn, device, budget))
-            row["peak_mib"] = peak_mib(fn, device)
+                    row["compile_s"] = time.perf_counter() - t
+                row.update(time_fn(fn, device, budget))
+                row["peak_mib"] = peak_mib(fn, device)
+            except Exception as e:  # noqa: BLE001
+                traceback.print_exc()
+                row = {**row, "error": _err(e)}
             if impl == "articu" and pass_ == "forward":
                 row["max_abs_diff_vs_eager"] = diff
             rows.append(row)

@@ -38,7 +38,7 @@ def render(rows, env) -> str:
     for r in rows:
         cells = [r["op"], r["shape"], r["pass"], r["impl"]]
         if "error" in r or "skipped" in r:
-            msg = f"error: {r['error']}" if "error" in r else "skipped (--quick / --no-compile)"
+            msg = f"error: {r['error']}" if "error" in r else f"skipped ({r['skipped']})"
             cells += [msg.replace("|", "/")] + [""] * (len(head) - 5)
         else:
             cells += [_fmt(r["median_ms"], ".3f"), _fmt(r["min_ms"], ".3f"), _fmt(r["p90_ms"], ".3f")]

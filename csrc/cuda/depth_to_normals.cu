@@ -36,9 +36,10 @@ __global__ void depth_to_normals_backward_kernel(const scalar_t* __restrict__ gr
     const int64_t b = row / H;
     const int v = static_cast<int>(row % H);
     acc_t acc[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
+    const RecomputedStencilGrads<scalar_t, acc_t> stencil_grads{grad + b * 3 * plane, depth + b * plane, K_inv + b * 9};
     for (int u = threadIdx.x; u < W; u += blockDim.x) {
       grad_depth[row * W + u] = static_cast<scalar_t>(depth_to_normals_backward_pixel<scalar_t, acc_t>(
-          grad + b * 3 * plane, depth + b * plane, K_inv + b * 9, u, v, H, W, kNeedKGrad ? acc : nullptr));
+          stencil_grads, depth + b * plane, K_inv + b * 9, u, v, H, W, kNeedKGrad ? acc : nullptr));
     }
     if (kNeedKGrad) cuda::block_sum_to<9>(acc, partials + row * 9);
   }

@@ -1,0 +1,37 @@
+#!/usr/bin/env bash
+# The GPU machine's run, in one call: build, all tests (CUDA ones included),
+# compute-sanitizer memcheck and racecheck on the CUDA tests, the CUDA
+# benchmarks, and the C++ tests. Logs and results go under $OUT.
+set -uo pipefail
+OUT="${OUT:-build/gpu}"
+mkdir -p "$OUT"
+export PYTHONUNBUFFERED=1 TORCH_CUDA_ARCH_LIST="${TORCH_CUDA_ARCH_LIST:-9.0}" MAX_JOBS="$(nproc)"
+PY="${PY:-python3}"
+status=0
+step() { echo "== $1 (exit $2)" | tee -a "$OUT/summary.txt"; [ "$2" -eq 0 ] || status=1; }
+
+nvidia-smi --query-gpu=name,driver_version,clocks.sm,clocks.max.sm,memory.total --format=csv | tee "$OUT/nvidia-smi.csv"
+"$PY" -c "import torch; print(torch.__version__, torch.version.cuda, torch.cuda.get_device_name())" | tee -a "$OUT/summary.txt"
+
+start=$(date +%s)
+"$PY" setup.py build_ext --inplace > "$OUT/build.log" 2>&1
+rc=$?; step "build ($(( $(date +%s) - start ))s)" $rc
+[ $rc -eq 0 ] || { tail -n 40 "$OUT/build.log"; exit 1; }
+
+"$PY" -m pytest -q -p no:cacheprovider tests > "$OUT/pytest.log" 2>&1
+step "pytest: $(tail -n 1 "$OUT/pytest.log")" $?
+
+for tool in memcheck racecheck; do
+  compute-sanitizer --tool "$tool" --error-exitcode 3 "$PY" -m pytest -q -p no:cacheprovider tests \
+    -k "cuda and not compile" > "$OUT/$tool.log" 2>&1
+  step "compute-sanitizer $tool: $(grep -E 'ERROR SUMMARY|passed|failed' "$OUT/$tool.log" | tail -n 2 | tr '\n' ' ')" $?
+done
+
+"$PY" -m benchmarks.run --device cuda --out "$OUT/bench" > "$OUT/bench.log" 2>&1
+step "benchmarks" $?
+
+ARTICU_PYTHON="$PY" bash scripts/cpp_tests.sh > "$OUT/ctest.log" 2>&1
+step "ctest: $(grep -E 'tests passed|tests failed' "$OUT/ctest.log" | tail -n 1)" $?
+
+cat "$OUT/summary.txt"
+exit $status
