@@ -52,3 +52,28 @@ def _reproject_backward_fake(grad_coords, grad_z_src, depth, K_tgt_inv, src_T_tg
         src_T_tgt.new_empty(src_T_tgt.shape),
         K_src.new_empty(K_src.shape),
     )
+
+
+@torch.library.register_fake("articu::photometric_loss")
+def _photometric_loss_fake(target_images, target_depth, source_images, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc,
+                           groups, target_mask=None, source_mask=None, eps=1e-3):
+    op = "articu::photometric_loss"
+    torch._check(target_images.dim() == 4 and target_images.size(1) == 3, lambda: f"{op}: 'target_images' must be (N, 3, H, W)")
+    torch._check(groups.dim() == 2 and groups.size(1) == 3, lambda: f"{op}: 'groups' must be (G, 3)")
+    _, _, H, W = target_images.shape
+    G = groups.size(0)
+    return (
+        target_images.new_empty((G, 1, H, W)),
+        target_images.new_empty((G, 1, H, W), dtype=torch.bool),
+        target_images.new_empty((G, 1, H, W), dtype=torch.int32),
+    )
+
+
+@torch.library.register_fake("articu::_photometric_loss_backward")
+def _photometric_loss_backward_fake(grad_loss, selection, target_images, target_depth, source_images, contexts,
+                                    src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask=None, source_mask=None,
+                                    eps=1e-3):
+    return (
+        torch.empty_like(target_depth, memory_format=torch.contiguous_format),
+        torch.empty_like(src_T_tgt, memory_format=torch.contiguous_format),
+    )

@@ -76,3 +76,109 @@ def reproject(
     coords = torch.where(has_coords, uv, torch.full_like(uv, -1.0)).permute(0, 2, 3, 1)
     z_src = torch.where(has_z & torch.isfinite(z), z, torch.zeros_like(z))
     return coords, z_src, has_coords & inside
+
+
+# ---- photometric loss ------------------------------------------------------------
+
+SSIM_C1, SSIM_C2 = 0.01**2, 0.03**2
+AUTOMASK_OFFSET = 1e-5
+
+
+def ssim_loss_map(a: Tensor, b: Tensor) -> Tensor:
+    """monodepth2's SSIM module: ``clamp((1 - SSIM)/2, 0, 1)`` per channel, 3x3 box window,
+    reflection padding, ``C1 = 0.01^2``, ``C2 = 0.03^2``."""
+    a = torch.nn.functional.pad(a, (1, 1, 1, 1), mode="reflect")
+    b = torch.nn.functional.pad(b, (1, 1, 1, 1), mode="reflect")
+    pool = lambda t: torch.nn.functional.avg_pool2d(t, 3, 1)  # noqa: E731
+    mu_a, mu_b = pool(a), pool(b)
+    sigma_a = pool(a * a) - mu_a**2
+    sigma_b = pool(b * b) - mu_b**2
+    sigma_ab = pool(a * b) - mu_a * mu_b
+    n = (2 * mu_a * mu_b + SSIM_C1) * (2 * sigma_ab + SSIM_C2)
+    d = (mu_a**2 + mu_b**2 + SSIM_C1) * (sigma_a + sigma_b + SSIM_C2)
+    return torch.clamp((1 - n / d) / 2, 0, 1)
+
+
+def photometric_error(a: Tensor, b: Tensor) -> Tensor:
+    """``0.85 * mean_c SSIM-loss + 0.15 * mean_c |a - b|``: (B,3,H,W) pairs -> (B,1,H,W)."""
+    return 0.85 * ssim_loss_map(a, b).mean(1, keepdim=True) + 0.15 * (a - b).abs().mean(1, keepdim=True)
+
+
+def warp_image(source: Tensor, depth: Tensor, K_tgt_inv: Tensor, src_T_tgt: Tensor, K_src: Tensor, padding: str,
+               eps: float = 1e-3, source_mask: Tensor = None) -> Tuple[Tensor, Tensor]:
+    """Warps whole source images into the target view with ``grid_sample`` (align_corners=True).
+
+    Returns the warped images and the validity (reprojection valid and, with a
+    source mask, the source pixel nearest to the projection visible)."""
+    _, _, H, W = depth.shape
+    coords, _, valid = reproject(depth, K_tgt_inv, src_T_tgt, K_src, eps)
+    scale = torch.tensor([2.0 / (W - 1), 2.0 / (H - 1)], dtype=coords.dtype, device=coords.device)
+    grid = coords * scale - 1
+    warped = torch.nn.functional.grid_sample(source, grid, mode="bilinear", padding_mode=padding, align_corners=True)
+    if source_mask is not None:
+        seen = torch.nn.functional.grid_sample(
+            (source_mask != 0).to(coords.dtype), grid, mode="nearest", padding_mode="zeros", align_corners=True
+        )
+        valid = valid & (seen > 0.5)
+    return warped, valid
+
+
+def photometric_loss(target_images, target_depth, source_images, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups,
+                     target_mask=None, source_mask=None, eps: float = 1e-3):
+    """Reference of :func:`articu_ops.photometric_loss`: whole-image warps, then the
+    monodepth2 SSIM module, then the per-group reductions, one group at a time."""
+    G = groups.shape[0]
+    _, _, H, W = target_images.shape
+    contexts, mvrc, groups = contexts.tolist(), mvrc.tolist(), groups.tolist()
+    warps = {}
+
+    def warp(k, padding):
+        if (k, padding) not in warps:
+            t, s, _ = contexts[k]
+            warps[(k, padding)] = warp_image(
+                source_images[s:s + 1], target_depth[t:t + 1], K_tgt_inv[k:k + 1], src_T_tgt[k:k + 1],
+                K_src[k:k + 1], padding, eps, None if source_mask is None else source_mask[s:s + 1],
+            )
+        return warps[(k, padding)]
+
+    losses, valids, selections = [], [], []
+    for g, (reduce, automask, pad) in enumerate(groups):
+        padding = "border" if pad == 1 else "zeros"
+        errors, masks, identity = [], [], []
+        target = None
+        for k, (t, s, group) in enumerate(contexts):
+            if group != g:
+                continue
+            target = t
+            warped, valid = warp(k, padding)
+            errors.append(photometric_error(warped, target_images[t:t + 1]))
+            masks.append(valid)
+            if automask:
+                identity.append(photometric_error(source_images[s:s + 1], target_images[t:t + 1]) + AUTOMASK_OFFSET)
+        for a, b, group in mvrc:
+            if group != g:
+                continue
+            target = contexts[a][0]
+            (wa, va), (wb, vb) = warp(a, padding), warp(b, padding)
+            errors.append(photometric_error(wa, wb))
+            masks.append(va & vb)
+        pe, ok = torch.cat(errors, 1), torch.cat(masks, 1)
+        if reduce == 0:
+            masked = torch.where(ok, pe, torch.full_like(pe, float("inf")))
+            loss, selection = masked.min(1, keepdim=True)
+            valid = ok.any(1, keepdim=True)
+            if identity:
+                valid = valid & ~(torch.cat(identity, 1).min(1, keepdim=True).values < loss)
+        else:
+            count = ok.sum(1, keepdim=True)
+            loss = torch.where(ok, pe, torch.zeros_like(pe)).sum(1, keepdim=True) / count.clamp_min(1)
+            valid, selection = count > 0, count
+        if target_mask is not None:
+            valid = valid & (target_mask[target:target + 1] != 0)
+        losses.append(torch.where(valid, loss, torch.zeros_like(loss)))
+        valids.append(valid)
+        selections.append(torch.where(valid, selection, -1 if reduce == 0 else 0).to(torch.int32))
+    if not losses:
+        empty = target_images.new_zeros((0, 1, H, W))
+        return empty, empty.bool(), empty.int()
+    return torch.cat(losses), torch.cat(valids), torch.cat(selections)

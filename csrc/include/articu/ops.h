@@ -4,10 +4,14 @@
 
 #include <ATen/core/Tensor.h>
 
+#include <optional>
 #include <string>
 #include <tuple>
 
 namespace articu {
+namespace photometric {
+struct Plan;
+}
 
 // Unit surface normals (B,3,H,W) of depth (B,1,H,W) under K^-1 (B,3,3); zero
 // where undefined. See articu_ops.depth_to_normals for the full contract.
@@ -20,6 +24,15 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> reproject(const at::Tensor& depth
                                                          const at::Tensor& src_T_tgt,
                                                          const at::Tensor& K_src,
                                                          double eps = 1e-3);
+
+// Fused multi-context photometric loss: per group, the loss map (G,1,H,W), its
+// validity (bool) and the selection (int32: winning candidate of min groups,
+// valid count of mean groups). See articu_ops.photometric_loss.
+std::tuple<at::Tensor, at::Tensor, at::Tensor> photometric_loss(
+    const at::Tensor& target_images, const at::Tensor& target_depth, const at::Tensor& source_images,
+    const at::Tensor& contexts, const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv,
+    const at::Tensor& mvrc, const at::Tensor& groups, const std::optional<at::Tensor>& target_mask = std::nullopt,
+    const std::optional<at::Tensor>& source_mask = std::nullopt, double eps = 1e-3);
 
 // "torch=<version>;cuda=<version or none>" of the build. Calling it also keeps
 // the op registrations linked into executables that use the library.
@@ -51,6 +64,32 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> empty_reproject_outputs(const Rep
 // (grad_K_tgt_inv, grad_src_T_tgt, grad_K_src) of `dtype`.
 std::tuple<at::Tensor, at::Tensor, at::Tensor> split_reproject_param_grads(const at::Tensor& totals,
                                                                            at::ScalarType dtype);
+
+struct PhotometricInputs {
+  at::Tensor target_images, target_depth, source_images, src_T_tgt, K_src, K_tgt_inv;
+  at::Tensor target_mask, source_mask;  // uint8 (N|M, 1, H, W) or undefined
+  at::Tensor plan;                      // int32 group plan on the inputs' device
+  long plan_offsets[12];
+  at::Tensor grad_loss, selection;      // backward only
+  int64_t N, M, C, R, G, H, W;
+  double eps;
+};
+PhotometricInputs photometric_inputs(const at::Tensor& target_images, const at::Tensor& target_depth,
+                                     const at::Tensor& source_images, const at::Tensor& contexts,
+                                     const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv,
+                                     const at::Tensor& mvrc, const at::Tensor& groups,
+                                     const std::optional<at::Tensor>& target_mask,
+                                     const std::optional<at::Tensor>& source_mask, double eps);
+PhotometricInputs photometric_backward_inputs(
+    const at::Tensor& grad_loss, const at::Tensor& selection, const at::Tensor& target_images,
+    const at::Tensor& target_depth, const at::Tensor& source_images, const at::Tensor& contexts,
+    const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
+    const at::Tensor& groups, const std::optional<at::Tensor>& target_mask,
+    const std::optional<at::Tensor>& source_mask, double eps);
+// (C, tiles, 12) per-tile partials of dL/d(top 3x4 of src_T_tgt) -> (C, 4, 4), summed in tile order.
+at::Tensor pose_grad_from_partials(const at::Tensor& partials, int64_t C);
+// Device pointers into in.plan.
+photometric::Plan plan_view(const PhotometricInputs& in);
 }  // namespace detail
 
 }  // namespace articu

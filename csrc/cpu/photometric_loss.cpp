@@ -1,0 +1,129 @@
+// CPU kernels of articu::photometric_loss: the shared tile engine run by one
+// thread per tile, tiles spread with at::parallel_for.
+#include "articu/ops.h"
+#include "articu/photometric_loss.h"
+
+#include <ATen/Dispatch.h>
+#include <ATen/Parallel.h>
+#include <ATen/ops/empty.h>
+#include <ATen/ops/zeros.h>
+#include <ATen/ops/zeros_like.h>
+#include <torch/library.h>
+
+#include <vector>
+
+namespace articu {
+namespace {
+
+namespace ph = photometric;
+
+// Larger tiles than on the GPU: less halo recomputed, scratch lives in cache.
+constexpr int kTileH = 32, kTileW = 64;
+
+struct CpuExec {
+  template <typename F>
+  void for_each(int n, F&& f) const {
+    for (int i = 0; i < n; ++i) f(i);
+  }
+  void sync() const {}
+};
+
+struct CpuPoseReduce {
+  template <typename T>
+  void operator()(const T (&acc)[ph::kPoseGrads], T* out) const {
+    for (int i = 0; i < ph::kPoseGrads; ++i) out[i] += acc[i];
+  }
+};
+
+template <typename scalar_t>
+ph::Data<scalar_t> data_view(const detail::PhotometricInputs& in) {
+  return {in.target_images.data_ptr<scalar_t>(),
+          in.target_depth.data_ptr<scalar_t>(),
+          in.source_images.data_ptr<scalar_t>(),
+          in.src_T_tgt.data_ptr<scalar_t>(),
+          in.K_src.data_ptr<scalar_t>(),
+          in.K_tgt_inv.data_ptr<scalar_t>(),
+          in.target_mask.defined() ? in.target_mask.data_ptr<unsigned char>() : nullptr,
+          in.source_mask.defined() ? in.source_mask.data_ptr<unsigned char>() : nullptr,
+          static_cast<int>(in.H),
+          static_cast<int>(in.W),
+          static_cast<scalar_t>(in.eps)};
+}
+
+ph::Tile tile_at(int64_t tile_id, int64_t W) {
+  const int64_t tiles_x = (W + kTileW - 1) / kTileW;
+  return ph::Tile{static_cast<int>(tile_id / tiles_x) * kTileH, static_cast<int>(tile_id % tiles_x) * kTileW, kTileH,
+                  kTileW};
+}
+
+int64_t num_tiles(int64_t H, int64_t W) { return ((H + kTileH - 1) / kTileH) * ((W + kTileW - 1) / kTileW); }
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> photometric_loss_cpu(
+    const at::Tensor& target_images, const at::Tensor& target_depth, const at::Tensor& source_images,
+    const at::Tensor& contexts, const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv,
+    const at::Tensor& mvrc, const at::Tensor& groups, const std::optional<at::Tensor>& target_mask,
+    const std::optional<at::Tensor>& source_mask, double eps) {
+  const auto in = detail::photometric_inputs(target_images, target_depth, source_images, contexts, src_T_tgt, K_src,
+                                             K_tgt_inv, mvrc, groups, target_mask, source_mask, eps);
+  auto loss = at::empty({in.G, 1, in.H, in.W}, in.target_images.options());
+  auto valid = at::empty({in.G, 1, in.H, in.W}, in.target_images.options().dtype(at::kBool));
+  auto selection = at::empty({in.G, 1, in.H, in.W}, in.target_images.options().dtype(at::kInt));
+  if (loss.numel() == 0) return {loss, valid, selection};
+  const auto plan = detail::plan_view(in);
+  const int64_t tiles = num_tiles(in.H, in.W);
+  AT_DISPATCH_FLOATING_TYPES(in.target_images.scalar_type(), "photometric_loss_cpu", [&] {
+    const auto data = data_view<scalar_t>(in);
+    scalar_t* loss_ptr = loss.data_ptr<scalar_t>();
+    bool* valid_ptr = valid.data_ptr<bool>();
+    int* sel_ptr = selection.data_ptr<int>();
+    at::parallel_for(0, in.G * tiles, 1, [&](int64_t begin, int64_t end) {
+      std::vector<unsigned char> scratch(ph::forward_scratch_bytes<scalar_t>(kTileH, kTileW));
+      for (int64_t task = begin; task < end; ++task)
+        ph::forward_tile<scalar_t, scalar_t>(CpuExec{}, data, plan, static_cast<int>(task / tiles),
+                                             tile_at(task % tiles, in.W), scratch.data(), loss_ptr, valid_ptr, sel_ptr);
+    });
+  });
+  return {loss, valid, selection};
+}
+
+std::tuple<at::Tensor, at::Tensor> photometric_loss_backward_cpu(
+    const at::Tensor& grad_loss, const at::Tensor& selection, const at::Tensor& target_images,
+    const at::Tensor& target_depth, const at::Tensor& source_images, const at::Tensor& contexts,
+    const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
+    const at::Tensor& groups, const std::optional<at::Tensor>& target_mask,
+    const std::optional<at::Tensor>& source_mask, double eps) {
+  const auto in = detail::photometric_backward_inputs(grad_loss, selection, target_images, target_depth, source_images,
+                                                      contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask,
+                                                      source_mask, eps);
+  auto grad_depth = at::zeros_like(in.target_depth);
+  const int64_t tiles = num_tiles(in.H, in.W);
+  auto partials = at::zeros({in.C, tiles, ph::kPoseGrads}, in.target_images.options());
+  if (in.N * in.H * in.W > 0 && in.C > 0) {
+    const auto plan = detail::plan_view(in);
+    AT_DISPATCH_FLOATING_TYPES(in.target_images.scalar_type(), "photometric_loss_backward_cpu", [&] {
+      const auto data = data_view<scalar_t>(in);
+      const scalar_t* g = in.grad_loss.data_ptr<scalar_t>();
+      const int* sel = in.selection.data_ptr<int>();
+      scalar_t* gd = grad_depth.data_ptr<scalar_t>();
+      scalar_t* part = partials.data_ptr<scalar_t>();
+      at::parallel_for(0, in.N * tiles, 1, [&](int64_t begin, int64_t end) {
+        std::vector<unsigned char> scratch(ph::backward_scratch_bytes<scalar_t>(kTileH, kTileW));
+        std::vector<scalar_t> tile_grad(kTileH * kTileW);
+        for (int64_t task = begin; task < end; ++task)
+          ph::backward_tile<scalar_t, scalar_t>(CpuExec{}, CpuPoseReduce{}, data, plan, static_cast<int>(task / tiles),
+                                                tile_at(task % tiles, in.W), static_cast<int>(task % tiles),
+                                                static_cast<int>(tiles), scratch.data(), g, sel, tile_grad.data(), gd,
+                                                part);
+      });
+    });
+  }
+  return {grad_depth, detail::pose_grad_from_partials(partials, in.C)};
+}
+
+}  // namespace
+}  // namespace articu
+
+TORCH_LIBRARY_IMPL(articu, CPU, m) {
+  m.impl("photometric_loss", &articu::photometric_loss_cpu);
+  m.impl("_photometric_loss_backward", &articu::photometric_loss_backward_cpu);
+}

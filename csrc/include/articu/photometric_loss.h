@@ -1,0 +1,539 @@
+// articu::photometric_loss: per-pixel maths and the tile engine shared by the
+// CPU and CUDA backends.
+//
+// A tile of target pixels is processed by an executor `ex` that runs
+// `ex.for_each(n, f)` over n work items and `ex.sync()` between stages: on the
+// CPU a plain loop, on the GPU the threads of a block with __syncthreads().
+// Stage buffers live in `scratch` (shared memory on the GPU).
+//
+// Photometric error of images a, b at pixel p (monodepth2):
+//   pe = 0.85 * mean_c clamp((1 - SSIM_c)/2, 0, 1) + 0.15 * mean_c |a_c - b_c|
+// SSIM over the 3x3 window of the reflection-padded images, C1 = 0.01^2, C2 = 0.03^2.
+// `a` is a warped source image (each pixel warped with its own depth), `b` the
+// target image or, for MVRC rows, a second warp.
+#pragma once
+
+#include "articu/geometry.h"
+#include "articu/reproject.h"
+
+namespace articu {
+namespace photometric {
+
+constexpr double kC1 = 1e-4, kC2 = 9e-4;
+constexpr double kSsimWeight = 0.85, kL1Weight = 0.15;
+// Added to the unwarped-source error of the auto-mask: a fixed offset, not
+// noise, so that results are reproducible.
+constexpr double kAutomaskOffset = 1e-5;
+
+enum Reduce : int { kMin = 0, kMean = 1 };
+enum Padding : int { kZeros = 0, kBorder = 1 };
+
+// The group plan: CSR lists built on the host (see csrc/photometric_loss.cpp).
+// A member m >= 0 is context m; m < 0 is MVRC row -(m + 1).
+struct Plan {
+  const int* group_offsets;   // (G + 1)
+  const int* group_members;   // rows of each group, in order
+  const int* group_target;    // (G)
+  const int* group_reduce;    // (G) Reduce
+  const int* group_automask;  // (G) 0/1, min groups only
+  const int* group_padding;   // (G) Padding
+  const int* target_offsets;  // (N + 1) groups of each target
+  const int* target_groups;
+  const int* ctx_target;      // (C)
+  const int* ctx_source;      // (C)
+  const int* mvrc_a;          // (R)
+  const int* mvrc_b;          // (R)
+};
+
+// Image tensors and per-context geometry, all contiguous.
+template <typename scalar_t>
+struct Data {
+  const scalar_t* target_images;  // (N, 3, H, W)
+  const scalar_t* target_depth;   // (N, 1, H, W)
+  const scalar_t* source_images;  // (M, 3, H, W)
+  const scalar_t* src_T_tgt;      // (C, 4, 4)
+  const scalar_t* K_src;          // (C, 3, 3)
+  const scalar_t* K_tgt_inv;      // (C, 3, 3)
+  const unsigned char* target_mask;  // (N, H, W) or null
+  const unsigned char* source_mask;  // (M, H, W) or null
+  int H, W;
+  scalar_t eps;
+};
+
+// ReflectionPad2d(1) index; far-out indices (only for pixels outside the
+// image, which produce no output) are clamped.
+ARTICU_HD int reflect_index(int i, int n) {
+  if (i < 0) i = -i;
+  if (i >= n) i = 2 * (n - 1) - i;
+  return i < 0 ? 0 : (i >= n ? n - 1 : i);
+}
+
+// How often pixel q appears in the 3x3 reflected window of pixel p (one axis).
+ARTICU_HD int window_multiplicity(int p, int q, int n) {
+  return (reflect_index(p - 1, n) == q) + (p == q) + (reflect_index(p + 1, n) == q);
+}
+
+// ---- bilinear sampling of a 3-channel planar image, align_corners=True ------
+
+// Border padding samples at the coordinate clamped to the image (as
+// grid_sample does); zeros padding reads zero outside.
+template <typename acc_t>
+ARTICU_HD void clamp_for_padding(int padding, int W, int H, acc_t& u, acc_t& v, acc_t& du_scale,
+                                 acc_t& dv_scale) {
+  du_scale = dv_scale = acc_t(1);
+  if (padding == kBorder) {
+    // grid_sample's clip: zero gradient on and beyond the edge.
+    if (!(u > acc_t(0) && u < acc_t(W - 1))) du_scale = 0;
+    if (!(v > acc_t(0) && v < acc_t(H - 1))) dv_scale = 0;
+    u = u < acc_t(0) ? acc_t(0) : (u > acc_t(W - 1) ? acc_t(W - 1) : u);
+    v = v < acc_t(0) ? acc_t(0) : (v > acc_t(H - 1) ? acc_t(H - 1) : v);
+  }
+}
+
+template <typename scalar_t, typename acc_t>
+ARTICU_HD void sample3(const scalar_t* img, int H, int W, acc_t u, acc_t v, int padding, acc_t out[3]) {
+  acc_t su, sv;
+  clamp_for_padding(padding, W, H, u, v, su, sv);
+  out[0] = out[1] = out[2] = acc_t(0);
+  const BilinearTaps<acc_t> taps = bilinear_taps(u, v);
+  const long plane = static_cast<long>(H) * W;
+  for (int dy = 0; dy < 2; ++dy)
+    for (int dx = 0; dx < 2; ++dx) {
+      const int x = taps.x0 + dx, y = taps.y0 + dy;
+      if (x < 0 || y < 0 || x >= W || y >= H) continue;
+      const acc_t w = taps.weight(dx, dy);
+      const long i = static_cast<long>(y) * W + x;
+      for (int c = 0; c < 3; ++c) out[c] += w * static_cast<acc_t>(img[c * plane + i]);
+    }
+}
+
+// dL/du, dL/dv of sample3 given dL/dout.
+template <typename scalar_t, typename acc_t>
+ARTICU_HD void sample3_vjp(const scalar_t* img, int H, int W, acc_t u, acc_t v, int padding, const acc_t g[3],
+                           acc_t& grad_u, acc_t& grad_v) {
+  acc_t su, sv;
+  clamp_for_padding(padding, W, H, u, v, su, sv);
+  grad_u = grad_v = acc_t(0);
+  const BilinearTaps<acc_t> taps = bilinear_taps(u, v);
+  const long plane = static_cast<long>(H) * W;
+  for (int dy = 0; dy < 2; ++dy)
+    for (int dx = 0; dx < 2; ++dx) {
+      const int x = taps.x0 + dx, y = taps.y0 + dy;
+      if (x < 0 || y < 0 || x >= W || y >= H) continue;
+      const long i = static_cast<long>(y) * W + x;
+      acc_t gv = 0;
+      for (int c = 0; c < 3; ++c) gv += g[c] * static_cast<acc_t>(img[c * plane + i]);
+      // d weight / du = +-(1 - ay or ay), d weight / dv = +-(1 - ax or ax)
+      grad_u += gv * (dx ? acc_t(1) : acc_t(-1)) * (dy ? taps.ay : acc_t(1) - taps.ay);
+      grad_v += gv * (dy ? acc_t(1) : acc_t(-1)) * (dx ? taps.ax : acc_t(1) - taps.ax);
+    }
+  grad_u *= su;
+  grad_v *= sv;
+}
+
+// ---- SSIM and the photometric error from 3x3 window sums -------------------
+
+template <typename acc_t>
+struct WindowSums {
+  acc_t a, b, aa, bb, ab;  // sums over the 9 window pixels
+};
+
+template <typename acc_t>
+struct SsimTerm {
+  acc_t loss;   // clamp((1 - SSIM)/2, 0, 1)
+  // d loss / d(mean a, E[a^2], E[ab], mean b, E[b^2]): the coefficients of the backward.
+  acc_t d_mu_a, d_e_aa, d_e_ab, d_mu_b, d_e_bb;
+};
+
+template <typename acc_t>
+ARTICU_HD SsimTerm<acc_t> ssim_term(const WindowSums<acc_t>& s) {
+  const acc_t ninth = acc_t(1) / acc_t(9), C1 = acc_t(kC1), C2 = acc_t(kC2);
+  const acc_t mu_a = s.a * ninth, mu_b = s.b * ninth;
+  const acc_t e_aa = s.aa * ninth, e_bb = s.bb * ninth, e_ab = s.ab * ninth;
+  const acc_t A1 = 2 * mu_a * mu_b + C1, A2 = 2 * (e_ab - mu_a * mu_b) + C2;
+  const acc_t B1 = mu_a * mu_a + mu_b * mu_b + C1, B2 = (e_aa - mu_a * mu_a) + (e_bb - mu_b * mu_b) + C2;
+  const acc_t inv_den = acc_t(1) / (B1 * B2);
+  const acc_t ssim = A1 * A2 * inv_den;
+  const acc_t raw = (acc_t(1) - ssim) / 2;
+  SsimTerm<acc_t> t;
+  t.loss = raw < acc_t(0) ? acc_t(0) : (raw > acc_t(1) ? acc_t(1) : raw);
+  // clamp passes the gradient on [0, 1] (torch.clamp's convention)
+  const acc_t g = (raw >= acc_t(0) && raw <= acc_t(1)) ? acc_t(-0.5) : acc_t(0);
+  const acc_t dA1 = g * A2 * inv_den, dA2 = g * A1 * inv_den;
+  const acc_t dB1 = -g * ssim / B1, dB2 = -g * ssim / B2;
+  t.d_mu_a = 2 * mu_b * dA1 - 2 * mu_b * dA2 + 2 * mu_a * dB1 - 2 * mu_a * dB2;
+  t.d_mu_b = 2 * mu_a * dA1 - 2 * mu_a * dA2 + 2 * mu_b * dB1 - 2 * mu_b * dB2;
+  t.d_e_aa = dB2;
+  t.d_e_bb = dB2;
+  t.d_e_ab = 2 * dA2;
+  return t;
+}
+
+template <typename T>
+ARTICU_HD T sign_of(T x) {
+  return x > T(0) ? T(1) : (x < T(0) ? T(-1) : T(0));
+}
+
+// ---- tile layout -------------------------------------------------------------
+
+// A tile of TH x TW target pixels starting at (y0, x0) and its halo regions:
+// region r covers rows y0-r .. y0+TH-1+r (and columns likewise), stored
+// row-major, each entry the value at the *reflected* image pixel, so that a
+// pixel's 3x3 window is a plain neighbourhood in the region.
+struct Tile {
+  int y0, x0, TH, TW;
+  ARTICU_HD int rows(int halo) const { return TH + 2 * halo; }
+  ARTICU_HD int cols(int halo) const { return TW + 2 * halo; }
+  ARTICU_HD int size(int halo) const { return rows(halo) * cols(halo); }
+  // Image pixel (unreflected) of region entry i.
+  ARTICU_HD void pixel(int halo, int i, int& y, int& x) const {
+    y = y0 - halo + i / cols(halo);
+    x = x0 - halo + i % cols(halo);
+  }
+};
+
+// Values a candidate row needs at one (reflected) pixel: the warped colour, the
+// colour it is compared with, and whether the candidate is valid there.
+template <typename acc_t>
+struct PixelSample {
+  acc_t a[3], b[3];
+  bool valid;
+};
+
+// Warp of context k evaluated at target pixel (x, y): colour, validity
+// (projection in view, z > eps, source not masked) and the reprojection.
+template <typename scalar_t, typename acc_t>
+ARTICU_HD void warp_context(const Data<scalar_t>& d, const Plan& plan, int k, int padding, int x, int y, acc_t a[3],
+                            bool& valid, ReprojectPixel<acc_t>* geometry = nullptr) {
+  const int n = plan.ctx_target[k];
+  const long plane = static_cast<long>(d.H) * d.W, idx = static_cast<long>(y) * d.W + x;
+  acc_t T[16], Ks[9], Ki[9];
+  for (int i = 0; i < 16; ++i) T[i] = static_cast<acc_t>(d.src_T_tgt[k * 16 + i]);
+  for (int i = 0; i < 9; ++i) {
+    Ks[i] = static_cast<acc_t>(d.K_src[k * 9 + i]);
+    Ki[i] = static_cast<acc_t>(d.K_tgt_inv[k * 9 + i]);
+  }
+  const auto r = reproject_eval<acc_t>(static_cast<acc_t>(d.target_depth[n * plane + idx]), Ki, T, Ks, x, y, d.H,
+                                       d.W, static_cast<acc_t>(d.eps));
+  acc_t cu, cv, z;
+  reproject_outputs(r, cu, cv, z);
+  const int s = plan.ctx_source[k];
+  sample3(d.source_images + s * 3 * plane, d.H, d.W, cu, cv, padding, a);
+  valid = r.valid;
+  if (valid && d.source_mask) {
+    // Nearest pixel, rounding half to even like grid_sample's nearest mode.
+    const int mx = static_cast<int>(rint(cu)), my = static_cast<int>(rint(cv));
+    valid = d.source_mask[s * plane + static_cast<long>(my) * d.W + mx] != 0;
+  }
+  if (geometry) *geometry = r;
+}
+
+template <typename scalar_t, typename acc_t>
+ARTICU_HD void target_colour(const Data<scalar_t>& d, int n, int x, int y, acc_t b[3]) {
+  const long plane = static_cast<long>(d.H) * d.W, idx = static_cast<long>(y) * d.W + x;
+  for (int c = 0; c < 3; ++c) b[c] = static_cast<acc_t>(d.target_images[(n * 3 + c) * plane + idx]);
+}
+
+// The candidate of group member m at image pixel (x, y). With `identity`, the
+// unwarped source of context m instead (the auto-mask's competitor).
+template <typename scalar_t, typename acc_t>
+ARTICU_HD PixelSample<acc_t> sample_member(const Data<scalar_t>& d, const Plan& plan, int member, int padding,
+                                           bool identity, int x, int y) {
+  PixelSample<acc_t> s;
+  if (member >= 0) {
+    if (identity) {
+      const long plane = static_cast<long>(d.H) * d.W, idx = static_cast<long>(y) * d.W + x;
+      const int src = plan.ctx_source[member];
+      for (int c = 0; c < 3; ++c) s.a[c] = static_cast<acc_t>(d.source_images[(src * 3 + c) * plane + idx]);
+      s.valid = true;
+    } else {
+      warp_context<scalar_t, acc_t>(d, plan, member, padding, x, y, s.a, s.valid);
+    }
+    target_colour(d, plan.ctx_target[member], x, y, s.b);
+  } else {
+    const int row = -(member + 1);
+    bool valid_b;
+    warp_context<scalar_t, acc_t>(d, plan, plan.mvrc_a[row], padding, x, y, s.a, s.valid);
+    warp_context<scalar_t, acc_t>(d, plan, plan.mvrc_b[row], padding, x, y, s.b, valid_b);
+    s.valid = s.valid && valid_b;
+  }
+  return s;
+}
+
+// Photometric error at region position (ry, rx) of a region with `cols`
+// columns holding PixelSamples.
+template <typename acc_t>
+ARTICU_HD acc_t window_error(const PixelSample<acc_t>* region, int cols, int ry, int rx) {
+  acc_t pe = 0;
+  const PixelSample<acc_t>& centre = region[ry * cols + rx];
+  for (int c = 0; c < 3; ++c) {
+    WindowSums<acc_t> s{0, 0, 0, 0, 0};
+    for (int dy = -1; dy <= 1; ++dy)
+      for (int dx = -1; dx <= 1; ++dx) {
+        const PixelSample<acc_t>& q = region[(ry + dy) * cols + rx + dx];
+        s.a += q.a[c];
+        s.b += q.b[c];
+        s.aa += q.a[c] * q.a[c];
+        s.bb += q.b[c] * q.b[c];
+        s.ab += q.a[c] * q.b[c];
+      }
+    pe += acc_t(kSsimWeight / 3) * ssim_term(s).loss +
+          acc_t(kL1Weight / 3) * fabs(centre.a[c] - centre.b[c]);
+  }
+  return pe;
+}
+
+// ---- forward -----------------------------------------------------------------
+
+// Per-pixel running state of a group's reduction over its candidates.
+template <typename acc_t>
+struct Reduction {
+  acc_t best, best_identity, sum;
+  int best_member, count;
+};
+
+// Scratch needed by forward_tile, in acc_t-sized... bytes.
+template <typename acc_t>
+ARTICU_HD long forward_scratch_bytes(int TH, int TW) {
+  return static_cast<long>(TH + 2) * (TW + 2) * sizeof(PixelSample<acc_t>) +
+         static_cast<long>(TH) * TW * sizeof(Reduction<acc_t>);
+}
+
+// Evaluates group g on one tile: loss (G, H, W), valid (G, H, W), selection
+// (G, H, W): for min groups the index of the winning member in group order
+// (-1 where invalid), for mean groups the number of valid candidates.
+template <typename scalar_t, typename acc_t, typename Exec>
+ARTICU_HD void forward_tile(const Exec& ex, const Data<scalar_t>& d, const Plan& plan, int g, Tile tile,
+                            void* scratch, scalar_t* loss, bool* valid_out, int* selection) {
+  PixelSample<acc_t>* region = static_cast<PixelSample<acc_t>*>(scratch);
+  Reduction<acc_t>* state = reinterpret_cast<Reduction<acc_t>*>(region + tile.size(1));
+  const int H = d.H, W = d.W, cols = tile.cols(1);
+  const int reduce = plan.group_reduce[g], padding = plan.group_padding[g];
+  const bool automask = reduce == kMin && plan.group_automask[g] != 0;
+  const acc_t inf = acc_t(INFINITY);
+  ex.for_each(tile.TH * tile.TW, [&](int i) {
+    state[i] = Reduction<acc_t>{inf, inf, acc_t(0), -1, 0};
+  });
+  const int first = plan.group_offsets[g], last = plan.group_offsets[g + 1];
+  for (int pass = 0; pass < (automask ? 2 : 1); ++pass) {
+    const bool identity = pass == 1;
+    for (int j = first; j < last; ++j) {
+      const int member = plan.group_members[j];
+      if (identity && member < 0) continue;  // MVRC rows have no unwarped competitor
+      ex.sync();
+      ex.for_each(tile.size(1), [&](int i) {
+        int y, x;
+        tile.pixel(1, i, y, x);
+        region[i] = sample_member<scalar_t, acc_t>(d, plan, member, padding, identity, reflect_index(x, W),
+                                                   reflect_index(y, H));
+      });
+      ex.sync();
+      ex.for_each(tile.TH * tile.TW, [&](int i) {
+        const int ty = i / tile.TW, tx = i % tile.TW;
+        if (tile.y0 + ty >= H || tile.x0 + tx >= W) return;
+        const int ry = ty + 1, rx = tx + 1;
+        if (!region[ry * cols + rx].valid) return;
+        const acc_t pe = window_error(region, cols, ry, rx);
+        Reduction<acc_t>& st = state[i];
+        if (identity) {
+          const acc_t e = pe + acc_t(kAutomaskOffset);
+          if (e < st.best_identity) st.best_identity = e;
+        } else if (reduce == kMin) {
+          if (pe < st.best) {
+            st.best = pe;
+            st.best_member = j - first;
+          }
+        } else {
+          st.sum += pe;
+          st.count += 1;
+        }
+      });
+    }
+  }
+  ex.sync();
+  const int n = plan.group_target[g];
+  ex.for_each(tile.TH * tile.TW, [&](int i) {
+    const int y = tile.y0 + i / tile.TW, x = tile.x0 + i % tile.TW;
+    if (y >= H || x >= W) return;
+    const long idx = static_cast<long>(y) * W + x, out = static_cast<long>(g) * H * W + idx;
+    const Reduction<acc_t>& st = state[i];
+    bool ok = reduce == kMin ? st.best_member >= 0 && !(st.best_identity < st.best) : st.count > 0;
+    if (d.target_mask && d.target_mask[static_cast<long>(n) * H * W + idx] == 0) ok = false;
+    loss[out] = static_cast<scalar_t>(ok ? (reduce == kMin ? st.best : st.sum / acc_t(st.count)) : acc_t(0));
+    valid_out[out] = ok;
+    selection[out] = reduce == kMin ? (ok ? st.best_member : -1) : (ok ? st.count : 0);
+  });
+}
+
+// ---- backward ----------------------------------------------------------------
+
+// Backward coefficients at pixel p for one candidate, already scaled by the
+// upstream gradient that p's loss sends to this candidate:
+//   dL/da_q = sum_p m(p,q) (ka + 2 kaa a_q + kab b_q) + [q == p] l1
+//   dL/db_q = sum_p m(p,q) (kb + 2 kbb b_q + kab a_q) - [q == p] l1
+template <typename acc_t>
+struct Coeffs {
+  acc_t ka[3], kaa[3], kab[3], kb[3], kbb[3], l1[3];
+};
+
+template <typename acc_t>
+ARTICU_HD long backward_scratch_bytes(int TH, int TW) {
+  return static_cast<long>(TH + 4) * (TW + 4) * sizeof(PixelSample<acc_t>) +
+         static_cast<long>(TH + 2) * (TW + 2) * sizeof(Coeffs<acc_t>);
+}
+
+// Pose-gradient accumulator of one thread for one tile (12 = top 3x4 of src_T_tgt).
+constexpr int kPoseGrads = 12;
+
+// Chains dL/d(warped colour of context k at (x, y)) into dL/dD and dL/dT_k.
+template <typename scalar_t, typename acc_t>
+ARTICU_HD acc_t warp_backward(const Data<scalar_t>& d, const Plan& plan, int k, int padding, int x, int y,
+                              const acc_t grad_colour[3], acc_t pose_grad[kPoseGrads]) {
+  acc_t a[3];
+  bool valid;
+  ReprojectPixel<acc_t> r;
+  warp_context<scalar_t, acc_t>(d, plan, k, padding, x, y, a, valid, &r);
+  if (!r.has_coords) return acc_t(0);  // sampled at a constant sentinel
+  const long plane = static_cast<long>(d.H) * d.W;
+  acc_t cu, cv, z;
+  reproject_outputs(r, cu, cv, z);
+  acc_t gu, gv;
+  sample3_vjp(d.source_images + plan.ctx_source[k] * 3 * plane, d.H, d.W, cu, cv, padding, grad_colour, gu, gv);
+  acc_t T[16], Ks[9];
+  for (int i = 0; i < 16; ++i) T[i] = static_cast<acc_t>(d.src_T_tgt[k * 16 + i]);
+  for (int i = 0; i < 9; ++i) Ks[i] = static_cast<acc_t>(d.K_src[k * 9 + i]);
+  acc_t params[kReprojectNumParamGrads];
+  for (int i = 0; i < kReprojectNumParamGrads; ++i) params[i] = 0;
+  const acc_t gd = reproject_backward_pixel<acc_t>(r, gu, gv, acc_t(0), T, Ks, x, y, params);
+  for (int i = 0; i < kPoseGrads; ++i) pose_grad[i] += params[kReprojectGradPose + i];
+  return gd;
+}
+
+// Gradients of every group of target n on one tile: dL/dD into grad_depth
+// (N, H, W), dL/dT of each context into pose_partials[(k * num_tiles + tile_id) * 12]
+// (each slot written by this tile only, so the sum order is fixed).
+// `reduce_pose(acc, out)` adds a per-thread accumulator into out over the executor.
+template <typename scalar_t, typename acc_t, typename Exec, typename ReducePose>
+ARTICU_HD void backward_tile(const Exec& ex, const ReducePose& reduce_pose, const Data<scalar_t>& d, const Plan& plan,
+                             int n, Tile tile, int tile_id, int num_tiles, void* scratch, const scalar_t* grad_loss,
+                             const int* selection, acc_t* grad_depth_tile, scalar_t* grad_depth,
+                             acc_t* pose_partials) {
+  PixelSample<acc_t>* region = static_cast<PixelSample<acc_t>*>(scratch);
+  Coeffs<acc_t>* coeffs = reinterpret_cast<Coeffs<acc_t>*>(region + tile.size(2));
+  const int H = d.H, W = d.W, cols2 = tile.cols(2), cols1 = tile.cols(1);
+  ex.for_each(tile.TH * tile.TW, [&](int i) { grad_depth_tile[i] = acc_t(0); });
+  for (int gi = plan.target_offsets[n]; gi < plan.target_offsets[n + 1]; ++gi) {
+    const int g = plan.target_groups[gi];
+    const int reduce = plan.group_reduce[g], padding = plan.group_padding[g];
+    const int first = plan.group_offsets[g], last = plan.group_offsets[g + 1];
+    for (int j = first; j < last; ++j) {
+      const int member = plan.group_members[j];
+      ex.sync();
+      ex.for_each(tile.size(2), [&](int i) {
+        int y, x;
+        tile.pixel(2, i, y, x);
+        region[i] = sample_member<scalar_t, acc_t>(d, plan, member, padding, false, reflect_index(x, W),
+                                                   reflect_index(y, H));
+      });
+      ex.sync();
+      // Coefficients at every pixel p whose window can reach the tile.
+      ex.for_each(tile.size(1), [&](int i) {
+        int y, x;
+        tile.pixel(1, i, y, x);
+        Coeffs<acc_t>& k = coeffs[i];
+        for (int c = 0; c < 3; ++c) k.ka[c] = k.kaa[c] = k.kab[c] = k.kb[c] = k.kbb[c] = k.l1[c] = 0;
+        if (y < 0 || x < 0 || y >= H || x >= W) return;
+        const long out = static_cast<long>(g) * H * W + static_cast<long>(y) * W + x;
+        const int sel = selection[out];
+        const int ry = i / cols1 + 1, rx = i % cols1 + 1;  // p in region 2
+        const PixelSample<acc_t>& centre = region[ry * cols2 + rx];
+        acc_t G = 0;
+        if (reduce == kMin) G = sel == j - first ? static_cast<acc_t>(grad_loss[out]) : acc_t(0);
+        else if (sel > 0 && centre.valid) G = static_cast<acc_t>(grad_loss[out]) / acc_t(sel);
+        if (G == acc_t(0)) return;
+        for (int c = 0; c < 3; ++c) {
+          WindowSums<acc_t> s{0, 0, 0, 0, 0};
+          for (int dy = -1; dy <= 1; ++dy)
+            for (int dx = -1; dx <= 1; ++dx) {
+              const PixelSample<acc_t>& q = region[(ry + dy) * cols2 + rx + dx];
+              s.a += q.a[c];
+              s.b += q.b[c];
+              s.aa += q.a[c] * q.a[c];
+              s.bb += q.b[c] * q.b[c];
+              s.ab += q.a[c] * q.b[c];
+            }
+          const SsimTerm<acc_t> t = ssim_term(s);
+          const acc_t w = G * acc_t(kSsimWeight / 3) / acc_t(9);
+          k.ka[c] = w * t.d_mu_a;
+          k.kaa[c] = w * t.d_e_aa;
+          k.kab[c] = w * t.d_e_ab;
+          k.kb[c] = w * t.d_mu_b;
+          k.kbb[c] = w * t.d_e_bb;
+          k.l1[c] = G * acc_t(kL1Weight / 3) * sign_of(centre.a[c] - centre.b[c]);
+        }
+      });
+      ex.sync();
+      acc_t pose_a[kPoseGrads], pose_b[kPoseGrads];
+      for (int i = 0; i < kPoseGrads; ++i) pose_a[i] = pose_b[i] = 0;
+      const int ctx_a = member >= 0 ? member : plan.mvrc_a[-(member + 1)];
+      const int ctx_b = member >= 0 ? -1 : plan.mvrc_b[-(member + 1)];
+      ex.for_each(tile.TH * tile.TW, [&](int i) {
+        const int ty = i / tile.TW, tx = i % tile.TW, y = tile.y0 + ty, x = tile.x0 + tx;
+        if (y >= H || x >= W) return;
+        const PixelSample<acc_t>& q = region[(ty + 2) * cols2 + tx + 2];
+        acc_t grad_a[3] = {0, 0, 0}, grad_b[3] = {0, 0, 0};
+        for (int dy = -1; dy <= 1; ++dy) {
+          const int py = y + dy;
+          if (py < 0 || py >= H) continue;
+          const int my = window_multiplicity(py, y, H);
+          for (int dx = -1; dx <= 1; ++dx) {
+            const int px = x + dx;
+            if (px < 0 || px >= W) continue;
+            const acc_t m = acc_t(my * window_multiplicity(px, x, W));
+            if (m == acc_t(0)) continue;
+            const Coeffs<acc_t>& k = coeffs[(ty + 1 + dy) * cols1 + tx + 1 + dx];
+            for (int c = 0; c < 3; ++c) {
+              grad_a[c] += m * (k.ka[c] + 2 * k.kaa[c] * q.a[c] + k.kab[c] * q.b[c]);
+              grad_b[c] += m * (k.kb[c] + 2 * k.kbb[c] * q.b[c] + k.kab[c] * q.a[c]);
+            }
+          }
+        }
+        const Coeffs<acc_t>& own = coeffs[(ty + 1) * cols1 + tx + 1];
+        for (int c = 0; c < 3; ++c) {
+          grad_a[c] += own.l1[c];
+          grad_b[c] -= own.l1[c];
+        }
+        acc_t gd = warp_backward<scalar_t, acc_t>(d, plan, ctx_a, padding, x, y, grad_a, pose_a);
+        if (ctx_b >= 0) gd += warp_backward<scalar_t, acc_t>(d, plan, ctx_b, padding, x, y, grad_b, pose_b);
+        grad_depth_tile[i] += gd;
+      });
+      reduce_pose(pose_a, pose_partials + (static_cast<long>(ctx_a) * num_tiles + tile_id) * kPoseGrads);
+      if (ctx_b >= 0) reduce_pose(pose_b, pose_partials + (static_cast<long>(ctx_b) * num_tiles + tile_id) * kPoseGrads);
+    }
+  }
+  ex.sync();
+  ex.for_each(tile.TH * tile.TW, [&](int i) {
+    const int y = tile.y0 + i / tile.TW, x = tile.x0 + i % tile.TW;
+    if (y < H && x < W) grad_depth[static_cast<long>(n) * H * W + static_cast<long>(y) * W + x] =
+        static_cast<scalar_t>(grad_depth_tile[i]);
+  });
+}
+
+}  // namespace photometric
+}  // namespace articu
+
+namespace articu {
+namespace photometric {
+
+// Layout of the int32 plan buffer built by the host: offsets of the arrays of
+// Plan, in its field order.
+constexpr int kPlanArrays = 12;
+
+ARTICU_HD Plan plan_from_buffer(const int* base, const long (&offsets)[kPlanArrays]) {
+  return Plan{base + offsets[0], base + offsets[1], base + offsets[2],  base + offsets[3],
+              base + offsets[4], base + offsets[5], base + offsets[6],  base + offsets[7],
+              base + offsets[8], base + offsets[9], base + offsets[10], base + offsets[11]};
+}
+
+}  // namespace photometric
+}  // namespace articu

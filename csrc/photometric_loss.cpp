@@ -1,0 +1,329 @@
+// articu::photometric_loss: schema, group plan, argument checks, C++ autograd, C++ API.
+#include "articu/checks.h"
+#include "articu/ops.h"
+#include "articu/photometric_loss.h"
+
+#include <ATen/core/dispatch/Dispatcher.h>
+#include <ATen/ops/empty.h>
+#include <ATen/ops/from_blob.h>
+#include <ATen/ops/zeros.h>
+#include <torch/autograd.h>
+#include <torch/library.h>
+
+#include <vector>
+
+namespace articu {
+namespace {
+
+static_assert(sizeof(detail::PhotometricInputs::plan_offsets) / sizeof(long) == photometric::kPlanArrays,
+              "plan layout out of sync");
+constexpr const char* kOp = "articu::photometric_loss";
+using Outputs = std::tuple<at::Tensor, at::Tensor, at::Tensor>;
+using Grads = std::tuple<at::Tensor, at::Tensor>;
+
+Outputs call_forward(const at::Tensor& target_images, const at::Tensor& target_depth, const at::Tensor& source_images,
+                     const at::Tensor& contexts, const at::Tensor& src_T_tgt, const at::Tensor& K_src,
+                     const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups,
+                     const std::optional<at::Tensor>& target_mask, const std::optional<at::Tensor>& source_mask,
+                     double eps) {
+  static auto op = c10::Dispatcher::singleton()
+                       .findSchemaOrThrow("articu::photometric_loss", "")
+                       .typed<Outputs(const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                                      const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                                      const at::Tensor&, const std::optional<at::Tensor>&,
+                                      const std::optional<at::Tensor>&, double)>();
+  return op.call(target_images, target_depth, source_images, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups,
+                 target_mask, source_mask, eps);
+}
+
+Grads call_backward(const at::Tensor& grad_loss, const at::Tensor& selection, const at::Tensor& target_images,
+                    const at::Tensor& target_depth, const at::Tensor& source_images, const at::Tensor& contexts,
+                    const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv,
+                    const at::Tensor& mvrc, const at::Tensor& groups, const std::optional<at::Tensor>& target_mask,
+                    const std::optional<at::Tensor>& source_mask, double eps) {
+  static auto op = c10::Dispatcher::singleton()
+                       .findSchemaOrThrow("articu::_photometric_loss_backward", "")
+                       .typed<Grads(const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                                    const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                                    const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                                    const std::optional<at::Tensor>&, const std::optional<at::Tensor>&, double)>();
+  return op.call(grad_loss, selection, target_images, target_depth, source_images, contexts, src_T_tgt, K_src,
+                 K_tgt_inv, mvrc, groups, target_mask, source_mask, eps);
+}
+
+class PhotometricLossFunction : public torch::autograd::Function<PhotometricLossFunction> {
+ public:
+  static torch::autograd::variable_list forward(
+      torch::autograd::AutogradContext* ctx, const at::Tensor& target_images, const at::Tensor& target_depth,
+      const at::Tensor& source_images, const at::Tensor& contexts, const at::Tensor& src_T_tgt,
+      const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups,
+      const std::optional<at::Tensor>& target_mask, const std::optional<at::Tensor>& source_mask, double eps) {
+    const std::pair<const char*, const at::Tensor*> data_args[] = {
+        {"target_images", &target_images}, {"source_images", &source_images}, {"K_src", &K_src},
+        {"K_tgt_inv", &K_tgt_inv}};
+    for (const auto& [name, t] : data_args)
+      TORCH_CHECK(!t->requires_grad(), kOp, ": argument '", name,
+                  "' requires grad, but images and intrinsics are data here (gradients flow to 'target_depth' "
+                  "and 'src_T_tgt' only); pass it detached");
+    at::AutoDispatchBelowADInplaceOrView guard;
+    auto [loss, valid, selection] =
+        call_forward(target_images, target_depth, source_images, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups,
+                     target_mask, source_mask, eps);
+    // The selection (argmin / valid count) replaces every warped image in backward.
+    ctx->save_for_backward({target_images, target_depth, source_images, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc,
+                            groups, selection});
+    // Optional masks are no autograd inputs: kept as plain values.
+    ctx->saved_data["target_mask"] = target_mask;
+    ctx->saved_data["source_mask"] = source_mask;
+    ctx->saved_data["eps"] = eps;
+    ctx->mark_non_differentiable({valid, selection});
+    return {loss, valid, selection};
+  }
+
+  static torch::autograd::variable_list backward(torch::autograd::AutogradContext* ctx,
+                                                 torch::autograd::variable_list grads) {
+    torch::autograd::variable_list out(12);
+    if (!grads[0].defined()) return out;
+    const auto s = ctx->get_saved_variables();
+    auto [grad_depth, grad_pose] =
+        call_backward(grads[0], s[9], s[0], s[1], s[2], s[3], s[4], s[5], s[6], s[7], s[8],
+                      ctx->saved_data["target_mask"].toOptional<at::Tensor>(),
+                      ctx->saved_data["source_mask"].toOptional<at::Tensor>(), ctx->saved_data["eps"].toDouble());
+    if (ctx->needs_input_grad(1)) out[1] = grad_depth;
+    if (ctx->needs_input_grad(4)) out[4] = grad_pose;
+    return out;
+  }
+};
+
+Outputs photometric_loss_autograd(const at::Tensor& target_images, const at::Tensor& target_depth,
+                                  const at::Tensor& source_images, const at::Tensor& contexts,
+                                  const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv,
+                                  const at::Tensor& mvrc, const at::Tensor& groups,
+                                  const std::optional<at::Tensor>& target_mask,
+                                  const std::optional<at::Tensor>& source_mask, double eps) {
+  auto out = PhotometricLossFunction::apply(target_images, target_depth, source_images, contexts, src_T_tgt, K_src,
+                                            K_tgt_inv, mvrc, groups, target_mask, source_mask, eps);
+  return {out[0], out[1], out[2]};
+}
+
+// Index tensor (rows, 3) of integers, read on the host.
+std::vector<int64_t> read_index_rows(const char* name, const at::Tensor& t, const char* columns) {
+  TORCH_CHECK(t.defined() && t.dim() == 2 && t.size(1) == 3, kOp, ": argument '", name, "' must have shape (",
+              name[0] == 'g' ? "G" : name[0] == 'm' ? "R" : "C", ", 3) with columns ", columns, ", got ",
+              t.defined() ? c10::str(t.sizes()) : "undefined");
+  TORCH_CHECK(t.scalar_type() == at::kLong || t.scalar_type() == at::kInt, kOp, ": argument '", name,
+              "' must be int64 or int32, got ", t.scalar_type());
+  const auto host = t.to(at::kCPU, at::kLong).contiguous();
+  const int64_t* p = host.data_ptr<int64_t>();
+  return std::vector<int64_t>(p, p + host.numel());
+}
+
+void check_mask(const char* name, const at::Tensor& mask, int64_t count, const char* count_name,
+                const at::Tensor& like) {
+  if (!mask.defined()) return;
+  TORCH_CHECK(mask.dim() == 4 && mask.size(0) == count && mask.size(1) == 1 && mask.size(2) == like.size(2) &&
+                  mask.size(3) == like.size(3),
+              kOp, ": argument '", name, "' must have shape (", count_name, ", 1, H, W) like '",
+              count_name[0] == 'N' ? "target_images" : "source_images", "', got ", mask.sizes());
+  TORCH_CHECK(mask.device() == like.device(), kOp, ": argument '", name, "' must be on device ", like.device(),
+              ", got ", mask.device());
+  TORCH_CHECK(mask.scalar_type() == at::kBool || at::isFloatingType(mask.scalar_type()) ||
+                  mask.scalar_type() == at::kByte,
+              kOp, ": argument '", name, "' must be bool, uint8 or floating (nonzero = visible), got ",
+              mask.scalar_type());
+}
+
+}  // namespace
+
+namespace detail {
+
+PhotometricInputs photometric_inputs(const at::Tensor& target_images, const at::Tensor& target_depth,
+                                     const at::Tensor& source_images, const at::Tensor& contexts,
+                                     const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv,
+                                     const at::Tensor& mvrc, const at::Tensor& groups,
+                                     const std::optional<at::Tensor>& target_mask_opt,
+                                     const std::optional<at::Tensor>& source_mask_opt, double eps) {
+  TORCH_CHECK(target_images.defined() && target_images.dim() == 4 && target_images.size(1) == 3, kOp,
+              ": argument 'target_images' must have shape (N, 3, H, W), got ",
+              target_images.defined() ? c10::str(target_images.sizes()) : "undefined");
+  check_floating(kOp, "target_images", target_images, /*allow_reduced_precision=*/false);
+  const int64_t N = target_images.size(0), H = target_images.size(2), W = target_images.size(3);
+  TORCH_CHECK(H >= 2 && W >= 2, kOp, ": images must be at least 2x2 (the SSIM window is reflection-padded), got ",
+              H, "x", W);
+  check_arg(kOp, "target_depth", target_depth, {N, 1, H, W}, "(N, 1, H, W) like 'target_images'", target_images,
+            "target_images");
+  TORCH_CHECK(source_images.defined() && source_images.dim() == 4, kOp,
+              ": argument 'source_images' must have shape (M, 3, H, W)");
+  const int64_t M = source_images.size(0);
+  check_arg(kOp, "source_images", source_images, {M, 3, H, W}, "(M, 3, H, W) with H, W of 'target_images'",
+            target_images, "target_images");
+  const auto ctx_rows = read_index_rows("contexts", contexts, "(target, source, group)");
+  const auto mvrc_rows = read_index_rows("mvrc", mvrc, "(context_a, context_b, group)");
+  const auto group_rows = read_index_rows("groups", groups, "(reduce 0=min 1=mean, automask 0/1, padding 0=zeros 1=border)");
+  const int64_t C = contexts.size(0), R = mvrc.size(0), G = groups.size(0);
+  check_arg(kOp, "src_T_tgt", src_T_tgt, {C, 4, 4}, "(C, 4, 4), one per row of 'contexts'", target_images,
+            "target_images");
+  check_arg(kOp, "K_src", K_src, {C, 3, 3}, "(C, 3, 3), one per row of 'contexts'", target_images, "target_images");
+  check_arg(kOp, "K_tgt_inv", K_tgt_inv, {C, 3, 3}, "(C, 3, 3), one per row of 'contexts'", target_images,
+            "target_images");
+  TORCH_CHECK(eps >= 0, kOp, ": argument 'eps' must be >= 0, got ", eps);
+  check_index_range(kOp, source_images);
+  check_index_range(kOp, target_images);
+
+  // ---- the group plan ----
+  std::vector<std::vector<int>> members(G);
+  std::vector<int> group_target(G, -1), reduce(G), automask(G), padding(G);
+  for (int64_t g = 0; g < G; ++g) {
+    reduce[g] = static_cast<int>(group_rows[3 * g]);
+    automask[g] = static_cast<int>(group_rows[3 * g + 1]);
+    padding[g] = static_cast<int>(group_rows[3 * g + 2]);
+    TORCH_CHECK(reduce[g] == 0 || reduce[g] == 1, kOp, ": groups[", g, ", 0] (reduce) must be 0 (min) or 1 (mean), got ",
+                reduce[g]);
+    TORCH_CHECK(automask[g] == 0 || (automask[g] == 1 && reduce[g] == 0), kOp, ": groups[", g,
+                ", 1] (automask) must be 0, or 1 on a min group, got ", automask[g]);
+    TORCH_CHECK(padding[g] == 0 || padding[g] == 1, kOp, ": groups[", g,
+                ", 2] (padding) must be 0 (zeros) or 1 (border), got ", padding[g]);
+  }
+  auto join_group = [&](int64_t g, int member, int64_t target, const char* what, int64_t row) {
+    TORCH_CHECK(g >= 0 && g < G, kOp, ": ", what, "[", row, ", 2] (group) must be in [0, ", G, "), got ", g);
+    TORCH_CHECK(group_target[g] < 0 || group_target[g] == target, kOp, ": group ", g,
+                " mixes targets ", group_target[g], " and ", target, " (", what, " row ", row,
+                "); all candidates of a group must reconstruct the same target");
+    group_target[g] = static_cast<int>(target);
+    members[g].push_back(member);
+  };
+  std::vector<int> ctx_target(C), ctx_source(C), mvrc_a(R), mvrc_b(R);
+  for (int64_t k = 0; k < C; ++k) {
+    const int64_t t = ctx_rows[3 * k], s = ctx_rows[3 * k + 1];
+    TORCH_CHECK(t >= 0 && t < N, kOp, ": contexts[", k, ", 0] (target) must be in [0, ", N, "), got ", t);
+    TORCH_CHECK(s >= 0 && s < M, kOp, ": contexts[", k, ", 1] (source) must be in [0, ", M, "), got ", s);
+    ctx_target[k] = static_cast<int>(t);
+    ctx_source[k] = static_cast<int>(s);
+    join_group(ctx_rows[3 * k + 2], static_cast<int>(k), t, "contexts", k);
+  }
+  for (int64_t r = 0; r < R; ++r) {
+    const int64_t a = mvrc_rows[3 * r], b = mvrc_rows[3 * r + 1];
+    TORCH_CHECK(a >= 0 && a < C && b >= 0 && b < C, kOp, ": mvrc[", r, "] contexts must be in [0, ", C, "), got (",
+                a, ", ", b, ")");
+    TORCH_CHECK(ctx_target[a] == ctx_target[b], kOp, ": mvrc[", r, "] compares contexts ", a, " and ", b,
+                " of different targets (", ctx_target[a], ", ", ctx_target[b], ")");
+    mvrc_a[r] = static_cast<int>(a);
+    mvrc_b[r] = static_cast<int>(b);
+    join_group(mvrc_rows[3 * r + 2], -static_cast<int>(r) - 1, ctx_target[a], "mvrc", r);
+  }
+  std::vector<std::vector<int>> target_groups(N);
+  for (int64_t g = 0; g < G; ++g) {
+    TORCH_CHECK(!members[g].empty(), kOp, ": group ", g, " has no context or mvrc row");
+    target_groups[group_target[g]].push_back(static_cast<int>(g));
+  }
+  // Flatten into one buffer in Plan field order.
+  std::vector<int> buffer;
+  PhotometricInputs in;
+  auto append = [&](int field, const std::vector<int>& values) {
+    in.plan_offsets[field] = static_cast<long>(buffer.size());
+    buffer.insert(buffer.end(), values.begin(), values.end());
+  };
+  std::vector<int> group_offsets{0}, group_members, target_offsets{0}, target_list;
+  for (const auto& m : members) {
+    group_members.insert(group_members.end(), m.begin(), m.end());
+    group_offsets.push_back(static_cast<int>(group_members.size()));
+  }
+  for (const auto& t : target_groups) {
+    target_list.insert(target_list.end(), t.begin(), t.end());
+    target_offsets.push_back(static_cast<int>(target_list.size()));
+  }
+  append(0, group_offsets);
+  append(1, group_members);
+  append(2, group_target);
+  append(3, reduce);
+  append(4, automask);
+  append(5, padding);
+  append(6, target_offsets);
+  append(7, target_list);
+  append(8, ctx_target);
+  append(9, ctx_source);
+  append(10, mvrc_a);
+  append(11, mvrc_b);
+  if (buffer.empty()) buffer.push_back(0);
+  in.plan = at::from_blob(buffer.data(), {static_cast<int64_t>(buffer.size())}, at::kInt)
+                .to(target_images.device(), /*non_blocking=*/false, /*copy=*/true);
+
+  auto to_mask = [&](const std::optional<at::Tensor>& m, const char* name, int64_t count, const char* count_name) {
+    if (!m.has_value() || !m->defined()) return at::Tensor();
+    check_mask(name, *m, count, count_name, target_images);
+    return m->ne(0).to(at::kByte).contiguous();
+  };
+  in.target_images = target_images.contiguous();
+  in.target_depth = target_depth.contiguous();
+  in.source_images = source_images.contiguous();
+  in.src_T_tgt = src_T_tgt.contiguous();
+  in.K_src = K_src.contiguous();
+  in.K_tgt_inv = K_tgt_inv.contiguous();
+  in.target_mask = to_mask(target_mask_opt, "target_mask", N, "N");
+  in.source_mask = to_mask(source_mask_opt, "source_mask", M, "M");
+  in.N = N;
+  in.M = M;
+  in.C = C;
+  in.R = R;
+  in.G = G;
+  in.H = H;
+  in.W = W;
+  in.eps = eps;
+  return in;
+}
+
+PhotometricInputs photometric_backward_inputs(
+    const at::Tensor& grad_loss, const at::Tensor& selection, const at::Tensor& target_images,
+    const at::Tensor& target_depth, const at::Tensor& source_images, const at::Tensor& contexts,
+    const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
+    const at::Tensor& groups, const std::optional<at::Tensor>& target_mask,
+    const std::optional<at::Tensor>& source_mask, double eps) {
+  auto in = photometric_inputs(target_images, target_depth, source_images, contexts, src_T_tgt, K_src, K_tgt_inv,
+                               mvrc, groups, target_mask, source_mask, eps);
+  TORCH_CHECK(grad_loss.sizes() == at::IntArrayRef({in.G, 1, in.H, in.W}), kOp,
+              "_backward: 'grad_loss' must have shape (G, 1, H, W), got ", grad_loss.sizes());
+  TORCH_CHECK(selection.sizes() == at::IntArrayRef({in.G, 1, in.H, in.W}) && selection.scalar_type() == at::kInt,
+              kOp, "_backward: 'selection' must be int32 of shape (G, 1, H, W) (the forward's third output)");
+  in.grad_loss = grad_loss.to(target_images.scalar_type()).contiguous();
+  in.selection = selection.contiguous();
+  return in;
+}
+
+at::Tensor pose_grad_from_partials(const at::Tensor& partials, int64_t C) {
+  auto grad = at::zeros({C, 4, 4}, partials.options());
+  grad.narrow(1, 0, 3).copy_(partials.sum(1).view({C, 3, 4}));
+  return grad;
+}
+
+photometric::Plan plan_view(const PhotometricInputs& in) {
+  return photometric::plan_from_buffer(in.plan.data_ptr<int>(), in.plan_offsets);
+}
+
+}  // namespace detail
+
+Outputs photometric_loss(const at::Tensor& target_images, const at::Tensor& target_depth,
+                         const at::Tensor& source_images, const at::Tensor& contexts, const at::Tensor& src_T_tgt,
+                         const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
+                         const at::Tensor& groups, const std::optional<at::Tensor>& target_mask,
+                         const std::optional<at::Tensor>& source_mask, double eps) {
+  return call_forward(target_images, target_depth, source_images, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups,
+                      target_mask, source_mask, eps);
+}
+
+}  // namespace articu
+
+TORCH_LIBRARY_FRAGMENT(articu, m) {
+  m.def(
+      "photometric_loss(Tensor target_images, Tensor target_depth, Tensor source_images, Tensor contexts, "
+      "Tensor src_T_tgt, Tensor K_src, Tensor K_tgt_inv, Tensor mvrc, Tensor groups, Tensor? target_mask=None, "
+      "Tensor? source_mask=None, float eps=1e-3) -> (Tensor loss, Tensor valid, Tensor selection)");
+  m.def(
+      "_photometric_loss_backward(Tensor grad_loss, Tensor selection, Tensor target_images, Tensor target_depth, "
+      "Tensor source_images, Tensor contexts, Tensor src_T_tgt, Tensor K_src, Tensor K_tgt_inv, Tensor mvrc, "
+      "Tensor groups, Tensor? target_mask=None, Tensor? source_mask=None, float eps=1e-3) "
+      "-> (Tensor grad_target_depth, Tensor grad_src_T_tgt)");
+}
+
+TORCH_LIBRARY_IMPL(articu, Autograd, m) {
+  m.impl("photometric_loss", &articu::photometric_loss_autograd);
+}
