@@ -12,9 +12,10 @@ from articu_ops._loader import load_library as _load_library
 _load_library()
 
 from articu_ops import _fake  # noqa: E402,F401  (registers fake kernels)
+from articu_ops.losses import masked_mean  # noqa: E402
 from articu_ops.ops import depth_to_normals, photometric_loss, reproject  # noqa: E402
 
-__all__ = ["depth_to_normals", "photometric_loss", "reproject", "build_info", "cuda_built"]
+__all__ = ["depth_to_normals", "masked_mean", "photometric_loss", "reproject", "build_info", "cuda_built"]
 
 
 def build_info() -> dict:

@@ -9,7 +9,8 @@ from geometry_cases import rotation
 
 def ring_intrinsics(n, H, W, fov_deg=100.0, dtype=torch.float64):
     f = (W / 2) / math.tan(math.radians(fov_deg) / 2)
-    K = torch.tensor([[f, 0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1]], dtype=torch.float64)
+    # Off-centre principal point: keeps projections off integer rows (bilinear kinks) in tests.
+    K = torch.tensor([[f, 0, (W - 1) / 2 + 0.21], [0, f, (H - 1) / 2 + 0.37], [0, 0, 1]], dtype=torch.float64)
     return K.expand(n, 3, 3).to(dtype).clone()
 
 
@@ -46,8 +47,8 @@ def ring_scene(n_cams=4, H=12, W=16, dtype=torch.float64, seed=0, automask=True,
     motion = {}
     for tau, sign in ((0, -1), (2, 1)):
         M = torch.eye(4, dtype=torch.float64)
-        M[:3, :3] = rotation(torch.tensor([[0.0, 0.02 * sign, 0.0]], dtype=torch.float64))[0]
-        M[:3, 3] = torch.tensor([0.05, 0.0, 0.8 * sign], dtype=torch.float64)
+        M[:3, :3] = rotation(torch.tensor([[0.004, 0.02 * sign, -0.003]], dtype=torch.float64))[0]
+        M[:3, 3] = torch.tensor([0.05, 0.02, 0.8 * sign], dtype=torch.float64)
         motion[tau] = M
     motion[1] = torch.eye(4, dtype=torch.float64)
 
@@ -98,3 +99,34 @@ def ring_scene(n_cams=4, H=12, W=16, dtype=torch.float64, seed=0, automask=True,
         args["target_mask"], args["source_mask"] = tm, sm
     assert C == contexts.shape[0]
     return args
+
+
+def stack_rigs(scenes):
+    """Several rigs in one call: concatenates scenes and offsets their indices."""
+    out = {k: [] for k in scenes[0]}
+    n = m = c = g = 0
+    for s in scenes:
+        for k, v in s.items():
+            if k == "contexts":
+                v = v + torch.tensor([n, m, g])
+            elif k == "mvrc":
+                v = v + torch.tensor([c, c, g])
+            out[k].append(v)
+        n += s["target_images"].shape[0]
+        m += s["source_images"].shape[0]
+        c += s["contexts"].shape[0]
+        g += s["groups"].shape[0]
+    return {k: torch.cat(v) for k, v in out.items()}
+
+
+def with_grad(args, dtype=None, device="cpu"):
+    """Copies of the inputs on `device`; depth and poses as leaves that require grad."""
+    out = {}
+    for k, v in args.items():
+        v = v.to(device)
+        if dtype is not None and v.is_floating_point():
+            v = v.to(dtype)
+        if k in ("target_depth", "src_T_tgt"):
+            v = v.clone().requires_grad_()
+        out[k] = v
+    return out

@@ -50,10 +50,10 @@ ph::Data<scalar_t> data_view(const detail::PhotometricInputs& in) {
           static_cast<scalar_t>(in.eps)};
 }
 
-ph::Tile tile_at(int64_t tile_id, int64_t W) {
+ph::Tile tile_at(int64_t tile_id, int64_t H, int64_t W) {
   const int64_t tiles_x = (W + kTileW - 1) / kTileW;
-  return ph::Tile{static_cast<int>(tile_id / tiles_x) * kTileH, static_cast<int>(tile_id % tiles_x) * kTileW, kTileH,
-                  kTileW};
+  return ph::clipped_tile(static_cast<int>(tile_id / tiles_x) * kTileH, static_cast<int>(tile_id % tiles_x) * kTileW,
+                          kTileH, kTileW, static_cast<int>(H), static_cast<int>(W));
 }
 
 int64_t num_tiles(int64_t H, int64_t W) { return ((H + kTileH - 1) / kTileH) * ((W + kTileW - 1) / kTileW); }
@@ -80,7 +80,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> photometric_loss_cpu(
       std::vector<unsigned char> scratch(ph::forward_scratch_bytes<scalar_t>(kTileH, kTileW));
       for (int64_t task = begin; task < end; ++task)
         ph::forward_tile<scalar_t, scalar_t>(CpuExec{}, data, plan, static_cast<int>(task / tiles),
-                                             tile_at(task % tiles, in.W), scratch.data(), loss_ptr, valid_ptr, sel_ptr);
+                                             tile_at(task % tiles, in.H, in.W), scratch.data(), loss_ptr, valid_ptr, sel_ptr);
     });
   });
   return {loss, valid, selection};
@@ -111,7 +111,7 @@ std::tuple<at::Tensor, at::Tensor> photometric_loss_backward_cpu(
         std::vector<scalar_t> tile_grad(kTileH * kTileW);
         for (int64_t task = begin; task < end; ++task)
           ph::backward_tile<scalar_t, scalar_t>(CpuExec{}, CpuPoseReduce{}, data, plan, static_cast<int>(task / tiles),
-                                                tile_at(task % tiles, in.W), static_cast<int>(task % tiles),
+                                                tile_at(task % tiles, in.H, in.W), static_cast<int>(task % tiles),
                                                 static_cast<int>(tiles), scratch.data(), g, sel, tile_grad.data(), gd,
                                                 part);
       });

@@ -23,10 +23,10 @@ inline unsigned int grid_for_rows(int64_t rows) {
 }
 
 // Sums acc[0..N) over the block in a fixed order (warp shuffles, then warps in
-// index order) and writes the result to out[0..N) from thread 0's warp.
+// index order) and writes (or, with accumulate, adds) the result to out[0..N).
 // Deterministic: no atomics. Must be reached by every thread of the block.
 template <int N, typename T>
-__device__ void block_sum_to(T (&acc)[N], T* out) {
+__device__ void block_sum_to(const T (&acc)[N], T* out, bool accumulate = false) {
   __shared__ T warp_sums[kThreads / 32][N];
   const int lane = threadIdx.x % 32, warp = threadIdx.x / 32;
 #pragma unroll
@@ -39,7 +39,7 @@ __device__ void block_sum_to(T (&acc)[N], T* out) {
   for (int k = threadIdx.x; k < N; k += blockDim.x) {
     T total = 0;
     for (int w = 0; w < static_cast<int>(blockDim.x / 32); ++w) total += warp_sums[w][k];
-    out[k] = total;
+    out[k] = accumulate ? out[k] + total : total;
   }
   __syncthreads();  // warp_sums is reused by the next row
 }

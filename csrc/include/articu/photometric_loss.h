@@ -16,6 +16,14 @@
 #include "articu/geometry.h"
 #include "articu/reproject.h"
 
+// The tile functions call the executor, whose methods are __device__ in the
+// CUDA instantiation and host in the CPU one.
+#if defined(__CUDACC__)
+#define ARTICU_EXEC_TEMPLATE _Pragma("nv_exec_check_disable")
+#else
+#define ARTICU_EXEC_TEMPLATE
+#endif
+
 namespace articu {
 namespace photometric {
 
@@ -192,6 +200,11 @@ struct Tile {
   }
 };
 
+// The tile at (y0, x0), cut to the image so that no work is spent outside it.
+ARTICU_HD Tile clipped_tile(int y0, int x0, int TH, int TW, int H, int W) {
+  return Tile{y0, x0, H - y0 < TH ? H - y0 : TH, W - x0 < TW ? W - x0 : TW};
+}
+
 // Values a candidate row needs at one (reflected) pixel: the warped colour, the
 // colour it is compared with, and whether the candidate is valid there.
 template <typename acc_t>
@@ -302,6 +315,7 @@ ARTICU_HD long forward_scratch_bytes(int TH, int TW) {
 // Evaluates group g on one tile: loss (G, H, W), valid (G, H, W), selection
 // (G, H, W): for min groups the index of the winning member in group order
 // (-1 where invalid), for mean groups the number of valid candidates.
+ARTICU_EXEC_TEMPLATE
 template <typename scalar_t, typename acc_t, typename Exec>
 ARTICU_HD void forward_tile(const Exec& ex, const Data<scalar_t>& d, const Plan& plan, int g, Tile tile,
                             void* scratch, scalar_t* loss, bool* valid_out, int* selection) {
@@ -413,6 +427,7 @@ ARTICU_HD acc_t warp_backward(const Data<scalar_t>& d, const Plan& plan, int k, 
 // (N, H, W), dL/dT of each context into pose_partials[(k * num_tiles + tile_id) * 12]
 // (each slot written by this tile only, so the sum order is fixed).
 // `reduce_pose(acc, out)` adds a per-thread accumulator into out over the executor.
+ARTICU_EXEC_TEMPLATE
 template <typename scalar_t, typename acc_t, typename Exec, typename ReducePose>
 ARTICU_HD void backward_tile(const Exec& ex, const ReducePose& reduce_pose, const Data<scalar_t>& d, const Plan& plan,
                              int n, Tile tile, int tile_id, int num_tiles, void* scratch, const scalar_t* grad_loss,
