@@ -29,6 +29,8 @@ done
 
 "$PY" -m benchmarks.run --device cuda --out "$OUT/bench" > "$OUT/bench.log" 2>&1
 step "benchmarks" $?
+"$PY" -m benchmarks.photometric_loss --device cuda --out "$OUT/bench" > "$OUT/bench-scaling.log" 2>&1
+step "photometric scaling + bandwidth" $?
 
 ARTICU_PYTHON="$PY" bash scripts/cpp_tests.sh > "$OUT/ctest.log" 2>&1
 step "ctest: $(grep -E 'tests passed|tests failed' "$OUT/ctest.log" | tail -n 1)" $?
