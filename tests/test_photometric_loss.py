@@ -255,8 +255,13 @@ def test_cuda_matches_cpu(dtype):
         g = grads(op, args, torch.ones_like(loss))
         results.append([loss.cpu(), valid.cpu(), sel.cpu()] + [x.cpu() for x in g])
     tol = 1e-10 if dtype == torch.float64 else 1e-4
-    for i, (a, b) in enumerate(zip(*results)):
-        if i in (1, 2):
-            assert (a != b).float().mean() < 1e-3
-        else:
+    (loss_c, valid_c, sel_c, *grads_c), (loss_g, valid_g, sel_g, *grads_g) = results
+    # In float32 a projection within rounding of the border may flip validity (seen: 1 of 62752 pixels).
+    same = (valid_c == valid_g) & (sel_c == sel_g)
+    assert same.float().mean() > 1 - 1e-3 and (dtype == torch.float32 or same.all())
+    torch.testing.assert_close(loss_g[same], loss_c[same], atol=tol, rtol=tol)
+    for a, b in zip(grads_c, grads_g):
+        if dtype == torch.float64:
             torch.testing.assert_close(b, a, atol=tol, rtol=tol)
+        else:
+            assert (a - b).norm() <= 1e-3 * a.norm()
