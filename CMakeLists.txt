@@ -15,7 +15,9 @@ endif()
 set(CMAKE_CXX_STANDARD 17)
 set(CMAKE_CXX_STANDARD_REQUIRED ON)
 set(CMAKE_CXX_EXTENSIONS OFF)
-set(ARTICU_PYTHON "${CMAKE_SOURCE_DIR}/.venv/bin/python" CACHE FILEPATH "Python whose torch to build against")
+# STRING, not FILEPATH: a bare name such as "python3" is looked up on PATH
+# below rather than turned into a path under the build directory.
+set(ARTICU_PYTHON "${CMAKE_SOURCE_DIR}/.venv/bin/python" CACHE STRING "Python whose torch to build against")
 option(ARTICU_BUILD_TESTS "Build the C++ tests (tests/cpp)" ON)
 
 check_language(CUDA)
@@ -25,6 +27,9 @@ else()
   set(_articu_cuda_default OFF)
 endif()
 option(ARTICU_WITH_CUDA "Build the CUDA kernels" ${_articu_cuda_default})
+if(ARTICU_WITH_CUDA AND NOT CMAKE_CUDA_COMPILER)
+  message(FATAL_ERROR "ARTICU_WITH_CUDA=ON but no CUDA compiler found (put nvcc on PATH or set CUDACXX)")
+endif()
 
 find_program(ARTICU_CCACHE ccache)
 if(ARTICU_CCACHE)
@@ -33,8 +38,8 @@ if(ARTICU_CCACHE)
 endif()
 
 # ---- source list: csrc/SOURCES, the file setup.py reads ---------------------
-set_property(DIRECTORY APPEND PROPERTY CMAKE_CONFIGURE_DEPENDS "${CMAKE_SOURCE_DIR}/csrc/SOURCES")
-file(STRINGS "${CMAKE_SOURCE_DIR}/csrc/SOURCES" _articu_lines)
+set_property(DIRECTORY APPEND PROPERTY CMAKE_CONFIGURE_DEPENDS "${CMAKE_CURRENT_SOURCE_DIR}/csrc/SOURCES")
+file(STRINGS "${CMAKE_CURRENT_SOURCE_DIR}/csrc/SOURCES" _articu_lines)
 set(_articu_section "")
 set(ARTICU_SOURCES_cpu "")
 set(ARTICU_SOURCES_cuda "")
@@ -50,11 +55,15 @@ foreach(_line IN LISTS _articu_lines)
   elseif(_articu_section STREQUAL "")
     message(FATAL_ERROR "csrc/SOURCES: '${_line}' is outside any section")
   else()
-    list(APPEND ARTICU_SOURCES_${_articu_section} "${CMAKE_SOURCE_DIR}/${_line}")
+    list(APPEND ARTICU_SOURCES_${_articu_section} "${CMAKE_CURRENT_SOURCE_DIR}/${_line}")
   endif()
 endforeach()
 
 # ---- libtorch from the venv ---------------------------------------------------
+if(NOT IS_ABSOLUTE "${ARTICU_PYTHON}")  # e.g. "python3": FindPython wants a path
+  find_program(_articu_python_path "${ARTICU_PYTHON}" REQUIRED)
+  set(ARTICU_PYTHON "${_articu_python_path}")
+endif()
 execute_process(
   COMMAND "${ARTICU_PYTHON}" -c "import torch.utils; print(torch.utils.cmake_prefix_path, end='')"
   OUTPUT_VARIABLE _torch_prefix RESULT_VARIABLE _rc)
@@ -77,6 +86,8 @@ string(REPLACE " " ";" TORCH_CUDA_ARCH_LIST "${TORCH_CUDA_ARCH_LIST}")
 
 # Caffe2Config looks up a Python (to hash libnvrtc); make it the venv's.
 set(Python_EXECUTABLE "${ARTICU_PYTHON}")
+# Expected warnings from it: CMAKE_CUDA_ARCHITECTURES (enable_language(CUDA)
+# defines it before Torch looks) and "kineto not found" (not in the wheel).
 find_package(Torch REQUIRED)
 
 if(ARTICU_WITH_CUDA)
@@ -109,10 +120,13 @@ if(ARTICU_WITH_CUDA)
   target_compile_options(articu_ops PRIVATE $<$<COMPILE_LANGUAGE:CUDA>:--expt-relaxed-constexpr -lineinfo>)
   set_target_properties(articu_ops PROPERTIES CUDA_STANDARD 17 CUDA_STANDARD_REQUIRED ON)
 endif()
-set_target_properties(articu_ops PROPERTIES VERSION ${PROJECT_VERSION} SOVERSION ${PROJECT_VERSION_MAJOR})
+# The installed library keeps the RPATH to libtorch's directory: it only
+# works with the torch it was built against anyway.
+set_target_properties(articu_ops PROPERTIES VERSION ${PROJECT_VERSION} SOVERSION ${PROJECT_VERSION_MAJOR}
+  INSTALL_RPATH "${TORCH_INSTALL_PREFIX}/lib" INSTALL_RPATH_USE_LINK_PATH ON)
 target_include_directories(articu_ops
-  PUBLIC $<BUILD_INTERFACE:${CMAKE_SOURCE_DIR}/csrc/include> $<INSTALL_INTERFACE:${CMAKE_INSTALL_INCLUDEDIR}>
-  PRIVATE ${CMAKE_SOURCE_DIR}/csrc)
+  PUBLIC $<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}/csrc/include> $<INSTALL_INTERFACE:${CMAKE_INSTALL_INCLUDEDIR}>
+  PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/csrc)
 target_compile_definitions(articu_ops PRIVATE $<$<COMPILE_LANGUAGE:CXX>:AT_PARALLEL_OPENMP>)
 target_compile_options(articu_ops PRIVATE $<$<COMPILE_LANGUAGE:CXX>:-fopenmp -Wall>)
 # Plain -fopenmp as setup.py does, not OpenMP::OpenMP_CXX: that names gcc's
@@ -131,7 +145,7 @@ set(ARTICU_CMAKE_DIR ${CMAKE_INSTALL_LIBDIR}/cmake/articu_ops)
 install(EXPORT articu_opsTargets NAMESPACE articu:: DESTINATION ${ARTICU_CMAKE_DIR})
 # The config finds Torch again (hinted at the one built against) since the
 # exported target links the imported target `torch`.
-file(WRITE ${CMAKE_BINARY_DIR}/articu_opsConfig.cmake.in [=[
+file(WRITE ${CMAKE_CURRENT_BINARY_DIR}/articu_opsConfig.cmake.in [=[
 @PACKAGE_INIT@
 include(CMakeFindDependencyMacro)
 if(NOT TARGET torch)
@@ -141,19 +155,34 @@ include("${CMAKE_CURRENT_LIST_DIR}/articu_opsTargets.cmake")
 set(articu_ops_WITH_CUDA @ARTICU_WITH_CUDA@)
 check_required_components(articu_ops)
 ]=])
-configure_package_config_file(${CMAKE_BINARY_DIR}/articu_opsConfig.cmake.in
-  ${CMAKE_BINARY_DIR}/articu_opsConfig.cmake INSTALL_DESTINATION ${ARTICU_CMAKE_DIR})
-write_basic_package_version_file(${CMAKE_BINARY_DIR}/articu_opsConfigVersion.cmake
+configure_package_config_file(${CMAKE_CURRENT_BINARY_DIR}/articu_opsConfig.cmake.in
+  ${CMAKE_CURRENT_BINARY_DIR}/articu_opsConfig.cmake INSTALL_DESTINATION ${ARTICU_CMAKE_DIR})
+write_basic_package_version_file(${CMAKE_CURRENT_BINARY_DIR}/articu_opsConfigVersion.cmake
   COMPATIBILITY SameMinorVersion)
-install(FILES ${CMAKE_BINARY_DIR}/articu_opsConfig.cmake ${CMAKE_BINARY_DIR}/articu_opsConfigVersion.cmake
+install(FILES ${CMAKE_CURRENT_BINARY_DIR}/articu_opsConfig.cmake ${CMAKE_CURRENT_BINARY_DIR}/articu_opsConfigVersion.cmake
   DESTINATION ${ARTICU_CMAKE_DIR})
 
 # ---- tests --------------------------------------------------------------------
 if(ARTICU_BUILD_TESTS)
   enable_testing()
-  find_package(GTest REQUIRED)
+  # Debian's libgtest-dev, else a googletest source tree (machines without it
+  # can carry one, e.g. a copy of /usr/src/googletest).
+  set(ARTICU_GTEST_SOURCE_DIR "/usr/src/googletest" CACHE PATH "googletest sources, used when GTest is not installed")
+  find_package(GTest QUIET)
+  if(NOT GTest_FOUND)
+    if(NOT EXISTS "${ARTICU_GTEST_SOURCE_DIR}/CMakeLists.txt")
+      message(FATAL_ERROR "GoogleTest not found: install libgtest-dev or set ARTICU_GTEST_SOURCE_DIR")
+    endif()
+    set(INSTALL_GTEST OFF CACHE BOOL "" FORCE)
+    set(BUILD_GMOCK OFF CACHE BOOL "" FORCE)
+    add_subdirectory("${ARTICU_GTEST_SOURCE_DIR}" "${CMAKE_CURRENT_BINARY_DIR}/googletest" EXCLUDE_FROM_ALL)
+    if(NOT TARGET GTest::gtest)
+      add_library(GTest::gtest ALIAS gtest)
+      add_library(GTest::gtest_main ALIAS gtest_main)
+    endif()
+  endif()
   include(GoogleTest)
-  file(GLOB ARTICU_TEST_SOURCES CONFIGURE_DEPENDS ${CMAKE_SOURCE_DIR}/tests/cpp/*.cpp)
+  file(GLOB ARTICU_TEST_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/tests/cpp/*.cpp)
   add_executable(articu_cpp_tests ${ARTICU_TEST_SOURCES})
   # The test reads header maths straight from csrc/include; the expected
   # build_info comes from CMake's view of the build, not from the library.

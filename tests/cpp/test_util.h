@@ -3,6 +3,7 @@
 #pragma once
 
 #include <ATen/ATen.h>
+#include <c10/core/GradMode.h>
 #include <gtest/gtest.h>
 #include <torch/cuda.h>
 
@@ -26,7 +27,7 @@ inline std::string device_name(const testing::TestParamInfo<c10::DeviceType>& in
       GTEST_SKIP() << "no CUDA device";                                     \
   } while (0)
 
-inline at::TensorOptions f64(c10::DeviceType dev) { return at::TensorOptions().dtype(at::kDouble).device(dev); }
+inline at::TensorOptions f64(c10::Device dev) { return at::TensorOptions().dtype(at::kDouble).device(dev); }
 
 // Pinhole intrinsics [[fx, s, cx], [0, fy, cy], [0, 0, 1]] (1, 3, 3).
 inline at::Tensor intrinsics(double fx, double fy, double cx, double cy, double skew = 0.0) {
@@ -50,7 +51,8 @@ inline at::Tensor pose(const double w[3], const double t[3]) {
 // dL/dx by central differences: perturbs each element of `x` in place (x must
 // be a contiguous tensor that `loss` reads) and restores it. Result on CPU.
 inline at::Tensor central_difference(const std::function<double()>& loss, at::Tensor x, double h) {
-  at::NoGradGuard no_grad;
+  c10::NoGradGuard no_grad;
+  TORCH_CHECK(x.is_contiguous(), "central_difference: x must be contiguous");
   auto grad = at::zeros(x.sizes(), at::kDouble);
   auto flat = x.view({-1});
   auto g = grad.view({-1});
