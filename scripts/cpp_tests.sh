@@ -34,6 +34,6 @@ export CCACHE_BASEDIR=${CCACHE_BASEDIR:-$PWD} CCACHE_NOHASHDIR=${CCACHE_NOHASHDI
 export CCACHE_SLOPPINESS=${CCACHE_SLOPPINESS:-include_file_mtime,include_file_ctime,time_macros}
 
 cmake "${args[@]}"
-cmake --build "$build_dir" -j 2
+cmake --build "$build_dir" -j "${JOBS:-2}"
 cd "$build_dir"
-ctest --output-on-failure -j 2
+ctest --output-on-failure -j "${JOBS:-2}"

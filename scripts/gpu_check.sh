@@ -42,7 +42,7 @@ if want bench; then
 fi
 
 if want ctest; then
-  ARTICU_PYTHON="$PY" bash scripts/cpp_tests.sh > "$OUT/ctest.log" 2>&1
+  JOBS="$(nproc)" ARTICU_PYTHON="$PY" bash scripts/cpp_tests.sh > "$OUT/ctest.log" 2>&1
   step "ctest: $(grep -E 'tests passed|tests failed' "$OUT/ctest.log" | tail -n 1)" $?
 fi
 

@@ -1,6 +1,7 @@
 // CPU kernels of articu::photometric_loss: the shared tile engine run by one
 // thread per tile, tiles spread with at::parallel_for.
 #include "articu/ops.h"
+#include "articu/photometric_host.h"
 #include "articu/photometric_loss.h"
 
 #include <ATen/Dispatch.h>
@@ -35,21 +36,6 @@ struct CpuPoseReduce {
   }
 };
 
-template <typename scalar_t>
-ph::Data<scalar_t> data_view(const detail::PhotometricInputs& in) {
-  return {in.target_images.data_ptr<scalar_t>(),
-          in.target_depth.data_ptr<scalar_t>(),
-          in.source_images.data_ptr<scalar_t>(),
-          in.src_T_tgt.data_ptr<scalar_t>(),
-          in.K_src.data_ptr<scalar_t>(),
-          in.K_tgt_inv.data_ptr<scalar_t>(),
-          in.target_mask.defined() ? in.target_mask.data_ptr<unsigned char>() : nullptr,
-          in.source_mask.defined() ? in.source_mask.data_ptr<unsigned char>() : nullptr,
-          static_cast<int>(in.H),
-          static_cast<int>(in.W),
-          static_cast<scalar_t>(in.eps)};
-}
-
 ph::Tile tile_at(int64_t tile_id, int64_t H, int64_t W) {
   const int64_t tiles_x = (W + kTileW - 1) / kTileW;
   return ph::clipped_tile(static_cast<int>(tile_id / tiles_x) * kTileH, static_cast<int>(tile_id % tiles_x) * kTileW,
@@ -72,7 +58,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> photometric_loss_cpu(
   const auto plan = detail::plan_view(in);
   const int64_t tiles = num_tiles(in.H, in.W);
   AT_DISPATCH_FLOATING_TYPES(in.target_images.scalar_type(), "photometric_loss_cpu", [&] {
-    const auto data = data_view<scalar_t>(in);
+    const auto data = detail::photometric_data<scalar_t>(in);
     scalar_t* loss_ptr = loss.data_ptr<scalar_t>();
     bool* valid_ptr = valid.data_ptr<bool>();
     int* sel_ptr = selection.data_ptr<int>();
@@ -101,7 +87,7 @@ std::tuple<at::Tensor, at::Tensor> photometric_loss_backward_cpu(
   if (in.N * in.H * in.W > 0 && in.C > 0) {
     const auto plan = detail::plan_view(in);
     AT_DISPATCH_FLOATING_TYPES(in.target_images.scalar_type(), "photometric_loss_backward_cpu", [&] {
-      const auto data = data_view<scalar_t>(in);
+      const auto data = detail::photometric_data<scalar_t>(in);
       const scalar_t* g = in.grad_loss.data_ptr<scalar_t>();
       const int* sel = in.selection.data_ptr<int>();
       scalar_t* gd = grad_depth.data_ptr<scalar_t>();

@@ -2,6 +2,7 @@
 // threads of a block, one block per (group or target, tile), stage buffers in
 // shared memory.
 #include "articu/ops.h"
+#include "articu/photometric_host.h"
 #include "articu/photometric_loss.h"
 #include "cuda/launch.cuh"
 
@@ -60,21 +61,6 @@ __global__ void __launch_bounds__(cuda::kThreads) photometric_backward_kernel(
                                         selection, tile_grad, grad_depth, pose_partials);
 }
 
-template <typename scalar_t>
-ph::Data<scalar_t> data_view(const detail::PhotometricInputs& in) {
-  return {in.target_images.data_ptr<scalar_t>(),
-          in.target_depth.data_ptr<scalar_t>(),
-          in.source_images.data_ptr<scalar_t>(),
-          in.src_T_tgt.data_ptr<scalar_t>(),
-          in.K_src.data_ptr<scalar_t>(),
-          in.K_tgt_inv.data_ptr<scalar_t>(),
-          in.target_mask.defined() ? in.target_mask.data_ptr<unsigned char>() : nullptr,
-          in.source_mask.defined() ? in.source_mask.data_ptr<unsigned char>() : nullptr,
-          static_cast<int>(in.H),
-          static_cast<int>(in.W),
-          static_cast<scalar_t>(in.eps)};
-}
-
 // Dynamic shared memory above 48 KiB must be opted into per kernel.
 template <typename Kernel>
 void allow_shared_memory(Kernel kernel, size_t bytes) {
@@ -103,7 +89,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> photometric_loss_cuda(
     const size_t bytes = ph::forward_scratch_bytes<scalar_t>(kTileH, kTileW);
     allow_shared_memory(photometric_forward_kernel<scalar_t>, bytes);
     photometric_forward_kernel<scalar_t><<<dim3(tiles, in.G), cuda::kThreads, bytes, stream>>>(
-        data_view<scalar_t>(in), plan, tiles_x, loss.data_ptr<scalar_t>(), valid.data_ptr<bool>(),
+        detail::photometric_data<scalar_t>(in), plan, tiles_x, loss.data_ptr<scalar_t>(), valid.data_ptr<bool>(),
         selection.data_ptr<int>());
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   });
@@ -132,7 +118,7 @@ std::tuple<at::Tensor, at::Tensor> photometric_loss_backward_cuda(
       const size_t bytes = ph::backward_scratch_bytes<scalar_t>(kTileH, kTileW) + kTileH * kTileW * sizeof(scalar_t);
       allow_shared_memory(photometric_backward_kernel<scalar_t>, bytes);
       photometric_backward_kernel<scalar_t><<<dim3(tiles, in.N), cuda::kThreads, bytes, stream>>>(
-          data_view<scalar_t>(in), plan, tiles_x, tiles, in.grad_loss.data_ptr<scalar_t>(),
+          detail::photometric_data<scalar_t>(in), plan, tiles_x, tiles, in.grad_loss.data_ptr<scalar_t>(),
           in.selection.data_ptr<int>(), grad_depth.data_ptr<scalar_t>(), partials.data_ptr<scalar_t>());
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     });

@@ -273,6 +273,22 @@ ARTICU_HD PixelSample<acc_t> sample_member(const Data<scalar_t>& d, const Plan& 
   return s;
 }
 
+// Sums over the 3x3 window at region position (ry, rx), channel c.
+template <typename acc_t>
+ARTICU_HD WindowSums<acc_t> window_sums(const PixelSample<acc_t>* region, int cols, int ry, int rx, int c) {
+  WindowSums<acc_t> s{0, 0, 0, 0, 0};
+  for (int dy = -1; dy <= 1; ++dy)
+    for (int dx = -1; dx <= 1; ++dx) {
+      const PixelSample<acc_t>& q = region[(ry + dy) * cols + rx + dx];
+      s.a += q.a[c];
+      s.b += q.b[c];
+      s.aa += q.a[c] * q.a[c];
+      s.bb += q.b[c] * q.b[c];
+      s.ab += q.a[c] * q.b[c];
+    }
+  return s;
+}
+
 // Photometric error at region position (ry, rx) of a region with `cols`
 // columns holding PixelSamples.
 template <typename acc_t>
@@ -280,17 +296,7 @@ ARTICU_HD acc_t window_error(const PixelSample<acc_t>* region, int cols, int ry,
   acc_t pe = 0;
   const PixelSample<acc_t>& centre = region[ry * cols + rx];
   for (int c = 0; c < 3; ++c) {
-    WindowSums<acc_t> s{0, 0, 0, 0, 0};
-    for (int dy = -1; dy <= 1; ++dy)
-      for (int dx = -1; dx <= 1; ++dx) {
-        const PixelSample<acc_t>& q = region[(ry + dy) * cols + rx + dx];
-        s.a += q.a[c];
-        s.b += q.b[c];
-        s.aa += q.a[c] * q.a[c];
-        s.bb += q.b[c] * q.b[c];
-        s.ab += q.a[c] * q.b[c];
-      }
-    pe += acc_t(kSsimWeight / 3) * ssim_term(s).loss +
+    pe += acc_t(kSsimWeight / 3) * ssim_term(window_sums(region, cols, ry, rx, c)).loss +
           acc_t(kL1Weight / 3) * fabs(centre.a[c] - centre.b[c]);
   }
   return pe;
@@ -467,17 +473,7 @@ ARTICU_HD void backward_tile(const Exec& ex, const ReducePose& reduce_pose, cons
         else if (sel > 0 && centre.valid) G = static_cast<acc_t>(grad_loss[out]) / acc_t(sel);
         if (G == acc_t(0)) return;
         for (int c = 0; c < 3; ++c) {
-          WindowSums<acc_t> s{0, 0, 0, 0, 0};
-          for (int dy = -1; dy <= 1; ++dy)
-            for (int dx = -1; dx <= 1; ++dx) {
-              const PixelSample<acc_t>& q = region[(ry + dy) * cols2 + rx + dx];
-              s.a += q.a[c];
-              s.b += q.b[c];
-              s.aa += q.a[c] * q.a[c];
-              s.bb += q.b[c] * q.b[c];
-              s.ab += q.a[c] * q.b[c];
-            }
-          const SsimTerm<acc_t> t = ssim_term(s);
+          const SsimTerm<acc_t> t = ssim_term(window_sums(region, cols2, ry, rx, c));
           const acc_t w = G * acc_t(kSsimWeight / 3) / acc_t(9);
           k.ka[c] = w * t.d_mu_a;
           k.kaa[c] = w * t.d_e_aa;
