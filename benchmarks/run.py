@@ -9,7 +9,7 @@ import torch
 
 from benchmarks import harness
 
-ALL_OPS = ("depth_to_normals", "reproject")
+ALL_OPS = ("depth_to_normals", "reproject", "photometric_loss")
 BUDGETS = {  # (device, quick) -> per-(impl, pass) timing budget
     ("cpu", False): harness.Budget(warmup=1, min_repeats=5, max_repeats=50, seconds=1.5),
     ("cpu", True): harness.Budget(warmup=1, min_repeats=3, max_repeats=10, seconds=0.2),
@@ -73,16 +73,23 @@ def main(argv=None):
     harness.set_threads(a.threads)
     torch.manual_seed(0)
     env = harness.env_header(a.device)
-    budget = BUDGETS[(a.device, a.quick)]
     # Compile is skipped under --quick: inductor's first CPU compile alone takes longer than the smoke budget.
     compile_ = not (a.quick or a.no_compile)
 
     t0 = time.perf_counter()
     rows = []
     for op in ops:
-        for case in importlib.import_module(f"benchmarks.{op}").cases(a.device, a.quick):
+        mod = importlib.import_module(f"benchmarks.{op}")
+        # An op module may set its own BUDGETS (same keys), e.g. where the eager reference is slow.
+        budget = getattr(mod, "BUDGETS", BUDGETS)[(a.device, a.quick)]
+        for case in mod.cases(a.device, a.quick):
             print(f"[{time.perf_counter() - t0:6.1f}s] {op} {case.shape}", flush=True)
-            rows += harness.run_case(case, a.device, budget, compile_)
+            # A case may bring its own compiled baseline (where torch.compile of the whole reference
+            # is impractical); it replaces the harness's and obeys --quick / --no-compile the same way.
+            own = case.impls.pop("compiled", None)
+            if own is not None and compile_:
+                case.impls["compiled"] = own
+            rows += harness.run_case(case, a.device, budget, compile_ and own is None)
     env["wall_s"] = time.perf_counter() - t0
     env["loadavg_end"] = os.getloadavg()
     env["quick"] = a.quick

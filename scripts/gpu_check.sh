@@ -27,11 +27,16 @@ if want pytest; then
 fi
 
 if want sanitizer; then
-  for tool in memcheck racecheck; do
+  for tool in ${SANITIZERS:-memcheck racecheck}; do
     compute-sanitizer --tool "$tool" --error-exitcode 3 "$PY" -m pytest -q -p no:cacheprovider tests \
       -k "cuda and (matches_cpu or deterministic or degenerate or empty or behind)" > "$OUT/$tool.log" 2>&1
     step "compute-sanitizer $tool: $(grep -E 'ERROR SUMMARY|passed|failed' "$OUT/$tool.log" | tail -n 2 | tr '\n' ' ')" $?
   done
+fi
+
+if want ctest; then
+  JOBS="$(nproc)" ARTICU_PYTHON="$PY" bash scripts/cpp_tests.sh > "$OUT/ctest.log" 2>&1
+  step "ctest: $(grep -E 'tests passed|tests failed' "$OUT/ctest.log" | tail -n 1)" $?
 fi
 
 if want bench; then
@@ -39,11 +44,6 @@ if want bench; then
   step "benchmarks" $?
   "$PY" -m benchmarks.photometric_loss --device cuda --out "$OUT/bench" > "$OUT/bench-scaling.log" 2>&1
   step "photometric scaling + bandwidth" $?
-fi
-
-if want ctest; then
-  JOBS="$(nproc)" ARTICU_PYTHON="$PY" bash scripts/cpp_tests.sh > "$OUT/ctest.log" 2>&1
-  step "ctest: $(grep -E 'tests passed|tests failed' "$OUT/ctest.log" | tail -n 1)" $?
 fi
 
 cat "$OUT/summary.txt"

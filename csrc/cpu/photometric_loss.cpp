@@ -27,6 +27,7 @@ struct CpuExec {
     for (int i = 0; i < n; ++i) f(i);
   }
   void sync() const {}
+  int thread_rank() const { return 0; }
 };
 
 struct CpuPoseReduce {

@@ -28,6 +28,7 @@ struct CudaExec {
     for (int i = threadIdx.x; i < n; i += blockDim.x) f(i);
   }
   __device__ void sync() const { __syncthreads(); }
+  __device__ int thread_rank() const { return threadIdx.x; }
 };
 
 struct CudaPoseReduce {

@@ -231,7 +231,7 @@ ARTICU_HD void warp_context(const Data<scalar_t>& d, const Plan& plan, int k, in
   acc_t cu, cv, z;
   reproject_outputs(r, cu, cv, z);
   const int s = plan.ctx_source[k];
-  sample3(d.source_images + s * 3 * plane, d.H, d.W, cu, cv, padding, a);
+  if (a) sample3(d.source_images + s * 3 * plane, d.H, d.W, cu, cv, padding, a);
   valid = r.valid;
   if (valid && d.source_mask) {
     // Nearest pixel, rounding half to even like grid_sample's nearest mode.
@@ -399,7 +399,7 @@ struct Coeffs {
 template <typename acc_t>
 ARTICU_HD long backward_scratch_bytes(int TH, int TW) {
   return static_cast<long>(TH + 4) * (TW + 4) * sizeof(PixelSample<acc_t>) +
-         static_cast<long>(TH + 2) * (TW + 2) * sizeof(Coeffs<acc_t>);
+         static_cast<long>(TH + 2) * (TW + 2) * sizeof(Coeffs<acc_t>) + 16;  // + the `active` flag
 }
 
 // Pose-gradient accumulator of one thread for one tile (12 = top 3x4 of src_T_tgt).
@@ -409,10 +409,10 @@ constexpr int kPoseGrads = 12;
 template <typename scalar_t, typename acc_t>
 ARTICU_HD acc_t warp_backward(const Data<scalar_t>& d, const Plan& plan, int k, int padding, int x, int y,
                               const acc_t grad_colour[3], acc_t pose_grad[kPoseGrads]) {
-  acc_t a[3];
+  if (grad_colour[0] == acc_t(0) && grad_colour[1] == acc_t(0) && grad_colour[2] == acc_t(0)) return acc_t(0);
   bool valid;
   ReprojectPixel<acc_t> r;
-  warp_context<scalar_t, acc_t>(d, plan, k, padding, x, y, a, valid, &r);
+  warp_context<scalar_t, acc_t>(d, plan, k, padding, x, y, static_cast<acc_t*>(nullptr), valid, &r);
   if (!r.has_coords) return acc_t(0);  // sampled at a constant sentinel
   const long plane = static_cast<long>(d.H) * d.W;
   acc_t cu, cv, z;
@@ -441,6 +441,7 @@ ARTICU_HD void backward_tile(const Exec& ex, const ReducePose& reduce_pose, cons
                              acc_t* pose_partials) {
   PixelSample<acc_t>* region = static_cast<PixelSample<acc_t>*>(scratch);
   Coeffs<acc_t>* coeffs = reinterpret_cast<Coeffs<acc_t>*>(region + tile.size(2));
+  int* active = reinterpret_cast<int*>(coeffs + tile.size(1));
   const int H = d.H, W = d.W, cols2 = tile.cols(2), cols1 = tile.cols(1);
   ex.for_each(tile.TH * tile.TW, [&](int i) { grad_depth_tile[i] = acc_t(0); });
   for (int gi = plan.target_offsets[n]; gi < plan.target_offsets[n + 1]; ++gi) {
@@ -450,6 +451,19 @@ ARTICU_HD void backward_tile(const Exec& ex, const ReducePose& reduce_pose, cons
     for (int j = first; j < last; ++j) {
       const int member = plan.group_members[j];
       ex.sync();
+      // Min groups: only pixels that selected this member pass gradient to it.
+      if (ex.thread_rank() == 0) *active = 0;
+      ex.sync();
+      ex.for_each(tile.size(1), [&](int i) {
+        int y, x;
+        tile.pixel(1, i, y, x);
+        if (y < 0 || x < 0 || y >= H || x >= W) return;
+        const long out = static_cast<long>(g) * H * W + static_cast<long>(y) * W + x;
+        const int sel = selection[out];
+        if ((reduce == kMin ? sel == j - first : sel > 0) && grad_loss[out] != scalar_t(0)) *active = 1;
+      });
+      ex.sync();
+      if (*active == 0) continue;  // uniform across the block: every thread read the same flag
       ex.for_each(tile.size(2), [&](int i) {
         int y, x;
         tile.pixel(2, i, y, x);
