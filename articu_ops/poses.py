@@ -107,17 +107,16 @@ def ball_joint_transform(angles: Tensor, joint: Joint) -> Tensor:
     angle) turns the child counter-clockwise seen from above.
 
     Args:
-        angles: ``(...,)`` yaw only (the measured articulation angle) or ``(..., 3)``
-            ``[yaw, pitch, roll]``, radians.
+        angles: ``(..., 3)`` ``[yaw, pitch, roll]``, radians; a measured articulation angle
+            alone is ``[yaw, 0, 0]`` (:func:`body_poses` accepts yaw-only input).
         joint: a :class:`~articu_ops.rig.Joint` of the rig.
 
     Returns:
         ``(..., 4, 4)`` ``parent_T_child``, differentiable w.r.t. ``angles``.
     """
-    if not isinstance(angles, Tensor) or not angles.is_floating_point():
-        raise TypeError("argument 'angles' must be a floating-point tensor of shape (...,) or (..., 3)")
-    if angles.dim() == 0 or angles.shape[-1] != 3:
-        angles = torch.stack([angles, torch.zeros_like(angles), torch.zeros_like(angles)], -1)
+    if not isinstance(angles, Tensor) or not angles.is_floating_point() or angles.dim() == 0 or angles.shape[-1] != 3:
+        raise ValueError("argument 'angles' must be a floating-point tensor of shape (..., 3) [yaw, pitch, roll], got "
+                         + (str(tuple(angles.shape)) if isinstance(angles, Tensor) else type(angles).__name__))
     kw = dict(dtype=angles.dtype, device=angles.device)
     c_p, c_c = torch.tensor(joint.centre_in_parent, **kw), torch.tensor(joint.centre_in_child, **kw)
     R = rotation_from_ypr(angles) @ torch.tensor(joint.rest_rotation, **kw)
@@ -140,6 +139,8 @@ def body_poses(rig: Rig, angles: Tensor) -> Tensor:
     if angles.dim() not in (2, 3) or angles.shape[1] != nj or (angles.dim() == 3 and angles.shape[2] != 3):
         raise ValueError(f"argument 'angles' must have shape (B, n_joints={nj}) or (B, {nj}, 3), "
                          f"got {tuple(angles.shape)}")
+    if angles.dim() == 2:  # yaw only
+        angles = torch.stack([angles, torch.zeros_like(angles), torch.zeros_like(angles)], -1)
     B = angles.shape[0]
     poses = [None] * rig.n_bodies
     poses[0] = torch.eye(4, dtype=angles.dtype, device=angles.device).expand(B, 4, 4)
@@ -190,11 +191,10 @@ def vpc_error(T_f: Tensor, T_r: Tensor, Lf_T_Lr_t: Tensor, Lf_T_Lr_tau: Tensor) 
     for n, T in (("T_f", T_f), ("T_r", T_r), ("Lf_T_Lr_t", Lf_T_Lr_t), ("Lf_T_Lr_tau", Lf_T_Lr_tau)):
         _check_pose(n, T)
     try:
-        shape = torch.broadcast_shapes(T_f.shape, T_r.shape, Lf_T_Lr_t.shape, Lf_T_Lr_tau.shape)
+        torch.broadcast_shapes(T_f.shape, T_r.shape, Lf_T_Lr_t.shape, Lf_T_Lr_tau.shape)
     except RuntimeError as e:
         raise ValueError(f"vpc: the four poses must broadcast together, got {tuple(T_f.shape)}, {tuple(T_r.shape)}, "
                          f"{tuple(Lf_T_Lr_t.shape)}, {tuple(Lf_T_Lr_tau.shape)}") from e
-    del shape
     return rigid_inverse(T_f @ Lf_T_Lr_t) @ (Lf_T_Lr_tau @ T_r)
 
 
