@@ -100,6 +100,10 @@ else()
   message(STATUS "articu_ops: CUDA off")
 endif()
 
+# ICP: Eigen and nanoflann, header-only (Debian libeigen3-dev, libnanoflann-dev).
+find_package(Eigen3 3.3 REQUIRED NO_MODULE)
+find_path(NANOFLANN_INCLUDE_DIR nanoflann.hpp REQUIRED)
+
 # ---- the library --------------------------------------------------------------
 add_library(articu_ops SHARED ${ARTICU_SOURCES_cpu})
 add_library(articu::articu_ops ALIAS articu_ops)
@@ -112,14 +116,15 @@ endif()
 set_target_properties(articu_ops PROPERTIES VERSION ${PROJECT_VERSION} SOVERSION ${PROJECT_VERSION_MAJOR})
 target_include_directories(articu_ops
   PUBLIC $<BUILD_INTERFACE:${CMAKE_SOURCE_DIR}/csrc/include> $<INSTALL_INTERFACE:${CMAKE_INSTALL_INCLUDEDIR}>
-  PRIVATE ${CMAKE_SOURCE_DIR}/csrc)
+  PRIVATE ${CMAKE_SOURCE_DIR}/csrc ${NANOFLANN_INCLUDE_DIR})
 target_compile_definitions(articu_ops PRIVATE $<$<COMPILE_LANGUAGE:CXX>:AT_PARALLEL_OPENMP>)
 target_compile_options(articu_ops PRIVATE $<$<COMPILE_LANGUAGE:CXX>:-fopenmp -Wall>)
 # Plain -fopenmp as setup.py does, not OpenMP::OpenMP_CXX: that names gcc's
 # libgomp by path, which clashes with the libgomp.so.1 torch/lib ships (the
 # one loaded at run time, by soname, either way).
 target_link_options(articu_ops PRIVATE -fopenmp)
-target_link_libraries(articu_ops PUBLIC torch)
+# Public: articu/icp.h includes Eigen.
+target_link_libraries(articu_ops PUBLIC torch Eigen3::Eigen)
 
 # ---- install / export: find_package(articu_ops) + articu::articu_ops ---------
 install(TARGETS articu_ops EXPORT articu_opsTargets
@@ -137,6 +142,7 @@ include(CMakeFindDependencyMacro)
 if(NOT TARGET torch)
   find_dependency(Torch HINTS "@Torch_DIR@")
 endif()
+find_dependency(Eigen3 3.3 NO_MODULE)
 include("${CMAKE_CURRENT_LIST_DIR}/articu_opsTargets.cmake")
 set(articu_ops_WITH_CUDA @ARTICU_WITH_CUDA@)
 check_required_components(articu_ops)

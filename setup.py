@@ -6,6 +6,7 @@ Environment switches (all optional):
   ARTICU_DEBUG=1           -O0 -g
   NVCC_FLAGS               extra nvcc flags
   MAX_JOBS                 parallel compile jobs (torch's ninja setting)
+  EIGEN3_INCLUDE_DIR       Eigen's headers (default: /usr/include/eigen3, Debian's libeigen3-dev)
 """
 import os
 import shutil
@@ -42,7 +43,11 @@ def extension():
     debug = os.environ.get("ARTICU_DEBUG") == "1"
     opt = ["-O0", "-g"] if debug else ["-O3"]
     cxx = opt + ["-std=c++17", "-fopenmp", "-DAT_PARALLEL_OPENMP"]
-    include_dirs = [str(ROOT / "csrc" / "include"), str(ROOT / "csrc")]
+    # ICP uses Eigen and nanoflann (header-only; Debian libeigen3-dev, libnanoflann-dev).
+    eigen = os.environ.get("EIGEN3_INCLUDE_DIR", "/usr/include/eigen3")
+    if not os.path.exists(os.path.join(eigen, "Eigen", "Dense")):
+        raise RuntimeError(f"Eigen headers not found in {eigen}: install libeigen3-dev or set EIGEN3_INCLUDE_DIR")
+    include_dirs = [str(ROOT / "csrc" / "include"), str(ROOT / "csrc"), eigen]
     files = sources["cpu"] + ["csrc/python_module.cpp"]
     with_cuda = want_cuda()
     os.environ.setdefault("TORCH_CUDA_ARCH_LIST", "9.0")

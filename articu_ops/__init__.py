@@ -12,9 +12,14 @@ from articu_ops._loader import load_library as _load_library
 _load_library()
 
 from articu_ops import _fake  # noqa: E402,F401  (registers fake kernels)
-from articu_ops.ops import depth_to_normals, reproject  # noqa: E402
+from articu_ops.ops import (  # noqa: E402
+    IcpResult, depth_to_normals, estimate_normals, icp_multiscale, icp_point_to_plane, reproject,
+)
 
-__all__ = ["depth_to_normals", "reproject", "build_info", "cuda_built"]
+__all__ = [
+    "depth_to_normals", "reproject", "icp_point_to_plane", "icp_multiscale", "estimate_normals", "IcpResult",
+    "build_info", "cuda_built",
+]
 
 
 def build_info() -> dict:

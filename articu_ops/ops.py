@@ -5,7 +5,7 @@ intrinsics K (B,3,3), rigid poses a_T_b (B,4,4) mapping points of frame b into
 frame a (last row taken as [0,0,0,1]). Pixel (u, v) has its centre at integer
 coordinates (``align_corners=True``); u runs along W, v along H.
 """
-from typing import Tuple
+from typing import NamedTuple, Optional, Sequence, Tuple
 
 import torch
 from torch import Tensor
@@ -62,3 +62,109 @@ def reproject(
     is zero. The backward is deterministic (fixed-order row sums, no atomics).
     """
     return torch.ops.articu.reproject(depth, K_tgt_inv, src_T_tgt, K_src, eps)
+
+
+class IcpResult(NamedTuple):
+    target_T_source: Tensor   # (4, 4) float64
+    fitness: float            # fraction of source points with a target point within the gate
+    inlier_rmse: float        # RMS point-to-point distance of those correspondences, metres
+    iterations: int           # pose updates made
+
+
+def icp_point_to_plane(
+    source: Tensor,
+    target: Tensor,
+    init_target_T_source: Optional[Tensor] = None,
+    max_correspondence_distance: float = 0.5,
+    max_iterations: int = 30,
+    relative_fitness: float = 1e-6,
+    relative_rmse: float = 1e-6,
+    robust_kernel: str = "tukey",
+    kernel_scale: float = 0.0,
+    trim_fraction: float = 0.0,
+    normal_knn: int = 30,
+    target_normals: Optional[Tensor] = None,
+) -> IcpResult:
+    """Rigid registration of two point clouds by point-to-plane ICP (CPU only).
+
+    Finds ``target_T_source`` minimising ``sum_k w_k (n_k . (T s_k - q_k))^2`` over the source
+    points ``s_k`` whose nearest target point ``q_k`` (KD-tree, nanoflann) lies within
+    ``max_correspondence_distance``; ``n_k`` is the target normal at ``q_k``. Each iteration
+    re-matches, solves the linearised 6-DoF normal equations (rotation vector + translation,
+    applied on the left) and stops after ``max_iterations`` or once fitness and inlier RMSE
+    change by less than ``relative_fitness`` / ``relative_rmse`` (Open3D's criteria).
+
+    Robustness to partial overlap and outliers: the distance gate, an IRLS robust kernel on
+    the point-to-plane residual (``"tukey"`` default, ``"huber"``, ``"cauchy"``, ``"none"``;
+    the same definitions as Open3D's) with scale ``kernel_scale`` (0: the gate distance), and
+    optional trimming, dropping the ``trim_fraction`` largest residuals every iteration.
+    For large initial errors call it coarse to fine (:func:`icp_multiscale`).
+
+    The registration of the two bodies' LiDAR sweeps gives the cross-vehicle extrinsic
+    ``T_{Lr Lf} = Lf_T_Lr`` with the rear sweep as ``source`` and the front as ``target``.
+
+    Args:
+        source: ``(N, 3)`` float32/float64 CPU points to move.
+        target: ``(M, 3)`` points to align to (``M >= 3``).
+        init_target_T_source: ``(4, 4)`` rigid initial guess (default identity), e.g. the
+            ball-joint model at the measured articulation angle.
+        target_normals: ``(M, 3)`` normals of ``target``; estimated from the ``normal_knn``
+            nearest neighbours' covariance when omitted (30 by default: on sparse 32-beam
+            rings 20 neighbours often lie along one ring and give noisy normals).
+
+    Accuracy on ray-cast 32-beam street sweeps (tests/test_icp.py): from the identity with
+    up to 15 deg / 1 m error, ~50% overlap and 10% outliers, :func:`icp_multiscale` recovers
+    the transform to 0.06 deg / 0.7 cm noise-free and 0.15 deg / 1.8 cm with 2 cm range noise
+    in 19 of 20 random draws; one full 15 deg / 1 m start converges to a wrong minimum.
+
+    Returns:
+        :class:`IcpResult` ``(target_T_source (4, 4) float64, fitness, inlier_rmse, iterations)``,
+        fitness and RMSE evaluated at the returned transform. Not differentiable; results do
+        not depend on the thread count (fixed-order block sums). Threads: ``torch.set_num_threads``.
+    """
+    if init_target_T_source is None:
+        init_target_T_source = torch.eye(4, dtype=torch.float64)
+    for name, t in (("source", source), ("target", target), ("init_target_T_source", init_target_T_source),
+                    ("target_normals", target_normals)):
+        if t is not None and t.device.type != "cpu":
+            raise ValueError(f"icp_point_to_plane runs on the CPU only: argument '{name}' is on {t.device}; pass {name}.cpu()")
+    T, fitness, rmse, iterations = torch.ops.articu.icp_point_to_plane(
+        source, target, init_target_T_source, max_correspondence_distance, max_iterations, relative_fitness,
+        relative_rmse, robust_kernel, kernel_scale, trim_fraction, normal_knn, target_normals)
+    return IcpResult(T, fitness, rmse, iterations)
+
+
+def icp_multiscale(
+    source: Tensor,
+    target: Tensor,
+    init_target_T_source: Optional[Tensor] = None,
+    distances: Sequence[float] = (2.0, 1.0, 0.5, 0.2, 0.1),
+    max_iterations: int = 30,
+    normal_knn: int = 30,
+    target_normals: Optional[Tensor] = None,
+    **kwargs,
+) -> IcpResult:
+    """:func:`icp_point_to_plane` coarse to fine: one run per gate distance, each starting
+    from the previous result; the target normals are estimated once. Returns the last run's
+    result with ``iterations`` summed over the runs. Extra keyword arguments go to every run
+    (the robust-kernel scale defaults to each run's gate distance)."""
+    if not distances:
+        raise ValueError("icp_multiscale: 'distances' must list at least one gate distance")
+    if target_normals is None:
+        target_normals = estimate_normals(target, normal_knn)
+    T = init_target_T_source
+    total = 0
+    for d in distances:
+        res = icp_point_to_plane(source, target, T, d, max_iterations, target_normals=target_normals, **kwargs)
+        T, total = res.target_T_source, total + res.iterations
+    return IcpResult(res.target_T_source, res.fitness, res.inlier_rmse, total)
+
+
+def estimate_normals(points: Tensor, knn: int = 30, min_eigen_ratio: float = 0.0) -> Tensor:
+    """Unit normals ``(N, 3)`` float64 of a CPU point cloud ``(N, 3)``: the smallest-eigenvalue
+    eigenvector of each point's ``knn`` nearest neighbours' covariance (the point included).
+    The sign is arbitrary; zero where the neighbourhood is degenerate: rank < 2, or a line
+    by ``min_eigen_ratio`` (middle over largest covariance eigenvalue at most that)."""
+    if points.device.type != "cpu":
+        raise ValueError(f"estimate_normals runs on the CPU only: argument 'points' is on {points.device}")
+    return torch.ops.articu.estimate_normals(points, knn, min_eigen_ratio)

@@ -8,7 +8,8 @@ cd "$ROOT"
 
 # --- Debian packages the build needs ------------------------------------------
 need=()
-for pkg in cmake ninja-build ccache libgtest-dev libgmock-dev; do
+# libeigen3-dev, libnanoflann-dev: ICP. libusb-1.0-0: needed by open3d's wheel (the ICP test oracle).
+for pkg in cmake ninja-build ccache libgtest-dev libgmock-dev libeigen3-dev libnanoflann-dev libusb-1.0-0; do
   dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" || need+=("$pkg")
 done
 if [ ${#need[@]} -gt 0 ]; then

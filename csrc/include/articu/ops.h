@@ -3,6 +3,9 @@
 #pragma once
 
 #include <ATen/core/Tensor.h>
+#include <c10/util/string_view.h>
+
+#include <optional>
 
 #include <string>
 #include <tuple>
@@ -20,6 +23,22 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> reproject(const at::Tensor& depth
                                                          const at::Tensor& src_T_tgt,
                                                          const at::Tensor& K_src,
                                                          double eps = 1e-3);
+
+// Point-to-plane ICP (CPU only): the rigid target_T_source (4,4) float64 that
+// aligns `source` (N,3) to `target` (M,3), with its fitness, inlier RMSE and
+// the iterations used. See articu_ops.icp_point_to_plane for the full contract.
+using IcpOutputs = std::tuple<at::Tensor, double, double, int64_t>;
+IcpOutputs icp_point_to_plane(const at::Tensor& source, const at::Tensor& target, const at::Tensor& init_target_T_source,
+                              double max_correspondence_distance, int64_t max_iterations = 30,
+                              double relative_fitness = 1e-6, double relative_rmse = 1e-6,
+                              c10::string_view robust_kernel = "tukey", double kernel_scale = 0.0,
+                              double trim_fraction = 0.0, int64_t normal_knn = 30,
+                              const std::optional<at::Tensor>& target_normals = std::nullopt);
+
+// Unit normals (N,3) float64 of a point cloud from the covariance of each
+// point's `knn` nearest neighbours (CPU only; sign arbitrary); zero where the
+// neighbourhood is a line (middle/largest eigenvalue <= min_eigen_ratio).
+at::Tensor estimate_normals(const at::Tensor& points, int64_t knn = 30, double min_eigen_ratio = 0.0);
 
 // "torch=<version>;cuda=<version or none>" of the build. Calling it also keeps
 // the op registrations linked into executables that use the library.

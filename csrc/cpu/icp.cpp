@@ -1,0 +1,258 @@
+// CPU kernels of articu::icp_point_to_plane and articu::estimate_normals: a
+// nanoflann KD-tree over the target cloud, at::parallel_for over fixed blocks
+// of points. Block partial sums are merged in block order, so the result does
+// not depend on the thread count.
+#include "articu/icp.h"
+#include "articu/ops.h"
+
+#include <ATen/Parallel.h>
+#include <ATen/ops/empty.h>
+#include <nanoflann.hpp>
+#include <torch/library.h>
+
+#include <algorithm>
+#include <cmath>
+#include <vector>
+
+namespace articu {
+namespace {
+
+#if NANOFLANN_VERSION >= 0x150
+using SearchParams = nanoflann::SearchParameters;
+#else
+using SearchParams = nanoflann::SearchParams;
+#endif
+
+constexpr int64_t kBlock = 1024;  // points per parallel work item and per partial sum
+constexpr size_t kLeaf = 20;      // KD-tree leaf size
+
+// nanoflann dataset adaptor over a row-major (N, 3) array.
+struct Cloud {
+  const double* pts;
+  size_t n;
+  size_t kdtree_get_point_count() const { return n; }
+  double kdtree_get_pt(size_t i, size_t d) const { return pts[3 * i + d]; }
+  template <class BBox>
+  bool kdtree_get_bbox(BBox&) const { return false; }
+};
+using Tree = nanoflann::KDTreeSingleIndexAdaptor<nanoflann::L2_Simple_Adaptor<double, Cloud>, Cloud, 3, uint32_t>;
+
+// Nearest neighbour closer than a bound: the tree prunes every branch beyond
+// the bound instead of finding far neighbours and rejecting them. Seeded with a
+// known candidate (the previous iteration's match) the bound starts tight.
+class NearestWithin {
+ public:
+  explicit NearestWithin(double bound_sq, int64_t idx = -1) : best_(bound_sq), idx_(idx) {}
+  bool full() const { return true; }
+  double worstDist() const { return best_; }
+  bool addPoint(double d, uint32_t i) {
+    if (d < best_) {
+      best_ = d;
+      idx_ = static_cast<int64_t>(i);
+    }
+    return true;
+  }
+  int64_t index() const { return idx_; }
+  double dist_sq() const { return best_; }
+
+ private:
+  double best_;
+  int64_t idx_;
+};
+
+int64_t n_blocks(int64_t n) { return (n + kBlock - 1) / kBlock; }
+
+// Unit normals from the k nearest neighbours' covariance (smallest eigenvector);
+// zero where the neighbourhood is (close to) a line: middle / largest eigenvalue
+// at most min_ratio (and always at rank < 2), where no plane is defined.
+void estimate_normals_into(const Tree& tree, const double* pts, int64_t n, int64_t knn, double min_ratio,
+                           double* out) {
+  at::parallel_for(0, n_blocks(n), 1, [&](int64_t b0, int64_t b1) {
+    std::vector<uint32_t> idx(knn);
+    std::vector<double> d2(knn);
+    for (int64_t i = b0 * kBlock; i < std::min(n, b1 * kBlock); ++i) {
+      nanoflann::KNNResultSet<double, uint32_t> rs(knn);
+      rs.init(idx.data(), d2.data());
+      tree.findNeighbors(rs, pts + 3 * i, SearchParams());
+      const size_t k = rs.size();
+      Eigen::Vector3d mean = Eigen::Vector3d::Zero();
+      for (size_t j = 0; j < k; ++j) mean += Eigen::Map<const Eigen::Vector3d>(pts + 3 * idx[j]);
+      mean /= static_cast<double>(k);
+      Eigen::Matrix3d C = Eigen::Matrix3d::Zero();
+      for (size_t j = 0; j < k; ++j) {
+        const Eigen::Vector3d d = Eigen::Map<const Eigen::Vector3d>(pts + 3 * idx[j]) - mean;
+        C.noalias() += d * d.transpose();
+      }
+      Eigen::SelfAdjointEigenSolver<Eigen::Matrix3d> es;
+      es.computeDirect(C);
+      const Eigen::Vector3d ev = es.eigenvalues();  // ascending
+      Eigen::Map<Eigen::Vector3d> nrm(out + 3 * i);
+      if (!(ev(1) > std::max(min_ratio, 1e-8) * std::max(ev(2), 1e-300))) {  // 1e-8: rounding of exact lines
+        nrm.setZero();
+      } else {
+        nrm = es.eigenvectors().col(0).normalized();
+      }
+    }
+  });
+}
+
+struct BlockSums {
+  int64_t count = 0;
+  double d2 = 0;
+};
+
+// Correspondences of the source under T: the nearest target point within the
+// gate, the point-to-plane residual and the transformed source point.
+std::pair<int64_t, double> correspond(const Tree& tree, const double* src, int64_t n, const Eigen::Matrix4d& T,
+                                      double max_d2, const double* tgt, const double* nrm, int64_t* corr, double* res,
+                                      double* moved) {
+  const Eigen::Matrix3d R = T.topLeftCorner<3, 3>();
+  const Eigen::Vector3d t = T.topRightCorner<3, 1>();
+  std::vector<BlockSums> sums(n_blocks(n));
+  at::parallel_for(0, n_blocks(n), 1, [&](int64_t b0, int64_t b1) {
+    for (int64_t b = b0; b < b1; ++b) {
+      BlockSums s;
+      for (int64_t i = b * kBlock; i < std::min(n, (b + 1) * kBlock); ++i) {
+        Eigen::Map<Eigen::Vector3d> p(moved + 3 * i);
+        p = R * Eigen::Map<const Eigen::Vector3d>(src + 3 * i) + t;
+        // Points move little between iterations: last match's distance bounds the
+        // search (exact: only strictly closer points replace it).
+        const int64_t prev = corr[i];
+        double seed_d2 = max_d2;
+        if (prev >= 0) {
+          const double d2 = (p - Eigen::Map<const Eigen::Vector3d>(tgt + 3 * prev)).squaredNorm();
+          if (d2 < max_d2) seed_d2 = d2;
+        }
+        NearestWithin rs(seed_d2, seed_d2 < max_d2 ? prev : -1);
+        tree.findNeighbors(rs, p.data(), SearchParams());
+        corr[i] = rs.index();
+        if (rs.index() >= 0) {
+          const Eigen::Map<const Eigen::Vector3d> q(tgt + 3 * rs.index()), nq(nrm + 3 * rs.index());
+          res[i] = nq.dot(p - q);
+          s.count += 1;
+          s.d2 += rs.dist_sq();
+        }
+      }
+      sums[b] = s;
+    }
+  });
+  BlockSums total;
+  for (const auto& s : sums) {
+    total.count += s.count;
+    total.d2 += s.d2;
+  }
+  return {total.count, total.d2};
+}
+
+// Weighted point-to-plane normal equations of the current correspondences.
+icp::NormalEquations accumulate(int64_t n, const int64_t* corr, const double* res, const double* moved,
+                                const double* nrm, icp::Kernel kernel, double scale, double trim_threshold) {
+  std::vector<icp::NormalEquations> parts(n_blocks(n));
+  at::parallel_for(0, n_blocks(n), 1, [&](int64_t b0, int64_t b1) {
+    for (int64_t b = b0; b < b1; ++b) {
+      icp::NormalEquations eq;
+      for (int64_t i = b * kBlock; i < std::min(n, (b + 1) * kBlock); ++i) {
+        if (corr[i] < 0 || std::abs(res[i]) > trim_threshold) continue;
+        const double w = icp::robust_weight(kernel, res[i], scale);
+        if (w <= 0) continue;
+        eq.add(Eigen::Map<const Eigen::Vector3d>(moved + 3 * i), Eigen::Map<const Eigen::Vector3d>(nrm + 3 * corr[i]),
+               res[i], w);
+      }
+      parts[b] = eq;
+    }
+  });
+  icp::NormalEquations total;
+  for (const auto& p : parts) total.merge(p);
+  return total;
+}
+
+// |residual| below which (1 - trim) of the correspondences lie; +inf without trimming.
+double trim_threshold(int64_t n, const int64_t* corr, const double* res, int64_t count, double trim) {
+  if (trim <= 0 || count == 0) return std::numeric_limits<double>::infinity();
+  std::vector<double> a;
+  a.reserve(count);
+  for (int64_t i = 0; i < n; ++i)
+    if (corr[i] >= 0) a.push_back(std::abs(res[i]));
+  const int64_t keep = std::max<int64_t>(1, static_cast<int64_t>(std::ceil((1.0 - trim) * count)));
+  std::nth_element(a.begin(), a.begin() + (keep - 1), a.end());
+  return a[keep - 1];
+}
+
+IcpOutputs icp_point_to_plane_cpu(const at::Tensor& source_in, const at::Tensor& target_in, const at::Tensor& init_in,
+                                  double max_correspondence_distance, int64_t max_iterations, double relative_fitness,
+                                  double relative_rmse, c10::string_view robust_kernel, double kernel_scale,
+                                  double trim_fraction, int64_t normal_knn,
+                                  const std::optional<at::Tensor>& target_normals_in) {
+  const auto in = detail::icp_inputs(source_in, target_in, init_in, max_correspondence_distance, max_iterations,
+                                     relative_fitness, relative_rmse, robust_kernel, kernel_scale, trim_fraction,
+                                     normal_knn, target_normals_in);
+  const int64_t N = in.source.size(0), M = in.target.size(0);
+  const double* src = in.source.data_ptr<double>();
+  const double* tgt = in.target.data_ptr<double>();
+  Cloud cloud{tgt, static_cast<size_t>(M)};
+  Tree tree(3, cloud, nanoflann::KDTreeSingleIndexAdaptorParams(kLeaf));
+
+  at::Tensor normals = in.target_normals;
+  if (!normals.defined()) {
+    normals = at::empty({M, 3}, in.target.options());
+    estimate_normals_into(tree, tgt, M, in.normal_knn, 0.0, normals.data_ptr<double>());
+  }
+  const double* nrm = normals.data_ptr<double>();
+
+  std::vector<int64_t> corr(N, -1);
+  std::vector<double> res(N), moved(3 * N);
+  const double max_d2 = in.max_distance * in.max_distance;
+  const auto kernel = static_cast<icp::Kernel>(in.kernel);
+  Eigen::Matrix4d T = in.init;
+
+  auto stats = [&](std::pair<int64_t, double> c) {
+    const double fitness = N > 0 ? static_cast<double>(c.first) / N : 0.0;
+    const double rmse = c.first > 0 ? std::sqrt(c.second / c.first) : 0.0;
+    return std::make_pair(fitness, rmse);
+  };
+  auto c = correspond(tree, src, N, T, max_d2, tgt, nrm, corr.data(), res.data(), moved.data());
+  auto [fitness, rmse] = stats(c);
+  int64_t iterations = 0;
+  for (int64_t it = 0; it < in.max_iterations && c.first >= 6; ++it) {
+    const double thr = trim_threshold(N, corr.data(), res.data(), c.first, in.trim_fraction);
+    const auto eq = accumulate(N, corr.data(), res.data(), moved.data(), nrm, kernel, in.kernel_scale, thr);
+    icp::Vec6 x;
+    if (eq.weight <= 0 || !eq.solve(x)) break;  // no constraint left, or degenerate geometry
+    T = icp::update_matrix(x) * T;
+    iterations = it + 1;
+    c = correspond(tree, src, N, T, max_d2, tgt, nrm, corr.data(), res.data(), moved.data());
+    const auto [f, r] = stats(c);
+    const bool converged = std::abs(f - fitness) < in.relative_fitness && std::abs(r - rmse) < in.relative_rmse;
+    fitness = f;
+    rmse = r;
+    if (converged) break;
+  }
+  // Re-orthonormalise: many small left-multiplied updates accumulate rounding.
+  Eigen::Matrix3d R = T.topLeftCorner<3, 3>();
+  Eigen::JacobiSVD<Eigen::Matrix3d> svd(R, Eigen::ComputeFullU | Eigen::ComputeFullV);
+  T.topLeftCorner<3, 3>() = svd.matrixU() * svd.matrixV().transpose();
+
+  auto out = at::empty({4, 4}, in.source.options());
+  auto acc = out.accessor<double, 2>();
+  for (int r = 0; r < 4; ++r)
+    for (int col = 0; col < 4; ++col) acc[r][col] = T(r, col);
+  return {out, fitness, rmse, iterations};
+}
+
+at::Tensor estimate_normals_cpu(const at::Tensor& points_in, int64_t knn, double min_eigen_ratio) {
+  const auto pts = detail::normals_inputs(points_in, knn, min_eigen_ratio);
+  const int64_t n = pts.size(0);
+  Cloud cloud{pts.data_ptr<double>(), static_cast<size_t>(n)};
+  Tree tree(3, cloud, nanoflann::KDTreeSingleIndexAdaptorParams(kLeaf));
+  auto out = at::empty({n, 3}, pts.options());
+  estimate_normals_into(tree, pts.data_ptr<double>(), n, knn, min_eigen_ratio, out.data_ptr<double>());
+  return out;
+}
+
+}  // namespace
+}  // namespace articu
+
+TORCH_LIBRARY_IMPL(articu, CPU, m) {
+  m.impl("icp_point_to_plane", &articu::icp_point_to_plane_cpu);
+  m.impl("estimate_normals", &articu::estimate_normals_cpu);
+}

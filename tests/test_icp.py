@@ -1,0 +1,267 @@
+"""articu::icp_point_to_plane and articu::estimate_normals on ray-cast 32-beam LiDAR sweeps.
+
+Known transforms: random rotations up to 15 deg about random axes and translations up to
+1 m (every fourth draw at the full 15 deg and 1 m), ~50% overlap (two half-sweeps a
+quarter turn apart), 10% uniform outliers, registered from the identity through the
+coarse-to-fine SCHEDULE with 30-neighbour normals. Measured over draws 0-19
+(benchmarks/results/icp-accuracy.md): noise-free at most 0.055 deg / 0.69 cm, 2 cm range
+noise at most 0.15 deg / 1.8 cm, except draw 12 (a full 15 deg / 1 m start) which falls
+into a wrong minimum in both; ICP is local, and in the paper's use it starts from the
+ball-joint model at the measured articulation angle (tested below). Asserted: 1 cm /
+0.1 deg noise-free, 2.5 cm / 0.25 deg with noise, on draws 0-11.
+"""
+import math
+
+import pytest
+import torch
+
+import articu_ops
+from articu_ops.poses import articulation_angles, body_poses, make_pose
+from articu_ops.rig import load_rig
+from articu_ops.synthetic import body_boxes_in_world, lidar_sweep, street_scene, transform_points
+from geometry_cases import rotation
+
+SCHEDULE = (2.0, 1.0, 0.5, 0.2, 0.1)
+KNN = 30
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return street_scene(0)
+
+
+@pytest.fixture(scope="module")
+def lidar_pose():
+    T = torch.eye(4, dtype=torch.float64)
+    T[2, 3] = 2.0
+    return T
+
+
+def pose_error(truth, T):
+    """(rotation error in degrees, translation error in metres) of T against truth."""
+    E = torch.linalg.inv(truth) @ T
+    c = ((torch.trace(E[:3, :3]) - 1) / 2).clamp(-1, 1)
+    return math.degrees(math.acos(float(c))), float(E[:3, 3].norm())
+
+
+def sector(p, lo_deg, hi_deg):
+    az = torch.rad2deg(torch.atan2(p[:, 1], p[:, 0])) % 360
+    return p[((az - lo_deg) % 360) < (hi_deg - lo_deg)]
+
+
+def perturbation(seed, max_deg=15.0, max_m=1.0, full=False):
+    g = torch.Generator().manual_seed(100 + seed)
+    axis = torch.randn(3, generator=g, dtype=torch.float64)
+    t = torch.randn(3, generator=g, dtype=torch.float64)
+    a = 1.0 if full else float(torch.rand(1, generator=g))
+    b = 1.0 if full else float(torch.rand(1, generator=g))
+    R = rotation((axis / axis.norm() * math.radians(max_deg) * a)[None])[0]
+    return make_pose(R, t / t.norm() * max_m * b)
+
+
+def partial_pair(scene, W_T_target, D, noise, seed, outliers=0.1):
+    """Target sweep (azimuth 90-270 deg) and a source sweep from W_T_target @ D (0-180 deg):
+    each half overlaps the other by half. Outliers: uniform points in the source's bounds."""
+    g = torch.Generator().manual_seed(seed)
+    tgt = sector(lidar_sweep(scene, W_T_target, range_noise=noise, seed=2 * seed + 1), 90, 270)
+    src = sector(lidar_sweep(scene, W_T_target @ D, range_noise=noise, seed=2 * seed + 2), 0, 180)
+    lo, hi = src.min(0).values, src.max(0).values
+    n_out = int(round(outliers / (1 - outliers) * len(src)))
+    src = torch.cat([src, lo + (hi - lo) * torch.rand(n_out, 3, generator=g, dtype=torch.float64)])
+    return src, tgt
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_recovers_known_transforms_noise_free(scene, lidar_pose, seed):
+    D = perturbation(seed, full=seed % 4 == 0)
+    src, tgt = partial_pair(scene, lidar_pose, D, noise=0.0, seed=seed)
+    res = articu_ops.icp_multiscale(src, tgt, None, SCHEDULE, normal_knn=KNN)
+    rot, trans = pose_error(D, res.target_T_source)
+    assert rot < 0.1 and trans < 0.01, (rot, trans)
+    assert res.target_T_source.dtype == torch.float64 and 0 < res.fitness < 1 and res.iterations > 0
+
+
+@pytest.mark.parametrize("seed", range(8, 12))
+def test_recovers_known_transforms_with_noise(scene, lidar_pose, seed):
+    D = perturbation(seed, full=seed % 4 == 0)
+    src, tgt = partial_pair(scene, lidar_pose, D, noise=0.02, seed=seed)
+    res = articu_ops.icp_multiscale(src, tgt, None, SCHEDULE, normal_knn=KNN)
+    rot, trans = pose_error(D, res.target_T_source)
+    assert rot < 0.25 and trans < 0.025, (rot, trans)
+
+
+@pytest.mark.parametrize("noise", [0.0, 0.02])
+def test_registers_the_two_bodies_of_the_articulated_rig(scene, noise):
+    """The paper's use: rear sweep onto front sweep at the same instant gives T_{Lr Lf} = Lf_T_Lr,
+    started from the ball-joint model at a measured angle that is 3 deg off; the articulation
+    angle read back from the result matches."""
+    rig = load_rig("articulated_10cam")
+    yaw = math.radians(12.0)
+    ref_T_body = body_poses(rig, torch.tensor([[yaw]], dtype=torch.float64))[0]
+    W_T_front = torch.eye(4, dtype=torch.float64)
+    W_T_front[:3, 3] = torch.tensor([3.0, 0.5, 2.0], dtype=torch.float64)   # front LiDAR 2 m over the ground
+    W_T = W_T_front @ ref_T_body
+    boxes = rig.body_boxes()
+    # Both bodies are in the scene; each LiDAR crops its own body as a driver would.
+    world = scene.with_boxes(body_boxes_in_world(boxes[:, 0], boxes[:, 1], W_T))
+    front = lidar_sweep(world, W_T[0], range_noise=noise, seed=1, crop_box=boxes[0] + torch.tensor([[-0.1], [0.1]]))
+    rear = lidar_sweep(world, W_T[1], range_noise=noise, seed=2, crop_box=boxes[1] + torch.tensor([[-0.1], [0.1]]))
+    init = body_poses(rig, torch.tensor([[yaw - math.radians(3.0)]], dtype=torch.float64))[0, 1]
+    res = articu_ops.icp_multiscale(rear, front, init, (1.0, 0.5, 0.2, 0.1), normal_knn=KNN)
+    rot, trans = pose_error(ref_T_body[1], res.target_T_source)
+    # Sensors 5 m apart see different faces of the scene: 32-beam rings then match across
+    # edges, which biases even noise-free data by ~0.15 deg / 1.5 cm (the noisy tolerance).
+    tol = (0.25, 0.025)
+    assert rot < tol[0] and trans < tol[1], (rot, trans)
+    angles, gap = articulation_angles(res.target_T_source, rig.joints[0])
+    assert abs(math.degrees(float(angles[0])) - 12.0) < tol[0] and float(gap) < tol[1]
+
+
+def test_kabsch_closed_form_on_exact_correspondences(lidar_pose, scene):
+    """Same samples in both clouds: ICP's answer equals the Procrustes/Kabsch solution of the
+    (here known) correspondences, which is the true transform."""
+    tgt = lidar_sweep(scene, lidar_pose, azimuth_steps=1024)
+    D = perturbation(3, max_deg=3.0, max_m=0.3)
+    src = transform_points(torch.linalg.inv(D), tgt)
+    res = articu_ops.icp_point_to_plane(src, tgt, None, 1.0, 50)
+    # Kabsch: R = V diag(1, 1, det) U^T of the centred cross-covariance.
+    ms, mt = src.mean(0), tgt.mean(0)
+    U, _, Vh = torch.linalg.svd((src - ms).T @ (tgt - mt))
+    S = torch.diag(torch.tensor([1.0, 1.0, float(torch.det(Vh.T @ U.T))], dtype=torch.float64))
+    R = Vh.T @ S @ U.T
+    kabsch = make_pose(R, mt - R @ ms)
+    torch.testing.assert_close(res.target_T_source, kabsch, atol=1e-7, rtol=0)
+    assert res.fitness == 1.0 and res.inlier_rmse < 1e-7
+
+
+def test_fitness_and_rmse_match_their_definition(scene, lidar_pose):
+    src, tgt = partial_pair(scene, lidar_pose, perturbation(4, 2.0, 0.2), noise=0.01, seed=4, outliers=0.05)
+    src, tgt = src[::8], tgt[::4]
+    res = articu_ops.icp_point_to_plane(src, tgt, None, 0.5, 20)
+    d = torch.cdist(transform_points(res.target_T_source, src), tgt).min(1).values   # brute-force nearest
+    inl = d <= 0.5
+    assert res.fitness == pytest.approx(float(inl.double().mean()), abs=1e-12)
+    assert res.inlier_rmse == pytest.approx(float(d[inl].pow(2).mean().sqrt()), rel=1e-9)
+
+
+def test_result_does_not_depend_on_thread_count(scene, lidar_pose):
+    src, tgt = partial_pair(scene, lidar_pose, perturbation(5, 5.0, 0.5), noise=0.02, seed=5)
+    before = torch.get_num_threads()
+    try:
+        out = []
+        for n in (1, 2, 3):
+            torch.set_num_threads(n)
+            out.append(articu_ops.icp_point_to_plane(src, tgt, None, 1.0, 15))
+    finally:
+        torch.set_num_threads(before)
+    for r in out[1:]:
+        assert torch.equal(r.target_T_source, out[0].target_T_source)
+        assert (r.fitness, r.inlier_rmse, r.iterations) == (out[0].fitness, out[0].inlier_rmse, out[0].iterations)
+
+
+def test_trimming_and_kernels_handle_outliers(scene, lidar_pose):
+    D = perturbation(6, 4.0, 0.4)
+    src, tgt = partial_pair(scene, lidar_pose, D, noise=0.01, seed=6, outliers=0.3)
+    for kw in (dict(robust_kernel="none", trim_fraction=0.3), dict(robust_kernel="huber", kernel_scale=0.05),
+               dict(robust_kernel="cauchy", kernel_scale=0.05), dict(robust_kernel="tukey")):
+        rot, trans = pose_error(D, articu_ops.icp_multiscale(src, tgt, None, SCHEDULE, normal_knn=KNN, **kw).target_T_source)
+        assert rot < 0.25 and trans < 0.025, (kw, rot, trans)   # the noisy tolerance: 1 cm noise, 30% outliers
+
+
+def test_normals_against_planes_and_degenerate_neighbourhoods():
+    g = torch.Generator().manual_seed(0)
+    n = torch.tensor([0.3, -0.5, 0.8], dtype=torch.float64)
+    n = n / n.norm()
+    a = torch.linalg.svd(n[None]).Vh[1:]                           # two in-plane axes
+    pts = (torch.rand(500, 2, generator=g, dtype=torch.float64) * 4) @ a + 2 * n
+    N = articu_ops.estimate_normals(pts, 12)
+    torch.testing.assert_close((N @ n).abs(), torch.ones(500, dtype=torch.float64), atol=1e-9, rtol=0)
+    line = torch.linspace(0, 1, 30, dtype=torch.float64)[:, None] * torch.tensor([[1.0, 2.0, 3.0]], dtype=torch.float64)
+    assert articu_ops.estimate_normals(line, 5).abs().max() == 0   # collinear: no plane, zero normal
+
+
+def test_bad_input_gives_clear_errors():
+    pts = torch.rand(50, 3, dtype=torch.float64)
+    op = articu_ops.icp_point_to_plane
+    with pytest.raises(RuntimeError, match=r"argument 'source' must have shape \(N, 3\), got \[50, 2\]"):
+        op(pts[:, :2], pts)
+    with pytest.raises(RuntimeError, match="argument 'target' must be float32 or float64"):
+        op(pts, pts.int())
+    with pytest.raises(RuntimeError, match=r"'init_target_T_source' must have shape \(4, 4\)"):
+        op(pts, pts, torch.eye(3, dtype=torch.float64))
+    with pytest.raises(RuntimeError, match="must be a rigid transform"):
+        op(pts, pts, 2 * torch.eye(4, dtype=torch.float64))
+    with pytest.raises(RuntimeError, match="'max_correspondence_distance' must be a positive distance"):
+        op(pts, pts, None, 0.0)
+    with pytest.raises(RuntimeError, match="'robust_kernel' must be one of 'none', 'huber', 'tukey', 'cauchy', got 'welsch'"):
+        op(pts, pts, robust_kernel="welsch")
+    with pytest.raises(RuntimeError, match=r"'trim_fraction' must be in \[0, 1\)"):
+        op(pts, pts, trim_fraction=1.0)
+    with pytest.raises(RuntimeError, match="'normal_knn' must be in"):
+        op(pts, pts, normal_knn=2)
+    with pytest.raises(RuntimeError, match=r"'target_normals' must have shape \(M, 3\) with M = 50"):
+        op(pts, pts, target_normals=pts[:10])
+    with pytest.raises(RuntimeError, match="'target' needs at least 3 points"):
+        op(pts, pts[:2])
+    with pytest.raises(RuntimeError, match="estimate_normals: argument 'knn' must be in"):
+        articu_ops.estimate_normals(pts, 100)
+    if torch.cuda.is_available():
+        with pytest.raises(ValueError, match="CPU only: argument 'source' is on cuda"):
+            op(pts.cuda(), pts)
+
+
+def test_empty_source_and_zero_iterations():
+    tgt = torch.rand(100, 3, dtype=torch.float64)
+    res = articu_ops.icp_point_to_plane(torch.zeros(0, 3, dtype=torch.float64), tgt)
+    assert res.fitness == 0.0 and res.iterations == 0
+    init = make_pose(rotation(torch.tensor([[0.0, 0.0, 0.2]], dtype=torch.float64))[0],
+                     torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64))
+    res = articu_ops.icp_point_to_plane(tgt, tgt, init, 0.5, 0)
+    torch.testing.assert_close(res.target_T_source, init)
+    assert res.iterations == 0
+
+
+# ---------------------------------------------------------------- Open3D as an oracle
+
+@pytest.fixture(scope="module")
+def o3d():
+    return pytest.importorskip("open3d", reason="open3d (test-only oracle) is not installed")
+
+
+def _o3d_cloud(o3d, p, normals=None):
+    import numpy as np
+
+    c = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p.numpy()))
+    if normals is not None:
+        c.normals = o3d.utility.Vector3dVector(np.ascontiguousarray(normals.numpy()))
+    return c
+
+
+def test_normals_agree_with_open3d(o3d, scene, lidar_pose):
+    import numpy as np
+
+    pts = lidar_sweep(scene, lidar_pose, azimuth_steps=1024, range_noise=0.01)
+    c = _o3d_cloud(o3d, pts)
+    c.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(20))
+    theirs = torch.from_numpy(np.asarray(c.normals).copy())
+    ours = articu_ops.estimate_normals(pts, 20)
+    assert (ours * theirs).sum(1).abs().min() > 1 - 1e-6
+
+
+@pytest.mark.parametrize("kernel,gate", [("tukey", 1.0), ("none", 0.5), ("huber", 0.3)])
+def test_agrees_with_open3d_point_to_plane_icp(o3d, scene, lidar_pose, kernel, gate):
+    import numpy as np
+
+    reg = o3d.pipelines.registration
+    src, tgt = partial_pair(scene, lidar_pose, perturbation(7, 4.0, 0.5), noise=0.02, seed=7)
+    normals = articu_ops.estimate_normals(tgt, 20)   # the same normals for both, so ICP itself is compared
+    k = gate if kernel == "tukey" else 0.05
+    loss = {"tukey": reg.TukeyLoss(k=k), "none": reg.L2Loss(), "huber": reg.HuberLoss(k=k)}[kernel]
+    theirs = reg.registration_icp(_o3d_cloud(o3d, src), _o3d_cloud(o3d, tgt, normals), gate, np.eye(4),
+                                  reg.TransformationEstimationPointToPlane(loss),
+                                  reg.ICPConvergenceCriteria(relative_fitness=1e-9, relative_rmse=1e-9, max_iteration=60))
+    ours = articu_ops.icp_point_to_plane(src, tgt, None, gate, 60, 1e-9, 1e-9, kernel, k, target_normals=normals)
+    rot, trans = pose_error(torch.from_numpy(np.asarray(theirs.transformation).copy()), ours.target_T_source)
+    assert rot < 1e-4 and trans < 1e-5, (rot, trans)
+    assert ours.fitness == pytest.approx(theirs.fitness, abs=1e-4)
+    assert ours.inlier_rmse == pytest.approx(theirs.inlier_rmse, rel=1e-4)
