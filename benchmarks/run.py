@@ -9,7 +9,7 @@ import torch
 
 from benchmarks import harness
 
-ALL_OPS = ("depth_to_normals", "reproject")
+ALL_OPS = ("depth_to_normals", "reproject", "icp")
 BUDGETS = {  # (device, quick) -> per-(impl, pass) timing budget
     ("cpu", False): harness.Budget(warmup=1, min_repeats=5, max_repeats=50, seconds=1.5),
     ("cpu", True): harness.Budget(warmup=1, min_repeats=3, max_repeats=10, seconds=0.2),
@@ -44,7 +44,7 @@ def render(rows, env) -> str:
             cells += [_fmt(r["median_ms"], ".3f"), _fmt(r["min_ms"], ".3f"), _fmt(r["p90_ms"], ".3f")]
             cells += [_fmt(r["peak_mib"], ".1f")] if cuda else []
             if r["impl"] == "articu":
-                sp = [f"{r[k]:.2f}x vs {k[11:]}" for k in ("speedup_vs_eager", "speedup_vs_compiled") if k in r]
+                sp = [f"{r[k]:.2f}x vs {k[11:]}" for k in sorted(r) if k.startswith("speedup_vs_")]
                 cells.append(", ".join(sp) or "–")
             else:
                 cells.append(_fmt(r.get("articu_speedup"), ".2f") + ("x" if "articu_speedup" in r else ""))
@@ -78,9 +78,17 @@ def main(argv=None):
     compile_ = not (a.quick or a.no_compile)
 
     t0 = time.perf_counter()
-    rows = []
+    rows, notes = [], []
     for op in ops:
-        for case in importlib.import_module(f"benchmarks.{op}").cases(a.device, a.quick):
+        module = importlib.import_module(f"benchmarks.{op}")
+        if hasattr(module, "run"):  # ops not shaped like the harness cases (icp: against Open3D)
+            print(f"[{time.perf_counter() - t0:6.1f}s] {op}", flush=True)
+            op_rows = module.run(a.device, a.quick, budget)
+            rows += op_rows
+            if op_rows and hasattr(module, "notes"):
+                notes.append(module.notes(op_rows))
+            continue
+        for case in module.cases(a.device, a.quick):
             print(f"[{time.perf_counter() - t0:6.1f}s] {op} {case.shape}", flush=True)
             rows += harness.run_case(case, a.device, budget, compile_)
     env["wall_s"] = time.perf_counter() - t0
@@ -88,10 +96,13 @@ def main(argv=None):
     env["quick"] = a.quick
 
     os.makedirs(a.out, exist_ok=True)
-    stem = os.path.join(a.out, harness.device_slug(a.device) + ("-quick" if a.quick else ""))
+    # A run of some ops only gets its own files, so it never overwrites the full set.
+    subset = "" if set(ops) == set(ALL_OPS) else "-" + "-".join(ops)
+    subset += f"-{a.threads}threads" if a.threads else ""
+    stem = os.path.join(a.out, harness.device_slug(a.device) + subset + ("-quick" if a.quick else ""))
     with open(stem + ".json", "w") as f:
         json.dump({"env": env, "rows": rows}, f, indent=1)
-    md = render(rows, env)
+    md = render(rows, env) + "".join("\n" + n for n in notes)
     with open(stem + ".md", "w") as f:
         f.write(md)
     print(md)

@@ -11,6 +11,8 @@
 #include <torch/library.h>
 
 #include <algorithm>
+#include <atomic>
+#include <limits>
 #include <cmath>
 #include <vector>
 
@@ -62,15 +64,32 @@ class NearestWithin {
 
 int64_t n_blocks(int64_t n) { return (n + kBlock - 1) / kBlock; }
 
+// Runs f(block) for blocks 0..nb-1 on torch's threads. Blocks are claimed one
+// at a time, so a thread the OS parks (a loaded host) delays the others less
+// than a static split would; every block writes only its own slot, so results
+// do not depend on who ran it.
+template <class F>
+void parallel_blocks(int64_t nb, const F& f) {
+  const int64_t nt = std::min<int64_t>(at::get_num_threads(), nb);
+  if (nt <= 1) {
+    for (int64_t b = 0; b < nb; ++b) f(b);
+    return;
+  }
+  std::atomic<int64_t> next{0};
+  at::parallel_for(0, nt, 1, [&](int64_t, int64_t) {
+    for (int64_t b = next.fetch_add(1); b < nb; b = next.fetch_add(1)) f(b);
+  });
+}
+
 // Unit normals from the k nearest neighbours' covariance (smallest eigenvector);
 // zero where the neighbourhood is (close to) a line: middle / largest eigenvalue
 // at most min_ratio (and always at rank < 2), where no plane is defined.
 void estimate_normals_into(const Tree& tree, const double* pts, int64_t n, int64_t knn, double min_ratio,
                            double* out) {
-  at::parallel_for(0, n_blocks(n), 1, [&](int64_t b0, int64_t b1) {
+  parallel_blocks(n_blocks(n), [&](int64_t b) {
     std::vector<uint32_t> idx(knn);
     std::vector<double> d2(knn);
-    for (int64_t i = b0 * kBlock; i < std::min(n, b1 * kBlock); ++i) {
+    for (int64_t i = b * kBlock; i < std::min(n, (b + 1) * kBlock); ++i) {
       nanoflann::KNNResultSet<double, uint32_t> rs(knn);
       rs.init(idx.data(), d2.data());
       tree.findNeighbors(rs, pts + 3 * i, SearchParams());
@@ -99,67 +118,77 @@ void estimate_normals_into(const Tree& tree, const double* pts, int64_t n, int64
 struct BlockSums {
   int64_t count = 0;
   double d2 = 0;
+  icp::NormalEquations eq;
 };
 
+struct Weighting {
+  icp::Kernel kernel;
+  double scale;
+  double trim_threshold;  // |residual| above it gets no weight
+};
+
+// Weighted point-to-plane normal-equation term of one correspondence.
+inline void add_term(icp::NormalEquations& eq, const double* p, const double* n, double r, const Weighting& w) {
+  if (std::abs(r) > w.trim_threshold) return;
+  const double wt = icp::robust_weight(w.kernel, r, w.scale);
+  if (wt > 0) eq.add(Eigen::Map<const Eigen::Vector3d>(p), Eigen::Map<const Eigen::Vector3d>(n), r, wt);
+}
+
 // Correspondences of the source under T: the nearest target point within the
-// gate, the point-to-plane residual and the transformed source point.
-std::pair<int64_t, double> correspond(const Tree& tree, const double* src, int64_t n, const Eigen::Matrix4d& T,
-                                      double max_d2, const double* tgt, const double* nrm, int64_t* corr, double* res,
-                                      double* moved) {
+// gate, the point-to-plane residual and the transformed source point. With
+// `fused` weighting the normal equations of these correspondences are summed in
+// the same pass (one parallel region per iteration instead of two).
+BlockSums correspond(const Tree& tree, const double* src, int64_t n, const Eigen::Matrix4d& T, double max_d2,
+                     const double* tgt, const double* nrm, int64_t* corr, double* res, double* moved,
+                     const Weighting* fused) {
   const Eigen::Matrix3d R = T.topLeftCorner<3, 3>();
   const Eigen::Vector3d t = T.topRightCorner<3, 1>();
   std::vector<BlockSums> sums(n_blocks(n));
-  at::parallel_for(0, n_blocks(n), 1, [&](int64_t b0, int64_t b1) {
-    for (int64_t b = b0; b < b1; ++b) {
-      BlockSums s;
-      for (int64_t i = b * kBlock; i < std::min(n, (b + 1) * kBlock); ++i) {
-        Eigen::Map<Eigen::Vector3d> p(moved + 3 * i);
-        p = R * Eigen::Map<const Eigen::Vector3d>(src + 3 * i) + t;
-        // Points move little between iterations: last match's distance bounds the
-        // search (exact: only strictly closer points replace it).
-        const int64_t prev = corr[i];
-        double seed_d2 = max_d2;
-        if (prev >= 0) {
-          const double d2 = (p - Eigen::Map<const Eigen::Vector3d>(tgt + 3 * prev)).squaredNorm();
-          if (d2 < max_d2) seed_d2 = d2;
-        }
-        NearestWithin rs(seed_d2, seed_d2 < max_d2 ? prev : -1);
-        tree.findNeighbors(rs, p.data(), SearchParams());
-        corr[i] = rs.index();
-        if (rs.index() >= 0) {
-          const Eigen::Map<const Eigen::Vector3d> q(tgt + 3 * rs.index()), nq(nrm + 3 * rs.index());
-          res[i] = nq.dot(p - q);
-          s.count += 1;
-          s.d2 += rs.dist_sq();
-        }
+  parallel_blocks(n_blocks(n), [&](int64_t b) {
+    BlockSums s;
+    for (int64_t i = b * kBlock; i < std::min(n, (b + 1) * kBlock); ++i) {
+      Eigen::Map<Eigen::Vector3d> p(moved + 3 * i);
+      p = R * Eigen::Map<const Eigen::Vector3d>(src + 3 * i) + t;
+      // Points move little between iterations: last match's distance bounds the
+      // search (exact: only strictly closer points replace it).
+      const int64_t prev = corr[i];
+      double seed_d2 = max_d2;
+      if (prev >= 0) {
+        const double d2 = (p - Eigen::Map<const Eigen::Vector3d>(tgt + 3 * prev)).squaredNorm();
+        if (d2 < max_d2) seed_d2 = d2;
       }
-      sums[b] = s;
+      NearestWithin rs(seed_d2, seed_d2 < max_d2 ? prev : -1);
+      tree.findNeighbors(rs, p.data(), SearchParams());
+      corr[i] = rs.index();
+      if (rs.index() >= 0) {
+        const Eigen::Map<const Eigen::Vector3d> q(tgt + 3 * rs.index()), nq(nrm + 3 * rs.index());
+        res[i] = nq.dot(p - q);
+        s.count += 1;
+        s.d2 += rs.dist_sq();
+        if (fused) add_term(s.eq, p.data(), nrm + 3 * rs.index(), res[i], *fused);
+      }
     }
+    sums[b] = s;
   });
   BlockSums total;
   for (const auto& s : sums) {
     total.count += s.count;
     total.d2 += s.d2;
+    total.eq.merge(s.eq);
   }
-  return {total.count, total.d2};
+  return total;
 }
 
-// Weighted point-to-plane normal equations of the current correspondences.
+// Normal equations of the current correspondences (the trimmed case, whose
+// threshold needs every residual first).
 icp::NormalEquations accumulate(int64_t n, const int64_t* corr, const double* res, const double* moved,
-                                const double* nrm, icp::Kernel kernel, double scale, double trim_threshold) {
+                                const double* nrm, const Weighting& w) {
   std::vector<icp::NormalEquations> parts(n_blocks(n));
-  at::parallel_for(0, n_blocks(n), 1, [&](int64_t b0, int64_t b1) {
-    for (int64_t b = b0; b < b1; ++b) {
-      icp::NormalEquations eq;
-      for (int64_t i = b * kBlock; i < std::min(n, (b + 1) * kBlock); ++i) {
-        if (corr[i] < 0 || std::abs(res[i]) > trim_threshold) continue;
-        const double w = icp::robust_weight(kernel, res[i], scale);
-        if (w <= 0) continue;
-        eq.add(Eigen::Map<const Eigen::Vector3d>(moved + 3 * i), Eigen::Map<const Eigen::Vector3d>(nrm + 3 * corr[i]),
-               res[i], w);
-      }
-      parts[b] = eq;
-    }
+  parallel_blocks(n_blocks(n), [&](int64_t b) {
+    icp::NormalEquations eq;
+    for (int64_t i = b * kBlock; i < std::min(n, (b + 1) * kBlock); ++i)
+      if (corr[i] >= 0) add_term(eq, moved + 3 * i, nrm + 3 * corr[i], res[i], w);
+    parts[b] = eq;
   });
   icp::NormalEquations total;
   for (const auto& p : parts) total.merge(p);
@@ -205,22 +234,28 @@ IcpOutputs icp_point_to_plane_cpu(const at::Tensor& source_in, const at::Tensor&
   const auto kernel = static_cast<icp::Kernel>(in.kernel);
   Eigen::Matrix4d T = in.init;
 
-  auto stats = [&](std::pair<int64_t, double> c) {
-    const double fitness = N > 0 ? static_cast<double>(c.first) / N : 0.0;
-    const double rmse = c.first > 0 ? std::sqrt(c.second / c.first) : 0.0;
+  auto stats = [&](const BlockSums& c) {
+    const double fitness = N > 0 ? static_cast<double>(c.count) / N : 0.0;
+    const double rmse = c.count > 0 ? std::sqrt(c.d2 / c.count) : 0.0;
     return std::make_pair(fitness, rmse);
   };
-  auto c = correspond(tree, src, N, T, max_d2, tgt, nrm, corr.data(), res.data(), moved.data());
+  const bool trimmed = in.trim_fraction > 0;
+  const Weighting untrimmed{kernel, in.kernel_scale, std::numeric_limits<double>::infinity()};
+  const Weighting* fused = trimmed ? nullptr : &untrimmed;
+  auto c = correspond(tree, src, N, T, max_d2, tgt, nrm, corr.data(), res.data(), moved.data(), fused);
   auto [fitness, rmse] = stats(c);
   int64_t iterations = 0;
-  for (int64_t it = 0; it < in.max_iterations && c.first >= 6; ++it) {
-    const double thr = trim_threshold(N, corr.data(), res.data(), c.first, in.trim_fraction);
-    const auto eq = accumulate(N, corr.data(), res.data(), moved.data(), nrm, kernel, in.kernel_scale, thr);
+  for (int64_t it = 0; it < in.max_iterations && c.count >= 6; ++it) {
+    icp::NormalEquations eq = c.eq;
+    if (trimmed) {
+      const Weighting w{kernel, in.kernel_scale, trim_threshold(N, corr.data(), res.data(), c.count, in.trim_fraction)};
+      eq = accumulate(N, corr.data(), res.data(), moved.data(), nrm, w);
+    }
     icp::Vec6 x;
     if (eq.weight <= 0 || !eq.solve(x)) break;  // no constraint left, or degenerate geometry
     T = icp::update_matrix(x) * T;
     iterations = it + 1;
-    c = correspond(tree, src, N, T, max_d2, tgt, nrm, corr.data(), res.data(), moved.data());
+    c = correspond(tree, src, N, T, max_d2, tgt, nrm, corr.data(), res.data(), moved.data(), fused);
     const auto [f, r] = stats(c);
     const bool converged = std::abs(f - fitness) < in.relative_fitness && std::abs(r - rmse) < in.relative_rmse;
     fitness = f;

@@ -1,0 +1,227 @@
+"""Benchmark of articu_ops.icp_point_to_plane / estimate_normals against Open3D (CPU only).
+
+Clouds: ray-cast 32-beam sweeps of a synthetic street (articu_ops.synthetic), ~62k points
+each for one LiDAR moved by 3 deg / 0.5 m, and the articulated rig's front and rear
+sweeps at the same instant (12 deg articulation; the other body occludes part of each
+view). Both libraries get the same clouds, the same target normals for the ICP passes,
+the same gate, Tukey kernel, iteration limit and convergence criteria; their results are
+compared (pose error against the truth, and against each other). Timings alternate
+between the two libraries so that load from other processes hits both alike.
+
+Run through the CLI (``python -m benchmarks.run --device cpu --ops icp``), or
+``python -m benchmarks.icp --accuracy`` for the convergence study over random starts
+that tests/test_icp.py quotes (benchmarks/results/icp-accuracy.{json,md}).
+"""
+import json
+import math
+import os
+import statistics
+import sys
+import time
+
+import torch
+
+import articu_ops
+from articu_ops.poses import body_poses, make_pose
+from articu_ops.rig import load_rig
+from articu_ops.synthetic import body_boxes_in_world, lidar_sweep, street_scene
+
+OP = "icp"
+GATE = 1.0
+MULTISCALE = (1.0, 0.3, 0.1)
+KNN = 30
+
+
+def _axis_angle(w):
+    w = torch.tensor(w, dtype=torch.float64)
+    th = w.norm()
+    k = w / th
+    Kx = torch.tensor([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]], dtype=torch.float64)
+    return torch.eye(3, dtype=torch.float64) + th.sin() * Kx + (1 - th.cos()) * Kx @ Kx
+
+
+def pose_error(truth, T):
+    E = torch.linalg.inv(truth) @ T
+    c = float(((torch.trace(E[:3, :3]) - 1) / 2).clamp(-1, 1))
+    return math.degrees(math.acos(c)), float(E[:3, 3].norm())
+
+
+def clouds(quick: bool):
+    """(name, source, target, init, truth) per case."""
+    scene = street_scene(0)
+    steps = 512 if quick else 2048
+    A = torch.eye(4, dtype=torch.float64)
+    A[2, 3] = 2.0
+    D = make_pose(_axis_angle([0.01, -0.02, math.radians(3.0)]), torch.tensor([0.45, -0.2, 0.03], dtype=torch.float64))
+    tgt = lidar_sweep(scene, A, azimuth_steps=steps, range_noise=0.02, seed=1)
+    src = lidar_sweep(scene, A @ D, azimuth_steps=steps, range_noise=0.02, seed=2)
+    yield "one LiDAR moved 3 deg / 0.5 m", src, tgt, torch.eye(4, dtype=torch.float64), D
+
+    rig = load_rig("articulated_10cam")
+    ref_T_body = body_poses(rig, torch.tensor([[math.radians(12.0)]], dtype=torch.float64))[0]
+    W_T_front = torch.eye(4, dtype=torch.float64)
+    W_T_front[:3, 3] = torch.tensor([3.0, 0.5, 2.0], dtype=torch.float64)
+    W_T = W_T_front @ ref_T_body
+    boxes = rig.body_boxes()
+    world = scene.with_boxes(body_boxes_in_world(boxes[:, 0], boxes[:, 1], W_T))
+    margin = torch.tensor([[-0.1], [0.1]], dtype=torch.float64)
+    front = lidar_sweep(world, W_T[0], azimuth_steps=steps, range_noise=0.02, seed=3, crop_box=boxes[0] + margin)
+    rear = lidar_sweep(world, W_T[1], azimuth_steps=steps, range_noise=0.02, seed=4, crop_box=boxes[1] + margin)
+    init = body_poses(rig, torch.tensor([[math.radians(9.0)]], dtype=torch.float64))[0, 1]
+    yield "articulated rear->front, 12 deg, init 9 deg", rear, front, init, ref_T_body[1]
+
+
+def _stats(ts):
+    ts = sorted(1e3 * t for t in ts)
+    return {"median_ms": statistics.median(ts), "min_ms": ts[0],
+            "p90_ms": ts[min(len(ts) - 1, int(round(0.9 * (len(ts) - 1))))], "repeats": len(ts)}
+
+
+def _alternate(fns, repeats, warmup=1):
+    """Time each fn in turn, `repeats` rounds; returns {name: [seconds]} and each fn's last result."""
+    out, times = {}, {k: [] for k in fns}
+    for _ in range(warmup):
+        for k, f in fns.items():
+            out[k] = f()
+    for _ in range(repeats):
+        for k, f in fns.items():
+            t = time.perf_counter()
+            out[k] = f()
+            times[k].append(time.perf_counter() - t)
+    return times, out
+
+
+def run(device: str, quick: bool, budget) -> list:
+    if device != "cpu":
+        print("icp: CPU-only op, skipped on", device)
+        return []
+    # Open3D parallelises with OpenMP: same thread count as torch, fixed before it loads.
+    os.environ["OMP_NUM_THREADS"] = str(torch.get_num_threads())
+    import numpy as np
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    repeats = 3 if quick else 9
+    rows = []
+    for name, src, tgt, init, truth in clouds(quick):
+        shape = f"{name}: N={len(src)}, M={len(tgt)}"
+        S = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(src.numpy()))
+        T = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(tgt.numpy()))
+
+        def o3d_normals():
+            T.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(KNN))
+            return torch.from_numpy(np.asarray(T.normals).copy())
+
+        times, res = _alternate({"articu": lambda: articu_ops.estimate_normals(tgt, KNN), "open3d": o3d_normals}, repeats)
+        agree = float((res["articu"] * res["open3d"]).sum(1).abs().min())
+        normals = res["articu"]
+        T.normals = o3d.utility.Vector3dVector(np.ascontiguousarray(normals.numpy()))
+        rows += _rows(shape, "estimate_normals", times, {"articu": {"min_abs_cos_vs_open3d": agree}, "open3d": {}})
+
+        crit = reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=30)
+
+        def o3d_icp(gates):
+            Tm = init.numpy()
+            for g in gates:
+                r = reg.registration_icp(S, T, g, Tm, reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=g)), crit)
+                Tm = r.transformation
+            return torch.from_numpy(np.asarray(Tm).copy()), r.fitness, r.inlier_rmse
+
+        def ours(gates):
+            res = articu_ops.icp_multiscale(src, tgt, init, gates, 30, target_normals=normals)
+            return res.target_T_source, res.fitness, res.inlier_rmse, res.iterations
+
+        for label, gates in (("icp 1 scale (1.0 m), given normals", (GATE,)),
+                             ("icp 3 scales (1.0/0.3/0.1 m), given normals", MULTISCALE)):
+            times, res = _alternate({"articu": lambda g=gates: ours(g), "open3d": lambda g=gates: o3d_icp(g)}, repeats)
+            a, o = res["articu"], res["open3d"]
+            extra = {
+                "articu": {"iterations": a[3], "fitness": a[1], "inlier_rmse": a[2],
+                           "rot_err_deg": pose_error(truth, a[0])[0], "trans_err_m": pose_error(truth, a[0])[1],
+                           "max_abs_diff_vs_open3d": float((a[0] - o[0]).abs().max())},
+                "open3d": {"fitness": o[1], "inlier_rmse": o[2], "rot_err_deg": pose_error(truth, o[0])[0],
+                           "trans_err_m": pose_error(truth, o[0])[1]},
+            }
+            rows += _rows(shape, label, times, extra)
+    return rows
+
+
+def _rows(shape, pass_, times, extra):
+    rows = [{"op": OP, "shape": shape, "pass": pass_, "impl": k, **_stats(v), "peak_mib": None, **extra[k]}
+            for k, v in times.items()]
+    s = rows[1]["median_ms"] / rows[0]["median_ms"]
+    rows[0]["speedup_vs_open3d"] = s
+    rows[1]["articu_speedup"] = s
+    return rows
+
+
+def notes(rows) -> str:
+    """Markdown table of what each registration found (the timing table has no room for it)."""
+    lines = ["| case | pass | impl | iterations | fitness | inlier RMSE m | rot err deg | trans err cm | max abs diff vs Open3D |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        if "rot_err_deg" not in r:
+            continue
+        it = r.get("iterations", "–")
+        diff = f"{r['max_abs_diff_vs_open3d']:.1e}" if "max_abs_diff_vs_open3d" in r else "–"
+        lines.append(f"| {r['shape']} | {r['pass']} | {r['impl']} | {it} | {r['fitness']:.4f} | {r['inlier_rmse']:.4f} | "
+                     f"{r['rot_err_deg']:.4f} | {100 * r['trans_err_m']:.3f} | {diff} |")
+    cos = [r["min_abs_cos_vs_open3d"] for r in rows if "min_abs_cos_vs_open3d" in r]
+    lines.append("")
+    lines.append(f"Normals: min |cos| between articu's and Open3D's {KNN}-NN normals over all points: {min(cos):.9f}. "
+                 "Times: one call each, alternating articu / Open3D; the ICP passes get the same target normals. "
+                 "Open3D threads via OMP_NUM_THREADS = torch threads.")
+    return "\n".join(lines) + "\n"
+
+
+# ---------------------------------------------------------------- accuracy study
+
+def accuracy(draws=20, out_dir=None):
+    """Registration error from the identity over random 15 deg / 1 m starts (tests/test_icp.py setup)."""
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "tests"))
+    from test_icp import KNN as T_KNN, SCHEDULE, partial_pair, perturbation
+    from test_icp import pose_error as err
+
+    scene = street_scene(0)
+    L = torch.eye(4, dtype=torch.float64)
+    L[2, 3] = 2.0
+    rows = []
+    for noise in (0.0, 0.02):
+        for d in range(draws):
+            D = perturbation(d, full=d % 4 == 0)
+            src, tgt = partial_pair(scene, L, D, noise=noise, seed=d)
+            t = time.perf_counter()
+            r = articu_ops.icp_multiscale(src, tgt, None, SCHEDULE, normal_knn=T_KNN)
+            rot, trans = err(D, r.target_T_source)
+            start = err(D, torch.eye(4, dtype=torch.float64))
+            rows.append({"noise_m": noise, "draw": d, "start_rot_deg": start[0], "start_trans_m": start[1],
+                         "rot_err_deg": rot, "trans_err_m": trans, "fitness": r.fitness, "iterations": r.iterations,
+                         "seconds": time.perf_counter() - t})
+            print(rows[-1], flush=True)
+    out_dir = out_dir or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
+    os.makedirs(out_dir, exist_ok=True)
+    env = {"threads": torch.get_num_threads(), "schedule": SCHEDULE, "normal_knn": T_KNN,
+           "date": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    with open(os.path.join(out_dir, "icp-accuracy.json"), "w") as f:
+        json.dump({"env": env, "rows": rows}, f, indent=1)
+    lines = [f"ICP accuracy from the identity (tests/test_icp.py setup): 50% overlap, 10% outliers, "
+             f"schedule {SCHEDULE} m, {T_KNN}-NN normals; every 4th draw starts at the full 15 deg / 1 m.", "",
+             "| noise m | draw | start deg | start m | rot err deg | trans err cm | fitness | iterations |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['noise_m']} | {r['draw']} | {r['start_rot_deg']:.2f} | {r['start_trans_m']:.2f} | "
+                     f"{r['rot_err_deg']:.3f} | {100 * r['trans_err_m']:.2f} | {r['fitness']:.3f} | {r['iterations']} |")
+    for noise in (0.0, 0.02):
+        ok = [r for r in rows if r["noise_m"] == noise and r["rot_err_deg"] < 1.0]
+        lines.append(f"\nnoise {noise} m: {len(ok)}/{draws} converged (< 1 deg); among them max "
+                     f"{max(r['rot_err_deg'] for r in ok):.3f} deg / {100 * max(r['trans_err_m'] for r in ok):.2f} cm")
+    with open(os.path.join(out_dir, "icp-accuracy.md"), "w") as f:
+        f.write("\n".join(lines) + "\n")
+    print("\n".join(lines[-2:]))
+
+
+if __name__ == "__main__":
+    if "--accuracy" in sys.argv:
+        accuracy()
+    else:
+        print(__doc__)
