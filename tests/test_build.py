@@ -27,3 +27,10 @@ def test_version_mismatch_is_reported_with_the_fix(monkeypatch):
     monkeypatch.setattr(torch, "__version__", "9.9.9")
     with pytest.raises(ImportError, match="built against torch .* but torch 9.9.9 is running.*setup.sh"):
         _loader.load_library()
+
+
+def test_cpu_only_ops_are_registered():
+    # ICP and normal estimation are calibration tools, CPU only (no autograd, no CUDA kernel).
+    for name in ["icp_point_to_plane", "estimate_normals"]:
+        keys = torch._C._dispatch_dump(f"articu::{name}")
+        assert "CPU:" in keys, name
