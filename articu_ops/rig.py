@@ -7,7 +7,7 @@ cameras. Files live in ``rigs/`` (``rigs/README.md`` documents every field);
 :func:`load_rig` accepts a file path or the stem of a file there
 (``"articulated_10cam"``, ``"car_6cam"``).
 
-Frames and conventions (metres, radians in code, degrees nowhere):
+Frames and conventions (metres; angles in radians):
 
 * Body / LiDAR frame: x forward, y left, z up.
 * Camera frame: OpenCV / kornia, x right, y down, z along the optical axis.

@@ -15,6 +15,7 @@ that tests/test_icp.py quotes (benchmarks/results/icp-accuracy.{json,md}).
 import json
 import math
 import os
+import resource
 import statistics
 import sys
 import time
@@ -77,18 +78,27 @@ def _stats(ts):
             "p90_ms": ts[min(len(ts) - 1, int(round(0.9 * (len(ts) - 1))))], "repeats": len(ts)}
 
 
+def _cpu_seconds():
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
 def _alternate(fns, repeats, warmup=1):
-    """Time each fn in turn, `repeats` rounds; returns {name: [seconds]} and each fn's last result."""
-    out, times = {}, {k: [] for k in fns}
+    """Time each fn in turn, `repeats` rounds; returns ({name: [seconds]}, {name: cpu s per wall s},
+    each fn's last result). A pause before every call lets the other library's worker threads
+    (OpenMP / TBB spin-waits) go idle first, so neither is timed against the other's spinning."""
+    out, times, cpu = {}, {k: [] for k in fns}, {k: 0.0 for k in fns}
     for _ in range(warmup):
         for k, f in fns.items():
             out[k] = f()
     for _ in range(repeats):
         for k, f in fns.items():
-            t = time.perf_counter()
+            time.sleep(0.05)
+            c, t = _cpu_seconds(), time.perf_counter()
             out[k] = f()
             times[k].append(time.perf_counter() - t)
-    return times, out
+            cpu[k] += _cpu_seconds() - c
+    return times, {k: cpu[k] / sum(times[k]) for k in fns}, out
 
 
 def run(device: str, quick: bool, budget) -> list:
@@ -112,11 +122,12 @@ def run(device: str, quick: bool, budget) -> list:
             T.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(KNN))
             return torch.from_numpy(np.asarray(T.normals).copy())
 
-        times, res = _alternate({"articu": lambda: articu_ops.estimate_normals(tgt, KNN), "open3d": o3d_normals}, repeats)
+        times, cpu, res = _alternate({"articu": lambda: articu_ops.estimate_normals(tgt, KNN), "open3d": o3d_normals},
+                                     repeats)
         agree = float((res["articu"] * res["open3d"]).sum(1).abs().min())
         normals = res["articu"]
         T.normals = o3d.utility.Vector3dVector(np.ascontiguousarray(normals.numpy()))
-        rows += _rows(shape, "estimate_normals", times, {"articu": {"min_abs_cos_vs_open3d": agree}, "open3d": {}})
+        rows += _rows(shape, "estimate_normals", times, cpu, {"articu": {"min_abs_cos_vs_open3d": agree}, "open3d": {}})
 
         crit = reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=30)
 
@@ -133,7 +144,7 @@ def run(device: str, quick: bool, budget) -> list:
 
         for label, gates in (("icp 1 scale (1.0 m), given normals", (GATE,)),
                              ("icp 3 scales (1.0/0.3/0.1 m), given normals", MULTISCALE)):
-            times, res = _alternate({"articu": lambda g=gates: ours(g), "open3d": lambda g=gates: o3d_icp(g)}, repeats)
+            times, cpu, res = _alternate({"articu": lambda g=gates: ours(g), "open3d": lambda g=gates: o3d_icp(g)}, repeats)
             a, o = res["articu"], res["open3d"]
             extra = {
                 "articu": {"iterations": a[3], "fitness": a[1], "inlier_rmse": a[2],
@@ -142,13 +153,13 @@ def run(device: str, quick: bool, budget) -> list:
                 "open3d": {"fitness": o[1], "inlier_rmse": o[2], "rot_err_deg": pose_error(truth, o[0])[0],
                            "trans_err_m": pose_error(truth, o[0])[1]},
             }
-            rows += _rows(shape, label, times, extra)
+            rows += _rows(shape, label, times, cpu, extra)
     return rows
 
 
-def _rows(shape, pass_, times, extra):
-    rows = [{"op": OP, "shape": shape, "pass": pass_, "impl": k, **_stats(v), "peak_mib": None, **extra[k]}
-            for k, v in times.items()]
+def _rows(shape, pass_, times, cpu, extra):
+    rows = [{"op": OP, "shape": shape, "pass": pass_, "impl": k, **_stats(v), "peak_mib": None,
+             "cpu_per_wall": cpu[k], **extra[k]} for k, v in times.items()]
     s = rows[1]["median_ms"] / rows[0]["median_ms"]
     rows[0]["speedup_vs_open3d"] = s
     rows[1]["articu_speedup"] = s
@@ -157,20 +168,23 @@ def _rows(shape, pass_, times, extra):
 
 def notes(rows) -> str:
     """Markdown table of what each registration found (the timing table has no room for it)."""
-    lines = ["| case | pass | impl | iterations | fitness | inlier RMSE m | rot err deg | trans err cm | max abs diff vs Open3D |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| case | pass | impl | CPU s / wall s | iterations | fitness | inlier RMSE m | rot err deg | trans err cm | "
+             "max abs diff vs Open3D |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         if "rot_err_deg" not in r:
+            lines.append(f"| {r['shape']} | {r['pass']} | {r['impl']} | {r['cpu_per_wall']:.2f} | | | | | | |")
             continue
         it = r.get("iterations", "–")
         diff = f"{r['max_abs_diff_vs_open3d']:.1e}" if "max_abs_diff_vs_open3d" in r else "–"
-        lines.append(f"| {r['shape']} | {r['pass']} | {r['impl']} | {it} | {r['fitness']:.4f} | {r['inlier_rmse']:.4f} | "
+        lines.append(f"| {r['shape']} | {r['pass']} | {r['impl']} | {r['cpu_per_wall']:.2f} | {it} | {r['fitness']:.4f} | "
+                     f"{r['inlier_rmse']:.4f} | "
                      f"{r['rot_err_deg']:.4f} | {100 * r['trans_err_m']:.3f} | {diff} |")
     cos = [r["min_abs_cos_vs_open3d"] for r in rows if "min_abs_cos_vs_open3d" in r]
     lines.append("")
     lines.append(f"Normals: min |cos| between articu's and Open3D's {KNN}-NN normals over all points: {min(cos):.9f}. "
-                 "Times: one call each, alternating articu / Open3D; the ICP passes get the same target normals. "
-                 "Open3D threads via OMP_NUM_THREADS = torch threads.")
+                 "Times: one call each, alternating articu / Open3D after a 50 ms pause; the ICP passes get the same "
+                 "target normals. articu runs on torch's threads; Open3D gets OMP_NUM_THREADS = torch threads, but its "
+                 "TBB loops use every core regardless (CPU s / wall s shows the parallelism each really used).")
     return "\n".join(lines) + "\n"
 
 
