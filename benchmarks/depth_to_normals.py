@@ -3,21 +3,13 @@ import torch
 
 import articu_ops
 from articu_ops import reference
-from benchmarks.harness import Case, intrinsics, smooth_depth
+from benchmarks.harness import Case, geometry_shapes, intrinsics, smooth_depth
 
 OP = "depth_to_normals"
 
 
-def shapes(device: str, quick: bool):
-    if quick:
-        return [(2, 96, 160)]
-    if device == "cuda":
-        return [(6, 384, 640), (10, 384, 640)]   # DDAD rig, articulated rig
-    return [(2, 192, 320), (6, 384, 640)]
-
-
 def cases(device: str, quick: bool):
-    for B, H, W in shapes(device, quick):
+    for B, H, W in geometry_shapes(device, quick):
         depth = smooth_depth(B, H, W, device)
         K_inv = torch.linalg.inv(intrinsics(B, H, W, device))
         w = torch.randn(B, 3, H, W, generator=torch.Generator().manual_seed(2)).to(device)

@@ -5,6 +5,7 @@ case carries its inputs, the three implementations and a loss for the backward p
 :func:`run_case` times every (impl, pass) and returns flat result rows.
 """
 import datetime
+import json
 import os
 import platform
 import re
@@ -279,3 +280,23 @@ def small_motion(B: int, device: str, seed: int = 1) -> torch.Tensor:
     T[:, :3, :3] = R
     T[:, :3, 3] = torch.tensor([0.05, 0.02, 0.3]) + 0.02 * torch.randn(B, 3, generator=g)
     return T.to(device)
+
+
+def write_results(stem: str, payload: dict, markdown: str, wall_s: float) -> None:
+    """Writes stem.json and stem.md and prints the table: the one place results are saved."""
+    os.makedirs(os.path.dirname(stem) or ".", exist_ok=True)
+    with open(stem + ".json", "w") as f:
+        json.dump(payload, f, indent=1)
+    with open(stem + ".md", "w") as f:
+        f.write(markdown)
+    print(markdown)
+    print(f"wrote {stem}.json, {stem}.md ({wall_s:.1f}s)")
+
+
+def geometry_shapes(device: str, quick: bool):
+    """(B, H, W) of the per-image geometry ops: DDAD (6) and articulated (10) rigs at 384x640 on CUDA."""
+    if quick:
+        return [(2, 96, 160)]
+    if device == "cuda":
+        return [(6, 384, 640), (10, 384, 640)]
+    return [(2, 192, 320), (6, 384, 640)]

@@ -10,7 +10,6 @@ spatial-temporal warp at each tau; one min group per source). Zeros padding ever
     python -m benchmarks.photometric_loss --device cuda|cpu --out DIR   # scaling + bandwidth
 """
 import argparse
-import json
 import math
 import os
 import time
@@ -378,13 +377,7 @@ def main(argv=None):
 
     os.makedirs(a.out, exist_ok=True)
     stem = os.path.join(a.out, f"{OP}-scaling-{harness.device_slug(dev)}")
-    with open(stem + ".json", "w") as f:
-        json.dump(res, f, indent=1)
-    md = render(res)
-    with open(stem + ".md", "w") as f:
-        f.write(md)
-    print(md)
-    print(f"wrote {stem}.json, {stem}.md ({env['wall_s']:.1f}s)")
+    harness.write_results(stem, res, render(res), env["wall_s"])
 
 
 if __name__ == "__main__":

@@ -3,17 +3,9 @@ import torch
 
 import articu_ops
 from articu_ops import reference
-from benchmarks.harness import Case, intrinsics, small_motion, smooth_depth
+from benchmarks.harness import Case, geometry_shapes, intrinsics, small_motion, smooth_depth
 
 OP = "reproject"
-
-
-def shapes(device: str, quick: bool):
-    if quick:
-        return [(2, 96, 160)]
-    if device == "cuda":
-        return [(6, 384, 640), (10, 384, 640)]   # DDAD rig, articulated rig
-    return [(2, 192, 320), (6, 384, 640)]
 
 
 def _check(a, r):
@@ -25,7 +17,7 @@ def _check(a, r):
 
 def cases(device: str, quick: bool):
     g = torch.Generator().manual_seed(3)
-    for B, H, W in shapes(device, quick):
+    for B, H, W in geometry_shapes(device, quick):
         depth = smooth_depth(B, H, W, device)
         K = intrinsics(B, H, W, device)
         wc = torch.randn(B, H, W, 2, generator=g).to(device)

@@ -1,7 +1,6 @@
 """CLI: python -m benchmarks.run --device cpu|cuda [--ops a,b] [--quick] [--out DIR]."""
 import argparse
 import importlib
-import json
 import os
 import time
 
@@ -106,13 +105,8 @@ def main(argv=None):
     subset = "" if set(ops) == set(ALL_OPS) else "-" + "-".join(ops)
     subset += f"-{a.threads}threads" if a.threads else ""
     stem = os.path.join(a.out, harness.device_slug(a.device) + subset + ("-quick" if a.quick else ""))
-    with open(stem + ".json", "w") as f:
-        json.dump({"env": env, "rows": rows}, f, indent=1)
-    md = render(rows, env) + "".join("\n" + n for n in notes)
-    with open(stem + ".md", "w") as f:
-        f.write(md)
-    print(md)
-    print(f"wrote {stem}.json, {stem}.md ({env['wall_s']:.1f}s)")
+    harness.write_results(stem, {"env": env, "rows": rows}, render(rows, env) + "".join("\n" + n for n in notes),
+                          env["wall_s"])
 
 
 if __name__ == "__main__":

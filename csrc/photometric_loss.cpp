@@ -107,9 +107,9 @@ Outputs photometric_loss_autograd(const at::Tensor& target_images, const at::Ten
 }
 
 // Index tensor (rows, 3) of integers, read on the host.
-std::vector<int64_t> read_index_rows(const char* name, const at::Tensor& t, const char* columns) {
-  TORCH_CHECK(t.defined() && t.dim() == 2 && t.size(1) == 3, kOp, ": argument '", name, "' must have shape (",
-              name[0] == 'g' ? "G" : name[0] == 'm' ? "R" : "C", ", 3) with columns ", columns, ", got ",
+std::vector<int64_t> read_index_rows(const char* name, const char* rows, const at::Tensor& t, const char* columns) {
+  TORCH_CHECK(t.defined() && t.dim() == 2 && t.size(1) == 3, kOp, ": argument '", name, "' must have shape (", rows,
+              ", 3) with columns ", columns, ", got ",
               t.defined() ? c10::str(t.sizes()) : "undefined");
   TORCH_CHECK(t.scalar_type() == at::kLong || t.scalar_type() == at::kInt, kOp, ": argument '", name,
               "' must be int64 or int32, got ", t.scalar_type());
@@ -157,9 +157,9 @@ PhotometricInputs photometric_inputs(const at::Tensor& target_images, const at::
   const int64_t M = source_images.size(0);
   check_arg(kOp, "source_images", source_images, {M, 3, H, W}, "(M, 3, H, W) with H, W of 'target_images'",
             target_images, "target_images");
-  const auto ctx_rows = read_index_rows("contexts", contexts, "(target, source, group)");
-  const auto mvrc_rows = read_index_rows("mvrc", mvrc, "(context_a, context_b, group)");
-  const auto group_rows = read_index_rows("groups", groups, "(reduce 0=min 1=mean, automask 0/1, padding 0=zeros 1=border)");
+  const auto ctx_rows = read_index_rows("contexts", "C", contexts, "(target, source, group)");
+  const auto mvrc_rows = read_index_rows("mvrc", "R", mvrc, "(context_a, context_b, group)");
+  const auto group_rows = read_index_rows("groups", "G", groups, "(reduce 0=min 1=mean, automask 0/1, padding 0=zeros 1=border)");
   const int64_t C = contexts.size(0), R = mvrc.size(0), G = groups.size(0);
   check_arg(kOp, "src_T_tgt", src_T_tgt, {C, 4, 4}, "(C, 4, 4), one per row of 'contexts'", target_images,
             "target_images");
