@@ -141,7 +141,7 @@ def photometric_loss(target_images, target_depth, source_images, contexts, src_T
             )
         return warps[(k, padding)]
 
-    losses, valids, selections = [], [], []
+    candidates = []
     for g, (reduce, automask, pad) in enumerate(groups):
         padding = "border" if pad == 1 else "zeros"
         errors, masks, identity = [], [], []
@@ -162,6 +162,16 @@ def photometric_loss(target_images, target_depth, source_images, contexts, src_T
             (wa, va), (wb, vb) = warp(a, padding), warp(b, padding)
             errors.append(photometric_error(wa, wb))
             masks.append(va & vb)
+        candidates.append((reduce, target, errors, masks, identity))
+    return reduce_groups(candidates, target_mask, target_images.new_zeros((0, 1, H, W)))
+
+
+def reduce_groups(candidates, target_mask, empty):
+    """Per-group reduction shared by the context references. ``candidates`` lists per group
+    ``(reduce, target, errors, masks, identity)``: the candidates' (1,1,H,W) error maps and
+    validity in group order, and the auto-mask competitors (empty: none)."""
+    losses, valids, selections = [], [], []
+    for reduce, target, errors, masks, identity in candidates:
         pe, ok = torch.cat(errors, 1), torch.cat(masks, 1)
         if reduce == 0:
             masked = torch.where(ok, pe, torch.full_like(pe, float("inf")))
@@ -179,6 +189,126 @@ def photometric_loss(target_images, target_depth, source_images, contexts, src_T
         valids.append(valid)
         selections.append(torch.where(valid, selection, -1 if reduce == 0 else 0).to(torch.int32))
     if not losses:
-        empty = target_images.new_zeros((0, 1, H, W))
         return empty, empty.bool(), empty.int()
     return torch.cat(losses), torch.cat(valids), torch.cat(selections)
+
+
+# ---- geometric consistency (SDC, SNC / PNC) -------------------------------------------
+
+# A normal counts as defined where |n|^2 exceeds this (undefined normals are exactly zero).
+DEFINED_NORMAL_SQ = 0.25
+
+
+def _grid(coords: Tensor, H: int, W: int) -> Tensor:
+    scale = torch.tensor([2.0 / (W - 1), 2.0 / (H - 1)], dtype=coords.dtype, device=coords.device)
+    return coords * scale - 1
+
+
+def _bilinear(field: Tensor, grid: Tensor) -> Tensor:
+    return torch.nn.functional.grid_sample(field, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+
+
+def _context_lookup(target_depth, K_tgt_inv, src_T_tgt, K_src, k, t, s, eps, source_mask, H, W):
+    """Grid of context k's projections and its validity (reprojection, source mask)."""
+    coords, _, valid = reproject(target_depth[t:t + 1], K_tgt_inv[k:k + 1], src_T_tgt[k:k + 1], K_src[k:k + 1], eps)
+    grid = _grid(coords, H, W)
+    if source_mask is not None:
+        seen = torch.nn.functional.grid_sample((source_mask[s:s + 1] != 0).to(coords.dtype), grid, mode="nearest",
+                                               padding_mode="zeros", align_corners=True)
+        valid = valid & (seen > 0.5)
+    return grid, valid
+
+
+def _check_no_automask(groups, op):
+    if groups.numel() and bool((groups[:, 1] != 0).any()):
+        raise ValueError(f"{op}: the auto-mask is photometric only; groups[:, 1] must be 0")
+
+
+def depth_consistency(target_depth, source_depth, contexts, src_T_tgt, K_src, K_tgt_inv, groups, target_mask=None,
+                      source_mask=None, eps: float = 1e-3):
+    """Reference of :func:`articu_ops.depth_consistency` (SDC, CVCDepth's 'pre' form).
+
+    The source depth is lifted with ``K_src^-1``, moved into the target camera by
+    ``tgt_T_src = src_T_tgt^-1`` and its z kept as a map over source pixels; that map is
+    sampled bilinearly at the target pixel's projection and compared with the target depth,
+    ``|D_tgt - D~|``. A candidate is also invalid where a tap of positive weight has an
+    unusable source depth."""
+    _check_no_automask(groups, "depth_consistency")
+    _, _, H, W = target_depth.shape
+    contexts = contexts.tolist()
+    candidates = []
+    for g, (reduce, _, _) in enumerate(groups.tolist()):
+        errors, masks, target = [], [], None
+        for k, (t, s, group) in enumerate(contexts):
+            if group != g:
+                continue
+            target = t
+            grid, valid = _context_lookup(target_depth, K_tgt_inv, src_T_tgt, K_src, k, t, s, eps, source_mask, H, W)
+            d_src = source_depth[s:s + 1]
+            usable = usable_depth(d_src)
+            Y = backproject(torch.where(usable, d_src, torch.zeros_like(d_src)), torch.linalg.inv(K_src[k:k + 1]))
+            R, tr = src_T_tgt[k, :3, :3], src_T_tgt[k, :3, 3]
+            z_map = torch.einsum("i,bihw->bhw", R[:, 2], Y - tr[None, :, None, None])[:, None]
+            z_tilde = _bilinear(z_map, grid)
+            valid = valid & ~(_bilinear((~usable).to(z_map.dtype), grid) > 0)
+            d_tgt = target_depth[t:t + 1]
+            err = (torch.where(valid, d_tgt, torch.zeros_like(d_tgt)) - z_tilde).abs()
+            errors.append(torch.where(valid, err, torch.zeros_like(err)))
+            masks.append(valid)
+        candidates.append((reduce, target, errors, masks, []))
+    return reduce_groups(candidates, target_mask, target_depth.new_zeros((0, 1, H, W)))
+
+
+def normal_consistency(target_normals, target_depth, source_normals, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc,
+                       groups, target_mask=None, source_mask=None, eps: float = 1e-3):
+    """Reference of :func:`articu_ops.normal_consistency` (SNC, PNC and their MVRC form).
+
+    The source normal map is sampled bilinearly at the projection, renormalised and rotated
+    into the target camera, ``N~ = R^T S / |S|``; the error is ``1 - |N_tgt . N~|`` (an MVRC
+    row: ``1 - |N~_a . N~_b|``). A candidate is invalid where the target normal or a tap of
+    positive weight is undefined (|n|^2 <= 0.25)."""
+    _check_no_automask(groups, "normal_consistency")
+    _, _, H, W = target_depth.shape
+    contexts, mvrc = contexts.tolist(), mvrc.tolist()
+    sampled = {}
+
+    def sample(k):
+        if k not in sampled:
+            t, s, _ = contexts[k]
+            grid, valid = _context_lookup(target_depth, K_tgt_inv, src_T_tgt, K_src, k, t, s, eps, source_mask, H, W)
+            n_src = source_normals[s:s + 1]
+            defined = (n_src * n_src).sum(1, keepdim=True) > DEFINED_NORMAL_SQ
+            S = _bilinear(torch.where(defined, n_src, torch.zeros_like(n_src)), grid)
+            valid = valid & ~(_bilinear((~defined).to(S.dtype), grid) > 0)
+            sq = (S * S).sum(1, keepdim=True)
+            valid = valid & (sq > 1e-12)
+            unit = S / torch.sqrt(torch.where(valid, sq, torch.ones_like(sq)))
+            rotated = torch.einsum("ji,bjhw->bihw", src_T_tgt[k, :3, :3], unit)   # R^T n
+            sampled[k] = (torch.where(valid, rotated, torch.zeros_like(rotated)), valid)
+        return sampled[k]
+
+    def consistency(a, b):
+        return 1 - (a * b).sum(1, keepdim=True).abs()
+
+    candidates = []
+    for g, (reduce, _, _) in enumerate(groups.tolist()):
+        errors, masks, target = [], [], None
+        for k, (t, s, group) in enumerate(contexts):
+            if group != g:
+                continue
+            target = t
+            n_tgt = target_normals[t:t + 1]
+            n_valid, valid = sample(k)
+            valid = valid & ((n_tgt * n_tgt).sum(1, keepdim=True) > DEFINED_NORMAL_SQ)
+            errors.append(torch.where(valid, consistency(n_tgt, n_valid), torch.zeros_like(valid, dtype=n_tgt.dtype)))
+            masks.append(valid)
+        for a, b, group in mvrc:
+            if group != g:
+                continue
+            target = contexts[a][0]
+            (na, va), (nb, vb) = sample(a), sample(b)
+            valid = va & vb
+            errors.append(torch.where(valid, consistency(na, nb), torch.zeros_like(valid, dtype=na.dtype)))
+            masks.append(valid)
+        candidates.append((reduce, target, errors, masks, []))
+    return reduce_groups(candidates, target_mask, target_depth.new_zeros((0, 1, H, W)))
