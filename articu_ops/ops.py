@@ -126,6 +126,102 @@ def photometric_loss(
     )
 
 
+def depth_consistency(
+    target_depth: Tensor,
+    source_depth: Tensor,
+    contexts: Tensor,
+    src_T_tgt: Tensor,
+    K_src: Tensor,
+    K_tgt_inv: Tensor,
+    groups: Tensor,
+    target_mask: Optional[Tensor] = None,
+    source_mask: Optional[Tensor] = None,
+    eps: float = 1e-3,
+    deterministic: bool = True,
+    mvrc: Optional[Tensor] = None,
+) -> Tuple[Tensor, Tensor, Tensor]:
+    """Spatial depth consistency (SDC, CVCDepth's "pre" form) of every context row in one call.
+
+    For each row the *source* depth is lifted to 3D with ``K_src^-1``, moved into the target
+    camera by ``tgt_T_src = src_T_tgt^-1`` and its z kept as a map over source pixels; that
+    map is sampled bilinearly at ``p' = K_src src_T_tgt D(p) K_tgt^-1 p`` and compared with the
+    target depth: ``|D_tgt(p) - D~(p')|`` in metres. Validity as for
+    :func:`photometric_loss` (z > eps, inside the source image, source mask), and a tap of
+    positive weight must have a usable source depth. Groups reduce by ``min`` or ``mean``
+    exactly like the photometric op (auto-mask not allowed); an optional MVRC row compares
+    the two sampled depth maps, ``|D~_a - D~_b|``.
+
+    Args:
+        target_depth: ``(N, 1, H, W)`` float32/float64 (differentiable).
+        source_depth: ``(M, 1, H, W)`` pool indexed by ``contexts[:, 1]`` (differentiable,
+            scattered gradient); for spatial rows at time t the targets' own depths.
+        contexts, src_T_tgt, K_src, K_tgt_inv, groups, target_mask, source_mask, eps: as for
+            :func:`photometric_loss`; ``groups[:, 1]`` (auto-mask) must be 0, padding is unused.
+        deterministic: CUDA only: accumulate the scattered source gradient in int64 fixed
+            point (bitwise reproducible, the default) instead of float atomics. The CPU is
+            always deterministic.
+        mvrc: optional ``(R, 3)`` rows ``(context_a, context_b, group)``.
+
+    Returns:
+        ``loss (G, 1, H, W)``, ``valid`` bool, ``selection`` int32 (as :func:`photometric_loss`).
+        Gradients reach both depths and ``src_T_tgt``; intrinsics are data.
+    """
+    if mvrc is None:
+        mvrc = contexts.new_zeros((0, 3))
+    return torch.ops.articu.geometric_consistency(
+        0, target_depth, None, source_depth, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask,
+        source_mask, eps, deterministic)
+
+
+def normal_consistency(
+    target_normals: Tensor,
+    target_depth: Tensor,
+    source_normals: Tensor,
+    contexts: Tensor,
+    src_T_tgt: Tensor,
+    K_src: Tensor,
+    K_tgt_inv: Tensor,
+    mvrc: Tensor,
+    groups: Tensor,
+    target_mask: Optional[Tensor] = None,
+    source_mask: Optional[Tensor] = None,
+    eps: float = 1e-3,
+    deterministic: bool = True,
+) -> Tuple[Tensor, Tensor, Tensor]:
+    """Rotation-compensated normal consistency of every context row in one call (SNC, PNC).
+
+    For each row the source normal map is sampled bilinearly at
+    ``p' = K_src src_T_tgt D(p) K_tgt^-1 p`` (the paper's direct interpolation), renormalised
+    and rotated into the target camera, ``N~ = R^T S / |S|`` (``R`` of ``src_T_tgt``: for the
+    rows of :mod:`articu_ops.contexts` these are the paper's ``R^T``, ``R_ij^T`` and
+    ``(R_j,t tau R_ij)^T``); the error is ``NC = 1 - |N_tgt . N~|``. An MVRC row gives
+    ``1 - |N~_a . N~_b|`` between two sampled maps (the PNC MVRC form). Groups reduce by
+    ``min`` (e.g. over tau) or ``mean`` exactly like :func:`photometric_loss`.
+
+    A candidate is invalid where the warp is (z > eps, inside, source mask), where the target
+    normal or a tap of positive weight is undefined (``|n|^2 <= 1/4``; undefined normals of
+    :func:`depth_to_normals` are zero) or where ``|S|^2 <= 1/4`` (taps disagreeing wildly).
+
+    SNC: both maps from the estimated depths (:func:`depth_to_normals`); gradients flow to
+    both normal maps (the source one scattered), to ``target_depth`` through ``p'`` and to
+    ``src_T_tgt`` through ``p'`` and ``R``. PNC: both maps are prior (pseudo) normals without
+    grad; only the depth and the pose receive gradients.
+
+    Args:
+        target_normals: ``(N, 3, H, W)`` unit (or zero) normals of the targets.
+        target_depth: ``(N, 1, H, W)`` depth that projects the target pixels.
+        source_normals: ``(M, 3, H, W)`` pool indexed by ``contexts[:, 1]``.
+        Others: as for :func:`photometric_loss` (auto-mask must be 0, padding unused);
+        ``deterministic`` as for :func:`depth_consistency`.
+
+    Returns:
+        ``loss (G, 1, H, W)``, ``valid`` bool, ``selection`` int32.
+    """
+    return torch.ops.articu.geometric_consistency(
+        1, target_depth, target_normals, source_normals, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups,
+        target_mask, source_mask, eps, deterministic)
+
+
 class IcpResult(NamedTuple):
     target_T_source: Tensor   # (4, 4) float64
     fitness: float            # fraction of source points with a target point within the gate

@@ -225,17 +225,33 @@ def _check_no_automask(groups, op):
 
 
 def depth_consistency(target_depth, source_depth, contexts, src_T_tgt, K_src, K_tgt_inv, groups, target_mask=None,
-                      source_mask=None, eps: float = 1e-3):
+                      source_mask=None, eps: float = 1e-3, mvrc=None):
     """Reference of :func:`articu_ops.depth_consistency` (SDC, CVCDepth's 'pre' form).
 
     The source depth is lifted with ``K_src^-1``, moved into the target camera by
     ``tgt_T_src = src_T_tgt^-1`` and its z kept as a map over source pixels; that map is
     sampled bilinearly at the target pixel's projection and compared with the target depth,
-    ``|D_tgt - D~|``. A candidate is also invalid where a tap of positive weight has an
-    unusable source depth."""
+    ``|D_tgt - D~|`` (an MVRC row: ``|D~_a - D~_b|``). A candidate is also invalid where a tap
+    of positive weight has an unusable source depth."""
     _check_no_automask(groups, "depth_consistency")
     _, _, H, W = target_depth.shape
     contexts = contexts.tolist()
+    mvrc = [] if mvrc is None else mvrc.tolist()
+    sampled = {}
+
+    def sample(k):
+        if k not in sampled:
+            t, s, _ = contexts[k]
+            grid, valid = _context_lookup(target_depth, K_tgt_inv, src_T_tgt, K_src, k, t, s, eps, source_mask, H, W)
+            d_src = source_depth[s:s + 1]
+            usable = usable_depth(d_src)
+            Y = backproject(torch.where(usable, d_src, torch.zeros_like(d_src)), torch.linalg.inv(K_src[k:k + 1]))
+            R, tr = src_T_tgt[k, :3, :3], src_T_tgt[k, :3, 3]
+            z_map = torch.einsum("i,bihw->bhw", R[:, 2], Y - tr[None, :, None, None])[:, None]
+            valid = valid & ~(_bilinear((~usable).to(z_map.dtype), grid) > 0)
+            sampled[k] = (_bilinear(z_map, grid), valid)
+        return sampled[k]
+
     candidates = []
     for g, (reduce, _, _) in enumerate(groups.tolist()):
         errors, masks, target = [], [], None
@@ -243,17 +259,18 @@ def depth_consistency(target_depth, source_depth, contexts, src_T_tgt, K_src, K_
             if group != g:
                 continue
             target = t
-            grid, valid = _context_lookup(target_depth, K_tgt_inv, src_T_tgt, K_src, k, t, s, eps, source_mask, H, W)
-            d_src = source_depth[s:s + 1]
-            usable = usable_depth(d_src)
-            Y = backproject(torch.where(usable, d_src, torch.zeros_like(d_src)), torch.linalg.inv(K_src[k:k + 1]))
-            R, tr = src_T_tgt[k, :3, :3], src_T_tgt[k, :3, 3]
-            z_map = torch.einsum("i,bihw->bhw", R[:, 2], Y - tr[None, :, None, None])[:, None]
-            z_tilde = _bilinear(z_map, grid)
-            valid = valid & ~(_bilinear((~usable).to(z_map.dtype), grid) > 0)
+            z_tilde, valid = sample(k)
             d_tgt = target_depth[t:t + 1]
             err = (torch.where(valid, d_tgt, torch.zeros_like(d_tgt)) - z_tilde).abs()
             errors.append(torch.where(valid, err, torch.zeros_like(err)))
+            masks.append(valid)
+        for a, b, group in mvrc:
+            if group != g:
+                continue
+            target = contexts[a][0]
+            (za, va), (zb, vb) = sample(a), sample(b)
+            valid = va & vb
+            errors.append(torch.where(valid, (zb - za).abs(), torch.zeros_like(za)))
             masks.append(valid)
         candidates.append((reduce, target, errors, masks, []))
     return reduce_groups(candidates, target_mask, target_depth.new_zeros((0, 1, H, W)))
@@ -266,7 +283,7 @@ def normal_consistency(target_normals, target_depth, source_normals, contexts, s
     The source normal map is sampled bilinearly at the projection, renormalised and rotated
     into the target camera, ``N~ = R^T S / |S|``; the error is ``1 - |N_tgt . N~|`` (an MVRC
     row: ``1 - |N~_a . N~_b|``). A candidate is invalid where the target normal or a tap of
-    positive weight is undefined (|n|^2 <= 0.25)."""
+    positive weight is undefined (|n|^2 <= 0.25), or where |S|^2 <= 0.25."""
     _check_no_automask(groups, "normal_consistency")
     _, _, H, W = target_depth.shape
     contexts, mvrc = contexts.tolist(), mvrc.tolist()
@@ -281,7 +298,7 @@ def normal_consistency(target_normals, target_depth, source_normals, contexts, s
             S = _bilinear(torch.where(defined, n_src, torch.zeros_like(n_src)), grid)
             valid = valid & ~(_bilinear((~defined).to(S.dtype), grid) > 0)
             sq = (S * S).sum(1, keepdim=True)
-            valid = valid & (sq > 1e-12)
+            valid = valid & (sq > DEFINED_NORMAL_SQ)
             unit = S / torch.sqrt(torch.where(valid, sq, torch.ones_like(sq)))
             rotated = torch.einsum("ji,bjhw->bihw", src_T_tgt[k, :3, :3], unit)   # R^T n
             sampled[k] = (torch.where(valid, rotated, torch.zeros_like(rotated)), valid)

@@ -10,13 +10,12 @@
 #include <torch/autograd.h>
 #include <torch/library.h>
 
+#include <algorithm>
 #include <vector>
 
 namespace articu {
 namespace {
 
-static_assert(sizeof(detail::PhotometricInputs::plan_offsets) / sizeof(long) == photometric::kPlanArrays,
-              "plan layout out of sync");
 constexpr const char* kOp = "articu::photometric_loss";
 using Outputs = std::tuple<at::Tensor, at::Tensor, at::Tensor>;
 using Grads = std::tuple<at::Tensor, at::Tensor>;
@@ -106,33 +105,6 @@ Outputs photometric_loss_autograd(const at::Tensor& target_images, const at::Ten
   return {out[0], out[1], out[2]};
 }
 
-// Index tensor (rows, 3) of integers, read on the host.
-std::vector<int64_t> read_index_rows(const char* name, const char* rows, const at::Tensor& t, const char* columns) {
-  TORCH_CHECK(t.defined() && t.dim() == 2 && t.size(1) == 3, kOp, ": argument '", name, "' must have shape (", rows,
-              ", 3) with columns ", columns, ", got ",
-              t.defined() ? c10::str(t.sizes()) : "undefined");
-  TORCH_CHECK(t.scalar_type() == at::kLong || t.scalar_type() == at::kInt, kOp, ": argument '", name,
-              "' must be int64 or int32, got ", t.scalar_type());
-  const auto host = t.to(at::kCPU, at::kLong).contiguous();
-  const int64_t* p = host.data_ptr<int64_t>();
-  return std::vector<int64_t>(p, p + host.numel());
-}
-
-void check_mask(const char* name, const at::Tensor& mask, int64_t count, const char* count_name,
-                const at::Tensor& like) {
-  if (!mask.defined()) return;
-  TORCH_CHECK(mask.dim() == 4 && mask.size(0) == count && mask.size(1) == 1 && mask.size(2) == like.size(2) &&
-                  mask.size(3) == like.size(3),
-              kOp, ": argument '", name, "' must have shape (", count_name, ", 1, H, W) like '",
-              count_name[0] == 'N' ? "target_images" : "source_images", "', got ", mask.sizes());
-  TORCH_CHECK(mask.device() == like.device(), kOp, ": argument '", name, "' must be on device ", like.device(),
-              ", got ", mask.device());
-  TORCH_CHECK(mask.scalar_type() == at::kBool || at::isFloatingType(mask.scalar_type()) ||
-                  mask.scalar_type() == at::kByte,
-              kOp, ": argument '", name, "' must be bool, uint8 or floating (nonzero = visible), got ",
-              mask.scalar_type());
-}
-
 }  // namespace
 
 namespace detail {
@@ -157,10 +129,12 @@ PhotometricInputs photometric_inputs(const at::Tensor& target_images, const at::
   const int64_t M = source_images.size(0);
   check_arg(kOp, "source_images", source_images, {M, 3, H, W}, "(M, 3, H, W) with H, W of 'target_images'",
             target_images, "target_images");
-  const auto ctx_rows = read_index_rows("contexts", "C", contexts, "(target, source, group)");
-  const auto mvrc_rows = read_index_rows("mvrc", "R", mvrc, "(context_a, context_b, group)");
-  const auto group_rows = read_index_rows("groups", "G", groups, "(reduce 0=min 1=mean, automask 0/1, padding 0=zeros 1=border)");
-  const int64_t C = contexts.size(0), R = mvrc.size(0), G = groups.size(0);
+  PhotometricInputs in;
+  const auto plan = build_context_plan(kOp, contexts, mvrc, groups, N, M, target_images.device(),
+                                       /*allow_automask=*/true);
+  in.plan = plan.plan;
+  std::copy(plan.offsets, plan.offsets + photometric::kPlanArrays, in.plan_offsets);
+  const int64_t C = plan.C, R = plan.R, G = plan.G;
   check_arg(kOp, "src_T_tgt", src_T_tgt, {C, 4, 4}, "(C, 4, 4), one per row of 'contexts'", target_images,
             "target_images");
   check_arg(kOp, "K_src", K_src, {C, 3, 3}, "(C, 3, 3), one per row of 'contexts'", target_images, "target_images");
@@ -170,87 +144,10 @@ PhotometricInputs photometric_inputs(const at::Tensor& target_images, const at::
   check_index_range(kOp, source_images);
   check_index_range(kOp, target_images);
 
-  // ---- the group plan ----
-  std::vector<std::vector<int>> members(G);
-  std::vector<int> group_target(G, -1), reduce(G), automask(G), padding(G);
-  for (int64_t g = 0; g < G; ++g) {
-    reduce[g] = static_cast<int>(group_rows[3 * g]);
-    automask[g] = static_cast<int>(group_rows[3 * g + 1]);
-    padding[g] = static_cast<int>(group_rows[3 * g + 2]);
-    TORCH_CHECK(reduce[g] == 0 || reduce[g] == 1, kOp, ": groups[", g, ", 0] (reduce) must be 0 (min) or 1 (mean), got ",
-                reduce[g]);
-    TORCH_CHECK(automask[g] == 0 || (automask[g] == 1 && reduce[g] == 0), kOp, ": groups[", g,
-                ", 1] (automask) must be 0, or 1 on a min group, got ", automask[g]);
-    TORCH_CHECK(padding[g] == 0 || padding[g] == 1, kOp, ": groups[", g,
-                ", 2] (padding) must be 0 (zeros) or 1 (border), got ", padding[g]);
-  }
-  auto join_group = [&](int64_t g, int member, int64_t target, const char* what, int64_t row) {
-    TORCH_CHECK(g >= 0 && g < G, kOp, ": ", what, "[", row, ", 2] (group) must be in [0, ", G, "), got ", g);
-    TORCH_CHECK(group_target[g] < 0 || group_target[g] == target, kOp, ": group ", g,
-                " mixes targets ", group_target[g], " and ", target, " (", what, " row ", row,
-                "); all candidates of a group must reconstruct the same target");
-    group_target[g] = static_cast<int>(target);
-    members[g].push_back(member);
-  };
-  std::vector<int> ctx_target(C), ctx_source(C), mvrc_a(R), mvrc_b(R);
-  for (int64_t k = 0; k < C; ++k) {
-    const int64_t t = ctx_rows[3 * k], s = ctx_rows[3 * k + 1];
-    TORCH_CHECK(t >= 0 && t < N, kOp, ": contexts[", k, ", 0] (target) must be in [0, ", N, "), got ", t);
-    TORCH_CHECK(s >= 0 && s < M, kOp, ": contexts[", k, ", 1] (source) must be in [0, ", M, "), got ", s);
-    ctx_target[k] = static_cast<int>(t);
-    ctx_source[k] = static_cast<int>(s);
-    join_group(ctx_rows[3 * k + 2], static_cast<int>(k), t, "contexts", k);
-  }
-  for (int64_t r = 0; r < R; ++r) {
-    const int64_t a = mvrc_rows[3 * r], b = mvrc_rows[3 * r + 1];
-    TORCH_CHECK(a >= 0 && a < C && b >= 0 && b < C, kOp, ": mvrc[", r, "] contexts must be in [0, ", C, "), got (",
-                a, ", ", b, ")");
-    TORCH_CHECK(ctx_target[a] == ctx_target[b], kOp, ": mvrc[", r, "] compares contexts ", a, " and ", b,
-                " of different targets (", ctx_target[a], ", ", ctx_target[b], ")");
-    mvrc_a[r] = static_cast<int>(a);
-    mvrc_b[r] = static_cast<int>(b);
-    join_group(mvrc_rows[3 * r + 2], -static_cast<int>(r) - 1, ctx_target[a], "mvrc", r);
-  }
-  std::vector<std::vector<int>> target_groups(N);
-  for (int64_t g = 0; g < G; ++g) {
-    TORCH_CHECK(!members[g].empty(), kOp, ": group ", g, " has no context or mvrc row");
-    target_groups[group_target[g]].push_back(static_cast<int>(g));
-  }
-  // Flatten into one buffer in Plan field order.
-  std::vector<int> buffer;
-  PhotometricInputs in;
-  auto append = [&](int field, const std::vector<int>& values) {
-    in.plan_offsets[field] = static_cast<long>(buffer.size());
-    buffer.insert(buffer.end(), values.begin(), values.end());
-  };
-  std::vector<int> group_offsets{0}, group_members, target_offsets{0}, target_list;
-  for (const auto& m : members) {
-    group_members.insert(group_members.end(), m.begin(), m.end());
-    group_offsets.push_back(static_cast<int>(group_members.size()));
-  }
-  for (const auto& t : target_groups) {
-    target_list.insert(target_list.end(), t.begin(), t.end());
-    target_offsets.push_back(static_cast<int>(target_list.size()));
-  }
-  append(0, group_offsets);
-  append(1, group_members);
-  append(2, group_target);
-  append(3, reduce);
-  append(4, automask);
-  append(5, padding);
-  append(6, target_offsets);
-  append(7, target_list);
-  append(8, ctx_target);
-  append(9, ctx_source);
-  append(10, mvrc_a);
-  append(11, mvrc_b);
-  if (buffer.empty()) buffer.push_back(0);
-  in.plan = at::from_blob(buffer.data(), {static_cast<int64_t>(buffer.size())}, at::kInt)
-                .to(target_images.device(), /*non_blocking=*/false, /*copy=*/true);
-
   auto to_mask = [&](const std::optional<at::Tensor>& m, const char* name, int64_t count, const char* count_name) {
     if (!m.has_value() || !m->defined()) return at::Tensor();
-    check_mask(name, *m, count, count_name, target_images);
+    check_context_mask(kOp, name, *m, count, count_name, count_name[0] == 'N' ? "target_images" : "source_images",
+                       target_images);
     return m->ne(0).to(at::kByte).contiguous();
   };
   in.target_images = target_images.contiguous();

@@ -36,6 +36,18 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> photometric_loss(
     const at::Tensor& contexts, const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv,
     const at::Tensor& mvrc, const at::Tensor& groups, const std::optional<at::Tensor>& target_mask = std::nullopt,
     const std::optional<at::Tensor>& source_mask = std::nullopt, double eps = 1e-3);
+// Fused depth (kind 0, SDC) or normal (kind 1, SNC / PNC) consistency of context
+// rows: per group the loss map (G,1,H,W), validity and selection. target_normals
+// (N,3,H,W) is required for kind 1 and ignored for kind 0; source_field is the
+// source depth (M,1,H,W) or normals (M,3,H,W). See articu_ops.depth_consistency
+// and articu_ops.normal_consistency.
+std::tuple<at::Tensor, at::Tensor, at::Tensor> geometric_consistency(
+    int64_t kind, const at::Tensor& target_depth, const std::optional<at::Tensor>& target_normals,
+    const at::Tensor& source_field, const at::Tensor& contexts, const at::Tensor& src_T_tgt, const at::Tensor& K_src,
+    const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups,
+    const std::optional<at::Tensor>& target_mask = std::nullopt,
+    const std::optional<at::Tensor>& source_mask = std::nullopt, double eps = 1e-3, bool deterministic = true);
+
 // Point-to-plane ICP (CPU only): the rigid target_T_source (4,4) float64 that
 // aligns `source` (N,3) to `target` (M,3), with its fitness, inlier RMSE and
 // the iterations used. See articu_ops.icp_point_to_plane for the full contract.
@@ -82,6 +94,48 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> empty_reproject_outputs(const Rep
 // (grad_K_tgt_inv, grad_src_T_tgt, grad_K_src) of `dtype`.
 std::tuple<at::Tensor, at::Tensor, at::Tensor> split_reproject_param_grads(const at::Tensor& totals,
                                                                            at::ScalarType dtype);
+
+// The group plan of a batch of context rows (photometric::Plan's int32 buffer).
+struct ContextPlan {
+  at::Tensor plan;  // int32, on the inputs' device
+  long offsets[12];
+  int64_t C, R, G;
+};
+// Checks the (C,3) contexts, (R,3) mvrc and (G,3) groups rows against N targets and
+// M sources and builds the plan; errors name `op` and the row.
+ContextPlan build_context_plan(const char* op, const at::Tensor& contexts, const at::Tensor& mvrc,
+                               const at::Tensor& groups, int64_t N, int64_t M, at::Device device, bool allow_automask);
+// A visibility mask (count, 1, H, W) with the H, W and device of `like`.
+void check_context_mask(const char* op, const char* name, const at::Tensor& mask, int64_t count,
+                        const char* count_name, const char* like_name, const at::Tensor& like);
+photometric::Plan plan_view(const ContextPlan& plan);
+
+struct ConsistencyInputs {
+  int kind;
+  at::Tensor target_depth, target_normals, source_field, src_T_tgt, K_src, K_tgt_inv;
+  at::Tensor target_mask, source_mask;  // uint8 (N|M, 1, H, W) or undefined
+  ContextPlan plan;
+  at::Tensor grad_loss, selection;      // backward only
+  int64_t N, M, H, W;
+  double eps;
+};
+ConsistencyInputs consistency_inputs(int64_t kind, const at::Tensor& target_depth,
+                                     const std::optional<at::Tensor>& target_normals, const at::Tensor& source_field,
+                                     const at::Tensor& contexts, const at::Tensor& src_T_tgt, const at::Tensor& K_src,
+                                     const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups,
+                                     const std::optional<at::Tensor>& target_mask,
+                                     const std::optional<at::Tensor>& source_mask, double eps);
+ConsistencyInputs consistency_backward_inputs(int64_t kind, const at::Tensor& grad_loss, const at::Tensor& selection,
+                                              const at::Tensor& target_depth,
+                                              const std::optional<at::Tensor>& target_normals,
+                                              const at::Tensor& source_field, const at::Tensor& contexts,
+                                              const at::Tensor& src_T_tgt, const at::Tensor& K_src,
+                                              const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
+                                              const at::Tensor& groups, const std::optional<at::Tensor>& target_mask,
+                                              const std::optional<at::Tensor>& source_mask, double eps);
+// Upper bound of sum |dL/d source_field| over all contributions (0-dim, on the device):
+// the scale of the fixed-point accumulation of the deterministic scatter.
+at::Tensor consistency_scatter_bound(const ConsistencyInputs& in);
 
 struct PhotometricInputs {
   at::Tensor target_images, target_depth, source_images, src_T_tgt, K_src, K_tgt_inv;

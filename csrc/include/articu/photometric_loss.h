@@ -13,6 +13,7 @@
 // target image or, for MVRC rows, a second warp.
 #pragma once
 
+#include "articu/context.h"
 #include "articu/geometry.h"
 #include "articu/reproject.h"
 
@@ -131,9 +132,10 @@ ARTICU_HD void sample3_vjp(const scalar_t* img, int H, int W, acc_t u, acc_t v, 
       const long i = static_cast<long>(y) * W + x;
       acc_t gv = 0;
       for (int c = 0; c < 3; ++c) gv += g[c] * static_cast<acc_t>(img[c * plane + i]);
-      // d weight / du = +-(1 - ay or ay), d weight / dv = +-(1 - ax or ax)
-      grad_u += gv * (dx ? acc_t(1) : acc_t(-1)) * (dy ? taps.ay : acc_t(1) - taps.ay);
-      grad_v += gv * (dy ? acc_t(1) : acc_t(-1)) * (dx ? taps.ax : acc_t(1) - taps.ax);
+      acc_t dw_du, dw_dv;
+      context::tap_weight_grads(taps, dx, dy, dw_du, dw_dv);
+      grad_u += gv * dw_du;
+      grad_v += gv * dw_dv;
     }
   grad_u *= su;
   grad_v *= sv;
@@ -213,32 +215,17 @@ struct PixelSample {
   bool valid;
 };
 
-// Warp of context k evaluated at target pixel (x, y): colour, validity
-// (projection in view, z > eps, source not masked) and the reprojection.
+// Warp of context k evaluated at target pixel (x, y): colour (if `a`), validity
+// and the projection.
 template <typename scalar_t, typename acc_t>
 ARTICU_HD void warp_context(const Data<scalar_t>& d, const Plan& plan, int k, int padding, int x, int y, acc_t a[3],
-                            bool& valid, ReprojectPixel<acc_t>* geometry = nullptr) {
-  const int n = plan.ctx_target[k];
-  const long plane = static_cast<long>(d.H) * d.W, idx = static_cast<long>(y) * d.W + x;
-  acc_t T[16], Ks[9], Ki[9];
-  for (int i = 0; i < 16; ++i) T[i] = static_cast<acc_t>(d.src_T_tgt[k * 16 + i]);
-  for (int i = 0; i < 9; ++i) {
-    Ks[i] = static_cast<acc_t>(d.K_src[k * 9 + i]);
-    Ki[i] = static_cast<acc_t>(d.K_tgt_inv[k * 9 + i]);
-  }
-  const auto r = reproject_eval<acc_t>(static_cast<acc_t>(d.target_depth[n * plane + idx]), Ki, T, Ks, x, y, d.H,
-                                       d.W, static_cast<acc_t>(d.eps));
-  acc_t cu, cv, z;
-  reproject_outputs(r, cu, cv, z);
-  const int s = plan.ctx_source[k];
-  if (a) sample3(d.source_images + s * 3 * plane, d.H, d.W, cu, cv, padding, a);
-  valid = r.valid;
-  if (valid && d.source_mask) {
-    // Nearest pixel, rounding half to even like grid_sample's nearest mode.
-    const int mx = static_cast<int>(rint(cu)), my = static_cast<int>(rint(cv));
-    valid = d.source_mask[s * plane + static_cast<long>(my) * d.W + mx] != 0;
-  }
-  if (geometry) *geometry = r;
+                            bool& valid, context::Projection<acc_t>* projection = nullptr) {
+  context::Projection<acc_t> p;
+  context::project<acc_t>(d, k, plan.ctx_target[k], plan.ctx_source[k], x, y, p);
+  const long plane = static_cast<long>(d.H) * d.W;
+  if (a) sample3(d.source_images + plan.ctx_source[k] * 3 * plane, d.H, d.W, p.u, p.v, padding, a);
+  valid = p.valid;
+  if (projection) *projection = p;
 }
 
 template <typename scalar_t, typename acc_t>
@@ -271,6 +258,20 @@ ARTICU_HD PixelSample<acc_t> sample_member(const Data<scalar_t>& d, const Plan& 
     s.valid = s.valid && valid_b;
   }
   return s;
+}
+
+// Samples group member `member` over the tile and its halo into `region`; every
+// entry holds the value at the reflected image pixel (see Tile).
+ARTICU_EXEC_TEMPLATE
+template <typename scalar_t, typename acc_t, typename Exec>
+ARTICU_HD void fill_region(const Exec& ex, const Data<scalar_t>& d, const Plan& plan, const Tile& tile, int halo,
+                           int member, int padding, bool identity, PixelSample<acc_t>* region) {
+  ex.for_each(tile.size(halo), [&](int i) {
+    int y, x;
+    tile.pixel(halo, i, y, x);
+    region[i] = sample_member<scalar_t, acc_t>(d, plan, member, padding, identity, reflect_index(x, d.W),
+                                               reflect_index(y, d.H));
+  });
 }
 
 // Sums over the 3x3 window at region position (ry, rx), channel c.
@@ -341,12 +342,7 @@ ARTICU_HD void forward_tile(const Exec& ex, const Data<scalar_t>& d, const Plan&
       const int member = plan.group_members[j];
       if (identity && member < 0) continue;  // MVRC rows have no unwarped competitor
       ex.sync();
-      ex.for_each(tile.size(1), [&](int i) {
-        int y, x;
-        tile.pixel(1, i, y, x);
-        region[i] = sample_member<scalar_t, acc_t>(d, plan, member, padding, identity, reflect_index(x, W),
-                                                   reflect_index(y, H));
-      });
+      fill_region<scalar_t, acc_t>(ex, d, plan, tile, 1, member, padding, identity, region);
       ex.sync();
       ex.for_each(tile.TH * tile.TW, [&](int i) {
         const int ty = i / tile.TW, tx = i % tile.TW;
@@ -411,20 +407,15 @@ ARTICU_HD acc_t warp_backward(const Data<scalar_t>& d, const Plan& plan, int k, 
                               const acc_t grad_colour[3], acc_t pose_grad[kPoseGrads]) {
   if (grad_colour[0] == acc_t(0) && grad_colour[1] == acc_t(0) && grad_colour[2] == acc_t(0)) return acc_t(0);
   bool valid;
-  ReprojectPixel<acc_t> r;
-  warp_context<scalar_t, acc_t>(d, plan, k, padding, x, y, static_cast<acc_t*>(nullptr), valid, &r);
-  if (!r.has_coords) return acc_t(0);  // sampled at a constant sentinel
+  context::Projection<acc_t> p;
+  warp_context<scalar_t, acc_t>(d, plan, k, padding, x, y, static_cast<acc_t*>(nullptr), valid, &p);
+  if (!p.r.has_coords) return acc_t(0);  // sampled at a constant sentinel
   const long plane = static_cast<long>(d.H) * d.W;
-  acc_t cu, cv, z;
-  reproject_outputs(r, cu, cv, z);
   acc_t gu, gv;
-  sample3_vjp(d.source_images + plan.ctx_source[k] * 3 * plane, d.H, d.W, cu, cv, padding, grad_colour, gu, gv);
-  acc_t T[16], Ks[9];
-  for (int i = 0; i < 16; ++i) T[i] = static_cast<acc_t>(d.src_T_tgt[k * 16 + i]);
-  for (int i = 0; i < 9; ++i) Ks[i] = static_cast<acc_t>(d.K_src[k * 9 + i]);
+  sample3_vjp(d.source_images + plan.ctx_source[k] * 3 * plane, d.H, d.W, p.u, p.v, padding, grad_colour, gu, gv);
   acc_t params[kReprojectNumParamGrads];
   for (int i = 0; i < kReprojectNumParamGrads; ++i) params[i] = 0;
-  const acc_t gd = reproject_backward_pixel<acc_t>(r, gu, gv, acc_t(0), T, Ks, x, y, params);
+  const acc_t gd = reproject_backward_pixel<acc_t>(p.r, gu, gv, acc_t(0), p.T, p.Ks, x, y, params);
   for (int i = 0; i < kPoseGrads; ++i) pose_grad[i] += params[kReprojectGradPose + i];
   return gd;
 }
@@ -464,12 +455,7 @@ ARTICU_HD void backward_tile(const Exec& ex, const ReducePose& reduce_pose, cons
       });
       ex.sync();
       if (*active == 0) continue;  // uniform across the block: every thread read the same flag
-      ex.for_each(tile.size(2), [&](int i) {
-        int y, x;
-        tile.pixel(2, i, y, x);
-        region[i] = sample_member<scalar_t, acc_t>(d, plan, member, padding, false, reflect_index(x, W),
-                                                   reflect_index(y, H));
-      });
+      fill_region<scalar_t, acc_t>(ex, d, plan, tile, 2, member, padding, false, region);
       ex.sync();
       // Coefficients at every pixel p whose window can reach the tile.
       ex.for_each(tile.size(1), [&](int i) {

@@ -1,0 +1,137 @@
+// Host side of the context rows shared by every context op (photometric, geometric
+// consistency): reading and checking the (contexts, mvrc, groups) index rows and
+// flattening them into the group plan (photometric::Plan) on the inputs' device.
+#include "articu/ops.h"
+#include "articu/photometric_loss.h"
+
+#include <ATen/ops/from_blob.h>
+
+#include <vector>
+
+namespace articu {
+namespace detail {
+
+static_assert(sizeof(ContextPlan::offsets) / sizeof(long) == photometric::kPlanArrays, "plan layout out of sync");
+
+namespace {
+
+// Index tensor (rows, 3) of integers, read on the host.
+std::vector<int64_t> read_index_rows(const char* op, const char* name, const char* rows, const at::Tensor& t,
+                                     const char* columns) {
+  TORCH_CHECK(t.defined() && t.dim() == 2 && t.size(1) == 3, op, ": argument '", name, "' must have shape (", rows,
+              ", 3) with columns ", columns, ", got ", t.defined() ? c10::str(t.sizes()) : "undefined");
+  TORCH_CHECK(t.scalar_type() == at::kLong || t.scalar_type() == at::kInt, op, ": argument '", name,
+              "' must be int64 or int32, got ", t.scalar_type());
+  const auto host = t.to(at::kCPU, at::kLong).contiguous();
+  const int64_t* p = host.data_ptr<int64_t>();
+  return std::vector<int64_t>(p, p + host.numel());
+}
+
+}  // namespace
+
+ContextPlan build_context_plan(const char* op, const at::Tensor& contexts, const at::Tensor& mvrc,
+                               const at::Tensor& groups, int64_t N, int64_t M, at::Device device,
+                               bool allow_automask) {
+  const auto ctx_rows = read_index_rows(op, "contexts", "C", contexts, "(target, source, group)");
+  const auto mvrc_rows = read_index_rows(op, "mvrc", "R", mvrc, "(context_a, context_b, group)");
+  const auto group_rows =
+      read_index_rows(op, "groups", "G", groups, "(reduce 0=min 1=mean, automask 0/1, padding 0=zeros 1=border)");
+  const int64_t C = contexts.size(0), R = mvrc.size(0), G = groups.size(0);
+  std::vector<std::vector<int>> members(G);
+  std::vector<int> group_target(G, -1), reduce(G), automask(G), padding(G);
+  for (int64_t g = 0; g < G; ++g) {
+    reduce[g] = static_cast<int>(group_rows[3 * g]);
+    automask[g] = static_cast<int>(group_rows[3 * g + 1]);
+    padding[g] = static_cast<int>(group_rows[3 * g + 2]);
+    TORCH_CHECK(reduce[g] == 0 || reduce[g] == 1, op, ": groups[", g, ", 0] (reduce) must be 0 (min) or 1 (mean), got ",
+                reduce[g]);
+    if (allow_automask) {
+      TORCH_CHECK(automask[g] == 0 || (automask[g] == 1 && reduce[g] == 0), op, ": groups[", g,
+                  ", 1] (automask) must be 0, or 1 on a min group, got ", automask[g]);
+    } else {
+      TORCH_CHECK(automask[g] == 0, op, ": groups[", g, ", 1] (automask) must be 0: the auto-mask is photometric only");
+    }
+    TORCH_CHECK(padding[g] == 0 || padding[g] == 1, op, ": groups[", g,
+                ", 2] (padding) must be 0 (zeros) or 1 (border), got ", padding[g]);
+  }
+  auto join_group = [&](int64_t g, int member, int64_t target, const char* what, int64_t row) {
+    TORCH_CHECK(g >= 0 && g < G, op, ": ", what, "[", row, ", 2] (group) must be in [0, ", G, "), got ", g);
+    TORCH_CHECK(group_target[g] < 0 || group_target[g] == target, op, ": group ", g, " mixes targets ",
+                group_target[g], " and ", target, " (", what, " row ", row,
+                "); all candidates of a group must reconstruct the same target");
+    group_target[g] = static_cast<int>(target);
+    members[g].push_back(member);
+  };
+  std::vector<int> ctx_target(C), ctx_source(C), mvrc_a(R), mvrc_b(R);
+  for (int64_t k = 0; k < C; ++k) {
+    const int64_t t = ctx_rows[3 * k], s = ctx_rows[3 * k + 1];
+    TORCH_CHECK(t >= 0 && t < N, op, ": contexts[", k, ", 0] (target) must be in [0, ", N, "), got ", t);
+    TORCH_CHECK(s >= 0 && s < M, op, ": contexts[", k, ", 1] (source) must be in [0, ", M, "), got ", s);
+    ctx_target[k] = static_cast<int>(t);
+    ctx_source[k] = static_cast<int>(s);
+    join_group(ctx_rows[3 * k + 2], static_cast<int>(k), t, "contexts", k);
+  }
+  for (int64_t r = 0; r < R; ++r) {
+    const int64_t a = mvrc_rows[3 * r], b = mvrc_rows[3 * r + 1];
+    TORCH_CHECK(a >= 0 && a < C && b >= 0 && b < C, op, ": mvrc[", r, "] contexts must be in [0, ", C, "), got (", a,
+                ", ", b, ")");
+    TORCH_CHECK(ctx_target[a] == ctx_target[b], op, ": mvrc[", r, "] compares contexts ", a, " and ", b,
+                " of different targets (", ctx_target[a], ", ", ctx_target[b], ")");
+    mvrc_a[r] = static_cast<int>(a);
+    mvrc_b[r] = static_cast<int>(b);
+    join_group(mvrc_rows[3 * r + 2], -static_cast<int>(r) - 1, ctx_target[a], "mvrc", r);
+  }
+  std::vector<std::vector<int>> target_groups(N);
+  for (int64_t g = 0; g < G; ++g) {
+    TORCH_CHECK(!members[g].empty(), op, ": group ", g, " has no context or mvrc row");
+    target_groups[group_target[g]].push_back(static_cast<int>(g));
+  }
+  // One int32 buffer in Plan field order.
+  ContextPlan out;
+  std::vector<int> buffer;
+  auto append = [&](int field, const std::vector<int>& values) {
+    out.offsets[field] = static_cast<long>(buffer.size());
+    buffer.insert(buffer.end(), values.begin(), values.end());
+  };
+  std::vector<int> group_offsets{0}, group_members, target_offsets{0}, target_list;
+  for (const auto& m : members) {
+    group_members.insert(group_members.end(), m.begin(), m.end());
+    group_offsets.push_back(static_cast<int>(group_members.size()));
+  }
+  for (const auto& t : target_groups) {
+    target_list.insert(target_list.end(), t.begin(), t.end());
+    target_offsets.push_back(static_cast<int>(target_list.size()));
+  }
+  const std::vector<int>* fields[photometric::kPlanArrays] = {&group_offsets, &group_members, &group_target, &reduce,
+                                                             &automask, &padding, &target_offsets, &target_list,
+                                                             &ctx_target, &ctx_source, &mvrc_a, &mvrc_b};
+  for (int f = 0; f < photometric::kPlanArrays; ++f) append(f, *fields[f]);
+  if (buffer.empty()) buffer.push_back(0);
+  out.plan = at::from_blob(buffer.data(), {static_cast<int64_t>(buffer.size())}, at::kInt)
+                 .to(device, /*non_blocking=*/false, /*copy=*/true);
+  out.C = C;
+  out.R = R;
+  out.G = G;
+  return out;
+}
+
+void check_context_mask(const char* op, const char* name, const at::Tensor& mask, int64_t count,
+                        const char* count_name, const char* like_name, const at::Tensor& like) {
+  TORCH_CHECK(mask.dim() == 4 && mask.size(0) == count && mask.size(1) == 1 && mask.size(2) == like.size(2) &&
+                  mask.size(3) == like.size(3),
+              op, ": argument '", name, "' must have shape (", count_name, ", 1, H, W) like '", like_name, "', got ",
+              mask.sizes());
+  TORCH_CHECK(mask.device() == like.device(), op, ": argument '", name, "' must be on device ", like.device(),
+              ", got ", mask.device());
+  TORCH_CHECK(mask.scalar_type() == at::kBool || at::isFloatingType(mask.scalar_type()) ||
+                  mask.scalar_type() == at::kByte,
+              op, ": argument '", name, "' must be bool, uint8 or floating (nonzero = visible), got ",
+              mask.scalar_type());
+}
+
+photometric::Plan plan_view(const ContextPlan& plan) {
+  return photometric::plan_from_buffer(plan.plan.data_ptr<int>(), plan.offsets);
+}
+
+}  // namespace detail
+}  // namespace articu

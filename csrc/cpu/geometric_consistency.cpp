@@ -1,0 +1,120 @@
+// CPU kernels of articu::geometric_consistency: pixels of a group (forward) or of a
+// target tile (backward) spread with at::parallel_for. The source field's scattered
+// gradient always accumulates in fixed point (int64 atomics): deterministic for any
+// thread count.
+#include "articu/consistency_host.h"
+#include "articu/geometric_consistency.h"
+#include "articu/ops.h"
+
+#include <ATen/Dispatch.h>
+#include <ATen/Parallel.h>
+#include <torch/library.h>
+
+#include <cmath>
+#include <vector>
+
+namespace articu {
+namespace {
+
+namespace cs = consistency;
+namespace ph = photometric;
+
+constexpr int64_t kTile = 4096;  // pixels per backward task
+
+struct CpuExec {
+  template <typename F>
+  void for_each(int n, F&& f) const {
+    for (int i = 0; i < n; ++i) f(i);
+  }
+  void sync() const {}
+};
+
+struct CpuPoseReduce {
+  template <typename T>
+  void operator()(const T (&acc)[ph::kPoseGrads], T* out) const {
+    for (int i = 0; i < ph::kPoseGrads; ++i) out[i] += acc[i];
+  }
+};
+
+struct FixedPointScatter {
+  int64_t* out;
+  double scale;
+  template <typename T>
+  void operator()(long idx, T value) const {
+    if (out) __atomic_fetch_add(out + idx, static_cast<int64_t>(std::llrint(static_cast<double>(value) * scale)),
+                                __ATOMIC_RELAXED);
+  }
+};
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> geometric_consistency_cpu(
+    int64_t kind, const at::Tensor& target_depth, const std::optional<at::Tensor>& target_normals,
+    const at::Tensor& source_field, const at::Tensor& contexts, const at::Tensor& src_T_tgt, const at::Tensor& K_src,
+    const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups,
+    const std::optional<at::Tensor>& target_mask, const std::optional<at::Tensor>& source_mask, double eps,
+    bool /*deterministic: always on the CPU*/) {
+  const auto in = detail::consistency_inputs(kind, target_depth, target_normals, source_field, contexts, src_T_tgt,
+                                             K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask, eps);
+  auto [loss, valid, selection] = detail::empty_consistency_outputs(in);
+  if (loss.numel() == 0) return {loss, valid, selection};
+  const auto plan = detail::plan_view(in.plan);
+  const int64_t pixels = in.H * in.W;
+  AT_DISPATCH_FLOATING_TYPES(in.target_depth.scalar_type(), "geometric_consistency_cpu", [&] {
+    const auto data = detail::consistency_data<scalar_t>(in);
+    scalar_t* loss_ptr = loss.data_ptr<scalar_t>();
+    bool* valid_ptr = valid.data_ptr<bool>();
+    int* sel_ptr = selection.data_ptr<int>();
+    at::parallel_for(0, in.plan.G * pixels, 1024, [&](int64_t begin, int64_t end) {
+      for (int64_t task = begin; task < end; ++task)
+        cs::forward_pixel<scalar_t, scalar_t>(data, plan, static_cast<int>(task / pixels), task % pixels, loss_ptr,
+                                              valid_ptr, sel_ptr);
+    });
+  });
+  return {loss, valid, selection};
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> geometric_consistency_backward_cpu(
+    int64_t kind, const at::Tensor& grad_loss, const at::Tensor& selection, const at::Tensor& target_depth,
+    const std::optional<at::Tensor>& target_normals, const at::Tensor& source_field, const at::Tensor& contexts,
+    const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
+    const at::Tensor& groups, const std::optional<at::Tensor>& target_mask,
+    const std::optional<at::Tensor>& source_mask, double eps, bool /*deterministic*/, bool source_grad) {
+  const auto in = detail::consistency_backward_inputs(kind, grad_loss, selection, target_depth, target_normals,
+                                                      source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc,
+                                                      groups, target_mask, source_mask, eps);
+  const int64_t pixels = in.H * in.W, tiles = (pixels + kTile - 1) / kTile;
+  detail::ConsistencyGrads grads(in, tiles, source_grad, /*fixed_point=*/true);
+  const auto scale = detail::fixed_point_scale(detail::consistency_scatter_bound(in));
+  if (in.N * pixels > 0 && in.plan.C > 0) {
+    const auto plan = detail::plan_view(in.plan);
+    const FixedPointScatter scatter{source_grad ? grads.source_fixed.data_ptr<int64_t>() : nullptr,
+                                    scale.item<double>()};
+    AT_DISPATCH_FLOATING_TYPES(in.target_depth.scalar_type(), "geometric_consistency_backward_cpu", [&] {
+      const auto data = detail::consistency_data<scalar_t>(in);
+      const scalar_t* g = in.grad_loss.data_ptr<scalar_t>();
+      const int* sel = in.selection.data_ptr<int>();
+      scalar_t* gd = grads.depth.data_ptr<scalar_t>();
+      scalar_t* gn = grads.normals.numel() ? grads.normals.data_ptr<scalar_t>() : nullptr;
+      scalar_t* part = grads.partials.data_ptr<scalar_t>();
+      at::parallel_for(0, in.N * tiles, 1, [&](int64_t begin, int64_t end) {
+        std::vector<scalar_t> depth_tile(kTile), field_tile(3 * kTile);
+        for (int64_t task = begin; task < end; ++task) {
+          const int64_t tile = task % tiles, p0 = tile * kTile;
+          const int count = static_cast<int>(std::min<int64_t>(kTile, pixels - p0));
+          cs::backward_tile<scalar_t, scalar_t>(CpuExec{}, CpuPoseReduce{}, scatter, data, plan,
+                                                static_cast<int>(task / tiles), p0, count, static_cast<int>(tile),
+                                                static_cast<int>(tiles), g, sel, depth_tile.data(), field_tile.data(),
+                                                gd, gn, part);
+        }
+      });
+    });
+  }
+  return grads.finish(scale);
+}
+
+}  // namespace
+}  // namespace articu
+
+TORCH_LIBRARY_IMPL(articu, CPU, m) {
+  m.impl("geometric_consistency", &articu::geometric_consistency_cpu);
+  m.impl("_geometric_consistency_backward", &articu::geometric_consistency_backward_cpu);
+}

@@ -1,0 +1,154 @@
+// CUDA kernels of articu::geometric_consistency. Forward: one thread per (group,
+// pixel). Backward: one block per (target, tile of kThreads pixels), one thread per
+// pixel; pose gradients summed per block in a fixed order. The source field's
+// scattered gradient goes through int64 fixed-point atomics (deterministic, the
+// default) or float atomics (deterministic=False).
+#include "articu/consistency_host.h"
+#include "articu/geometric_consistency.h"
+#include "articu/ops.h"
+#include "cuda/launch.cuh"
+
+#include <ATen/Context.h>
+#include <ATen/Dispatch.h>
+#include <c10/cuda/CUDAGuard.h>
+#include <torch/library.h>
+
+namespace articu {
+namespace {
+
+namespace cs = consistency;
+namespace ph = photometric;
+
+struct CudaExec {
+  template <typename F>
+  __device__ void for_each(int n, F&& f) const {
+    for (int i = threadIdx.x; i < n; i += blockDim.x) f(i);
+  }
+  __device__ void sync() const { __syncthreads(); }
+};
+
+struct CudaPoseReduce {
+  template <typename T>
+  __device__ void operator()(const T (&acc)[ph::kPoseGrads], T* out) const {
+    cuda::block_sum_to<ph::kPoseGrads>(acc, out, /*accumulate=*/true);
+  }
+};
+
+struct FixedPointScatter {
+  unsigned long long* out;
+  const double* scale;
+  template <typename T>
+  __device__ void operator()(long idx, T value) const {
+    // Two's complement wraps, so unsigned addition sums signed values exactly.
+    if (out) atomicAdd(out + idx, static_cast<unsigned long long>(llrint(static_cast<double>(value) * *scale)));
+  }
+};
+
+template <typename scalar_t>
+struct FloatScatter {
+  scalar_t* out;
+  template <typename T>
+  __device__ void operator()(long idx, T value) const {
+    if (out) atomicAdd(out + idx, static_cast<scalar_t>(value));
+  }
+};
+
+template <typename scalar_t>
+__global__ void __launch_bounds__(cuda::kThreads) consistency_forward_kernel(cs::Data<scalar_t> d, ph::Plan plan,
+                                                                             scalar_t* loss, bool* valid,
+                                                                             int* selection) {
+  const long pixels = static_cast<long>(d.H) * d.W;
+  for (long i = blockIdx.x * static_cast<long>(blockDim.x) + threadIdx.x; i < pixels;
+       i += static_cast<long>(gridDim.x) * blockDim.x)
+    cs::forward_pixel<scalar_t, scalar_t>(d, plan, blockIdx.y, i, loss, valid, selection);
+}
+
+template <typename scalar_t, typename Scatter>
+__global__ void __launch_bounds__(cuda::kThreads) consistency_backward_kernel(
+    cs::Data<scalar_t> d, ph::Plan plan, int num_tiles, const scalar_t* grad_loss, const int* selection,
+    Scatter scatter, scalar_t* grad_depth, scalar_t* grad_normals, scalar_t* pose_partials) {
+  __shared__ scalar_t depth_tile[cuda::kThreads], field_tile[3 * cuda::kThreads];
+  const long pixels = static_cast<long>(d.H) * d.W, p0 = static_cast<long>(blockIdx.x) * cuda::kThreads;
+  const int count = static_cast<int>(pixels - p0 < cuda::kThreads ? pixels - p0 : cuda::kThreads);
+  cs::backward_tile<scalar_t, scalar_t>(CudaExec{}, CudaPoseReduce{}, scatter, d, plan, blockIdx.y, p0, count,
+                                        blockIdx.x, num_tiles, grad_loss, selection, depth_tile, field_tile,
+                                        grad_depth, grad_normals, pose_partials);
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> geometric_consistency_cuda(
+    int64_t kind, const at::Tensor& target_depth, const std::optional<at::Tensor>& target_normals,
+    const at::Tensor& source_field, const at::Tensor& contexts, const at::Tensor& src_T_tgt, const at::Tensor& K_src,
+    const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups,
+    const std::optional<at::Tensor>& target_mask, const std::optional<at::Tensor>& source_mask, double eps,
+    bool /*deterministic: the forward always is*/) {
+  const c10::cuda::CUDAGuard guard(target_depth.device());
+  const auto in = detail::consistency_inputs(kind, target_depth, target_normals, source_field, contexts, src_T_tgt,
+                                             K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask, eps);
+  auto [loss, valid, selection] = detail::empty_consistency_outputs(in);
+  if (loss.numel() == 0) return {loss, valid, selection};
+  TORCH_CHECK(in.plan.G <= 65535, "articu::geometric_consistency: at most 65535 groups per call on CUDA, got ",
+              in.plan.G);
+  const auto plan = detail::plan_view(in.plan);
+  const unsigned int blocks = std::min<int64_t>((in.H * in.W + cuda::kThreads - 1) / cuda::kThreads, 65535);
+  auto stream = at::cuda::getCurrentCUDAStream();
+  AT_DISPATCH_FLOATING_TYPES(in.target_depth.scalar_type(), "geometric_consistency_cuda", [&] {
+    consistency_forward_kernel<scalar_t><<<dim3(blocks, in.plan.G), cuda::kThreads, 0, stream>>>(
+        detail::consistency_data<scalar_t>(in), plan, loss.data_ptr<scalar_t>(), valid.data_ptr<bool>(),
+        selection.data_ptr<int>());
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  });
+  return {loss, valid, selection};
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> geometric_consistency_backward_cuda(
+    int64_t kind, const at::Tensor& grad_loss, const at::Tensor& selection, const at::Tensor& target_depth,
+    const std::optional<at::Tensor>& target_normals, const at::Tensor& source_field, const at::Tensor& contexts,
+    const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
+    const at::Tensor& groups, const std::optional<at::Tensor>& target_mask,
+    const std::optional<at::Tensor>& source_mask, double eps, bool deterministic, bool source_grad) {
+  const c10::cuda::CUDAGuard guard(target_depth.device());
+  const auto in = detail::consistency_backward_inputs(kind, grad_loss, selection, target_depth, target_normals,
+                                                      source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc,
+                                                      groups, target_mask, source_mask, eps);
+  const bool fixed_point = deterministic || at::globalContext().deterministicAlgorithms();
+  if (source_grad && !fixed_point)
+    at::globalContext().alertNotDeterministic("articu::geometric_consistency backward with deterministic=False");
+  const int64_t pixels = in.H * in.W;
+  const int tiles = static_cast<int>((pixels + cuda::kThreads - 1) / cuda::kThreads);
+  detail::ConsistencyGrads grads(in, tiles, source_grad, fixed_point);
+  const auto scale = fixed_point ? detail::fixed_point_scale(detail::consistency_scatter_bound(in))
+                                 : at::ones({}, in.target_depth.options().dtype(at::kDouble));
+  if (in.N * pixels > 0 && in.plan.C > 0) {
+    TORCH_CHECK(in.N <= 65535, "articu::geometric_consistency: at most 65535 targets per call on CUDA, got ", in.N);
+    const auto plan = detail::plan_view(in.plan);
+    auto stream = at::cuda::getCurrentCUDAStream();
+    AT_DISPATCH_FLOATING_TYPES(in.target_depth.scalar_type(), "geometric_consistency_backward_cuda", [&] {
+      const auto data = detail::consistency_data<scalar_t>(in);
+      scalar_t* gn = grads.normals.numel() ? grads.normals.data_ptr<scalar_t>() : nullptr;
+      const dim3 grid(tiles, in.N);
+      if (fixed_point) {
+        const FixedPointScatter scatter{
+            source_grad ? reinterpret_cast<unsigned long long*>(grads.source_fixed.data_ptr<int64_t>()) : nullptr,
+            scale.data_ptr<double>()};
+        consistency_backward_kernel<scalar_t><<<grid, cuda::kThreads, 0, stream>>>(
+            data, plan, tiles, in.grad_loss.data_ptr<scalar_t>(), in.selection.data_ptr<int>(), scatter,
+            grads.depth.data_ptr<scalar_t>(), gn, grads.partials.data_ptr<scalar_t>());
+      } else {
+        const FloatScatter<scalar_t> scatter{source_grad ? grads.source.data_ptr<scalar_t>() : nullptr};
+        consistency_backward_kernel<scalar_t><<<grid, cuda::kThreads, 0, stream>>>(
+            data, plan, tiles, in.grad_loss.data_ptr<scalar_t>(), in.selection.data_ptr<int>(), scatter,
+            grads.depth.data_ptr<scalar_t>(), gn, grads.partials.data_ptr<scalar_t>());
+      }
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    });
+  }
+  return grads.finish(scale);
+}
+
+}  // namespace
+}  // namespace articu
+
+TORCH_LIBRARY_IMPL(articu, CUDA, m) {
+  m.impl("geometric_consistency", &articu::geometric_consistency_cuda);
+  m.impl("_geometric_consistency_backward", &articu::geometric_consistency_backward_cuda);
+}

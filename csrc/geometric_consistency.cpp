@@ -1,0 +1,243 @@
+// articu::geometric_consistency: schema, argument checks, C++ autograd, C++ API of
+// the fused depth (SDC) and normal (SNC / PNC) consistency of context rows.
+#include "articu/checks.h"
+#include "articu/geometric_consistency.h"
+#include "articu/ops.h"
+
+#include <ATen/Context.h>
+#include <ATen/TensorOperators.h>
+#include <ATen/core/dispatch/Dispatcher.h>
+#include <ATen/ops/linalg_inv.h>
+#include <ATen/ops/tensor.h>
+#include <torch/autograd.h>
+#include <torch/library.h>
+
+namespace articu {
+namespace {
+
+constexpr const char* kOp = "articu::geometric_consistency";
+using Outputs = std::tuple<at::Tensor, at::Tensor, at::Tensor>;
+using Grads = std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor>;
+using OptTensor = std::optional<at::Tensor>;
+
+Outputs call_forward(int64_t kind, const at::Tensor& target_depth, const OptTensor& target_normals,
+                     const at::Tensor& source_field, const at::Tensor& contexts, const at::Tensor& src_T_tgt,
+                     const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
+                     const at::Tensor& groups, const OptTensor& target_mask, const OptTensor& source_mask, double eps,
+                     bool deterministic) {
+  static auto op = c10::Dispatcher::singleton()
+                       .findSchemaOrThrow("articu::geometric_consistency", "")
+                       .typed<Outputs(int64_t, const at::Tensor&, const OptTensor&, const at::Tensor&,
+                                      const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                                      const at::Tensor&, const at::Tensor&, const OptTensor&, const OptTensor&, double,
+                                      bool)>();
+  return op.call(kind, target_depth, target_normals, source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups,
+                 target_mask, source_mask, eps, deterministic);
+}
+
+Grads call_backward(int64_t kind, const at::Tensor& grad_loss, const at::Tensor& selection,
+                    const at::Tensor& target_depth, const OptTensor& target_normals, const at::Tensor& source_field,
+                    const at::Tensor& contexts, const at::Tensor& src_T_tgt, const at::Tensor& K_src,
+                    const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups,
+                    const OptTensor& target_mask, const OptTensor& source_mask, double eps, bool deterministic,
+                    bool source_grad) {
+  static auto op = c10::Dispatcher::singleton()
+                       .findSchemaOrThrow("articu::_geometric_consistency_backward", "")
+                       .typed<Grads(int64_t, const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                                    const OptTensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                                    const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                                    const OptTensor&, const OptTensor&, double, bool, bool)>();
+  return op.call(kind, grad_loss, selection, target_depth, target_normals, source_field, contexts, src_T_tgt, K_src,
+                 K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic, source_grad);
+}
+
+class GeometricConsistencyFunction : public torch::autograd::Function<GeometricConsistencyFunction> {
+ public:
+  static torch::autograd::variable_list forward(
+      torch::autograd::AutogradContext* ctx, int64_t kind, const at::Tensor& target_depth,
+      const OptTensor& target_normals, const at::Tensor& source_field, const at::Tensor& contexts,
+      const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
+      const at::Tensor& groups, const OptTensor& target_mask, const OptTensor& source_mask, double eps,
+      bool deterministic) {
+    for (const auto& [name, t] : {std::pair<const char*, const at::Tensor*>{"K_src", &K_src}, {"K_tgt_inv", &K_tgt_inv}})
+      TORCH_CHECK(!t->requires_grad(), kOp, ": argument '", name,
+                  "' requires grad, but intrinsics are data here; pass it detached");
+    at::AutoDispatchBelowADInplaceOrView guard;
+    auto [loss, valid, selection] = call_forward(kind, target_depth, target_normals, source_field, contexts,
+                                                 src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask,
+                                                 eps, deterministic);
+    ctx->save_for_backward({target_depth, source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups,
+                            selection});
+    ctx->saved_data["target_normals"] = target_normals;
+    ctx->saved_data["target_mask"] = target_mask;
+    ctx->saved_data["source_mask"] = source_mask;
+    ctx->saved_data["kind"] = kind;
+    ctx->saved_data["eps"] = eps;
+    ctx->saved_data["deterministic"] = deterministic;
+    ctx->mark_non_differentiable({valid, selection});
+    return {loss, valid, selection};
+  }
+
+  static torch::autograd::variable_list backward(torch::autograd::AutogradContext* ctx,
+                                                 torch::autograd::variable_list grads) {
+    torch::autograd::variable_list out(14);  // one per argument of forward
+    if (!grads[0].defined()) return out;
+    const auto s = ctx->get_saved_variables();
+    const auto normals = ctx->saved_data["target_normals"].toOptional<at::Tensor>();
+    // needs_input_grad counts tensor inputs only (a None optional is none): the edges
+    // are target_depth, [target_normals], source_field, contexts, src_T_tgt.
+    const int shift = normals.has_value() && normals->defined() ? 1 : 0;
+    const bool need_source = ctx->needs_input_grad(1 + shift);
+    auto [grad_depth, grad_normals, grad_source, grad_pose] = call_backward(
+        ctx->saved_data["kind"].toInt(), grads[0], s[8], s[0], normals, s[1], s[2], s[3], s[4], s[5], s[6], s[7],
+        ctx->saved_data["target_mask"].toOptional<at::Tensor>(), ctx->saved_data["source_mask"].toOptional<at::Tensor>(),
+        ctx->saved_data["eps"].toDouble(), ctx->saved_data["deterministic"].toBool(), need_source);
+    if (ctx->needs_input_grad(0)) out[1] = grad_depth;
+    if (shift && ctx->needs_input_grad(1)) out[2] = grad_normals;
+    if (need_source) out[3] = grad_source;
+    if (ctx->needs_input_grad(3 + shift)) out[5] = grad_pose;
+    return out;
+  }
+};
+
+Outputs geometric_consistency_autograd(int64_t kind, const at::Tensor& target_depth, const OptTensor& target_normals,
+                                       const at::Tensor& source_field, const at::Tensor& contexts,
+                                       const at::Tensor& src_T_tgt, const at::Tensor& K_src,
+                                       const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups,
+                                       const OptTensor& target_mask, const OptTensor& source_mask, double eps,
+                                       bool deterministic) {
+  auto out = GeometricConsistencyFunction::apply(kind, target_depth, target_normals, source_field, contexts,
+                                                 src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask,
+                                                 eps, deterministic);
+  return {out[0], out[1], out[2]};
+}
+
+}  // namespace
+
+namespace detail {
+
+ConsistencyInputs consistency_inputs(int64_t kind, const at::Tensor& target_depth, const OptTensor& target_normals,
+                                     const at::Tensor& source_field, const at::Tensor& contexts,
+                                     const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv,
+                                     const at::Tensor& mvrc, const at::Tensor& groups, const OptTensor& target_mask,
+                                     const OptTensor& source_mask, double eps) {
+  TORCH_CHECK(kind == consistency::kDepth || kind == consistency::kNormal, kOp,
+              ": argument 'kind' must be 0 (depth) or 1 (normal), got ", kind);
+  const bool normal = kind == consistency::kNormal;
+  TORCH_CHECK(target_depth.defined() && target_depth.dim() == 4 && target_depth.size(1) == 1, kOp,
+              ": argument 'target_depth' must have shape (N, 1, H, W), got ",
+              target_depth.defined() ? c10::str(target_depth.sizes()) : "undefined");
+  check_floating(kOp, "target_depth", target_depth, /*allow_reduced_precision=*/false);
+  const int64_t N = target_depth.size(0), H = target_depth.size(2), W = target_depth.size(3);
+  const int64_t ch = normal ? 3 : 1;
+  TORCH_CHECK(source_field.defined() && source_field.dim() == 4, kOp, ": argument '", normal ? "source_normals" : "source_depth",
+              "' must have shape (M, ", ch, ", H, W)");
+  const int64_t M = source_field.size(0);
+  check_arg(kOp, normal ? "source_normals" : "source_depth", source_field, {M, ch, H, W},
+            normal ? "(M, 3, H, W) with H, W of 'target_depth'" : "(M, 1, H, W) with H, W of 'target_depth'",
+            target_depth, "target_depth");
+  ConsistencyInputs in;
+  if (normal) {
+    TORCH_CHECK(target_normals.has_value() && target_normals->defined(), kOp,
+                ": the normal kind needs 'target_normals' (N, 3, H, W)");
+    check_arg(kOp, "target_normals", *target_normals, {N, 3, H, W}, "(N, 3, H, W) like 'target_depth'", target_depth,
+              "target_depth");
+    in.target_normals = target_normals->contiguous();
+  }
+  in.plan = build_context_plan(kOp, contexts, mvrc, groups, N, M, target_depth.device(), /*allow_automask=*/false);
+  const int64_t C = in.plan.C;
+  check_arg(kOp, "src_T_tgt", src_T_tgt, {C, 4, 4}, "(C, 4, 4), one per row of 'contexts'", target_depth,
+            "target_depth");
+  check_arg(kOp, "K_src", K_src, {C, 3, 3}, "(C, 3, 3), one per row of 'contexts'", target_depth, "target_depth");
+  check_arg(kOp, "K_tgt_inv", K_tgt_inv, {C, 3, 3}, "(C, 3, 3), one per row of 'contexts'", target_depth,
+            "target_depth");
+  TORCH_CHECK(eps >= 0, kOp, ": argument 'eps' must be >= 0, got ", eps);
+  check_index_range(kOp, source_field);
+  check_index_range(kOp, target_depth);
+  auto to_mask = [&](const OptTensor& m, const char* name, int64_t count, const char* count_name, const char* like) {
+    if (!m.has_value() || !m->defined()) return at::Tensor();
+    check_context_mask(kOp, name, *m, count, count_name, like, target_depth);
+    return m->ne(0).to(at::kByte).contiguous();
+  };
+  in.kind = static_cast<int>(kind);
+  in.target_depth = target_depth.contiguous();
+  in.source_field = source_field.contiguous();
+  in.src_T_tgt = src_T_tgt.contiguous();
+  in.K_src = K_src.contiguous();
+  in.K_tgt_inv = K_tgt_inv.contiguous();
+  in.target_mask = to_mask(target_mask, "target_mask", N, "N", "target_depth");
+  in.source_mask = to_mask(source_mask, "source_mask", M, "M", normal ? "source_normals" : "source_depth");
+  in.N = N;
+  in.M = M;
+  in.H = H;
+  in.W = W;
+  in.eps = eps;
+  return in;
+}
+
+ConsistencyInputs consistency_backward_inputs(int64_t kind, const at::Tensor& grad_loss, const at::Tensor& selection,
+                                              const at::Tensor& target_depth, const OptTensor& target_normals,
+                                              const at::Tensor& source_field, const at::Tensor& contexts,
+                                              const at::Tensor& src_T_tgt, const at::Tensor& K_src,
+                                              const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
+                                              const at::Tensor& groups, const OptTensor& target_mask,
+                                              const OptTensor& source_mask, double eps) {
+  auto in = consistency_inputs(kind, target_depth, target_normals, source_field, contexts, src_T_tgt, K_src, K_tgt_inv,
+                               mvrc, groups, target_mask, source_mask, eps);
+  const int64_t G = in.plan.G;
+  TORCH_CHECK(grad_loss.sizes() == at::IntArrayRef({G, 1, in.H, in.W}), kOp,
+              "_backward: 'grad_loss' must have shape (G, 1, H, W), got ", grad_loss.sizes());
+  TORCH_CHECK(selection.sizes() == at::IntArrayRef({G, 1, in.H, in.W}) && selection.scalar_type() == at::kInt, kOp,
+              "_backward: 'selection' must be int32 of shape (G, 1, H, W) (the forward's third output)");
+  in.grad_loss = grad_loss.to(target_depth.scalar_type()).contiguous();
+  in.selection = selection.contiguous();
+  return in;
+}
+
+at::Tensor consistency_scatter_bound(const ConsistencyInputs& in) {
+  // Every candidate sends at most |G| * bound to the source field in all (bilinear
+  // weights sum to 1), an MVRC row twice: bound = max |K_src^-1 [u v 1]| over the image
+  // corners for depth (|dz~/dD_s| <= |r3| |K^-1 q|), 2 max(1, |N_t|) for normals
+  // (|dL/dS| <= |N_t| / |S| with |S| > 1/2).
+  const auto opts = in.target_depth.options().dtype(at::kDouble);
+  at::Tensor bound;
+  if (in.kind == consistency::kDepth) {
+    const double w = static_cast<double>(in.W - 1), h = static_cast<double>(in.H - 1);
+    const auto corners = at::tensor({0.0, w, 0.0, w, 0.0, 0.0, h, h, 1.0, 1.0, 1.0, 1.0}, opts).view({3, 4});
+    bound = at::linalg_inv(in.K_src.to(at::kDouble)).matmul(corners).norm(2, {1}).max();
+  } else {
+    bound = 2 * in.target_normals.to(at::kDouble).norm(2, {1}).max().clamp_min(1.0);
+  }
+  return 2 * bound * in.grad_loss.to(at::kDouble).abs().sum();
+}
+
+}  // namespace detail
+
+Outputs geometric_consistency(int64_t kind, const at::Tensor& target_depth, const OptTensor& target_normals,
+                              const at::Tensor& source_field, const at::Tensor& contexts, const at::Tensor& src_T_tgt,
+                              const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
+                              const at::Tensor& groups, const OptTensor& target_mask, const OptTensor& source_mask,
+                              double eps, bool deterministic) {
+  return call_forward(kind, target_depth, target_normals, source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc,
+                      groups, target_mask, source_mask, eps, deterministic);
+}
+
+}  // namespace articu
+
+TORCH_LIBRARY_FRAGMENT(articu, m) {
+  m.def(
+      "geometric_consistency(int kind, Tensor target_depth, Tensor? target_normals, Tensor source_field, "
+      "Tensor contexts, Tensor src_T_tgt, Tensor K_src, Tensor K_tgt_inv, Tensor mvrc, Tensor groups, "
+      "Tensor? target_mask=None, Tensor? source_mask=None, float eps=1e-3, bool deterministic=True) "
+      "-> (Tensor loss, Tensor valid, Tensor selection)");
+  m.def(
+      "_geometric_consistency_backward(int kind, Tensor grad_loss, Tensor selection, Tensor target_depth, "
+      "Tensor? target_normals, Tensor source_field, Tensor contexts, Tensor src_T_tgt, Tensor K_src, "
+      "Tensor K_tgt_inv, Tensor mvrc, Tensor groups, Tensor? target_mask, Tensor? source_mask, float eps, "
+      "bool deterministic, bool source_grad) "
+      "-> (Tensor grad_target_depth, Tensor grad_target_normals, Tensor grad_source_field, Tensor grad_src_T_tgt)");
+}
+
+TORCH_LIBRARY_IMPL(articu, Autograd, m) {
+  m.impl("geometric_consistency", &articu::geometric_consistency_autograd);
+}

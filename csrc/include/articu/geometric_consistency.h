@@ -1,0 +1,383 @@
+// articu::geometric_consistency: per-pixel maths of the depth (SDC) and normal
+// (SNC / PNC) consistency of context rows, shared by the CPU and CUDA backends.
+// The rows, groups and MVRC pairs are the photometric op's (photometric::Plan).
+//
+// Each candidate compares a value sampled from the source at p' with the target's
+// value at p (or, for an MVRC row, two sampled values):
+//   depth:  the source depth lifted with K_src^-1, moved into the target camera by
+//           tgt_T_src = src_T_tgt^-1, its z sampled bilinearly:
+//           z~ = sum_k w_k r3 . (D_s(q_k) K_src^-1 q_k - t)   (r3: 3rd column of R)
+//           error |D_t - z~|.
+//   normal: the source normals sampled bilinearly, renormalised, rotated back:
+//           n~ = R^T S / |S|,  S = sum_k w_k N_s(q_k);  error 1 - |N_t . n~|.
+// A candidate is invalid where the warp is (context.h), where a tap of positive
+// weight has an unusable depth / undefined normal (|n|^2 <= 1/4), where |S|^2 <= 1/4,
+// or where the target normal is undefined.
+#pragma once
+
+#include "articu/context.h"
+#include "articu/geometry.h"
+#include "articu/photometric_loss.h"
+#include "articu/reproject.h"
+
+namespace articu {
+namespace consistency {
+
+using photometric::Plan;
+using photometric::kMin;
+using photometric::kPoseGrads;
+
+enum Kind : int { kDepth = 0, kNormal = 1 };
+
+// |n|^2 above which a normal counts as defined (undefined normals are zero).
+constexpr double kDefinedNormalSq = 0.25;
+
+template <typename scalar_t>
+struct Data {
+  const scalar_t* target_depth;   // (N, 1, H, W)
+  const scalar_t* target_field;   // (N, ch, H, W): the depth again, or the normals
+  const scalar_t* source_field;   // (M, ch, H, W)
+  const scalar_t* src_T_tgt;      // (C, 4, 4)
+  const scalar_t* K_src;          // (C, 3, 3)
+  const scalar_t* K_tgt_inv;      // (C, 3, 3)
+  const unsigned char* target_mask;  // (N, H, W) or null
+  const unsigned char* source_mask;  // (M, H, W) or null
+  int H, W, kind;
+  scalar_t eps;
+  ARTICU_HD int channels() const { return kind == kDepth ? 1 : 3; }
+};
+
+template <typename acc_t>
+struct Value {
+  Vec3<acc_t> v;  // depth in v.x
+  bool valid;
+};
+
+template <typename acc_t>
+ARTICU_HD bool defined_normal(Vec3<acc_t> n) {
+  return dot(n, n) > acc_t(kDefinedNormalSq);
+}
+
+template <typename scalar_t, typename acc_t>
+ARTICU_HD Vec3<acc_t> load3(const scalar_t* field, long plane, long idx) {
+  return {static_cast<acc_t>(field[idx]), static_cast<acc_t>(field[plane + idx]),
+          static_cast<acc_t>(field[2 * plane + idx])};
+}
+
+// The target's own value at (x, y).
+template <typename scalar_t, typename acc_t>
+ARTICU_HD Value<acc_t> target_value(const Data<scalar_t>& d, int n, int x, int y) {
+  const long plane = static_cast<long>(d.H) * d.W, idx = static_cast<long>(y) * d.W + x;
+  Value<acc_t> t;
+  if (d.kind == kDepth) {
+    const acc_t depth = static_cast<acc_t>(d.target_depth[n * plane + idx]);
+    t.valid = usable_depth(depth);
+    t.v = {t.valid ? depth : acc_t(0), acc_t(0), acc_t(0)};
+  } else {
+    t.v = load3<scalar_t, acc_t>(d.target_field + n * 3 * plane, plane, idx);
+    t.valid = defined_normal(t.v);
+    if (!t.valid) t.v = {0, 0, 0};
+  }
+  return t;
+}
+
+template <typename acc_t>
+ARTICU_HD void invert3x3(const acc_t* m, acc_t* inv) {
+  const acc_t c00 = m[4] * m[8] - m[5] * m[7], c01 = m[5] * m[6] - m[3] * m[8], c02 = m[3] * m[7] - m[4] * m[6];
+  const acc_t r = acc_t(1) / (m[0] * c00 + m[1] * c01 + m[2] * c02);
+  inv[0] = c00 * r;
+  inv[1] = (m[2] * m[7] - m[1] * m[8]) * r;
+  inv[2] = (m[1] * m[5] - m[2] * m[4]) * r;
+  inv[3] = c01 * r;
+  inv[4] = (m[0] * m[8] - m[2] * m[6]) * r;
+  inv[5] = (m[2] * m[3] - m[0] * m[5]) * r;
+  inv[6] = c02 * r;
+  inv[7] = (m[1] * m[6] - m[0] * m[7]) * r;
+  inv[8] = (m[0] * m[4] - m[1] * m[3]) * r;
+}
+
+// Everything the backward of a sampled value needs.
+template <typename acc_t>
+struct Sample {
+  context::Projection<acc_t> p;
+  BilinearTaps<acc_t> taps;
+  Value<acc_t> value;
+  acc_t tap[4][3];     // per tap: depth: zeta = r3 . (Y - t) in [0]; normal: N_s in [0..2]
+  acc_t Ks_inv[9];     // depth only
+  Vec3<acc_t> unit;    // normal only: S / |S|
+  acc_t inv_norm;      // normal only: 1 / |S|
+};
+
+// Samples context k's source value at target pixel (x, y).
+template <typename scalar_t, typename acc_t>
+ARTICU_HD void sample_context(const Data<scalar_t>& d, const Plan& plan, int k, int x, int y, Sample<acc_t>& s) {
+  const int src = plan.ctx_source[k];
+  context::project<acc_t>(d, k, plan.ctx_target[k], src, x, y, s.p);
+  s.value.valid = s.p.valid;
+  s.value.v = {0, 0, 0};
+  if (!s.p.valid) return;
+  s.taps = bilinear_taps(s.p.u, s.p.v);
+  const long plane = static_cast<long>(d.H) * d.W;
+  const scalar_t* field = d.source_field + static_cast<long>(src) * d.channels() * plane;
+  const acc_t* T = s.p.T;
+  if (d.kind == kDepth) invert3x3(s.p.Ks, s.Ks_inv);
+  // Taps inside the image keep their value even at zero weight: the weight's
+  // derivative still reads it (grid_sample's convention). Unusable values read as
+  // depth 0 / the zero normal, and invalidate the sample where their weight is positive.
+  Vec3<acc_t> sum{0, 0, 0};
+  for (int dy = 0; dy < 2; ++dy)
+    for (int dx = 0; dx < 2; ++dx) {
+      acc_t* q = s.tap[dy * 2 + dx];
+      q[0] = q[1] = q[2] = acc_t(0);
+      const acc_t w = s.taps.weight(dx, dy);
+      const int tx = s.taps.x0 + dx, ty = s.taps.y0 + dy;
+      if (tx < 0 || ty < 0 || tx >= d.W || ty >= d.H) continue;
+      const long idx = static_cast<long>(ty) * d.W + tx;
+      bool usable;
+      if (d.kind == kDepth) {
+        const acc_t depth = static_cast<acc_t>(field[idx]);
+        usable = usable_depth(depth);
+        const Vec3<acc_t> Y = (usable ? depth : acc_t(0)) * pixel_ray(s.Ks_inv, acc_t(tx), acc_t(ty));
+        q[0] = T[2] * (Y.x - T[3]) + T[6] * (Y.y - T[7]) + T[10] * (Y.z - T[11]);
+      } else {
+        const Vec3<acc_t> n = load3<scalar_t, acc_t>(field, plane, idx);
+        usable = defined_normal(n);
+        if (usable) q[0] = n.x, q[1] = n.y, q[2] = n.z;
+      }
+      if (!(w > acc_t(0))) continue;
+      if (!usable) s.value.valid = false;
+      sum = sum + w * Vec3<acc_t>{q[0], q[1], q[2]};
+    }
+  if (!s.value.valid) return;
+  if (d.kind == kDepth) {
+    s.value.v = sum;
+    return;
+  }
+  const acc_t sq = dot(sum, sum);
+  if (!(sq > acc_t(kDefinedNormalSq))) {
+    s.value.valid = false;
+    return;
+  }
+  s.inv_norm = acc_t(1) / sqrt(sq);
+  s.unit = s.inv_norm * sum;
+  s.value.v = matvec3_t(T, 4, s.unit);  // R^T S / |S|
+}
+
+// Error of the pair (a sampled value, b the target's or a second sampled value).
+template <typename acc_t>
+ARTICU_HD acc_t pair_error(int kind, const Vec3<acc_t>& a, const Vec3<acc_t>& b) {
+  return kind == kDepth ? fabs(b.x - a.x) : acc_t(1) - fabs(dot(a, b));
+}
+
+// d error / d a and d error / d b, times G (torch's sign convention: sign(0) = 0).
+template <typename acc_t>
+ARTICU_HD void pair_error_vjp(int kind, const Vec3<acc_t>& a, const Vec3<acc_t>& b, acc_t G, Vec3<acc_t>& ga,
+                              Vec3<acc_t>& gb) {
+  if (kind == kDepth) {
+    const acc_t s = G * photometric::sign_of(b.x - a.x);
+    ga = {-s, 0, 0};
+    gb = {s, 0, 0};
+  } else {
+    const acc_t s = -G * photometric::sign_of(dot(a, b));
+    ga = s * b;
+    gb = s * a;
+  }
+}
+
+// Chains dL/d(sampled value of context k) into dL/dD_t (returned, through p'),
+// dL/dT_k (pose_grad, top 3x4) and the source field (scatter(index, value)).
+template <typename scalar_t, typename acc_t, typename Scatter>
+ARTICU_HD acc_t sample_backward(const Data<scalar_t>& d, const Plan& plan, int k, int x, int y, Vec3<acc_t> g,
+                                acc_t pose_grad[kPoseGrads], const Scatter& scatter) {
+  if (g.x == acc_t(0) && g.y == acc_t(0) && g.z == acc_t(0)) return acc_t(0);
+  Sample<acc_t> s;
+  sample_context<scalar_t, acc_t>(d, plan, k, x, y, s);
+  if (!s.value.valid) return acc_t(0);
+  const acc_t* T = s.p.T;
+  const long plane = static_cast<long>(d.H) * d.W;
+  const long field_base = static_cast<long>(plan.ctx_source[k]) * d.channels() * plane;
+  // Gradient w.r.t. the interpolated quantity (z~, or S) before the interpolation.
+  Vec3<acc_t> g_sum;
+  if (d.kind == kDepth) {
+    g_sum = {g.x, 0, 0};
+    // z~ = sum_k w_k r3 . (Y_k - t): r3 = (T[2], T[6], T[10]), t = (T[3], T[7], T[11]).
+    Vec3<acc_t> Ybar{0, 0, 0};
+    for (int dy = 0; dy < 2; ++dy)
+      for (int dx = 0; dx < 2; ++dx) {
+        const acc_t w = s.taps.weight(dx, dy);
+        if (!(w > acc_t(0))) continue;
+        const int tx = s.taps.x0 + dx, ty = s.taps.y0 + dy;
+        const acc_t depth = static_cast<acc_t>(d.source_field[field_base + static_cast<long>(ty) * d.W + tx]);
+        Ybar = Ybar + (w * depth) * pixel_ray(s.Ks_inv, acc_t(tx), acc_t(ty));  // usable: the sample is valid
+      }
+    const acc_t wsum = acc_t(1);  // a valid sample has all of its weight inside the image
+    pose_grad[2] += g.x * (Ybar.x - wsum * T[3]);
+    pose_grad[6] += g.x * (Ybar.y - wsum * T[7]);
+    pose_grad[10] += g.x * (Ybar.z - wsum * T[11]);
+    pose_grad[3] -= g.x * T[2];
+    pose_grad[7] -= g.x * T[6];
+    pose_grad[11] -= g.x * T[10];
+  } else {
+    // n~ = R^T u, u = S/|S|: dL/dR_ji = g_i u_j; dL/du = R g; dL/dS = (I - u u^T) R g / |S|.
+    const Vec3<acc_t> gu = matvec3(T, 4, g);
+    const acc_t along = dot(gu, s.unit);
+    g_sum = s.inv_norm * (gu - along * s.unit);
+    const acc_t u[3] = {s.unit.x, s.unit.y, s.unit.z}, gv[3] = {g.x, g.y, g.z};
+    for (int j = 0; j < 3; ++j)
+      for (int i = 0; i < 3; ++i) pose_grad[j * 4 + i] += gv[i] * u[j];
+  }
+  acc_t grad_u = 0, grad_v = 0;
+  for (int dy = 0; dy < 2; ++dy)
+    for (int dx = 0; dx < 2; ++dx) {
+      const acc_t w = s.taps.weight(dx, dy);
+      const int tx = s.taps.x0 + dx, ty = s.taps.y0 + dy;
+      if (tx < 0 || ty < 0 || tx >= d.W || ty >= d.H) continue;
+      const acc_t* q = s.tap[dy * 2 + dx];
+      acc_t dw_du, dw_dv;
+      context::tap_weight_grads(s.taps, dx, dy, dw_du, dw_dv);
+      const acc_t gq = g_sum.x * q[0] + g_sum.y * q[1] + g_sum.z * q[2];
+      grad_u += dw_du * gq;
+      grad_v += dw_dv * gq;
+      if (!(w > acc_t(0))) continue;
+      const long idx = field_base + static_cast<long>(ty) * d.W + tx;
+      if (d.kind == kDepth) {
+        // d zeta / d D_s = r3 . K_src^-1 q
+        const Vec3<acc_t> ray = pixel_ray(s.Ks_inv, acc_t(tx), acc_t(ty));
+        scatter(idx, w * g_sum.x * (T[2] * ray.x + T[6] * ray.y + T[10] * ray.z));
+      } else {
+        scatter(idx, w * g_sum.x);
+        scatter(idx + plane, w * g_sum.y);
+        scatter(idx + 2 * plane, w * g_sum.z);
+      }
+    }
+  acc_t params[kReprojectNumParamGrads];
+  for (int i = 0; i < kReprojectNumParamGrads; ++i) params[i] = 0;
+  const acc_t gd = reproject_backward_pixel<acc_t>(s.p.r, grad_u, grad_v, acc_t(0), T, s.p.Ks, x, y, params);
+  for (int i = 0; i < kPoseGrads; ++i) pose_grad[i] += params[kReprojectGradPose + i];
+  return gd;
+}
+
+// Candidate `member` of a group at (x, y): its error and validity.
+template <typename scalar_t, typename acc_t>
+ARTICU_HD bool candidate_error(const Data<scalar_t>& d, const Plan& plan, int member, int n, int x, int y,
+                               acc_t& error) {
+  Sample<acc_t> a;
+  Value<acc_t> b;
+  if (member >= 0) {
+    sample_context<scalar_t, acc_t>(d, plan, member, x, y, a);
+    b = target_value<scalar_t, acc_t>(d, n, x, y);
+  } else {
+    const int row = -(member + 1);
+    Sample<acc_t> second;
+    sample_context<scalar_t, acc_t>(d, plan, plan.mvrc_a[row], x, y, a);
+    sample_context<scalar_t, acc_t>(d, plan, plan.mvrc_b[row], x, y, second);
+    b = second.value;
+  }
+  if (!a.value.valid || !b.valid) return false;
+  error = pair_error(d.kind, a.value.v, b.v);
+  return true;
+}
+
+// Forward of group g at pixel index i (y * W + x): loss, valid, selection
+// (min groups: winning member in group order or -1; mean groups: valid count).
+template <typename scalar_t, typename acc_t>
+ARTICU_HD void forward_pixel(const Data<scalar_t>& d, const Plan& plan, int g, long i, scalar_t* loss, bool* valid,
+                             int* selection) {
+  const int x = static_cast<int>(i % d.W), y = static_cast<int>(i / d.W);
+  const int n = plan.group_target[g], first = plan.group_offsets[g], last = plan.group_offsets[g + 1];
+  const bool is_min = plan.group_reduce[g] == kMin;
+  acc_t best = acc_t(INFINITY), sum = 0;
+  int best_member = -1, count = 0;
+  for (int j = first; j < last; ++j) {
+    acc_t e;
+    if (!candidate_error<scalar_t, acc_t>(d, plan, plan.group_members[j], n, x, y, e)) continue;
+    if (is_min) {
+      if (e < best) best = e, best_member = j - first;
+    } else {
+      sum += e;
+      ++count;
+    }
+  }
+  bool ok = is_min ? best_member >= 0 : count > 0;
+  const long plane = static_cast<long>(d.H) * d.W;
+  if (d.target_mask && d.target_mask[n * plane + i] == 0) ok = false;
+  const long out = g * plane + i;
+  loss[out] = static_cast<scalar_t>(ok ? (is_min ? best : sum / acc_t(count)) : acc_t(0));
+  valid[out] = ok;
+  selection[out] = is_min ? (ok ? best_member : -1) : (ok ? count : 0);
+}
+
+// Backward of every group of target n over the pixels [p0, p0 + count) of one tile
+// (thread i of the executor owns pixel p0 + i). Gathers dL/dD_t and dL/dN_t per
+// pixel; dL/dT of each context goes to pose_partials[(k * num_tiles + tile) * 12]
+// through reduce_pose (each slot written by this tile only: fixed order); the
+// source field receives scatter(index, value).
+ARTICU_EXEC_TEMPLATE
+template <typename scalar_t, typename acc_t, typename Exec, typename ReducePose, typename Scatter>
+ARTICU_HD void backward_tile(const Exec& ex, const ReducePose& reduce_pose, const Scatter& scatter,
+                             const Data<scalar_t>& d, const Plan& plan, int n, long p0, int count, int tile,
+                             int num_tiles, const scalar_t* grad_loss, const int* selection, acc_t* grad_depth_tile,
+                             acc_t* grad_field_tile, scalar_t* grad_depth, scalar_t* grad_field,
+                             acc_t* pose_partials) {
+  const long plane = static_cast<long>(d.H) * d.W;
+  const int ch = d.channels();
+  ex.for_each(count, [&](int i) {
+    grad_depth_tile[i] = 0;
+    for (int c = 0; c < ch; ++c) grad_field_tile[c * count + i] = 0;
+  });
+  for (int gi = plan.target_offsets[n]; gi < plan.target_offsets[n + 1]; ++gi) {
+    const int g = plan.target_groups[gi];
+    const bool is_min = plan.group_reduce[g] == kMin;
+    const int first = plan.group_offsets[g], last = plan.group_offsets[g + 1];
+    for (int j = first; j < last; ++j) {
+      const int member = plan.group_members[j];
+      const int ctx_a = member >= 0 ? member : plan.mvrc_a[-(member + 1)];
+      const int ctx_b = member >= 0 ? -1 : plan.mvrc_b[-(member + 1)];
+      acc_t pose_a[kPoseGrads], pose_b[kPoseGrads];
+      for (int q = 0; q < kPoseGrads; ++q) pose_a[q] = pose_b[q] = 0;
+      ex.for_each(count, [&](int i) {
+        const long pix = p0 + i, out = g * plane + pix;
+        const int sel = selection[out];
+        const acc_t up = static_cast<acc_t>(grad_loss[out]);
+        if (up == acc_t(0) || (is_min ? sel != j - first : sel <= 0)) return;
+        const int x = static_cast<int>(pix % d.W), y = static_cast<int>(pix / d.W);
+        Sample<acc_t> a, second;
+        Value<acc_t> b;
+        sample_context<scalar_t, acc_t>(d, plan, ctx_a, x, y, a);
+        if (ctx_b >= 0) {
+          sample_context<scalar_t, acc_t>(d, plan, ctx_b, x, y, second);
+          b = second.value;
+        } else {
+          b = target_value<scalar_t, acc_t>(d, n, x, y);
+        }
+        if (!a.value.valid || !b.valid) return;  // mean groups: this candidate did not count
+        const acc_t G = is_min ? up : up / acc_t(sel);
+        Vec3<acc_t> ga, gb;
+        pair_error_vjp(d.kind, a.value.v, b.v, G, ga, gb);
+        acc_t gd = sample_backward<scalar_t, acc_t>(d, plan, ctx_a, x, y, ga, pose_a, scatter);
+        if (ctx_b >= 0) {
+          gd += sample_backward<scalar_t, acc_t>(d, plan, ctx_b, x, y, gb, pose_b, scatter);
+        } else if (d.kind == kDepth) {
+          gd += gb.x;  // the target depth compared directly
+        } else {
+          grad_field_tile[i] += gb.x;
+          grad_field_tile[count + i] += gb.y;
+          grad_field_tile[2 * count + i] += gb.z;
+        }
+        grad_depth_tile[i] += gd;
+      });
+      reduce_pose(pose_a, pose_partials + (static_cast<long>(ctx_a) * num_tiles + tile) * kPoseGrads);
+      if (ctx_b >= 0) reduce_pose(pose_b, pose_partials + (static_cast<long>(ctx_b) * num_tiles + tile) * kPoseGrads);
+    }
+  }
+  ex.sync();
+  ex.for_each(count, [&](int i) {
+    grad_depth[n * plane + p0 + i] = static_cast<scalar_t>(grad_depth_tile[i]);
+    if (grad_field && d.kind == kNormal)
+      for (int c = 0; c < 3; ++c)
+        grad_field[(static_cast<long>(n) * 3 + c) * plane + p0 + i] = static_cast<scalar_t>(grad_field_tile[c * count + i]);
+  });
+}
+
+}  // namespace consistency
+}  // namespace articu

@@ -1,0 +1,283 @@
+"""articu::geometric_consistency (SDC, SNC / PNC) against the whole-image grid_sample
+reference, exact planar scenes, gradcheck, degenerate and bad input, determinism."""
+import math
+
+import pytest
+import torch
+
+import articu_ops
+from articu_ops import reference
+from geometry_cases import rotation
+from photometric_cases import ring_scene, smooth_field, stack_rigs
+
+OPTIONS = {
+    "min+mean": dict(mvrc=False),
+    "mvrc": dict(mvrc=True),
+    "masks": dict(mvrc=True, with_masks=True),
+}
+
+
+def consistency_scene(kind, n_cams=4, H=10, W=14, seed=0, dtype=torch.float64, device="cpu", grad=True, **opts):
+    """The photometric ring scene with depth and normal maps for every pool image: the
+    targets' depth at t, smooth random depths for the other slots."""
+    args = ring_scene(n_cams=n_cams, H=H, W=W, seed=seed, automask=False, **opts)
+    g = torch.Generator().manual_seed(seed + 100)
+    M = args["source_images"].shape[0]
+    pool_depth = smooth_field(M, 1, H, W, g, 2.0, 60.0)
+    pool_depth[n_cams:2 * n_cams] = args["target_depth"]
+    K_inv = args["K_tgt_inv"][:1].expand(M, 3, 3)  # one camera model on the ring
+    out = dict(contexts=args["contexts"], src_T_tgt=args["src_T_tgt"], K_src=args["K_src"],
+               K_tgt_inv=args["K_tgt_inv"], groups=args["groups"], target_depth=args["target_depth"])
+    if "target_mask" in args:
+        out["target_mask"], out["source_mask"] = args["target_mask"], args["source_mask"]
+    if kind == "depth":
+        out["source_depth"] = pool_depth
+        out["mvrc"] = args["mvrc"]
+    else:
+        out["source_normals"] = reference.depth_to_normals(pool_depth, K_inv)
+        out["target_normals"] = reference.depth_to_normals(args["target_depth"], K_inv[:n_cams])
+        out["mvrc"] = args["mvrc"]
+    for k, v in out.items():
+        v = v.to(device)
+        if v.is_floating_point():
+            v = v.to(dtype)
+        if grad and k in ("target_depth", "src_T_tgt", "source_depth", "source_normals", "target_normals"):
+            v = v.clone().requires_grad_()
+        out[k] = v
+    return out
+
+
+def run(kind, fn_module, args):
+    fn = getattr(fn_module, f"{kind}_consistency")
+    return fn(**args)
+
+
+DIFF = {"depth": ("target_depth", "source_depth", "src_T_tgt"),
+        "normal": ("target_depth", "target_normals", "source_normals", "src_T_tgt")}
+
+
+def grads(kind, fn_module, args, weights):
+    loss = run(kind, fn_module, args)[0]
+    return torch.autograd.grad((loss * weights).sum(), [args[k] for k in DIFF[kind]])
+
+
+@pytest.mark.parametrize("kind", ["depth", "normal"])
+@pytest.mark.parametrize("option", list(OPTIONS))
+def test_matches_reference_float64(device, kind, option):
+    args = consistency_scene(kind, device=device, **OPTIONS[option])
+    got, want = run(kind, articu_ops, args), run(kind, reference, args)
+    assert got[1].any() and (got[0] > 0).any()
+    torch.testing.assert_close(got[0], want[0], atol=1e-11, rtol=1e-12)
+    assert torch.equal(got[1], want[1]) and torch.equal(got[2], want[2])
+    w = torch.randn_like(got[0])
+    for name, a, b in zip(DIFF[kind], grads(kind, articu_ops, args, w), grads(kind, reference, args, w)):
+        assert b.abs().sum() > 0, name
+        torch.testing.assert_close(a, b, atol=1e-10, rtol=1e-8, msg=lambda m: f"{name}: {m}")
+
+
+@pytest.mark.parametrize("kind", ["depth", "normal"])
+@pytest.mark.parametrize("option", list(OPTIONS))
+def test_gradcheck(device, kind, option):
+    scenes = [consistency_scene(kind, n_cams=3, H=5, W=7, seed=s, device=device, grad=False, **OPTIONS[option])
+              for s in (0, 1)]
+    # Several rigs in one call: offset the second scene's rows.
+    a, b = scenes
+    n, m, c, g = (a["target_depth"].shape[0], a["source_depth" if kind == "depth" else "source_normals"].shape[0],
+                  a["contexts"].shape[0], a["groups"].shape[0])
+    args = {}
+    for k in a:
+        if k == "contexts":
+            args[k] = torch.cat([a[k], b[k] + torch.tensor([n, m, g], device=device)])
+        elif k == "mvrc":
+            args[k] = torch.cat([a[k], b[k] + torch.tensor([c, c, g], device=device)])
+        else:
+            args[k] = torch.cat([a[k], b[k]])
+    names = DIFF[kind]
+
+    def fn(*xs):
+        return run(kind, articu_ops, {**args, **dict(zip(names, xs))})[0]
+
+    inputs = tuple(args[k].clone().requires_grad_() for k in names)
+    assert fn(*inputs).ne(0).any()
+    assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-6, rtol=1e-4)
+
+
+def test_float32_matches_reference(device):
+    for kind in ("depth", "normal"):
+        args = consistency_scene(kind, n_cams=6, H=40, W=56, seed=3, dtype=torch.float32, device=device)
+        got, want = run(kind, articu_ops, args), run(kind, reference, args)
+        both = got[1] & want[1]
+        assert both.float().mean() > 0.2 and (got[1] ^ want[1]).float().mean() < 1e-3
+        torch.testing.assert_close(got[0][both], want[0][both], atol=2e-4 if kind == "depth" else 2e-5, rtol=1e-4)
+
+
+# ---- exact planar scenes ----------------------------------------------------------
+
+def plane_cameras(H=24, W=32, dtype=torch.float64):
+    """Two 100 deg cameras 0.6 m apart, the second yawed 20 deg and pitched 5 deg."""
+    f = (W / 2) / math.tan(math.radians(50))
+    K = torch.tensor([[f, 0, (W - 1) / 2 + 0.3], [0, f, (H - 1) / 2 + 0.2], [0, 0, 1]], dtype=dtype)
+    src_T_tgt = torch.eye(4, dtype=dtype)
+    src_T_tgt[:3, :3] = rotation(torch.tensor([[0.09, math.radians(20), 0.02]], dtype=dtype))[0]
+    src_T_tgt[:3, 3] = torch.tensor([-0.6, 0.05, 0.1], dtype=dtype)
+    return K, src_T_tgt
+
+
+def plane_depth(K, cam_T_world, normal, offset, H, W):
+    """z-depth of the plane {X: normal . X = offset} (world frame) seen by a camera."""
+    rays = torch.einsum("ij,jhw->ihw", torch.linalg.inv(K), reference.pixel_grid(H, W, K.dtype, K.device))
+    world_T_cam = torch.linalg.inv(cam_T_world)
+    R, c = world_T_cam[:3, :3], world_T_cam[:3, 3]
+    dirs = torch.einsum("ij,jhw->ihw", R, rays)                        # ray directions (z = 1 in the camera)
+    s = (offset - normal @ c) / torch.einsum("i,ihw->hw", normal, dirs)
+    return s[None, None]                                               # z-depth = s (rays have z = 1)
+
+
+def two_view_plane(normal, offset, H=24, W=32):
+    K, src_T_tgt = plane_cameras(H, W)
+    world_T_tgt = torch.eye(4, dtype=torch.float64)
+    d_tgt = plane_depth(K, torch.eye(4, dtype=torch.float64), normal, offset, H, W)
+    d_src = plane_depth(K, src_T_tgt @ torch.linalg.inv(world_T_tgt), normal, offset, H, W)
+    rows = dict(contexts=torch.tensor([[0, 0, 0]]), src_T_tgt=src_T_tgt[None], K_src=K[None],
+                K_tgt_inv=torch.linalg.inv(K)[None], groups=torch.tensor([[0, 0, 0]]))
+    return K, d_tgt, d_src, rows
+
+
+def test_sdc_zero_on_true_plane_and_positive_when_perturbed():
+    # A plane fronto-parallel to the target at 7 m: its target-frame z is 7 everywhere,
+    # so the bilinear sample of the lifted source depth is exact.
+    K, d_tgt, d_src, rows = two_view_plane(torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64), 7.0)
+    loss, valid, _ = articu_ops.depth_consistency(d_tgt, d_src, **rows)
+    assert valid.float().mean() > 0.3
+    assert loss[valid].abs().max() < 1e-9
+    wrong_depth = articu_ops.depth_consistency(d_tgt * 1.05, d_src, **rows)
+    assert wrong_depth[0][wrong_depth[1]].mean() > 0.2
+    bad_pose = rows["src_T_tgt"].clone()
+    bad_pose[0, 0, 3] += 0.3
+    wrong_pose = articu_ops.depth_consistency(d_tgt, d_src, **{**rows, "src_T_tgt": bad_pose})
+    assert wrong_pose[0][wrong_pose[1]].mean() > 0.05
+
+
+def test_snc_zero_on_true_plane_and_positive_when_perturbed():
+    # An oblique plane: normals are constant in each camera, so sampling is exact and the
+    # rotation compensation must map one onto the other.
+    normal = torch.tensor([0.3, -0.8, 0.5], dtype=torch.float64)
+    K, d_tgt, d_src, rows = two_view_plane(normal / normal.norm(), 4.0)
+    K_inv = torch.linalg.inv(K)[None]
+    n_tgt, n_src = articu_ops.depth_to_normals(d_tgt, K_inv), articu_ops.depth_to_normals(d_src, K_inv)
+    empty = torch.zeros(0, 3, dtype=torch.int64)
+    loss, valid, _ = articu_ops.normal_consistency(n_tgt, d_tgt, n_src, mvrc=empty, **rows)
+    assert valid.float().mean() > 0.3
+    assert loss[valid].abs().max() < 1e-9
+    bad_pose = rows["src_T_tgt"].clone()
+    bad_pose[0, :3, :3] = rotation(torch.tensor([[0.0, math.radians(5), 0.0]], dtype=torch.float64))[0] @ bad_pose[0, :3, :3]
+    wrong = articu_ops.normal_consistency(n_tgt, d_tgt, n_src, mvrc=empty, **{**rows, "src_T_tgt": bad_pose})
+    assert wrong[0][wrong[1]].mean() > 1e-3   # 1 - cos(5 deg) = 3.8e-3
+    H, W = d_tgt.shape[-2:]
+    bumpy = d_tgt * (1 + 0.05 * torch.sin(torch.arange(W, dtype=torch.float64) / 2))
+    n_bumpy = articu_ops.depth_to_normals(bumpy, K_inv)
+    wrong = articu_ops.normal_consistency(n_bumpy, bumpy, n_src, mvrc=empty, **rows)
+    assert wrong[0][wrong[1]].mean() > 1e-3
+
+
+# ---- degenerate and bad input ------------------------------------------------------
+
+@pytest.mark.parametrize("kind", ["depth", "normal"])
+def test_degenerate_inputs_give_finite_values_and_gradients(device, kind):
+    args = consistency_scene(kind, device=device, grad=False)
+    field = "source_depth" if kind == "depth" else "source_normals"
+    d = args["target_depth"].clone()
+    d[0, 0, :3] = 0.0
+    d[0, 0, 3:5] = float("nan")
+    d[1, 0, :2] = float("inf")
+    d[2] = -d[2]                                    # behind every camera
+    src = args[field].clone()
+    src[:, :, :2] = float("nan")
+    far = args["src_T_tgt"].clone()
+    far[::2, 0, 3] += 1e4                           # half the rows see nothing
+    variants = [dict(target_depth=d), {field: src}, dict(src_T_tgt=far),
+                dict(target_depth=torch.full_like(d, float("nan")))]
+    if kind == "normal":
+        tn = args["target_normals"].clone()
+        tn[0] = 0.0
+        tn[1, :, :2] = float("nan")
+        variants.append(dict(target_normals=tn))
+    for v in variants:
+        a = {**args, **v}
+        leaves = {k: a[k].clone().requires_grad_() for k in DIFF[kind]}
+        a = {**a, **leaves}
+        loss, valid, _ = run(kind, articu_ops, a)
+        assert torch.isfinite(loss).all()
+        grads_ = torch.autograd.grad(loss.sum(), list(leaves.values()), allow_unused=True)
+        for gr in grads_:
+            assert gr is None or torch.isfinite(gr).all()
+
+
+@pytest.mark.parametrize("kind", ["depth", "normal"])
+def test_bad_input_errors(kind):
+    args = consistency_scene(kind, grad=False)
+    field = "source_depth" if kind == "depth" else "source_normals"
+    with pytest.raises(RuntimeError, match="groups\\[0, 1\\] \\(automask\\) must be 0"):
+        run(kind, articu_ops, {**args, "groups": args["groups"].clone().index_fill_(1, torch.tensor([1]), 1)})
+    with pytest.raises(RuntimeError, match=f"argument '{field}' must have shape"):
+        run(kind, articu_ops, {**args, field: args[field][:, :1].expand(-1, 2, -1, -1).contiguous()})
+    with pytest.raises(RuntimeError, match="argument 'src_T_tgt' must have shape \\(C, 4, 4\\)"):
+        run(kind, articu_ops, {**args, "src_T_tgt": args["src_T_tgt"][1:]})
+    with pytest.raises(RuntimeError, match="contexts\\[0, 1\\] \\(source\\) must be in"):
+        bad = args["contexts"].clone()
+        bad[0, 1] = 10**6
+        run(kind, articu_ops, {**args, "contexts": bad})
+    with pytest.raises(RuntimeError, match="argument 'target_depth' must be float32 or float64"):
+        run(kind, articu_ops, {**args, "target_depth": args["target_depth"].half()})
+    with pytest.raises(RuntimeError, match="intrinsics are data"):
+        run(kind, articu_ops, {**args, "K_src": args["K_src"].clone().requires_grad_()})
+    if kind == "normal":
+        with pytest.raises(RuntimeError, match="argument 'target_normals' must have shape \\(N, 3, H, W\\)"):
+            run(kind, articu_ops, {**args, "target_normals": args["target_normals"][:2]})
+    with pytest.raises(RuntimeError, match="'kind' must be 0 \\(depth\\) or 1 \\(normal\\)"):
+        torch.ops.articu.geometric_consistency(2, args["target_depth"], None, args[field], args["contexts"],
+                                               args["src_T_tgt"], args["K_src"], args["K_tgt_inv"], args["mvrc"],
+                                               args["groups"])
+
+
+# ---- determinism, opcheck, compile ---------------------------------------------------
+
+@pytest.mark.parametrize("kind", ["depth", "normal"])
+def test_gradients_bitwise_reproducible(device, kind):
+    args = consistency_scene(kind, n_cams=6, H=32, W=40, seed=5, dtype=torch.float32, device=device, mvrc=True)
+    w = torch.randn(args["groups"].shape[0], 1, 32, 40, device=device)
+    first = grads(kind, articu_ops, args, w)
+    for _ in range(2):
+        for a, b in zip(first, grads(kind, articu_ops, args, w)):
+            assert torch.equal(a, b)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+@pytest.mark.parametrize("kind", ["depth", "normal"])
+def test_cuda_float_atomics_path_agrees(kind):
+    args = consistency_scene(kind, n_cams=6, H=32, W=40, seed=5, device="cuda", mvrc=True)
+    w = torch.randn(args["groups"].shape[0], 1, 32, 40, device="cuda", dtype=torch.float64)
+    det = grads(kind, articu_ops, args, w)
+    fast = grads(kind, articu_ops, {**args, "deterministic": False}, w)
+    for a, b in zip(det, fast):
+        torch.testing.assert_close(a, b, atol=1e-10, rtol=1e-9)
+
+
+@pytest.mark.parametrize("kind", ["depth", "normal"])
+def test_opcheck(device, kind):
+    args = consistency_scene(kind, n_cams=3, H=6, W=8, device=device, mvrc=True)
+    field = "source_depth" if kind == "depth" else "source_normals"
+    op_args = (0 if kind == "depth" else 1, args["target_depth"], args.get("target_normals"), args[field],
+               args["contexts"], args["src_T_tgt"], args["K_src"], args["K_tgt_inv"], args["mvrc"], args["groups"])
+    torch.library.opcheck(torch.ops.articu.geometric_consistency.default, op_args)
+
+
+def test_compile_fullgraph():
+    args = consistency_scene("normal", n_cams=3, H=6, W=8, grad=False, mvrc=True)
+
+    def objective(a):
+        loss, valid, _ = articu_ops.normal_consistency(**a)
+        return articu_ops.masked_mean(loss, valid)
+
+    compiled = torch.compile(objective, fullgraph=True, backend="aot_eager")
+    torch.testing.assert_close(compiled(args), objective(args))
