@@ -182,3 +182,104 @@ def photometric_loss(target_images, target_depth, source_images, contexts, src_T
         empty = target_images.new_zeros((0, 1, H, W))
         return empty, empty.bool(), empty.int()
     return torch.cat(losses), torch.cat(valids), torch.cat(selections)
+
+
+# ---- pointwise geometric terms ----------------------------------------------------
+# References of articu_ops.pointwise, written per image with boolean indexing, torch.diff,
+# F.normalize and acos (the paper's angle), independently of the masked broadcasts there.
+
+def pseudo_depth_from_prior(prior: Tensor, min_ratio: float = 1e-2) -> Tensor:
+    """Reference of :func:`articu_ops.pointwise.pseudo_depth_from_prior`."""
+    out = []
+    for p in prior:
+        positive = torch.isfinite(p) & (p > 0)
+        scale = p[positive].sum() / max(int(positive.sum()), 1)
+        keep = positive & (p > min_ratio * scale)
+        depth = torch.zeros_like(p)
+        depth[keep] = scale / p[keep]
+        out.append(depth)
+    return torch.stack(out) if out else prior.clone()
+
+
+def _unit_normals(n: Tensor) -> Tuple[Tensor, Tensor]:
+    """F.normalize of the finite, non-zero normals of (N,3,H,W); zero elsewhere."""
+    ok = torch.isfinite(n).all(1, keepdim=True)
+    safe = torch.where(ok, n, torch.zeros_like(n))
+    ok = ok & (torch.linalg.vector_norm(safe, dim=1, keepdim=True) > 0)
+    return torch.nn.functional.normalize(safe, dim=1, eps=torch.finfo(n.dtype).tiny), ok
+
+
+def target_normal_consistency(normals_est: Tensor, normals_prior: Tensor, mask: Tensor = None):
+    """Reference of :func:`articu_ops.pointwise.target_normal_consistency`."""
+    a, ok_a = _unit_normals(normals_est)
+    b, ok_b = _unit_normals(normals_prior)
+    valid = ok_a & ok_b if mask is None else ok_a & ok_b & (mask != 0)
+    cos = torch.linalg.vecdot(a, b, dim=1).unsqueeze(1)
+    return torch.where(valid, 1 - cos.abs(), torch.zeros_like(cos)), valid
+
+
+def _gated_smoothness(disp: Tensor, edge_x: Tensor, edge_y: Tensor, keep: Tensor) -> Tensor:
+    """Per image: mean-normalised disparity, forward differences by torch.diff, weights
+    exp(-edge) (0 where not finite), means over the pairs whose pixels are both kept."""
+    out = []
+    for d, ex, ey, k in zip(disp, edge_x, edge_y, keep):
+        d = torch.where(k, d, torch.zeros_like(d))
+        d = d / (d[k].sum() / max(int(k.sum()), 1) + 1e-7)
+        total = d.new_zeros(())
+        for axis, edge in ((-1, ex), (-2, ey)):
+            if d.shape[axis] < 2:
+                continue
+            pairs = (k.narrow(axis, 1, d.shape[axis] - 1) & k.narrow(axis, 0, d.shape[axis] - 1))[0]
+            w = torch.exp(-edge)
+            w = torch.where(torch.isfinite(w), w, torch.zeros_like(w))
+            g = torch.diff(d, dim=axis).abs()[0] * w
+            total = total + g[pairs].sum() / max(int(pairs.sum()), 1)
+        out.append(total)
+    return torch.stack(out) if out else disp.new_zeros(0)
+
+
+def edge_aware_smoothness(disp: Tensor, image: Tensor) -> Tensor:
+    """Reference of :func:`articu_ops.pointwise.edge_aware_smoothness` (monodepth2's formula)."""
+    edge_x = torch.diff(image, dim=-1).abs().mean(1)
+    edge_y = torch.diff(image, dim=-2).abs().mean(1)
+    return _gated_smoothness(disp, edge_x, edge_y, torch.isfinite(disp))
+
+
+def disparity_smoothness_consistency(disp: Tensor, prior_disp: Tensor, edge_scale: float = 1.0) -> Tensor:
+    """Reference of :func:`articu_ops.pointwise.disparity_smoothness_consistency`."""
+    prior = prior_disp.detach()
+    finite = torch.isfinite(prior)
+    standard = torch.zeros_like(prior)
+    for i in range(prior.shape[0]):
+        vals = prior[i][finite[i]]
+        if vals.numel():
+            centred = vals - vals.mean()
+            standard[i][finite[i]] = centred / centred.abs().mean().clamp_min(torch.finfo(prior.dtype).tiny)
+    edge_x = edge_scale * torch.diff(standard, dim=-1).abs()[:, 0]
+    edge_y = edge_scale * torch.diff(standard, dim=-2).abs()[:, 0]
+    return _gated_smoothness(disp, edge_x, edge_y, torch.isfinite(disp) & finite)
+
+
+def ground_mask(normals: Tensor, depth: Tensor, K_inv: Tensor, s_thr_deg: float = 15.0) -> Tensor:
+    """Reference of :func:`articu_ops.pointwise.ground_mask`: the paper's angle by acos."""
+    unit, ok = _unit_normals(normals)
+    angle = torch.rad2deg(torch.acos(unit[:, 1:2].abs().clamp(max=1)))
+    ok_depth = usable_depth(depth)
+    points = backproject(torch.where(ok_depth, depth, torch.ones_like(depth)), K_inv)
+    return ok & ok_depth & (angle < s_thr_deg) & (points[:, 1:2] > 0)
+
+
+def camera_height_loss(depth: Tensor, K_inv: Tensor, normals_est: Tensor, ground: Tensor, h_gt: Tensor):
+    """Reference of :func:`articu_ops.pointwise.camera_height_loss`."""
+    losses, valids = [], []
+    for i in range(depth.shape[0]):
+        unit, ok = _unit_normals(normals_est[i:i + 1])
+        ok_depth = usable_depth(depth[i:i + 1])
+        points = backproject(torch.where(ok_depth, depth[i:i + 1], torch.zeros_like(depth[i:i + 1])), K_inv[i:i + 1])
+        height = torch.linalg.vecdot(unit, points, dim=1).unsqueeze(1).abs()
+        valid = ok & ok_depth & (ground[i:i + 1] != 0)
+        losses.append(torch.where(valid, (height - h_gt[i]).abs(), torch.zeros_like(height)))
+        valids.append(valid)
+    if not losses:
+        return depth.new_zeros(depth.shape), depth.new_zeros(depth.shape, dtype=torch.bool)
+    return torch.cat(losses), torch.cat(valids)

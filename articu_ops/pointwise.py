@@ -1,0 +1,363 @@
+"""Pointwise geometric terms of the ArticuSurDepth objective (issue 4).
+
+Per-pixel (or per-image) terms that need no warp, written as compositions of torch ops
+and :func:`articu_ops.depth_to_normals`:
+
+* :func:`pseudo_depth_from_prior` turns the foundation model's relative inverse depth into
+  a depth map that gives its surface normals ("pseudo normals");
+* :func:`target_normal_consistency` ``NC = 1 - |a . b|`` between estimated and pseudo normals;
+* :func:`edge_aware_smoothness` (monodepth2) and :func:`disparity_smoothness_consistency`
+  (DSC, after GeoSurDepth, defined here from its aim);
+* :func:`ground_mask` and :func:`camera_height_loss`, the ground-plane-aware camera height
+  regulariser (CH).
+
+Conventions as in :mod:`articu_ops.ops`: OpenCV camera frame (x right, y down, z forward),
+z-depth ``(N, 1, H, W)``, ``K_inv (N, 3, 3)``, pixel centres at integer coordinates. Normals
+from :func:`articu_ops.depth_to_normals` face the camera (``N . P <= 0``) and are the zero
+vector where undefined; every term here treats a zero or non-finite normal, and an unusable
+depth (<= 0, NaN, inf), as invalid: those pixels get loss 0, ``valid = False`` and zero
+gradient. Per-pixel maps reduce per camera with :func:`articu_ops.masked_mean`.
+
+Typical use for a batch of ``B`` rigs with ``n`` cameras (targets ordered rig, camera)::
+
+    pseudo = pseudo_depth_from_prior(da_disparity)                       # no grad
+    n_prior = articu_ops.depth_to_normals(pseudo, K_inv)
+    n_est = articu_ops.depth_to_normals(depth, K_inv)
+    nc, nc_valid = target_normal_consistency(n_est, n_prior)
+    ground = ground_mask(n_prior, pseudo, K_inv)                         # paper: M_g^DA
+    ch, ch_valid = camera_height_loss(depth, K_inv, n_est, ground,
+                                      rig.camera_heights(dtype=depth.dtype, device=depth.device).repeat(B))
+    L_CH = articu_ops.masked_mean(ch, ch_valid, torch.arange(B * n) % n, num_cameras=n)
+"""
+import math
+from typing import Optional, Sequence, Tuple
+
+import torch
+from torch import Tensor
+
+# 15 deg: the rigs' cameras pitch 5 deg down (rigs/*.json), roads add a few degrees of grade
+# and bank, and pseudo normals carry a few degrees of noise plus the tilt of the prior's
+# unknown shift (see pseudo_depth_from_prior); 15 deg still rejects walls, kerb faces and
+# vehicle sides (~90 deg) and any slope steeper than ~27%.
+DEFAULT_GROUND_ANGLE_DEG = 15.0
+# Smallest prior disparity kept, relative to the image's mean disparity: beyond ~100x the
+# typical depth (sky, far background) the prior has no usable surface orientation.
+DEFAULT_MIN_PRIOR_RATIO = 1e-2
+# monodepth2's guard in the mean normalisation of disparity.
+_MEAN_EPS = 1e-7
+
+
+# ---------------------------------------------------------------- argument checks
+
+def _check(fn: str, name: str, t, dims: Sequence[Tuple[str, int]], like: Optional[Tensor] = None,
+           floating: bool = True) -> None:
+    """Raises naming the argument unless ``t`` is a tensor of shape ``dims`` (names, sizes;
+    size -1 = any) with a floating dtype and, given ``like``, its dtype and device."""
+    names = ", ".join(n for n, _ in dims)
+    want = tuple(s for _, s in dims)
+    if not isinstance(t, Tensor):
+        raise TypeError(f"{fn}: argument '{name}' must be a tensor of shape ({names}), got {type(t).__name__}")
+    if t.dim() != len(dims) or any(s >= 0 and t.shape[i] != s for i, s in enumerate(want)):
+        shown = ", ".join(n if n.isdigit() or s < 0 else f"{n}={s}" for n, s in dims)
+        raise ValueError(f"{fn}: argument '{name}' must have shape ({shown}), got {tuple(t.shape)}")
+    if floating and not t.dtype.is_floating_point:
+        raise TypeError(f"{fn}: argument '{name}' must be a floating-point tensor, got {t.dtype}")
+    if like is not None and floating and t.dtype != like.dtype:
+        raise TypeError(f"{fn}: argument '{name}' must have dtype {like.dtype} like the first argument, got {t.dtype}")
+    if like is not None and t.device != like.device:
+        raise ValueError(f"{fn}: argument '{name}' must be on device {like.device} like the first argument, "
+                         f"got {t.device}")
+
+
+def _check_map(fn: str, name: str, t, channels: int, like: Tensor, floating: bool = True) -> None:
+    _check(fn, name, t, [("N", like.shape[0]), (str(channels), channels), ("H", like.shape[2]), ("W", like.shape[3])],
+           like, floating)
+
+
+def _check_first(fn: str, name: str, t, channels: int) -> None:
+    _check(fn, name, t, [("N", -1), (str(channels), channels), ("H", -1), ("W", -1)])
+
+
+# ---------------------------------------------------------------- shared pieces
+
+def _usable(depth: Tensor) -> Tensor:
+    return torch.isfinite(depth) & (depth > 0)
+
+
+def _unit_or_zero(n: Tensor) -> Tuple[Tensor, Tensor]:
+    """``(n / |n|, ok)``: zero, tiny or non-finite vectors give 0 and ``ok = False`` (no NaN
+    reaches autograd: the bad vectors are replaced before any arithmetic)."""
+    ok = torch.isfinite(n).all(1, keepdim=True)
+    n = torch.where(ok, n, torch.zeros_like(n))
+    sq = (n * n).sum(1, keepdim=True)
+    ok = ok & (sq > torch.finfo(n.dtype).tiny)
+    return n * torch.rsqrt(torch.where(ok, sq, torch.ones_like(sq))), ok
+
+
+def _rays(K_inv: Tensor, H: int, W: int) -> Tensor:
+    """``K^-1 [u, v, 1]^T`` as ``(N, 3, H, W)``: the columns of K^-1 weighted by u, v and 1."""
+    u = torch.arange(W, dtype=K_inv.dtype, device=K_inv.device).view(1, 1, 1, W)
+    v = torch.arange(H, dtype=K_inv.dtype, device=K_inv.device).view(1, 1, H, 1)
+    c = K_inv[:, :, :, None, None]
+    return c[:, :, 0] * u + c[:, :, 1] * v + c[:, :, 2]
+
+
+def _finite_mean(x: Tensor, finite: Tensor) -> Tensor:
+    """Per-image mean of ``x`` over the ``finite`` pixels, ``(N, 1, 1, 1)`` (0 where none)."""
+    x = torch.where(finite, x, torch.zeros_like(x))
+    return x.sum((2, 3), keepdim=True) / finite.sum((2, 3), keepdim=True).clamp_min(1)
+
+
+def _mean_normalised(disp: Tensor) -> Tuple[Tensor, Tensor]:
+    """monodepth2's ``disp / (mean(disp) + 1e-7)`` per image, over the finite pixels."""
+    finite = torch.isfinite(disp)
+    d = torch.where(finite, disp, torch.zeros_like(disp))
+    return d / (_finite_mean(d, finite) + _MEAN_EPS), finite
+
+
+def _weighted_gradient_mean(d: Tensor, ok: Tensor, weight_x: Tensor, weight_y: Tensor) -> Tensor:
+    """``mean |d_x| w_x + mean |d_y| w_y`` per image over neighbour pairs with both pixels ``ok``."""
+    out = d.new_zeros(d.shape[0])
+    for dim, w in ((3, weight_x), (2, weight_y)):
+        n = d.shape[dim]
+        if n < 2:
+            continue
+        a, b = d.narrow(dim, 0, n - 1), d.narrow(dim, 1, n - 1)
+        pair = ok.narrow(dim, 0, n - 1) & ok.narrow(dim, 1, n - 1)
+        term = torch.where(pair, (a - b).abs() * w, torch.zeros_like(a))
+        out = out + term.flatten(1).sum(1) / pair.flatten(1).sum(1).clamp_min(1)
+    return out
+
+
+def _edge_weights(x: Tensor, scale: float = 1.0) -> Tuple[Tensor, Tensor]:
+    """``exp(-scale * mean_c |x_a - x_b|)`` for right and lower neighbours; 0 (an edge) where
+    the difference is not finite, so no NaN multiplies the disparity gradient."""
+    out = []
+    for dim in (3, 2):
+        n = x.shape[dim]
+        if n < 2:
+            out.append(x.new_zeros(()))
+            continue
+        g = (x.narrow(dim, 0, n - 1) - x.narrow(dim, 1, n - 1)).abs().mean(1, keepdim=True)
+        w = torch.exp(-scale * g)
+        out.append(torch.where(torch.isfinite(w), w, torch.zeros_like(w)))
+    return out[0], out[1]
+
+
+# ---------------------------------------------------------------- the terms
+
+def pseudo_depth_from_prior(prior: Tensor, min_ratio: float = DEFAULT_MIN_PRIOR_RATIO) -> Tensor:
+    """Pseudo depth for normal computation from a relative inverse-depth prior.
+
+    The prior (Depth Anything style) is an affine-invariant disparity: ``prior = a / z + b``
+    with unknown ``a > 0`` and shift ``b`` per image. Normals are invariant to the scale of
+    the depth, not to its shift, so the pseudo depth is the reciprocal of the prior with the
+    shift taken as zero::
+
+        pseudo = mean(prior) / prior        where prior > min_ratio * mean(prior), else 0
+
+    with the mean over the image's finite, positive prior values. Why this choice: the shift
+    cannot be recovered from one image without metric information, and a disparity shift is
+    the least harmful error. A plane ``n . P = c`` has a disparity affine in ``(u, v)``, so a
+    shifted disparity is still the disparity of a plane, with normal ``n + b c e_z``
+    (normalised): planes stay planes and only tilt towards the optical axis, while a shift of
+    the *depth* would bend them. The mean only fixes the unit (pseudo depth ~1 at the mean
+    disparity) for well-conditioned arithmetic; normals do not depend on it. Pixels with a
+    non-finite, non-positive or tiny prior (sky, far background) get depth 0, which
+    :func:`articu_ops.depth_to_normals` and the terms here treat as undefined.
+
+    Args:
+        prior: ``(N, 1, H, W)`` floating relative inverse depth.
+        min_ratio: smallest kept prior relative to the image's mean (default 1e-2: beyond
+            ~100x the typical depth the prior's orientation is noise).
+
+    Returns:
+        ``(N, 1, H, W)`` pseudo depth, for scale- and shift-free uses only (normals, ground
+        mask). Differentiable, but the prior is data: detach it in training.
+    """
+    fn = "pseudo_depth_from_prior"
+    _check_first(fn, "prior", prior, 1)
+    if not (min_ratio >= 0):
+        raise ValueError(f"{fn}: 'min_ratio' must be >= 0, got {min_ratio}")
+    positive = torch.isfinite(prior) & (prior > 0)
+    scale = _finite_mean(prior, positive)
+    ok = positive & (prior > min_ratio * scale)
+    return torch.where(ok, scale / torch.where(ok, prior, torch.ones_like(prior)), torch.zeros_like(prior))
+
+
+def target_normal_consistency(normals_est: Tensor, normals_prior: Tensor,
+                              mask: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
+    """Target-view normal consistency ``NC(a, b) = 1 - |a . b| / (|a| |b|)`` per pixel.
+
+    The absolute value makes the loss independent of the normals' orientation (ours face
+    the camera); the normalisation makes it exact for any non-zero input (a no-op for the
+    unit normals of :func:`articu_ops.depth_to_normals`).
+
+    Args:
+        normals_est: ``(N, 3, H, W)`` normals of the estimated depth (differentiable).
+        normals_prior: ``(N, 3, H, W)`` pseudo normals of the prior.
+        mask: optional ``(N, 1, H, W)``, nonzero = use the pixel (e.g. self-occlusion).
+
+    Returns:
+        loss ``(N, 1, H, W)`` in ``[0, 1]`` (0 where invalid) and valid ``(N, 1, H, W)`` bool:
+        both normals finite and non-zero, and the mask set.
+    """
+    fn = "target_normal_consistency"
+    _check_first(fn, "normals_est", normals_est, 3)
+    _check_map(fn, "normals_prior", normals_prior, 3, normals_est)
+    a, ok_a = _unit_or_zero(normals_est)
+    b, ok_b = _unit_or_zero(normals_prior)
+    valid = ok_a & ok_b
+    if mask is not None:
+        _check_map(fn, "mask", mask, 1, normals_est, floating=False)
+        valid = valid & (mask != 0)
+    loss = 1 - (a * b).sum(1, keepdim=True).abs()
+    return torch.where(valid, loss, torch.zeros_like(loss)), valid
+
+
+def edge_aware_smoothness(disp: Tensor, image: Tensor) -> Tensor:
+    """monodepth2's edge-aware smoothness (``get_smooth_loss``) per image.
+
+    On the mean-normalised disparity ``d = disp / (mean(disp) + 1e-7)``::
+
+        L = mean |d_x| exp(-mean_c |I_x|) + mean |d_y| exp(-mean_c |I_y|)
+
+    with forward differences to the right / lower neighbour. The mean of the returned
+    values over the batch is monodepth2's scalar (which averages over the whole batch); the
+    ``1 / 2^scale`` factor of multi-scale training is the caller's. Non-finite disparities
+    are left out of the mean and of every difference that touches them; a non-finite image
+    difference counts as an edge (weight 0).
+
+    Args:
+        disp: ``(N, 1, H, W)`` disparity (differentiable).
+        image: ``(N, C, H, W)`` target image, same dtype and device (data).
+
+    Returns:
+        ``(N,)`` loss per image.
+    """
+    fn = "edge_aware_smoothness"
+    _check_first(fn, "disp", disp, 1)
+    _check(fn, "image", image, [("N", disp.shape[0]), ("C", -1), ("H", disp.shape[2]), ("W", disp.shape[3])], disp)
+    d, ok = _mean_normalised(disp)
+    w_x, w_y = _edge_weights(image)
+    return _weighted_gradient_mean(d, ok, w_x, w_y)
+
+
+def disparity_smoothness_consistency(disp: Tensor, prior_disp: Tensor, edge_scale: float = 1.0) -> Tensor:
+    """Disparity smoothness consistency (DSC) per image: smoothness gated by the prior's edges.
+
+    GeoSurDepth's aim for DSC is that depth edges follow the prior's object edges rather
+    than image texture; its formula is not available, so it is defined here as the
+    edge-aware smoothness with the edge detector moved from the image to the prior::
+
+        p = (prior - mean(prior)) / mean|prior - mean(prior)|        (affine-normalised)
+        L = mean |d_x| exp(-edge_scale |p_x|) + mean |d_y| exp(-edge_scale |p_y|)
+
+    with ``d`` the mean-normalised disparity of :func:`edge_aware_smoothness`. Why: texture
+    without depth change (road markings, shadows, posters) has no edge in the prior, so the
+    disparity is kept smooth there, while a depth discontinuity of the prior releases the
+    penalty. The prior is an affine-invariant disparity (unknown scale and shift), and
+    standardising by its mean absolute deviation removes both, so the weights depend only on
+    the prior's relative structure. On that scale a smooth surface changes by ~0.01-0.05
+    per pixel (weight ~1) and an object boundary by ~1 (weight ~e^-1), hence
+    ``edge_scale = 1``. Same magnitude as :func:`edge_aware_smoothness` (same ``d``), so
+    their loss weights are comparable. Pairs with a non-finite disparity or prior are left
+    out.
+
+    Args:
+        disp: ``(N, 1, H, W)`` disparity (differentiable).
+        prior_disp: ``(N, 1, H, W)`` the prior's relative inverse depth (data, no gradient).
+        edge_scale: sharpness of the prior-edge gate.
+
+    Returns:
+        ``(N,)`` loss per image.
+    """
+    fn = "disparity_smoothness_consistency"
+    _check_first(fn, "disp", disp, 1)
+    _check_map(fn, "prior_disp", prior_disp, 1, disp)
+    d, ok = _mean_normalised(disp)
+    with torch.no_grad():
+        finite = torch.isfinite(prior_disp)
+        centred = prior_disp - _finite_mean(prior_disp, finite)
+        spread = _finite_mean(centred.abs(), finite)
+        p = torch.where(finite, centred / spread.clamp_min(torch.finfo(disp.dtype).tiny), torch.zeros_like(centred))
+        w_x, w_y = _edge_weights(p, edge_scale)
+    return _weighted_gradient_mean(d, ok & finite, w_x, w_y)
+
+
+def ground_mask(normals: Tensor, depth: Tensor, K_inv: Tensor,
+                s_thr_deg: float = DEFAULT_GROUND_ANGLE_DEG) -> Tensor:
+    """Ground pixels: normal within ``s_thr_deg`` of the camera's y-axis and point below the camera.
+
+    The paper's ``M_g = {p : angle(n_y, N(p)) < s_thr, P_y > 0}`` with ``n_y = [0, 1, 0]``
+    (y down). The angle is taken between the *lines* (``|n_y . N| / |N|``): our normals face
+    the camera, so a ground normal is about ``[0, -1, 0]``, and the sign carries no
+    information once the point is required to lie below the camera. ``P_y > 0`` is
+    ``(K^-1 p)_y > 0`` for any usable depth, so the pseudo depth of the prior serves as well
+    as the estimated one.
+
+    Args:
+        normals: ``(N, 3, H, W)``: pseudo normals of the prior (the paper's ``M_g^DA``) or of
+            the estimated depth (its ablation ``M^_g``).
+        depth: ``(N, 1, H, W)`` the depth those normals come from (only its validity and sign
+            matter).
+        K_inv: ``(N, 3, 3)`` inverse intrinsics.
+        s_thr_deg: angle threshold in degrees, ``0 < s_thr_deg <= 90``.
+
+    Returns:
+        ``(N, 1, H, W)`` bool; False where the normal is zero / non-finite or the depth unusable.
+    """
+    fn = "ground_mask"
+    _check_first(fn, "normals", normals, 3)
+    _check_map(fn, "depth", depth, 1, normals)
+    _check(fn, "K_inv", K_inv, [("N", normals.shape[0]), ("3", 3), ("3", 3)], normals)
+    if not (0 < s_thr_deg <= 90):
+        raise ValueError(f"{fn}: 's_thr_deg' must lie in (0, 90] degrees, got {s_thr_deg}")
+    cos_thr = math.cos(math.radians(s_thr_deg))
+    with torch.no_grad():
+        ok = torch.isfinite(normals).all(1, keepdim=True)
+        n = torch.where(ok, normals, torch.zeros_like(normals))
+        sq = (n * n).sum(1, keepdim=True)
+        upright = ok & (sq > torch.finfo(n.dtype).tiny) & (n[:, 1:2] ** 2 > cos_thr**2 * sq)
+        H, W = depth.shape[2:]
+        v = torch.arange(H, dtype=K_inv.dtype, device=K_inv.device).view(1, 1, H, 1)
+        u = torch.arange(W, dtype=K_inv.dtype, device=K_inv.device).view(1, 1, 1, W)
+        k = K_inv[:, 1, :, None, None, None]
+        below = k[:, 0] * u + k[:, 1] * v + k[:, 2] > 0
+        return upright & _usable(depth) & below
+
+
+def camera_height_loss(depth: Tensor, K_inv: Tensor, normals_est: Tensor, ground: Tensor,
+                       h_gt: Tensor) -> Tuple[Tensor, Tensor]:
+    """Camera height regularisation ``|h - h_gt|`` on the ground pixels.
+
+    ``h = |N . P| / |N|`` with ``P = D K^-1 p`` from the estimated depth: the distance from
+    the camera centre to the tangent plane at ``P`` (the paper's ``N^T OP``, with the sign
+    of our camera-facing normals, ``N . P <= 0``, removed so that ground gives +height).
+
+    Args:
+        depth: ``(N, 1, H, W)`` estimated z-depth in metres (differentiable).
+        K_inv: ``(N, 3, 3)`` inverse intrinsics.
+        normals_est: ``(N, 3, H, W)`` ``depth_to_normals(depth, K_inv)`` (differentiable).
+        ground: ``(N, 1, H, W)`` ground mask (:func:`ground_mask`), nonzero = ground.
+        h_gt: ``(N,)`` camera height above the ground per image, metres:
+            ``rig.camera_heights().repeat(B)`` for targets ordered (rig, camera).
+
+    Returns:
+        loss ``(N, 1, H, W)`` (0 where invalid), valid ``(N, 1, H, W)`` bool: ground, usable
+        depth and a defined normal.
+    """
+    fn = "camera_height_loss"
+    _check_first(fn, "depth", depth, 1)
+    _check(fn, "K_inv", K_inv, [("N", depth.shape[0]), ("3", 3), ("3", 3)], depth)
+    _check_map(fn, "normals_est", normals_est, 3, depth)
+    _check_map(fn, "ground", ground, 1, depth, floating=False)
+    _check(fn, "h_gt", h_gt, [("N", depth.shape[0])], depth)
+    n, ok = _unit_or_zero(normals_est)
+    usable = _usable(depth)
+    d = torch.where(usable, depth, torch.zeros_like(depth))
+    H, W = depth.shape[2:]
+    h = (d * (n * _rays(K_inv, H, W)).sum(1, keepdim=True)).abs()
+    valid = (ground != 0) & usable & ok
+    loss = (h - h_gt.view(-1, 1, 1, 1)).abs()
+    return torch.where(valid, loss, torch.zeros_like(loss)), valid
