@@ -185,20 +185,23 @@ def photometric_loss(target_images, target_depth, source_images, contexts, src_T
 
 
 # ---- pointwise geometric terms ----------------------------------------------------
-# References of articu_ops.pointwise, written per image with boolean indexing, torch.diff,
-# F.normalize and acos (the paper's angle), independently of the masked broadcasts there.
+# References of articu_ops.pointwise from the formulas: NaN-masked nansum means, torch.diff,
+# F.normalize, float-mask products and the paper's acos angle, independently of the
+# boolean-select broadcasts there. No host syncs, so they also serve as the eager baseline.
+
+def _nan_mean(x: Tensor, keep: Tensor) -> Tensor:
+    """Per-image mean over the kept pixels of (N,1,H,W), (N,1,1,1); 0 where none is kept."""
+    total = torch.where(keep, x, torch.full_like(x, float("nan"))).nansum((2, 3), keepdim=True)
+    return total / keep.sum((2, 3), keepdim=True).clamp_min(1)
+
 
 def pseudo_depth_from_prior(prior: Tensor, min_ratio: float = 1e-2) -> Tensor:
     """Reference of :func:`articu_ops.pointwise.pseudo_depth_from_prior`."""
-    out = []
-    for p in prior:
-        positive = torch.isfinite(p) & (p > 0)
-        scale = p[positive].sum() / max(int(positive.sum()), 1)
-        keep = positive & (p > min_ratio * scale)
-        depth = torch.zeros_like(p)
-        depth[keep] = scale / p[keep]
-        out.append(depth)
-    return torch.stack(out) if out else prior.clone()
+    positive = torch.isfinite(prior) & (prior > 0)
+    scale = _nan_mean(prior, positive)
+    keep = positive & (prior > min_ratio * scale)
+    safe = torch.where(keep, prior, torch.ones_like(prior))
+    return (scale / safe) * keep.to(prior.dtype)
 
 
 def _unit_normals(n: Tensor) -> Tuple[Tensor, Tensor]:
@@ -219,29 +222,27 @@ def target_normal_consistency(normals_est: Tensor, normals_prior: Tensor, mask: 
 
 
 def _gated_smoothness(disp: Tensor, edge_x: Tensor, edge_y: Tensor, keep: Tensor) -> Tensor:
-    """Per image: mean-normalised disparity, forward differences by torch.diff, weights
-    exp(-edge) (0 where not finite), means over the pairs whose pixels are both kept."""
-    out = []
-    for d, ex, ey, k in zip(disp, edge_x, edge_y, keep):
-        d = torch.where(k, d, torch.zeros_like(d))
-        d = d / (d[k].sum() / max(int(k.sum()), 1) + 1e-7)
-        total = d.new_zeros(())
-        for axis, edge in ((-1, ex), (-2, ey)):
-            if d.shape[axis] < 2:
-                continue
-            pairs = (k.narrow(axis, 1, d.shape[axis] - 1) & k.narrow(axis, 0, d.shape[axis] - 1))[0]
-            w = torch.exp(-edge)
-            w = torch.where(torch.isfinite(w), w, torch.zeros_like(w))
-            g = torch.diff(d, dim=axis).abs()[0] * w
-            total = total + g[pairs].sum() / max(int(pairs.sum()), 1)
-        out.append(total)
-    return torch.stack(out) if out else disp.new_zeros(0)
+    """Mean-normalised disparity, forward differences by torch.diff, weights exp(-edge)
+    (0 where not finite), per-image means over the pairs whose pixels are both kept."""
+    d = torch.where(keep, disp, torch.zeros_like(disp))
+    d = d / (_nan_mean(d, keep) + 1e-7)
+    total = disp.new_zeros(disp.shape[0])
+    for axis, edge in ((-1, edge_x), (-2, edge_y)):
+        if disp.shape[axis] < 2:
+            continue
+        n = disp.shape[axis] - 1
+        pairs = (keep.narrow(axis, 1, n) & keep.narrow(axis, 0, n)).to(disp.dtype)
+        w = torch.exp(-edge)
+        w = torch.where(torch.isfinite(w), w, torch.zeros_like(w))
+        g = torch.diff(d, dim=axis).abs() * w * pairs
+        total = total + g.sum((1, 2, 3)) / pairs.sum((1, 2, 3)).clamp_min(1)
+    return total
 
 
 def edge_aware_smoothness(disp: Tensor, image: Tensor) -> Tensor:
     """Reference of :func:`articu_ops.pointwise.edge_aware_smoothness` (monodepth2's formula)."""
-    edge_x = torch.diff(image, dim=-1).abs().mean(1)
-    edge_y = torch.diff(image, dim=-2).abs().mean(1)
+    edge_x = torch.diff(image, dim=-1).abs().mean(1, keepdim=True)
+    edge_y = torch.diff(image, dim=-2).abs().mean(1, keepdim=True)
     return _gated_smoothness(disp, edge_x, edge_y, torch.isfinite(disp))
 
 
@@ -249,14 +250,11 @@ def disparity_smoothness_consistency(disp: Tensor, prior_disp: Tensor, edge_scal
     """Reference of :func:`articu_ops.pointwise.disparity_smoothness_consistency`."""
     prior = prior_disp.detach()
     finite = torch.isfinite(prior)
-    standard = torch.zeros_like(prior)
-    for i in range(prior.shape[0]):
-        vals = prior[i][finite[i]]
-        if vals.numel():
-            centred = vals - vals.mean()
-            standard[i][finite[i]] = centred / centred.abs().mean().clamp_min(torch.finfo(prior.dtype).tiny)
-    edge_x = edge_scale * torch.diff(standard, dim=-1).abs()[:, 0]
-    edge_y = edge_scale * torch.diff(standard, dim=-2).abs()[:, 0]
+    centred = prior - _nan_mean(prior, finite)
+    spread = _nan_mean(centred.abs(), finite).clamp_min(torch.finfo(prior.dtype).tiny)
+    standard = torch.where(finite, centred / spread, torch.zeros_like(prior))
+    edge_x = edge_scale * torch.diff(standard, dim=-1).abs()
+    edge_y = edge_scale * torch.diff(standard, dim=-2).abs()
     return _gated_smoothness(disp, edge_x, edge_y, torch.isfinite(disp) & finite)
 
 
@@ -271,15 +269,9 @@ def ground_mask(normals: Tensor, depth: Tensor, K_inv: Tensor, s_thr_deg: float 
 
 def camera_height_loss(depth: Tensor, K_inv: Tensor, normals_est: Tensor, ground: Tensor, h_gt: Tensor):
     """Reference of :func:`articu_ops.pointwise.camera_height_loss`."""
-    losses, valids = [], []
-    for i in range(depth.shape[0]):
-        unit, ok = _unit_normals(normals_est[i:i + 1])
-        ok_depth = usable_depth(depth[i:i + 1])
-        points = backproject(torch.where(ok_depth, depth[i:i + 1], torch.zeros_like(depth[i:i + 1])), K_inv[i:i + 1])
-        height = torch.linalg.vecdot(unit, points, dim=1).unsqueeze(1).abs()
-        valid = ok & ok_depth & (ground[i:i + 1] != 0)
-        losses.append(torch.where(valid, (height - h_gt[i]).abs(), torch.zeros_like(height)))
-        valids.append(valid)
-    if not losses:
-        return depth.new_zeros(depth.shape), depth.new_zeros(depth.shape, dtype=torch.bool)
-    return torch.cat(losses), torch.cat(valids)
+    unit, ok = _unit_normals(normals_est)
+    ok_depth = usable_depth(depth)
+    points = backproject(torch.where(ok_depth, depth, torch.zeros_like(depth)), K_inv)
+    height = torch.linalg.vecdot(unit, points, dim=1).unsqueeze(1).abs()
+    valid = ok & ok_depth & (ground != 0)
+    return torch.where(valid, (height - h_gt[:, None, None, None]).abs(), torch.zeros_like(height)), valid

@@ -209,6 +209,9 @@ def run_case(case: Case, device: str, budget: Budget, compile_: bool = True) -> 
             if impl not in impls:
                 rows.append({**row, "skipped": "--quick / --no-compile"})
                 continue
+            if pass_ != "forward" and not case.grad_args:
+                rows.append({**row, "skipped": "no differentiable input"})
+                continue
             fn = _make_callable(impls[impl], case, pass_)
             # Any failure (a compile error above all, but also OOM or an op bug) becomes an error
             # row, so one batched GPU run still reports everything else.

@@ -368,6 +368,16 @@ def test_degenerate_depth_and_normals(device, bad):
         assert torch.isfinite(t).all()
     assert not nc_valid[0, 0, 2, 3] and not ch_valid[0, 0, 2, 3] and not mask[1, 0, 4, 4] and not mask[0, 0, 2, 3]
     assert not nc_valid[1, 0, 4, 4]
+    with torch.no_grad():  # the references agree on degenerate input too
+        image = random_map(2, 3, 6, 7, device=device)
+        for got, want in [((nc, nc_valid), reference.target_normal_consistency(normals, prior_normals)),
+                          ((ch, ch_valid), reference.camera_height_loss(depth, K_inv, normals, ground, h_gt)),
+                          ((s,), (reference.edge_aware_smoothness(disp, image),)),
+                          ((c,), (reference.disparity_smoothness_consistency(
+                              disp, reference.pseudo_depth_from_prior(depth.detach())),)),
+                          ((mask,), (reference.ground_mask(prior_normals, depth, K_inv, 80.0),))]:
+            for g, w in zip(got, want):
+                torch.testing.assert_close(g, w, atol=1e-12, rtol=0)
     total = articu_ops.masked_mean(nc, nc_valid) + articu_ops.masked_mean(ch, ch_valid) + s.sum() + c.sum()
     grads = torch.autograd.grad(total, (depth, disp))
     assert torch.isfinite(grads[0]).all() and grads[0][0, 0, 2, 3] == 0
