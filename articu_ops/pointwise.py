@@ -85,13 +85,14 @@ def _usable(depth: Tensor) -> Tensor:
 
 
 def _unit_or_zero(n: Tensor) -> Tuple[Tensor, Tensor]:
-    """``(n / |n|, ok)``: zero, tiny or non-finite vectors give 0 and ``ok = False`` (no NaN
-    reaches autograd: the bad vectors are replaced before any arithmetic)."""
-    ok = torch.isfinite(n).all(1, keepdim=True)
-    n = torch.where(ok, n, torch.zeros_like(n))
-    sq = (n * n).sum(1, keepdim=True)
-    ok = ok & (sq > torch.finfo(n.dtype).tiny)
-    return n * torch.rsqrt(torch.where(ok, sq, torch.ones_like(sq))), ok
+    """``(n / |n|, ok)``: zero, tiny or non-finite (or overflowing) vectors give 0 and
+    ``ok = False``. The bad vectors are replaced before any differentiable arithmetic, so no
+    NaN reaches autograd; the test runs on ``|n|^2``, much cheaper than ``isfinite(n).all(1)``."""
+    with torch.no_grad():
+        sq = (n * n).sum(1, keepdim=True)
+        ok = torch.isfinite(sq) & (sq > torch.finfo(n.dtype).tiny)
+    n = torch.where(ok, n, 0.0)
+    return n * torch.rsqrt(torch.where(ok, (n * n).sum(1, keepdim=True), 1.0)), ok
 
 
 def _rays(K_inv: Tensor, H: int, W: int) -> Tensor:
@@ -104,14 +105,14 @@ def _rays(K_inv: Tensor, H: int, W: int) -> Tensor:
 
 def _finite_mean(x: Tensor, finite: Tensor) -> Tensor:
     """Per-image mean of ``x`` over the ``finite`` pixels, ``(N, 1, 1, 1)`` (0 where none)."""
-    x = torch.where(finite, x, torch.zeros_like(x))
+    x = torch.where(finite, x, 0.0)
     return x.sum((2, 3), keepdim=True) / finite.sum((2, 3), keepdim=True).clamp_min(1)
 
 
 def _mean_normalised(disp: Tensor) -> Tuple[Tensor, Tensor]:
     """monodepth2's ``disp / (mean(disp) + 1e-7)`` per image, over the finite pixels."""
     finite = torch.isfinite(disp)
-    d = torch.where(finite, disp, torch.zeros_like(disp))
+    d = torch.where(finite, disp, 0.0)
     return d / (_finite_mean(d, finite) + _MEAN_EPS), finite
 
 
@@ -124,7 +125,7 @@ def _weighted_gradient_mean(d: Tensor, ok: Tensor, weight_x: Tensor, weight_y: T
             continue
         a, b = d.narrow(dim, 0, n - 1), d.narrow(dim, 1, n - 1)
         pair = ok.narrow(dim, 0, n - 1) & ok.narrow(dim, 1, n - 1)
-        term = torch.where(pair, (a - b).abs() * w, torch.zeros_like(a))
+        term = torch.where(pair, (a - b).abs() * w, 0.0)
         out = out + term.flatten(1).sum(1) / pair.flatten(1).sum(1).clamp_min(1)
     return out
 
@@ -138,9 +139,10 @@ def _edge_weights(x: Tensor, scale: float = 1.0) -> Tuple[Tensor, Tensor]:
         if n < 2:
             out.append(x.new_zeros(()))
             continue
-        g = (x.narrow(dim, 0, n - 1) - x.narrow(dim, 1, n - 1)).abs().mean(1, keepdim=True)
+        g = (x.narrow(dim, 0, n - 1) - x.narrow(dim, 1, n - 1)).abs()
+        g = g.mean(1, keepdim=True) if x.shape[1] > 1 else g
         w = torch.exp(-scale * g)
-        out.append(torch.where(torch.isfinite(w), w, torch.zeros_like(w)))
+        out.append(torch.where(torch.isfinite(w), w, 0.0))
     return out[0], out[1]
 
 
@@ -173,7 +175,8 @@ def pseudo_depth_from_prior(prior: Tensor, min_ratio: float = DEFAULT_MIN_PRIOR_
 
     Returns:
         ``(N, 1, H, W)`` pseudo depth, for scale- and shift-free uses only (normals, ground
-        mask). Differentiable, but the prior is data: detach it in training.
+        mask): ``depth_to_normals`` of it gives the paper's ``N^DA`` (GeoSurDepth's DA pseudo
+        normals). Differentiable, but the prior is data: detach it in training.
     """
     fn = "pseudo_depth_from_prior"
     _check_first(fn, "prior", prior, 1)
@@ -182,7 +185,7 @@ def pseudo_depth_from_prior(prior: Tensor, min_ratio: float = DEFAULT_MIN_PRIOR_
     positive = torch.isfinite(prior) & (prior > 0)
     scale = _finite_mean(prior, positive)
     ok = positive & (prior > min_ratio * scale)
-    return torch.where(ok, scale / torch.where(ok, prior, torch.ones_like(prior)), torch.zeros_like(prior))
+    return torch.where(ok, scale / torch.where(ok, prior, 1.0), 0.0)
 
 
 def target_normal_consistency(normals_est: Tensor, normals_prior: Tensor,
@@ -212,7 +215,7 @@ def target_normal_consistency(normals_est: Tensor, normals_prior: Tensor,
         _check_map(fn, "mask", mask, 1, normals_est, floating=False)
         valid = valid & (mask != 0)
     loss = 1 - (a * b).sum(1, keepdim=True).abs()
-    return torch.where(valid, loss, torch.zeros_like(loss)), valid
+    return torch.where(valid, loss, 0.0), valid
 
 
 def edge_aware_smoothness(disp: Tensor, image: Tensor) -> Tensor:
@@ -280,7 +283,7 @@ def disparity_smoothness_consistency(disp: Tensor, prior_disp: Tensor, edge_scal
         finite = torch.isfinite(prior_disp)
         centred = prior_disp - _finite_mean(prior_disp, finite)
         spread = _finite_mean(centred.abs(), finite)
-        p = torch.where(finite, centred / spread.clamp_min(torch.finfo(disp.dtype).tiny), torch.zeros_like(centred))
+        p = torch.where(finite, centred / spread.clamp_min(torch.finfo(disp.dtype).tiny), 0.0)
         w_x, w_y = _edge_weights(p, edge_scale)
     return _weighted_gradient_mean(d, ok & finite, w_x, w_y)
 
@@ -315,10 +318,8 @@ def ground_mask(normals: Tensor, depth: Tensor, K_inv: Tensor,
         raise ValueError(f"{fn}: 's_thr_deg' must lie in (0, 90] degrees, got {s_thr_deg}")
     cos_thr = math.cos(math.radians(s_thr_deg))
     with torch.no_grad():
-        ok = torch.isfinite(normals).all(1, keepdim=True)
-        n = torch.where(ok, normals, torch.zeros_like(normals))
-        sq = (n * n).sum(1, keepdim=True)
-        upright = ok & (sq > torch.finfo(n.dtype).tiny) & (n[:, 1:2] ** 2 > cos_thr**2 * sq)
+        sq = (normals * normals).sum(1, keepdim=True)  # non-finite normals give a non-finite |n|^2
+        upright = torch.isfinite(sq) & (sq > torch.finfo(sq.dtype).tiny) & (normals[:, 1:2] ** 2 > cos_thr**2 * sq)
         H, W = depth.shape[2:]
         v = torch.arange(H, dtype=K_inv.dtype, device=K_inv.device).view(1, 1, H, 1)
         u = torch.arange(W, dtype=K_inv.dtype, device=K_inv.device).view(1, 1, 1, W)
@@ -339,7 +340,8 @@ def camera_height_loss(depth: Tensor, K_inv: Tensor, normals_est: Tensor, ground
         depth: ``(N, 1, H, W)`` estimated z-depth in metres (differentiable).
         K_inv: ``(N, 3, 3)`` inverse intrinsics.
         normals_est: ``(N, 3, H, W)`` ``depth_to_normals(depth, K_inv)`` (differentiable).
-        ground: ``(N, 1, H, W)`` ground mask (:func:`ground_mask`), nonzero = ground.
+        ground: ``(N, 1, H, W)`` ground mask (:func:`ground_mask`), nonzero = ground; AND a
+            self-occlusion mask into it where the vehicle's own body is in view.
         h_gt: ``(N,)`` camera height above the ground per image, metres:
             ``rig.camera_heights().repeat(B)`` for targets ordered (rig, camera).
 
@@ -355,9 +357,9 @@ def camera_height_loss(depth: Tensor, K_inv: Tensor, normals_est: Tensor, ground
     _check(fn, "h_gt", h_gt, [("N", depth.shape[0])], depth)
     n, ok = _unit_or_zero(normals_est)
     usable = _usable(depth)
-    d = torch.where(usable, depth, torch.zeros_like(depth))
+    d = torch.where(usable, depth, 0.0)
     H, W = depth.shape[2:]
     h = (d * (n * _rays(K_inv, H, W)).sum(1, keepdim=True)).abs()
     valid = (ground != 0) & usable & ok
     loss = (h - h_gt.view(-1, 1, 1, 1)).abs()
-    return torch.where(valid, loss, torch.zeros_like(loss)), valid
+    return torch.where(valid, loss, 0.0), valid

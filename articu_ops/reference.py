@@ -186,7 +186,7 @@ def photometric_loss(target_images, target_depth, source_images, contexts, src_T
 
 # ---- pointwise geometric terms ----------------------------------------------------
 # References of articu_ops.pointwise from the formulas: NaN-masked nansum means, torch.diff,
-# F.normalize, float-mask products and the paper's acos angle, independently of the
+# float-mask products and the paper's acos angle, independently of the
 # boolean-select broadcasts there. No host syncs, so they also serve as the eager baseline.
 
 def _nan_mean(x: Tensor, keep: Tensor) -> Tensor:
@@ -205,11 +205,13 @@ def pseudo_depth_from_prior(prior: Tensor, min_ratio: float = 1e-2) -> Tensor:
 
 
 def _unit_normals(n: Tensor) -> Tuple[Tensor, Tensor]:
-    """F.normalize of the finite, non-zero normals of (N,3,H,W); zero elsewhere."""
+    """Unit vectors of the finite, non-zero normals of (N,3,H,W); zero elsewhere."""
+    # |n| by vecdot: linalg.vector_norm / F.normalize over dim 1 are ~200x slower on CPU here.
     ok = torch.isfinite(n).all(1, keepdim=True)
     safe = torch.where(ok, n, torch.zeros_like(n))
-    ok = ok & (torch.linalg.vector_norm(safe, dim=1, keepdim=True) > 0)
-    return torch.nn.functional.normalize(safe, dim=1, eps=torch.finfo(n.dtype).tiny), ok
+    sq = torch.linalg.vecdot(safe, safe, dim=1).unsqueeze(1)
+    ok = ok & (sq > torch.finfo(n.dtype).tiny) & torch.isfinite(sq)
+    return safe / torch.where(ok, sq, torch.ones_like(sq)).sqrt(), ok
 
 
 def target_normal_consistency(normals_est: Tensor, normals_prior: Tensor, mask: Tensor = None):
