@@ -261,9 +261,9 @@ def disparity_smoothness_consistency(disp: Tensor, prior_disp: Tensor, edge_scal
     disparity is kept smooth there, while a depth discontinuity of the prior releases the
     penalty. The prior is an affine-invariant disparity (unknown scale and shift), and
     standardising by its mean absolute deviation removes both, so the weights depend only on
-    the prior's relative structure. On that scale a smooth surface changes by ~0.01-0.05
-    per pixel (weight ~1) and an object boundary by ~1 (weight ~e^-1), hence
-    ``edge_scale = 1``. Same magnitude as :func:`edge_aware_smoothness` (same ``d``), so
+    the prior's relative structure. On that scale (a 384x640 street: ground, a wall at 30 m,
+    a box at 6 m) smooth surfaces change by at most ~0.02 per pixel (weight ~1) and the
+    box's boundary by ~1 (weight ~e^-1), hence ``edge_scale = 1``. Same magnitude as :func:`edge_aware_smoothness` (same ``d``), so
     their loss weights are comparable. Pairs with a non-finite disparity or prior are left
     out.
 
