@@ -208,15 +208,49 @@ def _bilinear(field: Tensor, grid: Tensor) -> Tensor:
     return torch.nn.functional.grid_sample(field, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
 
 
-def _context_lookup(target_depth, K_tgt_inv, src_T_tgt, K_src, k, t, s, eps, source_mask, H, W):
-    """Grid of context k's projections and its validity (reprojection, source mask)."""
-    coords, _, valid = reproject(target_depth[t:t + 1], K_tgt_inv[k:k + 1], src_T_tgt[k:k + 1], K_src[k:k + 1], eps)
+def _context_lookup(target_depth, K_tgt_inv, src_T_tgt, K_src, eps, source_mask):
+    """Grid of one context's projections and its validity (reprojection, source mask);
+    every argument is the row's own (1, ...) slice."""
+    H, W = target_depth.shape[-2:]
+    coords, _, valid = reproject(target_depth, K_tgt_inv, src_T_tgt, K_src, eps)
     grid = _grid(coords, H, W)
     if source_mask is not None:
-        seen = torch.nn.functional.grid_sample((source_mask[s:s + 1] != 0).to(coords.dtype), grid, mode="nearest",
+        seen = torch.nn.functional.grid_sample((source_mask != 0).to(coords.dtype), grid, mode="nearest",
                                                padding_mode="zeros", align_corners=True)
         valid = valid & (seen > 0.5)
     return grid, valid
+
+
+def sample_depth(target_depth, source_depth, K_tgt_inv, src_T_tgt, K_src, eps, source_mask=None):
+    """One SDC context (all (1, ...) slices): the lifted source depth's target-frame z
+    sampled at the projections, and its validity."""
+    grid, valid = _context_lookup(target_depth, K_tgt_inv, src_T_tgt, K_src, eps, source_mask)
+    usable = usable_depth(source_depth)
+    Y = backproject(torch.where(usable, source_depth, torch.zeros_like(source_depth)), torch.linalg.inv(K_src))
+    R, tr = src_T_tgt[0, :3, :3], src_T_tgt[0, :3, 3]
+    z_map = torch.einsum("i,bihw->bhw", R[:, 2], Y - tr[None, :, None, None])[:, None]
+    valid = valid & ~(_bilinear((~usable).to(z_map.dtype), grid) > 0)
+    return _bilinear(z_map, grid), valid
+
+
+def sample_normals(target_depth, source_normals, K_tgt_inv, src_T_tgt, K_src, eps, source_mask=None):
+    """One normal-consistency context (all (1, ...) slices): the sampled, renormalised
+    source normals rotated into the target camera (zero where invalid), and the validity."""
+    grid, valid = _context_lookup(target_depth, K_tgt_inv, src_T_tgt, K_src, eps, source_mask)
+    defined = (source_normals * source_normals).sum(1, keepdim=True) > DEFINED_NORMAL_SQ
+    S = _bilinear(torch.where(defined, source_normals, torch.zeros_like(source_normals)), grid)
+    valid = valid & ~(_bilinear((~defined).to(S.dtype), grid) > 0)
+    sq = (S * S).sum(1, keepdim=True)
+    valid = valid & (sq > DEFINED_NORMAL_SQ)
+    unit = S / torch.sqrt(torch.where(valid, sq, torch.ones_like(sq)))
+    rotated = torch.einsum("ji,bjhw->bihw", src_T_tgt[0, :3, :3], unit)   # R^T n
+    return torch.where(valid, rotated, torch.zeros_like(rotated)), valid
+
+
+def _row_slices(k, t, s, target_depth, source, K_tgt_inv, src_T_tgt, K_src, eps, source_mask):
+    """Arguments of sample_depth / sample_normals for context row k = (t, s)."""
+    return (target_depth[t:t + 1], source[s:s + 1], K_tgt_inv[k:k + 1], src_T_tgt[k:k + 1], K_src[k:k + 1], eps,
+            None if source_mask is None else source_mask[s:s + 1])
 
 
 def _check_no_automask(groups, op):
@@ -242,14 +276,8 @@ def depth_consistency(target_depth, source_depth, contexts, src_T_tgt, K_src, K_
     def sample(k):
         if k not in sampled:
             t, s, _ = contexts[k]
-            grid, valid = _context_lookup(target_depth, K_tgt_inv, src_T_tgt, K_src, k, t, s, eps, source_mask, H, W)
-            d_src = source_depth[s:s + 1]
-            usable = usable_depth(d_src)
-            Y = backproject(torch.where(usable, d_src, torch.zeros_like(d_src)), torch.linalg.inv(K_src[k:k + 1]))
-            R, tr = src_T_tgt[k, :3, :3], src_T_tgt[k, :3, 3]
-            z_map = torch.einsum("i,bihw->bhw", R[:, 2], Y - tr[None, :, None, None])[:, None]
-            valid = valid & ~(_bilinear((~usable).to(z_map.dtype), grid) > 0)
-            sampled[k] = (_bilinear(z_map, grid), valid)
+            sampled[k] = sample_depth(*_row_slices(k, t, s, target_depth, source_depth, K_tgt_inv, src_T_tgt, K_src,
+                                                   eps, source_mask))
         return sampled[k]
 
     candidates = []
@@ -292,16 +320,8 @@ def normal_consistency(target_normals, target_depth, source_normals, contexts, s
     def sample(k):
         if k not in sampled:
             t, s, _ = contexts[k]
-            grid, valid = _context_lookup(target_depth, K_tgt_inv, src_T_tgt, K_src, k, t, s, eps, source_mask, H, W)
-            n_src = source_normals[s:s + 1]
-            defined = (n_src * n_src).sum(1, keepdim=True) > DEFINED_NORMAL_SQ
-            S = _bilinear(torch.where(defined, n_src, torch.zeros_like(n_src)), grid)
-            valid = valid & ~(_bilinear((~defined).to(S.dtype), grid) > 0)
-            sq = (S * S).sum(1, keepdim=True)
-            valid = valid & (sq > DEFINED_NORMAL_SQ)
-            unit = S / torch.sqrt(torch.where(valid, sq, torch.ones_like(sq)))
-            rotated = torch.einsum("ji,bjhw->bihw", src_T_tgt[k, :3, :3], unit)   # R^T n
-            sampled[k] = (torch.where(valid, rotated, torch.zeros_like(rotated)), valid)
+            sampled[k] = sample_normals(*_row_slices(k, t, s, target_depth, source_normals, K_tgt_inv, src_T_tgt,
+                                                     K_src, eps, source_mask))
         return sampled[k]
 
     def consistency(a, b):

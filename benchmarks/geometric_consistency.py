@@ -1,0 +1,171 @@
+"""Benchmark cases for articu_ops.depth_consistency / normal_consistency at paper scale.
+
+The 10-camera articulated rig of benchmarks.photometric_loss (384x640):
+  sdc: every spatial context (2 ring neighbours + the paper's cross-vehicle partners) at t,
+       source depth = the targets' own depths; one mean group per camera.
+  snc: the same rows on normal maps of the estimated depth (gradients to both normal maps).
+  pnc: the full photometric context set (temporal, WV/CV spatial, spatial-temporal, MVRC)
+       on prior normals (no grad; gradients to depth and poses only).
+Baselines: the eager reference (whole-image grid_sample per context) and the same reference
+with its per-context block (sample_depth / sample_normals) torch.compile'd.
+
+    python -m benchmarks.geometric_consistency --device cuda --out DIR   # deterministic vs float atomics
+"""
+import argparse
+import os
+import time
+import types
+
+import torch
+
+import articu_ops
+from articu_ops import reference
+from benchmarks import harness
+from benchmarks.harness import Case
+from benchmarks.photometric_loss import N_CAMS, paper_workload
+
+OP = "geometric_consistency"
+BUDGETS = {
+    ("cpu", False): harness.Budget(warmup=1, min_repeats=3, max_repeats=30, seconds=1.5),
+    ("cpu", True): harness.Budget(warmup=1, min_repeats=2, max_repeats=10, seconds=0.2),
+    ("cuda", False): harness.Budget(warmup=3, min_repeats=5, max_repeats=200, seconds=1.0),
+    ("cuda", True): harness.Budget(warmup=2, min_repeats=3, max_repeats=20, seconds=0.2),
+}
+COMPILED_NOTE = "reference loop (eager Python) calling torch.compile'd sample_depth / sample_normals per context"
+
+
+def spatial_rows(a: dict) -> dict:
+    """The spatial rows (source at t) of a photometric workload, sources re-indexed to the
+    targets (the pool at t is the targets), one mean group per camera."""
+    ctx = a["contexts"].cpu()
+    slot = ctx[:, 1] // N_CAMS
+    keep = (slot == 1) & (ctx[:, 0] != ctx[:, 1] - N_CAMS)
+    rows = ctx[keep].clone()
+    rows[:, 1] -= N_CAMS
+    rows[:, 2] = rows[:, 0]                       # group = target camera
+    dev = a["contexts"].device
+    k = keep.nonzero()[:, 0].to(dev)
+    return dict(contexts=rows.to(dev), src_T_tgt=a["src_T_tgt"][k].contiguous(), K_src=a["K_src"][k].contiguous(),
+                K_tgt_inv=a["K_tgt_inv"][k].contiguous(),
+                groups=torch.tensor([[1, 0, 0]] * N_CAMS, dtype=torch.int64, device=dev))
+
+
+def normals_of(depth: torch.Tensor, K_inv: torch.Tensor) -> torch.Tensor:
+    return articu_ops.depth_to_normals(depth, K_inv[:1].expand(depth.shape[0], 3, 3).contiguous())
+
+
+def workload(kind: str, H: int, W: int, device, dtype=torch.float32) -> dict:
+    a = paper_workload(H, W, device, dtype)
+    depth = a["target_depth"]
+    if kind == "pnc":
+        g = torch.Generator().manual_seed(7)
+        pool_depth = 1.0 + 99.0 * torch.rand(3 * N_CAMS, 1, 6, 8, generator=g).to(device, dtype)
+        pool_depth = torch.nn.functional.interpolate(pool_depth, size=(H, W), mode="bicubic", align_corners=True)
+        pool_depth[N_CAMS:2 * N_CAMS] = depth
+        prior = normals_of(pool_depth, a["K_tgt_inv"])
+        groups = a["groups"].clone()
+        groups[:, 1] = 0                          # no auto-mask outside the photometric term
+        return dict(target_normals=prior[N_CAMS:2 * N_CAMS].contiguous(), target_depth=depth, source_normals=prior,
+                    contexts=a["contexts"], src_T_tgt=a["src_T_tgt"], K_src=a["K_src"], K_tgt_inv=a["K_tgt_inv"],
+                    mvrc=a["mvrc"], groups=groups)
+    rows = spatial_rows(a)
+    if kind == "sdc":
+        return dict(target_depth=depth, source_depth=depth.clone(), contexts=rows["contexts"],
+                    src_T_tgt=rows["src_T_tgt"], K_src=rows["K_src"], K_tgt_inv=rows["K_tgt_inv"],
+                    groups=rows["groups"])
+    n = normals_of(depth, a["K_tgt_inv"])
+    return dict(target_normals=n, target_depth=depth, source_normals=n.clone(), contexts=rows["contexts"],
+                src_T_tgt=rows["src_T_tgt"], K_src=rows["K_src"], K_tgt_inv=rows["K_tgt_inv"],
+                mvrc=torch.zeros(0, 3, dtype=torch.int64, device=device), groups=rows["groups"])
+
+
+GRAD_ARGS = {"sdc": ("target_depth", "source_depth", "src_T_tgt"),
+             "snc": ("target_normals", "target_depth", "source_normals", "src_T_tgt"),
+             "pnc": ("target_depth", "src_T_tgt")}
+
+
+def compiled_reference(fn_name: str):
+    """The reference's own loop with its per-context sampling block compiled."""
+    torch._dynamo.reset()
+    g = dict(vars(reference), sample_depth=torch.compile(reference.sample_depth),
+             sample_normals=torch.compile(reference.sample_normals))
+    f = getattr(reference, fn_name)
+    return types.FunctionType(f.__code__, g, f.__name__, f.__defaults__, f.__closure__)
+
+
+def _check(a, r):
+    both = a[1] & r[1]
+    d = (a[0] - r[0]).abs()[both]
+    return d.max().item() if d.numel() else 0.0
+
+
+def _loss_fn(G: int, H: int, W: int, device):
+    w = (0.5 + torch.rand(G, 1, 1, 1, generator=torch.Generator().manual_seed(5))).to(device) / (H * W)
+    return lambda out: (out[0] * w).sum()
+
+
+def make_case(kind: str, H: int, W: int, device) -> Case:
+    a = workload(kind, H, W, device)
+    fn_name = "depth_consistency" if kind == "sdc" else "normal_consistency"
+    names = list(a)
+    C, G = a["contexts"].shape[0], a["groups"].shape[0]
+    R = a["mvrc"].shape[0] if "mvrc" in a else 0
+    return Case(
+        op=f"{OP}:{kind}", shape=f"{N_CAMS}cam-{H}x{W}-C{C}-R{R}-G{G}", inputs=tuple(a.values()),
+        grad_args=tuple(names.index(n) for n in GRAD_ARGS[kind]),
+        impls={"articu": getattr(articu_ops, fn_name), "eager": getattr(reference, fn_name),
+               "compiled": compiled_reference(fn_name)},
+        loss=_loss_fn(G, H, W, device), check=_check, extra={"compiled_impl": COMPILED_NOTE},
+    )
+
+
+def cases(device: str, quick: bool):
+    H, W = (96, 160) if (quick or device == "cpu") else (384, 640)
+    for kind in ("sdc", "snc", "pnc"):
+        yield make_case(kind, H, W, device)
+
+
+def _time(fn, device, repeats=20):
+    fn()
+    harness._sync(device)
+    t = time.perf_counter()
+    for _ in range(repeats):
+        fn()
+    harness._sync(device)
+    return (time.perf_counter() - t) / repeats * 1e3
+
+
+def determinism_cost(device: str, H: int, W: int) -> str:
+    """fwd+bwd ms with the fixed-point scatter (default) against float atomics (CUDA)."""
+    lines = ["| term | deterministic (ms) | float atomics (ms) | cost |", "|---|---|---|---|"]
+    for kind in ("sdc", "snc"):
+        a = workload(kind, H, W, device)
+        fn = articu_ops.depth_consistency if kind == "sdc" else articu_ops.normal_consistency
+        leaves = {k: a[k].detach().clone().requires_grad_() for k in GRAD_ARGS[kind]}
+        res = {}
+        for det in (True, False):
+            def step():
+                loss = fn(**{**a, **leaves, "deterministic": det})[0]
+                return torch.autograd.grad(loss.sum(), list(leaves.values()))
+            res[det] = _time(step, device)
+        lines.append(f"| {kind} | {res[True]:.3f} | {res[False]:.3f} | {res[True] / res[False] - 1:+.1%} |")
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--device", default="cuda")
+    p.add_argument("--out", default="build/benchmarks")
+    args = p.parse_args(argv)
+    harness.set_threads()
+    H, W = (384, 640) if args.device == "cuda" else (96, 160)
+    text = (f"# geometric_consistency: deterministic scatter cost, {harness.device_name(args.device)}, "
+            f"10 cams {H}x{W}\n\n" + determinism_cost(args.device, H, W) + "\n")
+    print(text)
+    os.makedirs(args.out, exist_ok=True)
+    with open(os.path.join(args.out, f"geometric_consistency-determinism-{harness.device_slug(args.device)}.md"), "w") as f:
+        f.write(text)
+
+
+if __name__ == "__main__":
+    main()
