@@ -29,7 +29,7 @@ fi
 if want sanitizer; then
   for tool in ${SANITIZERS:-memcheck racecheck}; do
     compute-sanitizer --tool "$tool" --error-exitcode 3 "$PY" -m pytest -q -p no:cacheprovider tests \
-      -k "cuda and (matches_cpu or deterministic or degenerate or empty or behind)" > "$OUT/$tool.log" 2>&1
+      -k "cuda and (matches_cpu or deterministic or degenerate or empty or behind or bitwise)" > "$OUT/$tool.log" 2>&1
     step "compute-sanitizer $tool: $(grep -E 'ERROR SUMMARY|passed|failed' "$OUT/$tool.log" | tail -n 2 | tr '\n' ' ')" $?
   done
 fi
