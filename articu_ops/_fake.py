@@ -82,7 +82,7 @@ def _photometric_loss_backward_fake(grad_loss, selection, target_images, target_
 @torch.library.register_fake("articu::geometric_consistency")
 def _geometric_consistency_fake(kind, target_depth, target_normals, source_field, contexts, src_T_tgt, K_src,
                                 K_tgt_inv, mvrc, groups, target_mask=None, source_mask=None, eps=1e-3,
-                                deterministic=True):
+                                deterministic=False):
     op = "articu::geometric_consistency"
     torch._check(target_depth.dim() == 4 and target_depth.size(1) == 1, lambda: f"{op}: 'target_depth' must be (N, 1, H, W)")
     torch._check(groups.dim() == 2 and groups.size(1) == 3, lambda: f"{op}: 'groups' must be (G, 3)")
@@ -98,12 +98,14 @@ def _geometric_consistency_fake(kind, target_depth, target_normals, source_field
 @torch.library.register_fake("articu::_geometric_consistency_backward")
 def _geometric_consistency_backward_fake(kind, grad_loss, selection, target_depth, target_normals, source_field,
                                          contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask,
-                                         eps, deterministic, source_grad):
-    normals = (torch.empty_like(target_normals, memory_format=torch.contiguous_format) if kind == 1
+                                         eps, deterministic, normals_grad, source_grad):
+    normals = (torch.empty_like(target_normals, memory_format=torch.contiguous_format) if kind == 1 and normals_grad
                else target_depth.new_empty((0,)))
+    source = (torch.empty_like(source_field, memory_format=torch.contiguous_format) if source_grad
+              else target_depth.new_empty((0,)))
     return (
         torch.empty_like(target_depth, memory_format=torch.contiguous_format),
         normals,
-        torch.empty_like(source_field, memory_format=torch.contiguous_format),
+        source,
         torch.empty_like(src_T_tgt, memory_format=torch.contiguous_format),
     )

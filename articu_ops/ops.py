@@ -137,7 +137,7 @@ def depth_consistency(
     target_mask: Optional[Tensor] = None,
     source_mask: Optional[Tensor] = None,
     eps: float = 1e-3,
-    deterministic: bool = True,
+    deterministic: bool = False,
     mvrc: Optional[Tensor] = None,
 ) -> Tuple[Tensor, Tensor, Tensor]:
     """Spatial depth consistency (SDC, CVCDepth's "pre" form) of every context row in one call.
@@ -158,8 +158,10 @@ def depth_consistency(
         contexts, src_T_tgt, K_src, K_tgt_inv, groups, target_mask, source_mask, eps: as for
             :func:`photometric_loss`; ``groups[:, 1]`` (auto-mask) must be 0, padding is unused.
         deterministic: CUDA only: accumulate the scattered source gradient in int64 fixed
-            point (bitwise reproducible, the default) instead of float atomics. The CPU is
-            always deterministic.
+            point (bitwise reproducible; also taken under ``torch.use_deterministic_algorithms``)
+            instead of float atomics. Off by default: it costs 31-47% more fwd+bwd time on an
+            H100 (benchmarks/results). The CPU is always deterministic. The depth and pose
+            gradients are deterministic either way (gather form, fixed-order sums).
         mvrc: optional ``(R, 3)`` rows ``(context_a, context_b, group)``.
 
     Returns:
@@ -186,7 +188,7 @@ def normal_consistency(
     target_mask: Optional[Tensor] = None,
     source_mask: Optional[Tensor] = None,
     eps: float = 1e-3,
-    deterministic: bool = True,
+    deterministic: bool = False,
 ) -> Tuple[Tensor, Tensor, Tensor]:
     """Rotation-compensated normal consistency of every context row in one call (SNC, PNC).
 

@@ -7,7 +7,8 @@
 #include <ATen/Context.h>
 #include <ATen/TensorOperators.h>
 #include <ATen/core/dispatch/Dispatcher.h>
-#include <ATen/ops/linalg_inv.h>
+#include <ATen/ops/linalg_inv_ex.h>
+#include <ATen/ops/linalg_vector_norm.h>
 #include <ATen/ops/tensor.h>
 #include <torch/autograd.h>
 #include <torch/library.h>
@@ -40,15 +41,15 @@ Grads call_backward(int64_t kind, const at::Tensor& grad_loss, const at::Tensor&
                     const at::Tensor& contexts, const at::Tensor& src_T_tgt, const at::Tensor& K_src,
                     const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups,
                     const OptTensor& target_mask, const OptTensor& source_mask, double eps, bool deterministic,
-                    bool source_grad) {
+                    bool normals_grad, bool source_grad) {
   static auto op = c10::Dispatcher::singleton()
                        .findSchemaOrThrow("articu::_geometric_consistency_backward", "")
                        .typed<Grads(int64_t, const at::Tensor&, const at::Tensor&, const at::Tensor&,
                                     const OptTensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
                                     const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
-                                    const OptTensor&, const OptTensor&, double, bool, bool)>();
+                                    const OptTensor&, const OptTensor&, double, bool, bool, bool)>();
   return op.call(kind, grad_loss, selection, target_depth, target_normals, source_field, contexts, src_T_tgt, K_src,
-                 K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic, source_grad);
+                 K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic, normals_grad, source_grad);
 }
 
 class GeometricConsistencyFunction : public torch::autograd::Function<GeometricConsistencyFunction> {
@@ -87,13 +88,13 @@ class GeometricConsistencyFunction : public torch::autograd::Function<GeometricC
     // needs_input_grad counts tensor inputs only (a None optional is none): the edges
     // are target_depth, [target_normals], source_field, contexts, src_T_tgt.
     const int shift = normals.has_value() && normals->defined() ? 1 : 0;
-    const bool need_source = ctx->needs_input_grad(1 + shift);
+    const bool need_normals = shift && ctx->needs_input_grad(1), need_source = ctx->needs_input_grad(1 + shift);
     auto [grad_depth, grad_normals, grad_source, grad_pose] = call_backward(
         ctx->saved_data["kind"].toInt(), grads[0], s[8], s[0], normals, s[1], s[2], s[3], s[4], s[5], s[6], s[7],
         ctx->saved_data["target_mask"].toOptional<at::Tensor>(), ctx->saved_data["source_mask"].toOptional<at::Tensor>(),
-        ctx->saved_data["eps"].toDouble(), ctx->saved_data["deterministic"].toBool(), need_source);
+        ctx->saved_data["eps"].toDouble(), ctx->saved_data["deterministic"].toBool(), need_normals, need_source);
     if (ctx->needs_input_grad(0)) out[1] = grad_depth;
-    if (shift && ctx->needs_input_grad(1)) out[2] = grad_normals;
+    if (need_normals) out[2] = grad_normals;
     if (need_source) out[3] = grad_source;
     if (ctx->needs_input_grad(3 + shift)) out[5] = grad_pose;
     return out;
@@ -204,11 +205,14 @@ at::Tensor consistency_scatter_bound(const ConsistencyInputs& in) {
   if (in.kind == consistency::kDepth) {
     const double w = static_cast<double>(in.W - 1), h = static_cast<double>(in.H - 1);
     const auto corners = at::tensor({0.0, w, 0.0, w, 0.0, 0.0, h, h, 1.0, 1.0, 1.0, 1.0}, opts).view({3, 4});
-    bound = at::linalg_inv(in.K_src.to(at::kDouble)).matmul(corners).norm(2, {1}).max();
+    // linalg_inv_ex: no error check, so no host sync (a singular K fails the op's checks elsewhere anyway).
+    const auto K_inv = std::get<0>(at::linalg_inv_ex(in.K_src.to(at::kDouble)));
+    bound = at::linalg_vector_norm(K_inv.matmul(corners), 2, at::IntArrayRef{1}, false, at::kDouble).max();
   } else {
-    bound = 2 * in.target_normals.to(at::kDouble).norm(2, {1}).max().clamp_min(1.0);
+    bound = 2 * at::linalg_vector_norm(in.target_normals, 2, at::IntArrayRef{1}, false, at::kDouble).max().clamp_min(1.0);
   }
-  return 2 * bound * in.grad_loss.to(at::kDouble).abs().sum();
+  // The factor 2 covers the MVRC rows (two sampled sides); no copy of grad_loss is made.
+  return 2 * bound * at::linalg_vector_norm(in.grad_loss, 1, std::nullopt, false, at::kDouble);
 }
 
 }  // namespace detail
@@ -228,13 +232,13 @@ TORCH_LIBRARY_FRAGMENT(articu, m) {
   m.def(
       "geometric_consistency(int kind, Tensor target_depth, Tensor? target_normals, Tensor source_field, "
       "Tensor contexts, Tensor src_T_tgt, Tensor K_src, Tensor K_tgt_inv, Tensor mvrc, Tensor groups, "
-      "Tensor? target_mask=None, Tensor? source_mask=None, float eps=1e-3, bool deterministic=True) "
+      "Tensor? target_mask=None, Tensor? source_mask=None, float eps=1e-3, bool deterministic=False) "
       "-> (Tensor loss, Tensor valid, Tensor selection)");
   m.def(
       "_geometric_consistency_backward(int kind, Tensor grad_loss, Tensor selection, Tensor target_depth, "
       "Tensor? target_normals, Tensor source_field, Tensor contexts, Tensor src_T_tgt, Tensor K_src, "
       "Tensor K_tgt_inv, Tensor mvrc, Tensor groups, Tensor? target_mask, Tensor? source_mask, float eps, "
-      "bool deterministic, bool source_grad) "
+      "bool deterministic, bool normals_grad, bool source_grad) "
       "-> (Tensor grad_target_depth, Tensor grad_target_normals, Tensor grad_source_field, Tensor grad_src_T_tgt)");
 }
 

@@ -245,6 +245,7 @@ def test_bad_input_errors(kind):
 @pytest.mark.parametrize("kind", ["depth", "normal"])
 def test_gradients_bitwise_reproducible(device, kind):
     args = consistency_scene(kind, n_cams=6, H=32, W=40, seed=5, dtype=torch.float32, device=device, mvrc=True)
+    args["deterministic"] = True
     w = torch.randn(args["groups"].shape[0], 1, 32, 40, device=device)
     first = grads(kind, articu_ops, args, w)
     for _ in range(2):
@@ -257,8 +258,12 @@ def test_gradients_bitwise_reproducible(device, kind):
 def test_cuda_float_atomics_path_agrees(kind):
     args = consistency_scene(kind, n_cams=6, H=32, W=40, seed=5, device="cuda", mvrc=True)
     w = torch.randn(args["groups"].shape[0], 1, 32, 40, device="cuda", dtype=torch.float64)
-    det = grads(kind, articu_ops, args, w)
-    fast = grads(kind, articu_ops, {**args, "deterministic": False}, w)
+    det = grads(kind, articu_ops, {**args, "deterministic": True}, w)
+    fast = grads(kind, articu_ops, args, w)
+    with torch.use_deterministic_algorithms(True):   # takes the fixed-point path by itself
+        forced = grads(kind, articu_ops, args, w)
+    for a, b in zip(det, forced):
+        assert torch.equal(a, b)
     for a, b in zip(det, fast):
         torch.testing.assert_close(a, b, atol=1e-10, rtol=1e-9)
 

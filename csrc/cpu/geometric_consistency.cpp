@@ -77,12 +77,12 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> geometric_consistency
     const std::optional<at::Tensor>& target_normals, const at::Tensor& source_field, const at::Tensor& contexts,
     const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
     const at::Tensor& groups, const std::optional<at::Tensor>& target_mask,
-    const std::optional<at::Tensor>& source_mask, double eps, bool /*deterministic*/, bool source_grad) {
+    const std::optional<at::Tensor>& source_mask, double eps, bool /*deterministic*/, bool normals_grad, bool source_grad) {
   const auto in = detail::consistency_backward_inputs(kind, grad_loss, selection, target_depth, target_normals,
                                                       source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc,
                                                       groups, target_mask, source_mask, eps);
   const int64_t pixels = in.H * in.W, tiles = (pixels + kTile - 1) / kTile;
-  detail::ConsistencyGrads grads(in, tiles, source_grad, /*fixed_point=*/true);
+  detail::ConsistencyGrads grads(in, tiles, normals_grad, source_grad, /*fixed_point=*/true);
   const auto scale = detail::fixed_point_scale(detail::consistency_scatter_bound(in));
   if (in.N * pixels > 0 && in.plan.C > 0) {
     const auto plan = detail::plan_view(in.plan);

@@ -1,8 +1,10 @@
 // CUDA kernels of articu::geometric_consistency. Forward: one thread per (group,
 // pixel). Backward: one block per (target, tile of kThreads pixels), one thread per
 // pixel; pose gradients summed per block in a fixed order. The source field's
-// scattered gradient goes through int64 fixed-point atomics (deterministic, the
-// default) or float atomics (deterministic=False).
+// scattered gradient goes through float atomics (the default: the fixed-point path
+// measured 31-47% slower on an H100, over the 20% the issue allows for a default) or,
+// with deterministic=True or torch.use_deterministic_algorithms(True), int64
+// fixed-point atomics (bitwise reproducible).
 #include "articu/consistency_host.h"
 #include "articu/geometric_consistency.h"
 #include "articu/ops.h"
@@ -105,7 +107,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> geometric_consistency
     const std::optional<at::Tensor>& target_normals, const at::Tensor& source_field, const at::Tensor& contexts,
     const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
     const at::Tensor& groups, const std::optional<at::Tensor>& target_mask,
-    const std::optional<at::Tensor>& source_mask, double eps, bool deterministic, bool source_grad) {
+    const std::optional<at::Tensor>& source_mask, double eps, bool deterministic, bool normals_grad, bool source_grad) {
   const c10::cuda::CUDAGuard guard(target_depth.device());
   const auto in = detail::consistency_backward_inputs(kind, grad_loss, selection, target_depth, target_normals,
                                                       source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc,
@@ -115,7 +117,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> geometric_consistency
     at::globalContext().alertNotDeterministic("articu::geometric_consistency backward with deterministic=False");
   const int64_t pixels = in.H * in.W;
   const int tiles = static_cast<int>((pixels + cuda::kThreads - 1) / cuda::kThreads);
-  detail::ConsistencyGrads grads(in, tiles, source_grad, fixed_point);
+  detail::ConsistencyGrads grads(in, tiles, normals_grad, source_grad, fixed_point);
   const auto scale = fixed_point ? detail::fixed_point_scale(detail::consistency_scatter_bound(in))
                                  : at::ones({}, in.target_depth.options().dtype(at::kDouble));
   if (in.N * pixels > 0 && in.plan.C > 0) {

@@ -45,21 +45,22 @@ inline at::Tensor fixed_point_scale(const at::Tensor& bound) {
   return at::where(bound.gt(0) & bound.isfinite(), at::exp2(k), at::ones_like(bound));
 }
 
-// Gradient buffers of the backward. The source field accumulates in fixed point
-// (int64, see consistency_scatter_bound) on the deterministic path.
+// Gradient buffers of the backward; a gradient nobody needs is an empty (0,) tensor.
+// The source field accumulates in fixed point (int64, see consistency_scatter_bound)
+// on the deterministic path, in the output dtype with float atomics otherwise.
 struct ConsistencyGrads {
   at::Tensor depth, normals, source, source_fixed, partials;
-  ConsistencyGrads(const ConsistencyInputs& in, int64_t tiles, bool source_grad, bool fixed_point) {
+  ConsistencyGrads(const ConsistencyInputs& in, int64_t tiles, bool normals_grad, bool source_grad, bool fixed_point) {
     const auto opts = in.target_depth.options();
     depth = at::zeros_like(in.target_depth);
-    normals = in.kind == consistency::kNormal ? at::zeros_like(in.target_normals) : at::zeros({0}, opts);
-    source = at::zeros_like(in.source_field);
+    normals = normals_grad && in.kind == consistency::kNormal ? at::zeros_like(in.target_normals) : at::empty({0}, opts);
+    source = source_grad && !fixed_point ? at::zeros_like(in.source_field) : at::empty({0}, opts);
     if (source_grad && fixed_point) source_fixed = at::zeros(in.source_field.sizes(), opts.dtype(at::kLong));
     partials = at::zeros({in.plan.C, tiles, photometric::kPoseGrads}, opts);
   }
-  // grad = fixed / scale, summed pose partials (in tile order).
+  // grad = fixed / scale (scale is a power of two: the multiply is exact), pose partials summed in tile order.
   std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> finish(const at::Tensor& scale) {
-    if (source_fixed.defined()) source = (source_fixed.to(at::kDouble) / scale).to(source.scalar_type());
+    if (source_fixed.defined()) source = source_fixed.to(depth.scalar_type()).mul_(scale.reciprocal());
     return {depth, normals, source, pose_grad_from_partials(partials, partials.size(0))};
   }
 };

@@ -46,7 +46,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> geometric_consistency(
     const at::Tensor& source_field, const at::Tensor& contexts, const at::Tensor& src_T_tgt, const at::Tensor& K_src,
     const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups,
     const std::optional<at::Tensor>& target_mask = std::nullopt,
-    const std::optional<at::Tensor>& source_mask = std::nullopt, double eps = 1e-3, bool deterministic = true);
+    const std::optional<at::Tensor>& source_mask = std::nullopt, double eps = 1e-3, bool deterministic = false);
 
 // Point-to-plane ICP (CPU only): the rigid target_T_source (4,4) float64 that
 // aligns `source` (N,3) to `target` (M,3), with its fitness, inlier RMSE and
