@@ -52,6 +52,23 @@ IcpOutputs icp_point_to_plane(const at::Tensor& source, const at::Tensor& target
 // neighbourhood is a line (middle/largest eigenvalue <= min_eigen_ratio).
 at::Tensor estimate_normals(const at::Tensor& points, int64_t knn = 30, double min_eigen_ratio = 0.0);
 
+// Ray-cast images (N,3,H,W) float32, z-depth (N,1,H,W) float32 (0 = sky / beyond
+// max_depth) and tags (N,1,H,W) int32 of the procedural town (CPU only). See
+// train/data/render.py and articu/render.h for the scene tensors.
+std::tuple<at::Tensor, at::Tensor, at::Tensor> render_cameras(
+    const at::Tensor& world_T_cam, const at::Tensor& K, int64_t height, int64_t width, const at::Tensor& skip_tag,
+    const at::Tensor& boxes, const at::Tensor& cylinders, const at::Tensor& spheres, const at::Tensor& info,
+    const at::Tensor& road, double road_half_width = 3.5, double sidewalk_width = 3.0, int64_t texture_seed = 0,
+    int64_t supersample = 1, double max_depth = 300.0);
+
+// Spinning-LiDAR sweeps (CPU only): ranges (S,beams,azimuth_steps) float64 along unit
+// rays (0 = no return) and tags (S,beams,azimuth_steps) int32.
+std::tuple<at::Tensor, at::Tensor> render_lidar(const at::Tensor& world_T_lidar, const at::Tensor& elevation,
+                                                int64_t azimuth_steps, const at::Tensor& skip_tag,
+                                                const at::Tensor& boxes, const at::Tensor& cylinders,
+                                                const at::Tensor& spheres, const at::Tensor& info,
+                                                double max_range = 80.0);
+
 // "torch=<version>;cuda=<version or none>" of the build. Calling it also keeps
 // the op registrations linked into executables that use the library.
 std::string build_info();
@@ -108,6 +125,14 @@ PhotometricInputs photometric_backward_inputs(
 at::Tensor pose_grad_from_partials(const at::Tensor& partials, int64_t C);
 // Device pointers into in.plan.
 photometric::Plan plan_view(const PhotometricInputs& in);
+struct RenderSceneInputs {
+  at::Tensor boxes, cylinders, spheres, info, road;  // contiguous float64 / int64
+};
+// Checks the scene tensors of `op` (road may be undefined: no road).
+RenderSceneInputs render_scene_inputs(const char* op, const at::Tensor& boxes, const at::Tensor& cylinders,
+                                      const at::Tensor& spheres, const at::Tensor& info, const at::Tensor& road);
+// Checks `poses` (N,4,4) float64 named `name` and `skip_tag` (N,) int64 on the CPU.
+void render_view_inputs(const char* op, const char* name, const at::Tensor& poses, const at::Tensor& skip_tag);
 }  // namespace detail
 
 }  // namespace articu

@@ -1,0 +1,201 @@
+"""The on-disk rig dataset format (``train/data/FORMAT.md``): writer and reader.
+
+Every reader raises :class:`DatasetError` naming the file on a missing or corrupt file.
+Frames are written into a temporary folder and renamed into place, so a frame folder
+exists only when complete (``frame.json`` is written last, inside the temporary folder).
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+from typing import Any, Dict, Optional, Union
+
+import numpy as np
+import torch
+from PIL import Image
+from torch import Tensor
+
+FORMAT_NAME = "articu-rig-dataset"
+FORMAT_VERSION = 1
+DEPTH_SCALE = 256.0          # 16-bit depth PNG: value = round(depth_m * 256), 0 = no depth
+PRIOR_LEVELS = 65535.0       # 16-bit prior PNG: value = round(prior / prior_max * 65535)
+FRAME_JSON = "frame.json"
+SEQUENCE_JSON = "sequence.json"
+DATASET_JSON = "dataset.json"
+RIG_JSON = "rig.json"
+PNG_COMPRESS_LEVEL = 1       # fast zlib; PNG stays lossless
+
+PathLike = Union[str, Path]
+
+
+class DatasetError(ValueError):
+    """A dataset file is missing or corrupt; the message names the file."""
+
+
+def frame_name(index: int) -> str:
+    return f"{index:06d}"
+
+
+# ---------------------------------------------------------------- writing
+
+def write_json_atomic(path: PathLike, data: Dict[str, Any]) -> None:
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(data, indent=1))
+    os.replace(tmp, path)
+
+
+def _png(path: Path, array: np.ndarray) -> None:
+    Image.fromarray(array).save(path, format="PNG", compress_level=PNG_COMPRESS_LEVEL)
+
+
+def encode_image(image: Tensor) -> np.ndarray:
+    """``(3, H, W)`` float in [0, 1] -> ``(H, W, 3)`` uint8 (round to nearest)."""
+    return (image.clamp(0, 1) * 255 + 0.5).to(torch.uint8).permute(1, 2, 0).contiguous().numpy()
+
+
+def encode_depth(depth: Tensor) -> np.ndarray:
+    """``(1, H, W)`` metres -> uint16 ``round(depth * DEPTH_SCALE)``; beyond 255.99 m or <= 0 -> 0."""
+    d = depth[0].to(torch.float64) * DEPTH_SCALE
+    d = torch.where((d > 0) & (d < 65535.5), d.round(), torch.zeros_like(d))
+    return d.to(torch.int32).numpy().astype(np.uint16)
+
+
+def write_frame(frame_dir: PathLike, meta: Dict[str, Any], images: Tensor, depth: Optional[Tensor],
+                labels: Optional[Tensor], priors: Optional[Tensor], lidar: Dict[str, Tensor],
+                camera_names, lidar_names: Dict[str, str]) -> None:
+    """Write one frame atomically into ``frame_dir`` (must not exist).
+
+    ``images (n_cams, 3, H, W)`` in [0, 1]; ``depth`` / ``priors (n_cams, 1, H, W)``;
+    ``labels (n_cams, 1, H, W)`` uint8; ``lidar``: body name -> ``(P, 3)`` points in that body's
+    LiDAR frame, saved as ``<lidar name>.npy``; ``meta``: the frame's JSON fields (poses,
+    angle, timestamp), completed here with the file names."""
+    frame_dir = Path(frame_dir)
+    tmp = frame_dir.with_name(f".tmp-{frame_dir.name}-{os.getpid()}")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    cams: Dict[str, Dict[str, Any]] = {}
+    for i, name in enumerate(camera_names):
+        entry: Dict[str, Any] = {"image": f"{name}.png"}
+        _png(tmp / entry["image"], encode_image(images[i]))
+        if depth is not None:
+            entry["depth"] = f"{name}_depth.png"
+            _png(tmp / entry["depth"], encode_depth(depth[i]))
+        if labels is not None:
+            entry["label"] = f"{name}_label.png"
+            _png(tmp / entry["label"], labels[i, 0].to(torch.uint8).numpy())
+        if priors is not None:
+            pmax = float(priors[i].max().clamp(min=1e-12))
+            entry["prior"] = f"{name}_prior.png"
+            entry["prior_max"] = pmax
+            q = (priors[i, 0].to(torch.float64) / pmax * PRIOR_LEVELS).round().clamp(0, PRIOR_LEVELS)
+            _png(tmp / entry["prior"], q.to(torch.int32).numpy().astype(np.uint16))
+        cams[name] = entry
+    lid: Dict[str, str] = {}
+    for body, pts in lidar.items():
+        fname = f"{lidar_names[body]}.npy"
+        np.save(tmp / fname, pts.to(torch.float32).numpy())
+        lid[body] = fname
+    meta = dict(meta, cameras=cams, lidar=lid)
+    (tmp / FRAME_JSON).write_text(json.dumps(meta, indent=1))
+    os.rename(tmp, frame_dir)  # atomic: the frame appears complete or not at all
+
+
+def frame_complete(frame_dir: PathLike) -> bool:
+    return (Path(frame_dir) / FRAME_JSON).is_file()
+
+
+def remove_stale_temporaries(seq_dir: PathLike) -> int:
+    """Delete temporary frame folders left by an interrupted writer; returns how many."""
+    n = 0
+    for p in Path(seq_dir).glob(".tmp-*"):
+        shutil.rmtree(p, ignore_errors=True)
+        n += 1
+    return n
+
+
+# ---------------------------------------------------------------- reading
+
+def read_json(path: PathLike) -> Dict[str, Any]:
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(f"{path}: missing file")
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise DatasetError(f"{path}: corrupt JSON ({e})") from e
+
+
+def _read_png(path: Path, modes) -> np.ndarray:
+    if not path.is_file():
+        raise DatasetError(f"{path}: missing file")
+    try:
+        with Image.open(path) as im:
+            im.load()
+            if im.mode not in modes:
+                raise DatasetError(f"{path}: PNG mode {im.mode}, expected one of {', '.join(modes)}")
+            return np.array(im)
+    except DatasetError:
+        raise
+    except Exception as e:  # PIL raises several types (UnidentifiedImageError, OSError, SyntaxError...)
+        raise DatasetError(f"{path}: corrupt or unreadable image ({type(e).__name__}: {e})") from e
+
+
+def read_image(path: PathLike) -> Tensor:
+    """``(3, H, W)`` float32 in [0, 1] from an 8-bit RGB (or grey) PNG / JPEG."""
+    a = _read_png(Path(path), ("RGB", "L", "RGBA"))
+    if a.ndim == 2:
+        a = np.repeat(a[..., None], 3, -1)
+    return torch.from_numpy(a[..., :3].copy()).permute(2, 0, 1).float() / 255.0
+
+
+def read_depth(path: PathLike, scale: float = DEPTH_SCALE) -> Tensor:
+    """``(1, H, W)`` float32 metres from a 16-bit depth PNG (0 = no depth)."""
+    a = _read_png(Path(path), ("I;16", "I;16B", "I", "I;16L"))
+    return torch.from_numpy(a.astype(np.float32))[None] / float(scale)
+
+
+def read_label(path: PathLike) -> Tensor:
+    """``(1, H, W)`` uint8 labels."""
+    return torch.from_numpy(_read_png(Path(path), ("L", "P")).copy())[None]
+
+
+def read_prior(path: PathLike, prior_max: float) -> Tensor:
+    a = _read_png(Path(path), ("I;16", "I;16B", "I", "I;16L"))
+    return torch.from_numpy(a.astype(np.float32))[None] * float(prior_max / PRIOR_LEVELS)
+
+
+def read_lidar(path: PathLike) -> Tensor:
+    """``(P, 3)`` float32 points (``.npy`` of shape (P, >=3); extra columns are ignored)."""
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(f"{path}: missing file")
+    try:
+        a = np.load(path, allow_pickle=False)
+    except Exception as e:
+        raise DatasetError(f"{path}: corrupt .npy ({type(e).__name__}: {e})") from e
+    if a.ndim != 2 or a.shape[1] < 3:
+        raise DatasetError(f"{path}: LiDAR array must have shape (P, 3) (x, y, z in the body's LiDAR frame), "
+                           f"got {a.shape}")
+    return torch.from_numpy(np.ascontiguousarray(a[:, :3], dtype=np.float32))
+
+
+def field(meta: Dict[str, Any], key: str, path: PathLike):
+    """``meta[key]`` or a :class:`DatasetError` naming the file and the field."""
+    try:
+        return meta[key]
+    except (KeyError, TypeError):
+        raise DatasetError(f"{path}: missing field '{key}'") from None
+
+
+def pose(meta_value, path: PathLike, what: str) -> Tensor:
+    try:
+        T = torch.tensor(meta_value, dtype=torch.float64)
+    except (TypeError, ValueError) as e:
+        raise DatasetError(f"{path}: '{what}' is not a 4x4 matrix ({e})") from e
+    if T.shape != (4, 4) or not torch.isfinite(T).all():
+        raise DatasetError(f"{path}: '{what}' must be a finite 4x4 matrix, got shape {tuple(T.shape)}")
+    return T
