@@ -69,7 +69,8 @@ def simulate_prior(depth: Tensor, config: PriorConfig = PriorConfig(),
     field = field[:, :, top:top + H, left:left + W]
     field = field / field.flatten(1).std(1).clamp(min=1e-6)[:, None, None, None]
     inv = inv * torch.exp(config.noise * field)
-    q = torch.quantile(inv.flatten(1), 0.98, dim=1).clamp(min=1e-6)
+    flat = inv.flatten(1)[:, ::7]  # a strided subset: the percentile barely moves, sorting gets cheap
+    q = torch.quantile(flat, 0.98, dim=1).clamp(min=1e-6)
     u = torch.rand(2, N, generator=generator, dtype=torch.float64)
     a = config.scale_range[0] + (config.scale_range[1] - config.scale_range[0]) * u[0]
     b = config.shift_range[0] + (config.shift_range[1] - config.shift_range[0]) * u[1]

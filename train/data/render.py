@@ -8,6 +8,7 @@ counter-clockwise from x), so the parameter is the range.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Dict, Optional, Tuple
@@ -77,8 +78,10 @@ def render_lidar(scene: Scene, world_T_lidar: Tensor, config: LidarConfig = Lida
         scene.boxes, scene.cylinders, scene.spheres, scene.info(), float(config.max_range))
 
 
+@functools.lru_cache(maxsize=8)
 def lidar_directions(config: LidarConfig) -> Tensor:
-    """``(beams, azimuth_steps, 3)`` unit ray directions in the sensor frame (the renderer's)."""
+    """``(beams, azimuth_steps, 3)`` unit ray directions in the sensor frame (the renderer's);
+    cached, do not modify."""
     el = config.elevation()
     az = torch.arange(config.azimuth_steps, dtype=torch.float64) * (2 * math.pi / config.azimuth_steps)
     el, az = torch.meshgrid(el, az, indexing="ij")

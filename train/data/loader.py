@@ -1,0 +1,291 @@
+"""``RigDataset``: training samples of a rig dataset folder (train/data/FORMAT.md), one dict
+per target frame as specified in /work/coord/SAMPLE_SPEC.md (keys ``images``, ``images_aug``,
+``K``, ``E``, ``ref_T_body``, ``articulation``, ``gt_body_motion``, ``mask``, ``prior``,
+``depth_gt``, ``depth_lidar``, ``dynamic``, ``camera_height``, ``index``).
+
+Resizing to the training resolution maps pixel centres as ``u' = (u + 0.5) s - 0.5`` (the
+convention of :meth:`articu_ops.rig.Rig.intrinsics`): images and priors are resampled
+bilinearly with ``align_corners=False`` (antialiased when shrinking), labels and dense depth by
+``nearest-exact``; LiDAR depth is projected straight at the training resolution.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence, Tuple, Union
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+from torch.utils.data import Dataset
+
+from articu_ops.occlusion import self_occlusion_masks
+from articu_ops import icp_multiscale
+from articu_ops.poses import articulation_angles, body_poses, rigid_inverse
+from articu_ops.rig import Rig, RigError
+from train.data import format as fmt
+from train.data.format import DatasetError
+from train.data.render import LABEL_DYNAMIC, LABEL_OWN_VEHICLE, points_to_camera_depth
+
+
+@dataclass(frozen=True)
+class ColourAugment:
+    """Colour jitter of the network input (``images_aug`` only), one draw per sample shared by
+    all its slots and cameras (so a pair stays photometrically consistent): brightness,
+    contrast and saturation factors ``U(1 - x, 1 + x)``, hue rotation ``U(-hue, hue)`` turns,
+    applied with probability ``p``."""
+    brightness: float = 0.2
+    contrast: float = 0.2
+    saturation: float = 0.2
+    hue: float = 0.05
+    p: float = 0.5
+
+    def __call__(self, images: Tensor, g: torch.Generator) -> Tensor:
+        r = torch.rand(5, generator=g, dtype=torch.float64).tolist()
+        if r[0] >= self.p:
+            return images.clone()
+        b = 1 + self.brightness * (2 * r[1] - 1)
+        c = 1 + self.contrast * (2 * r[2] - 1)
+        s = 1 + self.saturation * (2 * r[3] - 1)
+        h = self.hue * (2 * r[4] - 1) * 2 * math.pi
+        x = images * b
+        grey = (0.299 * x[..., 0:1, :, :] + 0.587 * x[..., 1:2, :, :] + 0.114 * x[..., 2:3, :, :])
+        x = (x - grey.mean((-1, -2), keepdim=True)) * c + grey.mean((-1, -2), keepdim=True)
+        grey = (0.299 * x[..., 0:1, :, :] + 0.587 * x[..., 1:2, :, :] + 0.114 * x[..., 2:3, :, :])
+        x = grey + (x - grey) * s
+        # Hue: rotate the chroma plane of YIQ.
+        yiq = torch.tensor([[0.299, 0.587, 0.114], [0.596, -0.274, -0.322], [0.211, -0.523, 0.312]],
+                           dtype=x.dtype)
+        rot = torch.tensor([[1, 0, 0], [0, math.cos(h), -math.sin(h)], [0, math.sin(h), math.cos(h)]], dtype=x.dtype)
+        M = torch.linalg.inv(yiq) @ rot @ yiq
+        x = torch.einsum("ij,...jhw->...ihw", M, x)
+        return x.clamp(0, 1)
+
+
+class RigDataset(Dataset):
+    """Samples of a rig dataset (``generate.py`` output or a converted real recording).
+
+    Args:
+        root: dataset folder (``dataset.json``, ``rig.json``, sequence folders).
+        height, width: training resolution (default: the stored one).
+        taus: source time offsets in frames (default ``(-1, 1)``); slots are ``sorted(taus + (0,))``.
+        pose_source: ``"angle"``: ``ref_T_body`` from the stored articulation angle through the
+            ball-joint model; ``"icp"``: the rear body's pose from point-to-plane ICP of the two
+            LiDAR sweeps (:func:`articu_ops.icp_multiscale`, started from the angle's pose, as
+            a real rig starts from its angle sensor); the articulation reported is then the
+            ICP's yaw. Results are cached per worker.
+        mask_source: ``"label"``: self-occlusion from the stored per-pixel labels (exact);
+            ``"boxes"``: :func:`articu_ops.occlusion.self_occlusion_masks` of the rig's body boxes
+            at ``ref_T_body`` (what a real rig without labels uses). Missing labels fall back to
+            boxes.
+        augment: a :class:`ColourAugment` (or None: ``images_aug`` equals ``images``).
+        sequences: names of the sequences to use (default: all listed in ``dataset.json``).
+        seed: augmentation seed; sample ``i`` draws from ``seed * 1000003 + i`` (reproducible
+            with any number of workers).
+    """
+
+    def __init__(self, root: Union[str, Path], height: Optional[int] = None, width: Optional[int] = None,
+                 taus: Sequence[int] = (-1, 1), pose_source: str = "angle", mask_source: str = "label",
+                 augment: Optional[ColourAugment] = None, sequences: Optional[Sequence[str]] = None,
+                 seed: int = 0):
+        self.root = Path(root)
+        if pose_source not in ("angle", "icp"):
+            raise ValueError(f"RigDataset: argument 'pose_source' must be 'angle' or 'icp', got {pose_source!r}")
+        if mask_source not in ("label", "boxes"):
+            raise ValueError(f"RigDataset: argument 'mask_source' must be 'label' or 'boxes', got {mask_source!r}")
+        taus = tuple(int(t) for t in taus)
+        if not taus or 0 in taus or len(set(taus)) != len(taus):
+            raise ValueError(f"RigDataset: argument 'taus' must be distinct non-zero frame offsets, got {taus}")
+        self.taus = taus
+        self.slot_offsets = tuple(sorted(taus + (0,)))
+        self.pose_source, self.mask_source, self.augment, self.seed = pose_source, mask_source, augment, seed
+        ds_file = self.root / fmt.DATASET_JSON
+        ds = fmt.read_json(ds_file)
+        if fmt.field(ds, "format", ds_file) != fmt.FORMAT_NAME:
+            raise DatasetError(f"{ds_file}: 'format' must be '{fmt.FORMAT_NAME}', got {ds.get('format')!r}")
+        rig_file = self.root / fmt.field(ds, "rig", ds_file)
+        if not rig_file.is_file():
+            raise DatasetError(f"{rig_file}: missing file (the rig of {ds_file})")
+        try:
+            self.rig = Rig.from_json(rig_file)
+        except RigError as e:
+            raise DatasetError(str(e)) from e
+        if pose_source == "icp" and self.rig.n_bodies != 2:
+            raise ValueError(f"RigDataset: pose_source='icp' registers two bodies' sweeps; rig '{self.rig.name}' "
+                             f"has {self.rig.n_bodies}")
+        names = list(sequences) if sequences is not None else list(fmt.field(ds, "sequences", ds_file))
+        self.sequences: List[Dict] = []
+        self.samples: List[Tuple[int, int]] = []
+        sizes = set()
+        for name in names:
+            seq_file = self.root / name / fmt.SEQUENCE_JSON
+            meta = fmt.read_json(seq_file)
+            n = int(fmt.field(meta, "n_frames", seq_file))
+            size = fmt.field(meta, "image_size", seq_file)
+            sizes.add((int(size["height"]), int(size["width"])))
+            if list(fmt.field(meta, "cameras", seq_file)) != list(self.rig.camera_names):
+                raise DatasetError(f"{seq_file}: cameras {meta['cameras']} differ from the rig's "
+                                   f"{list(self.rig.camera_names)}")
+            missing = [fmt.frame_name(k) for k in range(n) if not fmt.frame_complete(self.root / name / fmt.frame_name(k))]
+            if missing:
+                raise DatasetError(f"{self.root / name}: frame folder(s) {', '.join(missing[:5])}"
+                                   f"{' ...' if len(missing) > 5 else ''} missing or incomplete (no {fmt.FRAME_JSON}); "
+                                   f"rerun the generator to finish the sequence")
+            si = len(self.sequences)
+            self.sequences.append({"name": name, "n_frames": n, "depth_scale": float(meta.get("depth_scale",
+                                                                                                fmt.DEPTH_SCALE)),
+                                   "lidars": meta.get("lidars", {b.name: b.lidar for b in self.rig.bodies})})
+            lo, hi = -min(self.slot_offsets), n - 1 - max(self.slot_offsets)
+            self.samples += [(si, t) for t in range(lo, hi + 1)]
+        if len(sizes) > 1:
+            raise DatasetError(f"{self.root}: sequences have different image sizes {sorted(sizes)}")
+        self.stored_size = sizes.pop() if sizes else (self.rig.cameras[0].height, self.rig.cameras[0].width)
+        self.height = int(height or self.stored_size[0])
+        self.width = int(width or self.stored_size[1])
+        if self.height <= 0 or self.width <= 0:
+            raise ValueError(f"RigDataset: 'height' and 'width' must be positive, got {self.height} x {self.width}")
+        self.K = self.rig.intrinsics(self.height, self.width, torch.float32)
+        self._icp_cache: Dict[Tuple[int, int], Tensor] = {}
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    # ------------------------------------------------------------ per frame
+    def _frame_dir(self, si: int, k: int) -> Path:
+        return self.root / self.sequences[si]["name"] / fmt.frame_name(k)
+
+    def _frame_meta(self, si: int, k: int) -> Dict:
+        path = self._frame_dir(si, k) / fmt.FRAME_JSON
+        meta = fmt.read_json(path)
+        for key in ("world_T_body", "articulation", "cameras"):
+            fmt.field(meta, key, path)
+        meta["_path"] = path
+        return meta
+
+    def _world_T_body(self, meta: Dict) -> Tensor:
+        path, w = meta["_path"], meta["world_T_body"]
+        return torch.stack([fmt.pose(fmt.field(w, b.name, path), path, f"world_T_body.{b.name}")
+                            for b in self.rig.bodies])
+
+    def _angle(self, meta: Dict) -> Tensor:
+        a = torch.tensor(meta["articulation"], dtype=torch.float64).reshape(-1)
+        if a.numel() != len(self.rig.joints):
+            raise DatasetError(f"{meta['_path']}: 'articulation' must list {len(self.rig.joints)} angle(s), "
+                               f"got {a.numel()}")
+        return a
+
+    def _cam_file(self, si: int, k: int, meta: Dict, cam: str, kind: str) -> Optional[Path]:
+        entry = meta["cameras"].get(cam)
+        if entry is None:
+            raise DatasetError(f"{meta['_path']}: no entry for camera '{cam}' in 'cameras'")
+        name = entry.get(kind)
+        return None if name is None else self._frame_dir(si, k) / name
+
+    def _resize(self, x: Tensor, mode: str) -> Tensor:
+        if tuple(x.shape[-2:]) == (self.height, self.width):
+            return x
+        if mode == "bilinear":
+            return F.interpolate(x, size=(self.height, self.width), mode="bilinear", align_corners=False,
+                                 antialias=x.shape[-1] > self.width)
+        return F.interpolate(x, size=(self.height, self.width), mode="nearest-exact")
+
+    def _lidar(self, si: int, k: int, meta: Dict) -> Dict[str, Tensor]:
+        lid = fmt.field(meta, "lidar", meta["_path"])
+        return {b.name: fmt.read_lidar(self._frame_dir(si, k) / fmt.field(lid, b.name, meta["_path"]))
+                for b in self.rig.bodies}
+
+    def _ref_T_body(self, si: int, k: int, meta: Dict) -> Tuple[Tensor, Tensor]:
+        """``(n_bodies, 4, 4)`` poses in body 0 and the ``(n_joints,)`` angles."""
+        angle = self._angle(meta)
+        poses = body_poses(self.rig, angle[None])[0]
+        if self.pose_source == "angle":
+            return poses, angle
+        key = (si, k)
+        if key not in self._icp_cache:
+            lid = self._lidar(si, k, meta)
+            front, rear = (lid[b.name].to(torch.float64) for b in self.rig.bodies)
+            res = icp_multiscale(rear, front, poses[1].contiguous())
+            self._icp_cache[key] = res.target_T_source
+        T = self._icp_cache[key]
+        ypr, _ = articulation_angles(T, self.rig.joints[0])
+        return torch.stack([poses[0], T]), ypr[:1]
+
+    # ------------------------------------------------------------ sample
+    def __getitem__(self, index: int) -> Dict[str, Tensor]:
+        if not 0 <= index < len(self):
+            raise IndexError(f"RigDataset: index {index} out of range [0, {len(self)})")
+        si, t = self.samples[index]
+        rig, H, W = self.rig, self.height, self.width
+        names = rig.camera_names
+        metas = [self._frame_meta(si, t + o) for o in self.slot_offsets]
+        images, priors, masks, ref, angles, world = [], [], [], [], [], []
+        for o, meta in zip(self.slot_offsets, metas):
+            k = t + o
+            images.append(torch.stack([fmt.read_image(self._cam_file(si, k, meta, c, "image")) for c in names]))
+            pr = []
+            for c in names:
+                p = self._cam_file(si, k, meta, c, "prior")
+                if p is None:
+                    raise DatasetError(f"{meta['_path']}: camera '{c}' has no 'prior' file")
+                pr.append(fmt.read_prior(p, float(fmt.field(meta["cameras"][c], "prior_max", meta["_path"]))))
+            priors.append(torch.stack(pr))
+            T, a = self._ref_T_body(si, k, meta)
+            ref.append(T)
+            angles.append(a)
+            world.append(self._world_T_body(meta))
+            labels = [self._cam_file(si, k, meta, c, "label") for c in names]
+            if self.mask_source == "label" and all(p is not None for p in labels):
+                lab = self._resize(torch.stack([fmt.read_label(p) for p in labels]).float(), "nearest")
+                masks.append((lab != LABEL_OWN_VEHICLE).float())
+            else:
+                masks.append(self_occlusion_masks(rig, T[None], H, W, self.K.to(torch.float64))[0].float())
+        slot_t = self.slot_offsets.index(0)
+        meta_t = metas[slot_t]
+        images = self._resize(torch.stack(images).flatten(0, 1), "bilinear").reshape(len(metas), rig.n_cams, 3, H, W)
+        priors = self._resize(torch.stack(priors).flatten(0, 1), "bilinear").reshape(len(metas), rig.n_cams, 1, H, W)
+        # Dense depth, dynamic flags at t.
+        scale = self.sequences[si]["depth_scale"]
+        depth, dynamic = [], []
+        for c in names:
+            p = self._cam_file(si, t, meta_t, c, "depth")
+            depth.append(fmt.read_depth(p, scale) if p is not None else torch.zeros(1, *self.stored_size))
+            lp = self._cam_file(si, t, meta_t, c, "label")
+            dynamic.append((fmt.read_label(lp) == LABEL_DYNAMIC).float() if lp is not None
+                           else torch.zeros(1, *self.stored_size))
+        depth_gt = self._resize(torch.stack(depth), "nearest")
+        dynamic = self._resize(torch.stack(dynamic), "nearest")
+        # Sparse LiDAR depth at t: both bodies' sweeps in every camera (ground-truth body poses at t).
+        lid = self._lidar(si, t, meta_t)
+        W_T_b = world[slot_t]
+        E = rig.E()
+        cam_body = rig.cam_body()
+        K64 = self.K.to(torch.float64)
+        depth_lidar = []
+        for ci in range(rig.n_cams):
+            cam_W = rigid_inverse(W_T_b[cam_body[ci]] @ E[ci])
+            d = torch.zeros(1, H, W)
+            for bi, b in enumerate(rig.bodies):
+                di = points_to_camera_depth(lid[b.name], cam_W @ W_T_b[bi], K64[ci], H, W)
+                d = torch.where((di > 0) & ((d == 0) | (di < d)), di, d)
+            depth_lidar.append(d)
+        # Ground-truth motion of each body's LiDAR frame, t -> t + tau.
+        gt_motion = torch.stack([rigid_inverse(world[self.slot_offsets.index(tau)]) @ W_T_b for tau in self.taus])
+        g = torch.Generator().manual_seed(self.seed * 1000003 + index)
+        images_aug = self.augment(images, g) if self.augment is not None else images.clone()
+        return {
+            "images": images.float().contiguous(),
+            "images_aug": images_aug.float().contiguous(),
+            "K": self.K.clone(),
+            "E": rig.E(torch.float32),
+            "ref_T_body": torch.stack(ref).float(),
+            "articulation": torch.stack(angles).float(),
+            "gt_body_motion": gt_motion.float(),
+            "mask": torch.stack(masks).float(),
+            "prior": priors.float().contiguous(),
+            "depth_gt": depth_gt.float(),
+            "depth_lidar": torch.stack(depth_lidar).float(),
+            "dynamic": dynamic.float(),
+            "camera_height": rig.camera_heights(torch.float32),
+            "index": torch.tensor(index, dtype=torch.int64),
+        }
