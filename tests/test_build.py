@@ -31,7 +31,8 @@ def test_version_mismatch_is_reported_with_the_fix(monkeypatch):
 
 
 def test_cpu_only_ops_are_registered():
-    # ICP and normal estimation are calibration tools, CPU only (no autograd, no CUDA kernel).
-    for name in ["icp_point_to_plane", "estimate_normals"]:
+    # ICP and normal estimation are calibration tools, the renderer makes ground truth: CPU only
+    # (no autograd, no CUDA kernel).
+    for name in ["icp_point_to_plane", "estimate_normals", "render_cameras", "render_lidar"]:
         keys = torch._C._dispatch_dump(f"articu::{name}")
         assert "CPU:" in keys, name

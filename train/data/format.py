@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, Dict, Optional, Union
 
@@ -78,22 +79,25 @@ def write_frame(frame_dir: PathLike, meta: Dict[str, Any], images: Tensor, depth
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
     cams: Dict[str, Dict[str, Any]] = {}
+    pngs = []  # (path, array): encoded on a few threads (zlib releases the GIL)
     for i, name in enumerate(camera_names):
         entry: Dict[str, Any] = {"image": f"{name}.png"}
-        _png(tmp / entry["image"], encode_image(images[i]))
+        pngs.append((tmp / entry["image"], encode_image(images[i])))
         if depth is not None:
             entry["depth"] = f"{name}_depth.png"
-            _png(tmp / entry["depth"], encode_depth(depth[i]))
+            pngs.append((tmp / entry["depth"], encode_depth(depth[i])))
         if labels is not None:
             entry["label"] = f"{name}_label.png"
-            _png(tmp / entry["label"], labels[i, 0].to(torch.uint8).numpy())
+            pngs.append((tmp / entry["label"], labels[i, 0].to(torch.uint8).numpy()))
         if priors is not None:
             pmax = float(priors[i].max().clamp(min=1e-12))
             entry["prior"] = f"{name}_prior.png"
             entry["prior_max"] = pmax
             q = (priors[i, 0].to(torch.float64) / pmax * PRIOR_LEVELS).round().clamp(0, PRIOR_LEVELS)
-            _png(tmp / entry["prior"], q.to(torch.int32).numpy().astype(np.uint16))
+            pngs.append((tmp / entry["prior"], q.to(torch.int32).numpy().astype(np.uint16)))
         cams[name] = entry
+    with ThreadPoolExecutor(max_workers=max(1, min(4, os.cpu_count() or 1))) as pool:
+        list(pool.map(lambda job: _png(*job), pngs))
     lid: Dict[str, str] = {}
     for body, pts in lidar.items():
         fname = f"{lidar_names[body]}.npy"

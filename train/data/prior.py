@@ -6,8 +6,9 @@ image), with blurred depth discontinuities and smooth, image-scale errors rather
 pixel noise. :func:`simulate_prior` reproduces those properties, per image:
 
 1. ``inv = 1 / depth`` (sky / no depth: 0, i.e. infinitely far);
-2. **edge smoothing**: a Gaussian blur of ``inv`` with ``sigma = edge_sigma * W`` pixels
-   (default 0.4 % of the width, 2.6 px at 640) blends across discontinuities;
+2. **edge smoothing**: a near-Gaussian blur (three box filters) of ``inv`` with
+   ``sigma = edge_sigma * W`` pixels (default 0.4 % of the width, 2.6 px at 640) blends
+   across discontinuities;
 3. **structured noise**: ``inv *= exp(noise * n(u, v))`` with ``n`` a unit-variance random
    field on a coarse ``noise_cells`` grid, bicubically upsampled (low frequency: whole
    regions are too near or too far, like a network's systematic errors);
@@ -40,13 +41,15 @@ class PriorConfig:
 
 
 def _gaussian_blur(x: Tensor, sigma: float) -> Tensor:
-    if sigma <= 0:
+    """Three box filters of width ``w = round(sqrt(4 sigma^2 + 1))`` (odd): variance
+    ``3 (w^2 - 1) / 12 ~ sigma^2``, a close Gaussian at a fraction of a convolution's cost."""
+    w = int(round(math.sqrt(4 * sigma * sigma + 1)))
+    w += 1 - w % 2
+    if sigma <= 0 or w < 3:
         return x
-    r = max(1, int(math.ceil(3 * sigma)))
-    k = torch.exp(-0.5 * (torch.arange(-r, r + 1, dtype=x.dtype) / sigma) ** 2)
-    k = k / k.sum()
-    x = F.conv2d(F.pad(x, (r, r, 0, 0), mode="replicate"), k.view(1, 1, 1, -1))
-    return F.conv2d(F.pad(x, (0, 0, r, r), mode="replicate"), k.view(1, 1, -1, 1))
+    for _ in range(3):
+        x = F.avg_pool2d(x, w, stride=1, padding=w // 2, count_include_pad=False)
+    return x
 
 
 def simulate_prior(depth: Tensor, config: PriorConfig = PriorConfig(),
@@ -59,19 +62,17 @@ def simulate_prior(depth: Tensor, config: PriorConfig = PriorConfig(),
     if depth.dim() != 4 or depth.shape[1] != 1:
         raise ValueError(f"simulate_prior: argument 'depth' must have shape (N, 1, H, W), got {tuple(depth.shape)}")
     N, _, H, W = depth.shape
-    d = depth.to(torch.float64)
+    d = depth.to(torch.float32)  # float32: conv2d has fast CPU kernels for it, not for float64
     inv = torch.where(d > 0, 1.0 / d.clamp(min=1e-6), torch.zeros_like(d))
     inv = _gaussian_blur(inv, config.edge_sigma * W)
     ch, cw = config.noise_cells
-    field = torch.randn(N, 1, ch + 3, cw + 3, generator=generator, dtype=torch.float64)
-    field = F.interpolate(field, size=(H + 2 * (H // ch), W + 2 * (W // cw)), mode="bicubic", align_corners=False)
-    top, left = H // ch, W // cw
-    field = field[:, :, top:top + H, left:left + W]
+    field = torch.randn(N, 1, ch, cw, generator=generator, dtype=torch.float32)
+    field = F.interpolate(field, size=(H, W), mode="bicubic", align_corners=False)
     field = field / field.flatten(1).std(1).clamp(min=1e-6)[:, None, None, None]
     inv = inv * torch.exp(config.noise * field)
     flat = inv.flatten(1)[:, ::7]  # a strided subset: the percentile barely moves, sorting gets cheap
     q = torch.quantile(flat, 0.98, dim=1).clamp(min=1e-6)
-    u = torch.rand(2, N, generator=generator, dtype=torch.float64)
+    u = torch.rand(2, N, generator=generator, dtype=torch.float32)
     a = config.scale_range[0] + (config.scale_range[1] - config.scale_range[0]) * u[0]
     b = config.shift_range[0] + (config.shift_range[1] - config.shift_range[0]) * u[1]
     scale = a / q
