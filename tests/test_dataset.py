@@ -173,3 +173,12 @@ def test_missing_and_corrupt_files_are_named(tmp_path, dataset_dir):
     (root / "rig.json").unlink()
     with pytest.raises(DatasetError, match=r"rig\.json: missing"):
         RigDataset(root)
+
+
+def test_one_body_car_rig(tmp_path):
+    cfg = GeneratorConfig(rig="car_6cam", height=H, width=W, lidar_azimuth_steps=256, movers=1)
+    generate(tmp_path, 1, 3, cfg, progress=False)
+    s = RigDataset(tmp_path)[0]
+    assert s["images"].shape == (3, 6, 3, H, W) and s["ref_T_body"].shape == (3, 1, 4, 4)
+    assert s["articulation"].shape == (3, 0) and s["gt_body_motion"].shape == (2, 1, 4, 4)
+    torch.testing.assert_close(s["ref_T_body"][:, 0], torch.eye(4).expand(3, 4, 4))

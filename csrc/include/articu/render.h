@@ -175,6 +175,7 @@ struct Grid {
   int nx = 0, ny = 0;
   double zmax = 0;
   std::vector<int> start, items;        // primitives, CSR over cells
+  std::vector<float> cell_top;          // highest primitive top per cell (rays above it skip the cell)
   std::vector<int> road_start, road_items;
 
   template <class Bounds>
@@ -460,6 +461,10 @@ inline Scene build_scene(const double* boxes, int nb, const double* cylinders, i
             },
             g.start, g.items);
   Grid::bin(nr, g.nx, g.ny, g.x0, g.y0, cell, road_bounds, g.road_start, g.road_items);
+  g.cell_top.assign(size_t(g.nx) * g.ny, -std::numeric_limits<float>::infinity());
+  for (size_t c = 0; c + 1 < g.start.size(); ++c)
+    for (int k = g.start[c]; k < g.start[c + 1]; ++k)
+      g.cell_top[c] = std::max(g.cell_top[c], float(S.prims[g.items[k]].zmax) + 1e-3f);  // rounded up
   return S;
 }
 
@@ -502,14 +507,20 @@ inline Hit trace(const Scene& S, V3 o, V3 d, double t_max, int64_t skip, bool& g
     double tnx = d.x > 0 ? (g.x0 + (i + 1) * g.cell - o.x) / d.x : d.x < 0 ? (g.x0 + i * g.cell - o.x) / d.x : kInf;
     double tny = d.y > 0 ? (g.y0 + (j + 1) * g.cell - o.y) / d.y : d.y < 0 ? (g.y0 + j * g.cell - o.y) / d.y : kInf;
     const double t_before = h.t;
+    double t_in = t0;
     for (;;) {
       const size_t c = size_t(j) * g.nx + i;
-      for (int k = g.start[c]; k < g.start[c + 1]; ++k) {
-        const int p = g.items[k];
-        if (S.prims[p].tag == skip) continue;
-        hit_prim(S.prims[p], p, o, d, h);
-      }
       const double t_exit = std::min(tnx, tny);
+      // The ray's lowest point in this cell (z is linear in t): above every primitive -> skip.
+      const double z_low = o.z + std::min(t_in * d.z, std::min(t_exit, t1) * d.z);
+      if (z_low <= g.cell_top[c]) {
+        for (int k = g.start[c]; k < g.start[c + 1]; ++k) {
+          const int p = g.items[k];
+          if (S.prims[p].tag == skip) continue;
+          hit_prim(S.prims[p], p, o, d, h);
+        }
+      }
+      t_in = t_exit;
       if (h.t <= t_exit || t_exit >= t1) break;
       if (tnx < tny) {
         i += sx;
