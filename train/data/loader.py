@@ -220,6 +220,7 @@ class RigDataset(Dataset):
         names = rig.camera_names
         metas = [self._frame_meta(si, t + o) for o in self.slot_offsets]
         images, priors, masks, ref, angles, world = [], [], [], [], [], []
+        labels_t: Dict[str, Tensor] = {}  # stored-size labels at t, reused for 'dynamic'
         for o, meta in zip(self.slot_offsets, metas):
             k = t + o
             images.append(torch.stack([fmt.read_image(self._cam_file(si, k, meta, c, "image")) for c in names]))
@@ -236,7 +237,10 @@ class RigDataset(Dataset):
             world.append(self._world_T_body(meta))
             labels = [self._cam_file(si, k, meta, c, "label") for c in names]
             if self.mask_source == "label" and all(p is not None for p in labels):
-                lab = self._resize(torch.stack([fmt.read_label(p) for p in labels]).float(), "nearest")
+                raw = [fmt.read_label(p) for p in labels]
+                if o == 0:
+                    labels_t = dict(zip(names, raw))
+                lab = self._resize(torch.stack(raw).float(), "nearest")
                 masks.append((lab != LABEL_OWN_VEHICLE).float())
             else:
                 masks.append(self_occlusion_masks(rig, T[None], H, W, self.K.to(torch.float64))[0].float())
@@ -251,8 +255,8 @@ class RigDataset(Dataset):
             p = self._cam_file(si, t, meta_t, c, "depth")
             depth.append(fmt.read_depth(p, scale) if p is not None else torch.zeros(1, *self.stored_size))
             lp = self._cam_file(si, t, meta_t, c, "label")
-            dynamic.append((fmt.read_label(lp) == LABEL_DYNAMIC).float() if lp is not None
-                           else torch.zeros(1, *self.stored_size))
+            lab = labels_t.get(c) if c in labels_t else (fmt.read_label(lp) if lp is not None else None)
+            dynamic.append((lab == LABEL_DYNAMIC).float() if lab is not None else torch.zeros(1, *self.stored_size))
         depth_gt = self._resize(torch.stack(depth), "nearest")
         dynamic = self._resize(torch.stack(dynamic), "nearest")
         # Sparse LiDAR depth at t: both bodies' sweeps in every camera (ground-truth body poses at t).
