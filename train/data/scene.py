@@ -114,6 +114,17 @@ def _box_distance(points: Tensor, boxes: Tensor) -> Tensor:
     return (ex * ex + ey * ey).sqrt().amin(1)
 
 
+def _merge_collinear(points: Tensor, tol: float = 1e-6) -> Tensor:
+    """Segments ``(n, 4)`` of a polyline, consecutive collinear pieces merged (the straights
+    become one segment each: the renderer's ground lookup tests fewer segments)."""
+    d = points[1:] - points[:-1]
+    heading = torch.atan2(d[:, 1], d[:, 0])
+    turn = torch.remainder(heading[1:] - heading[:-1] + math.pi, 2 * math.pi) - math.pi
+    keep = torch.cat([torch.tensor([0]), torch.nonzero(turn.abs() > tol).flatten() + 1, torch.tensor([len(points) - 1])])
+    p = points[keep]
+    return torch.cat([p[:-1], p[1:]], 1)
+
+
 def town(path: Path, keep_clear: Tensor, seed: int = 0, building_density: float = 1.0) -> Scene:
     """A town along ``path`` (the ego vehicle's path): road, buildings, parked cars, clutter,
     poles and trees on both sides. Nothing is placed within 0.3 m of ``keep_clear`` (``(m, 2)``
@@ -123,7 +134,7 @@ def town(path: Path, keep_clear: Tensor, seed: int = 0, building_density: float 
     rnd = lambda *s: torch.rand(*s, generator=g, dtype=torch.float64)  # noqa: E731
     hw, sw = ROAD_HALF_WIDTH, SIDEWALK_WIDTH
     centre = path.offset(EGO_LANE_OFFSET, step=20)                             # road centre line, every metre
-    seg = torch.cat([centre[:-1], centre[1:]], 1)
+    seg = _merge_collinear(centre)
     arc = torch.cat([torch.zeros(1, dtype=torch.float64), (seg[:, 2:] - seg[:, :2]).norm(dim=1).cumsum(0)[:-1]])
     road = torch.cat([seg, arc[:, None]], 1)
     clear = keep_clear if len(keep_clear) else torch.zeros(0, 2, dtype=torch.float64)
