@@ -3,14 +3,12 @@ RigDataset loader against the in-memory renders and the poses in the frame files
 import json
 import math
 import shutil
-from pathlib import Path
 
 import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from articu_ops.poses import articulation_angles, body_poses, rigid_inverse
-from articu_ops.rig import load_rig
+from articu_ops.poses import rigid_inverse
 from train.data import format as fmt
 from train.data.format import DatasetError
 from train.data.generate import GeneratorConfig, generate, main, render_sequence_frame, setup_sequence

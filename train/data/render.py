@@ -17,7 +17,6 @@ import torch
 from torch import Tensor
 
 import articu_ops  # noqa: F401  (loads the extension: torch.ops.articu.*)
-from articu_ops.poses import rigid_inverse
 from articu_ops.rig import Rig
 from train.data.scene import TAG_BODY, TAG_DYNAMIC, Scene, ego_scene
 
@@ -162,5 +161,5 @@ def camera_poses(rig: Rig, world_T_body: Tensor) -> Tensor:
 
 
 __all__ = ["LidarConfig", "render_cameras", "render_lidar", "lidar_points", "lidar_directions", "render_frame",
-           "labels_from_tags", "points_to_camera_depth", "camera_poses", "rigid_inverse",
+           "labels_from_tags", "points_to_camera_depth", "camera_poses",
            "LABEL_SCENE", "LABEL_SKY", "LABEL_OWN_VEHICLE", "LABEL_DYNAMIC"]
