@@ -363,3 +363,66 @@ def camera_height_loss(depth: Tensor, K_inv: Tensor, normals_est: Tensor, ground
     valid = (ground != 0) & usable & ok
     loss = (h - h_gt.view(-1, 1, 1, 1)).abs()
     return torch.where(valid, loss, 0.0), valid
+
+
+# ---- depth-interpolation normal reprojection (GeoSurDepth's spatial NC; the paper's comparison row)
+
+def reprojected_depth(target_depth: Tensor, source_depth: Tensor, contexts: Tensor, src_T_tgt: Tensor, K_src: Tensor,
+                      K_tgt_inv: Tensor, eps: float = 1e-3) -> Tuple[Tensor, Tensor]:
+    """The source depth re-expressed in each context's target camera, ``(C, 1, H, W)``.
+
+    The SDC construction as a map: lift the source depth with ``K_src^-1``, move it into the
+    target camera (``src_T_tgt^-1``), keep its z over source pixels and sample that map
+    bilinearly at ``p'`` (:func:`articu_ops.reproject` of the target depth). Zero where invalid
+    (the warp is, or a tap of positive weight has an unusable source depth). Differentiable
+    w.r.t. both depths and the poses.
+    """
+    fn = "reprojected_depth"
+    _check_first(fn, "target_depth", target_depth, 1)
+    H, W = target_depth.shape[-2:]
+    _check(fn, "source_depth", source_depth, [("M", -1), ("1", 1), ("H", H), ("W", W)], target_depth)
+    t, s = contexts[:, 0], contexts[:, 1]
+    coords, _, valid = torch.ops.articu.reproject(target_depth[t], K_tgt_inv, src_T_tgt, K_src, eps)
+    grid = coords * torch.tensor([2.0 / (W - 1), 2.0 / (H - 1)], dtype=coords.dtype, device=coords.device) - 1
+    d_src = source_depth[s]
+    usable = _usable(d_src)
+    Y = torch.where(usable, d_src, torch.zeros_like(d_src)) * _rays(torch.linalg.inv(K_src), H, W)
+    R, tr = src_T_tgt[:, :3, :3], src_T_tgt[:, :3, 3]
+    z_map = torch.einsum("ci,cihw->chw", R[:, :, 2], Y - tr[:, :, None, None])[:, None]
+    sample = lambda m: torch.nn.functional.grid_sample(m, grid, mode="bilinear", padding_mode="zeros",  # noqa: E731
+                                                       align_corners=True)
+    valid = valid & ~(sample((~usable).to(z_map.dtype)) > 0)
+    z = sample(z_map)
+    return torch.where(valid, z, torch.zeros_like(z)), valid
+
+
+def depth_interpolation_normal_consistency(target_depth: Tensor, source_depth: Tensor, prior_target_depth: Tensor,
+                                           prior_source_depth: Tensor, contexts: Tensor, src_T_tgt: Tensor,
+                                           K_src: Tensor, K_tgt_inv: Tensor, eps: float = 1e-3
+                                           ) -> Tuple[Tensor, Tensor]:
+    """GeoSurDepth's depth-interpolation normal reprojection, per context row ``(C, 1, H, W)``.
+
+    Both the estimated and the prior (pseudo) depth of the source are reprojected into the
+    target (:func:`reprojected_depth`), normals are computed from each reprojected map
+    (:func:`articu_ops.depth_to_normals`) and compared, ``1 - |N_est . N_prior|``. The prior's
+    unknown scale is removed first: each prior map is scaled by the median ratio of the
+    estimated to the prior depth over the pixels both define (no gradient through the
+    scale), so that the prior uses the same metric warp as the estimate. The paper keeps
+    the direct interpolation (:func:`articu_ops.normal_consistency`); this is its ablation row.
+
+    Returns ``(loss, valid)``; reduce with :func:`articu_ops.masked_mean` and
+    ``group_camera = contexts[:, 0]``.
+    """
+    def scaled(prior, est):
+        ok = _usable(prior) & _usable(est)
+        ratio = torch.where(ok, est.detach() / torch.where(ok, prior, torch.ones_like(prior)), torch.nan)
+        k = torch.nanmedian(ratio.flatten(1), dim=1).values.nan_to_num(1.0)
+        return prior * k[:, None, None, None]
+
+    prior_t, prior_s = scaled(prior_target_depth, target_depth), scaled(prior_source_depth, source_depth)
+    z_est, v_est = reprojected_depth(target_depth, source_depth, contexts, src_T_tgt, K_src, K_tgt_inv, eps)
+    z_pri, v_pri = reprojected_depth(prior_t.detach(), prior_s.detach(), contexts, src_T_tgt.detach(), K_src,
+                                     K_tgt_inv, eps)
+    n_est = torch.ops.articu.depth_to_normals(z_est, K_tgt_inv)
+    n_pri = torch.ops.articu.depth_to_normals(z_pri, K_tgt_inv)
+    return target_normal_consistency(n_est, n_pri, v_est & v_pri)

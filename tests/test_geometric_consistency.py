@@ -286,3 +286,20 @@ def test_compile_fullgraph():
 
     compiled = torch.compile(objective, fullgraph=True, backend="aot_eager")
     torch.testing.assert_close(compiled(args), objective(args))
+
+
+def test_depth_interpolation_normal_reprojection_zero_on_plane_positive_when_bumpy():
+    from articu_ops import pointwise
+    K, d_tgt, d_src, rows = two_view_plane(torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64), 7.0)
+    args = dict(contexts=rows["contexts"], src_T_tgt=rows["src_T_tgt"], K_src=rows["K_src"], K_tgt_inv=rows["K_tgt_inv"])
+    z, valid = pointwise.reprojected_depth(d_tgt, d_src, **args)
+    assert valid.float().mean() > 0.3 and (z[valid] - 7.0).abs().max() < 1e-9
+    # The prior: the same plane at an unknown scale (pseudo depth): removed by the median scale.
+    loss, valid = pointwise.depth_interpolation_normal_consistency(d_tgt, d_src, 0.3 * d_tgt, 0.3 * d_src, **args)
+    assert valid.float().mean() > 0.3 and loss[valid].abs().max() < 1e-9
+    W = d_src.shape[-1]
+    bumpy = (d_src * (1 + 0.05 * torch.sin(torch.arange(W, dtype=torch.float64) / 2))).requires_grad_()
+    loss, valid = pointwise.depth_interpolation_normal_consistency(d_tgt, bumpy, 0.3 * d_tgt, 0.3 * d_src, **args)
+    assert loss[valid].mean() > 1e-3
+    (g,) = torch.autograd.grad(loss.sum(), bumpy)
+    assert torch.isfinite(g).all() and g.abs().sum() > 0
