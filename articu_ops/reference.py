@@ -268,40 +268,18 @@ def depth_consistency(target_depth, source_depth, contexts, src_T_tgt, K_src, K_
     ``|D_tgt - D~|`` (an MVRC row: ``|D~_a - D~_b|``). A candidate is also invalid where a tap
     of positive weight has an unusable source depth."""
     _check_no_automask(groups, "depth_consistency")
-    _, _, H, W = target_depth.shape
-    contexts = contexts.tolist()
-    mvrc = [] if mvrc is None else mvrc.tolist()
-    sampled = {}
 
-    def sample(k):
-        if k not in sampled:
-            t, s, _ = contexts[k]
-            sampled[k] = sample_depth(*_row_slices(k, t, s, target_depth, source_depth, K_tgt_inv, src_T_tgt, K_src,
-                                                   eps, source_mask))
-        return sampled[k]
+    def sample(k, t, s):
+        return sample_depth(*_row_slices(k, t, s, target_depth, source_depth, K_tgt_inv, src_T_tgt, K_src, eps,
+                                         source_mask))
 
-    candidates = []
-    for g, (reduce, _, _) in enumerate(groups.tolist()):
-        errors, masks, target = [], [], None
-        for k, (t, s, group) in enumerate(contexts):
-            if group != g:
-                continue
-            target = t
-            z_tilde, valid = sample(k)
-            d_tgt = target_depth[t:t + 1]
-            err = (torch.where(valid, d_tgt, torch.zeros_like(d_tgt)) - z_tilde).abs()
-            errors.append(torch.where(valid, err, torch.zeros_like(err)))
-            masks.append(valid)
-        for a, b, group in mvrc:
-            if group != g:
-                continue
-            target = contexts[a][0]
-            (za, va), (zb, vb) = sample(a), sample(b)
-            valid = va & vb
-            errors.append(torch.where(valid, (zb - za).abs(), torch.zeros_like(za)))
-            masks.append(valid)
-        candidates.append((reduce, target, errors, masks, []))
-    return reduce_groups(candidates, target_mask, target_depth.new_zeros((0, 1, H, W)))
+    def target_value(t):
+        d = target_depth[t:t + 1]
+        ok = usable_depth(d)
+        return torch.where(ok, d, torch.zeros_like(d)), ok
+
+    return _consistency_groups(sample, target_value, lambda a, b: (b - a).abs(), contexts, mvrc, groups,
+                               target_mask, target_depth)
 
 
 def normal_consistency(target_normals, target_depth, source_normals, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc,
@@ -313,42 +291,56 @@ def normal_consistency(target_normals, target_depth, source_normals, contexts, s
     row: ``1 - |N~_a . N~_b|``). A candidate is invalid where the target normal or a tap of
     positive weight is undefined (|n|^2 <= 0.25), or where |S|^2 <= 0.25."""
     _check_no_automask(groups, "normal_consistency")
-    _, _, H, W = target_depth.shape
-    contexts, mvrc = contexts.tolist(), mvrc.tolist()
-    sampled = {}
 
-    def sample(k):
-        if k not in sampled:
-            t, s, _ = contexts[k]
-            sampled[k] = sample_normals(*_row_slices(k, t, s, target_depth, source_normals, K_tgt_inv, src_T_tgt,
-                                                     K_src, eps, source_mask))
-        return sampled[k]
+    def sample(k, t, s):
+        return sample_normals(*_row_slices(k, t, s, target_depth, source_normals, K_tgt_inv, src_T_tgt, K_src, eps,
+                                           source_mask))
 
-    def consistency(a, b):
-        return 1 - (a * b).sum(1, keepdim=True).abs()
+    def target_value(t):
+        n = target_normals[t:t + 1]
+        ok = (n * n).sum(1, keepdim=True) > DEFINED_NORMAL_SQ   # False for NaN too
+        return torch.where(ok, n, torch.zeros_like(n)), ok
+
+    return _consistency_groups(sample, target_value, lambda a, b: 1 - (a * b).sum(1, keepdim=True).abs(), contexts,
+                               mvrc, groups, target_mask, target_depth)
+
+
+def _consistency_groups(sample, target_value, error, contexts, mvrc, groups, target_mask, like):
+    """The group loop of the consistency references: candidates are (sampled, target)
+    pairs for context rows and (sampled a, sampled b) pairs for MVRC rows; ``sample(k, t, s)``
+    and ``target_value(t)`` return ``(value, valid)``."""
+    contexts = contexts.tolist()
+    mvrc = [] if mvrc is None else mvrc.tolist()
+    cache = {}
+
+    def sampled(k):
+        if k not in cache:
+            cache[k] = sample(k, *contexts[k][:2])
+        return cache[k]
+
+    def candidate(a, va, b, vb):
+        valid = va & vb
+        err = error(a, b)
+        return torch.where(valid, err, torch.zeros_like(err)), valid
 
     candidates = []
     for g, (reduce, _, _) in enumerate(groups.tolist()):
         errors, masks, target = [], [], None
-        for k, (t, s, group) in enumerate(contexts):
-            if group != g:
-                continue
-            target = t
-            n_tgt = target_normals[t:t + 1]
-            n_valid, valid = sample(k)
-            valid = valid & ((n_tgt * n_tgt).sum(1, keepdim=True) > DEFINED_NORMAL_SQ)
-            errors.append(torch.where(valid, consistency(n_tgt, n_valid), torch.zeros_like(valid, dtype=n_tgt.dtype)))
-            masks.append(valid)
+        for k, (t, _, group) in enumerate(contexts):
+            if group == g:
+                target = t
+                err, valid = candidate(*sampled(k), *target_value(t))
+                errors.append(err)
+                masks.append(valid)
         for a, b, group in mvrc:
-            if group != g:
-                continue
-            target = contexts[a][0]
-            (na, va), (nb, vb) = sample(a), sample(b)
-            valid = va & vb
-            errors.append(torch.where(valid, consistency(na, nb), torch.zeros_like(valid, dtype=na.dtype)))
-            masks.append(valid)
+            if group == g:
+                target = contexts[a][0]
+                err, valid = candidate(*sampled(a), *sampled(b))
+                errors.append(err)
+                masks.append(valid)
         candidates.append((reduce, target, errors, masks, []))
-    return reduce_groups(candidates, target_mask, target_depth.new_zeros((0, 1, H, W)))
+    H, W = like.shape[-2:]
+    return reduce_groups(candidates, target_mask, like.new_zeros((0, 1, H, W)))
 
 
 # ---- pointwise geometric terms ----------------------------------------------------

@@ -22,7 +22,7 @@ import articu_ops
 from articu_ops import reference
 from benchmarks import harness
 from benchmarks.harness import Case
-from benchmarks.photometric_loss import N_CAMS, paper_workload
+from benchmarks.photometric_loss import N_CAMS, _check, _loss_fn, paper_workload
 
 OP = "geometric_consistency"
 BUDGETS = {
@@ -91,17 +91,6 @@ def compiled_reference(fn_name: str):
              sample_normals=torch.compile(reference.sample_normals))
     f = getattr(reference, fn_name)
     return types.FunctionType(f.__code__, g, f.__name__, f.__defaults__, f.__closure__)
-
-
-def _check(a, r):
-    both = a[1] & r[1]
-    d = (a[0] - r[0]).abs()[both]
-    return d.max().item() if d.numel() else 0.0
-
-
-def _loss_fn(G: int, H: int, W: int, device):
-    w = (0.5 + torch.rand(G, 1, 1, 1, generator=torch.Generator().manual_seed(5))).to(device) / (H * W)
-    return lambda out: (out[0] * w).sum()
 
 
 def make_case(kind: str, H: int, W: int, device) -> Case:

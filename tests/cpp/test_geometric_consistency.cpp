@@ -1,0 +1,109 @@
+// articu::geometric_consistency from C++ (dispatcher API and C++ autograd): SDC of a
+// plane fronto-parallel to the target is zero with the true depths and pose and its
+// gradients match central differences of the op itself; SNC of an oblique plane is
+// zero with the true rotation and positive with a wrong one.
+#include "test_util.h"
+
+#include <articu/ops.h>
+
+#include <torch/autograd.h>
+
+#include <cmath>
+
+namespace {
+
+using articu_test::all_close;
+using articu_test::f64;
+
+class GeometricConsistency : public testing::TestWithParam<c10::DeviceType> {
+ protected:
+  void SetUp() override { ARTICU_SKIP_IF_UNAVAILABLE(GetParam()); }
+  c10::Device dev() const { return GetParam(); }
+};
+
+constexpr int H = 12, W = 16;
+
+// z-depth of the plane n . X = d seen by a camera with pose cam_T_ref (ref = target camera).
+at::Tensor plane_depth(const at::Tensor& K, const at::Tensor& cam_T_ref, const double n[3], double d) {
+  const auto ref_T_cam = at::linalg_inv(cam_T_ref[0]);
+  const auto K_inv = at::linalg_inv(K[0]);
+  auto depth = at::empty({1, 1, H, W}, at::kDouble);
+  const auto nv = at::tensor({n[0], n[1], n[2]}, at::kDouble);
+  const auto R = ref_T_cam.slice(0, 0, 3).slice(1, 0, 3), c = ref_T_cam.slice(0, 0, 3).select(1, 3);
+  for (int v = 0; v < H; ++v)
+    for (int u = 0; u < W; ++u) {
+      const auto ray = R.matmul(K_inv.matmul(at::tensor({double(u), double(v), 1.0}, at::kDouble)));
+      depth[0][0][v][u] = (d - nv.dot(c).item<double>()) / nv.dot(ray).item<double>();
+    }
+  return depth;
+}
+
+struct Scene {
+  at::Tensor K, T, d_tgt, d_src, contexts, groups, mvrc;
+};
+
+Scene two_views(const double n[3], double d) {
+  Scene s;
+  s.K = articu_test::intrinsics(14.0, 14.0, 7.6, 5.4);
+  const double w[3] = {0.05, 0.3, 0.02}, t[3] = {-0.5, 0.04, 0.1};
+  s.T = articu_test::pose(w, t);
+  s.d_tgt = plane_depth(s.K, at::eye(4, at::kDouble).unsqueeze(0), n, d);
+  s.d_src = plane_depth(s.K, s.T, n, d);
+  s.contexts = at::zeros({1, 3}, at::kLong);
+  s.groups = at::zeros({1, 3}, at::kLong);
+  s.mvrc = at::zeros({0, 3}, at::kLong);
+  return s;
+}
+
+TEST_P(GeometricConsistency, DepthConsistencyOfAPlaneIsZeroAndItsGradientsMatchDifferences) {
+  const double n[3] = {0, 0, 1};
+  const auto s = two_views(n, 6.0);
+  const auto o = f64(dev());
+  auto d_tgt = s.d_tgt.to(o).requires_grad_(), d_src = s.d_src.to(o), T = s.T.to(o).requires_grad_();
+  const auto K = s.K.to(o), K_inv = at::linalg_inv(s.K).to(o), ctx = s.contexts.to(dev()), grp = s.groups.to(dev());
+  auto [loss, valid, sel] =
+      articu::geometric_consistency(0, d_tgt, std::nullopt, d_src, ctx, T, K, K_inv, s.mvrc.to(dev()), grp);
+  ASSERT_GT(valid.sum().item<int64_t>(), H * W / 4);
+  EXPECT_LT(loss.abs().max().item<double>(), 1e-9);
+  // Away from the optimum (|.| is not differentiable at 0): a scaled target depth.
+  const auto weights = at::rand({1, 1, H, W}, o);
+  auto scaled = (s.d_tgt * 1.1).to(o).contiguous().requires_grad_();
+  auto total = [&](const at::Tensor& depth, const at::Tensor& pose) {
+    return (std::get<0>(articu::geometric_consistency(0, depth, std::nullopt, d_src, ctx, pose, K, K_inv,
+                                                      s.mvrc.to(dev()), grp)) * weights).sum();
+  };
+  const auto grads = torch::autograd::grad({total(scaled, T)}, {scaled, T});
+  auto depth_probe = scaled.detach().clone(), pose_probe = T.detach().clone();
+  const auto fd_depth = articu_test::central_difference([&] { return total(depth_probe, T.detach()).item<double>(); },
+                                                        depth_probe, 1e-6);
+  const auto fd_pose = articu_test::central_difference([&] { return total(scaled.detach(), pose_probe).item<double>(); },
+                                                       pose_probe, 1e-7);
+  EXPECT_TRUE(all_close(grads[0], fd_depth, 1e-4, 1e-7));
+  EXPECT_TRUE(all_close(grads[1].slice(1, 0, 3), fd_pose.slice(1, 0, 3), 1e-4, 1e-6));
+}
+
+TEST_P(GeometricConsistency, NormalConsistencyOfAPlaneIsZeroWithTheTrueRotationOnly) {
+  const double n[3] = {0.3 / 1.0, -0.8, 0.5};
+  const double norm = std::sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2]);
+  const double unit[3] = {n[0] / norm, n[1] / norm, n[2] / norm};
+  const auto s = two_views(unit, 3.0);
+  const auto o = f64(dev());
+  const auto K = s.K.to(o), K_inv = at::linalg_inv(s.K).to(o);
+  const auto n_tgt = articu::depth_to_normals(s.d_tgt.to(o), K_inv), n_src = articu::depth_to_normals(s.d_src.to(o), K_inv);
+  auto run = [&](const at::Tensor& T) {
+    return articu::geometric_consistency(1, s.d_tgt.to(o), n_tgt, n_src, s.contexts.to(dev()), T, K, K_inv,
+                                         s.mvrc.to(dev()), s.groups.to(dev()));
+  };
+  auto [loss, valid, sel] = run(s.T.to(o));
+  ASSERT_GT(valid.sum().item<int64_t>(), H * W / 4);
+  EXPECT_LT(loss.abs().max().item<double>(), 1e-9);
+  const double w[3] = {0.0, 0.1, 0.0}, zero[3] = {0, 0, 0};
+  const auto wrong = articu_test::pose(w, zero).matmul(s.T).to(o);
+  auto [loss2, valid2, sel2] = run(wrong);
+  EXPECT_GT((loss2.sum() / valid2.sum().clamp_min(1)).item<double>(), 1e-3);
+}
+
+INSTANTIATE_TEST_SUITE_P(Devices, GeometricConsistency, testing::ValuesIn(articu_test::devices()),
+                         articu_test::device_name);
+
+}  // namespace
