@@ -39,6 +39,12 @@ TEST(Registration, EverySchemaIsFound) {
       {"articu::_reproject_backward",
        {"grad_coords", "grad_z_src", "depth", "K_tgt_inv", "src_T_tgt", "K_src", "eps", "need_param_grads"},
        4},
+      {"articu::icp_point_to_plane",
+       {"source", "target", "init_target_T_source", "max_correspondence_distance", "max_iterations",
+        "relative_fitness", "relative_rmse", "robust_kernel", "kernel_scale", "trim_fraction", "normal_knn",
+        "target_normals"},
+       4},
+      {"articu::estimate_normals", {"points", "knn", "min_eigen_ratio"}, 1},
   };
   for (const auto& e : ops) {
     const auto op = d.findSchemaOrThrow(e.name, "");
@@ -61,6 +67,12 @@ TEST(Registration, KernelsForEveryBackend) {
   }
   for (const char* name : {"articu::depth_to_normals", "articu::reproject"})
     EXPECT_TRUE(d.findSchemaOrThrow(name, "").hasKernelForDispatchKey(c10::DispatchKey::Autograd)) << name;
+  // ICP is a CPU calibration step: no CUDA kernel in any build.
+  for (const char* name : {"articu::icp_point_to_plane", "articu::estimate_normals"}) {
+    const auto op = d.findSchemaOrThrow(name, "");
+    EXPECT_TRUE(op.hasKernelForDispatchKey(c10::DispatchKey::CPU)) << name;
+    EXPECT_FALSE(op.hasKernelForDispatchKey(c10::DispatchKey::CUDA)) << name;
+  }
 }
 
 TEST(Registration, BuildInfoDescribesThisBuild) {
