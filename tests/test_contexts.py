@@ -244,3 +244,40 @@ def test_compose_errors_name_the_argument(articulated):
     sp = build_context_graph(articulated, ContextConfig(temporal=False, wv_spatial_temporal=False, cv_spatial_temporal=()))
     rows = sp.compose(ref_T_body=eye.repeat(1, 2, 1, 1))
     assert set(rows.kind.tolist()) == {int(Kind.WV_SPATIAL), int(Kind.CV_SPATIAL)}
+
+
+def _cylinder_depth(E, K, H, W, radius):
+    """z-depth (H, W) of camera E = body_T_cam on a vertical cylinder of `radius` around the body's z axis."""
+    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij")
+    d = torch.stack([u, v, torch.ones_like(u)], -1) @ torch.linalg.inv(K).T @ E[:3, :3].T   # rays, z_cam = 1
+    o = E[:3, 3]
+    a = d[..., 0] ** 2 + d[..., 1] ** 2
+    b = 2 * (o[0] * d[..., 0] + o[1] * d[..., 1])
+    c = o[0] ** 2 + o[1] ** 2 - radius ** 2                                                  # < 0: inside
+    return (-b + torch.sqrt(b * b - 4 * a * c)) / (2 * a)
+
+
+@pytest.mark.parametrize("name", ["articulated_10cam", "car_6cam"])
+def test_ring_neighbours_share_a_view_and_other_pairs_do_not(name):
+    """Within-vehicle contexts only make sense between cameras that see the same scene: on a
+    10 m cylinder around each body, every ring pair of the default rigs has valid pixels
+    both ways (measured: 12-27% of 180x320, 100 deg cameras 72 deg apart), same-body pairs
+    off the ring none (144 deg apart: their views cannot meet)."""
+    rig = load_rig(name)
+    H, W = 90, 160
+    E, K = rig.E(), rig.intrinsics(H, W)
+    ring = build_context_graph(rig).pairs(Kind.WV_SPATIAL)
+    body = rig.cam_body().tolist()
+    for i in range(rig.n_cams):
+        depth = _cylinder_depth(E[i], K[i], H, W, 10.0)[None, None]
+        for j in range(rig.n_cams):
+            if j == i or body[j] != body[i]:
+                continue
+            src_T_tgt = torch.linalg.inv(E[j]) @ E[i]
+            _, _, valid = articu_ops.reproject(depth, torch.linalg.inv(K[i])[None], src_T_tgt[None], K[j][None])
+            frac = float(valid.double().mean())
+            pair = frozenset((rig.cameras[i].name, rig.cameras[j].name))
+            if pair in ring:
+                assert frac > 0.05, (pair, frac)
+            elif name == "articulated_10cam":
+                assert frac == 0.0, (pair, frac)
