@@ -5,6 +5,7 @@ intrinsics K (B,3,3), rigid poses a_T_b (B,4,4) mapping points of frame b into
 frame a (last row taken as [0,0,0,1]). Pixel (u, v) has its centre at integer
 coordinates (``align_corners=True``); u runs along W, v along H.
 """
+import math
 from typing import NamedTuple, Optional, Sequence, Tuple
 
 import torch
@@ -174,10 +175,11 @@ def icp_point_to_plane(
             nearest neighbours' covariance when omitted (30 by default: on sparse 32-beam
             rings 20 neighbours often lie along one ring and give noisy normals).
 
-    Accuracy on ray-cast 32-beam street sweeps (tests/test_icp.py): from the identity with
-    up to 15 deg / 1 m error, ~50% overlap and 10% outliers, :func:`icp_multiscale` recovers
-    the transform to 0.06 deg / 0.7 cm noise-free and 0.15 deg / 1.8 cm with 2 cm range noise
-    in 19 of 20 random draws; one full 15 deg / 1 m start converges to a wrong minimum.
+    Accuracy on ray-cast 32-beam street sweeps (tests/test_icp.py, benchmarks/results/
+    icp-accuracy.md): from the identity with up to 15 deg / 1 m error, ~50% overlap and 10%
+    outliers, :func:`icp_multiscale` with yaw seeds (0, +-7.5 deg) and a 22.5 deg / 1.5 m
+    deviation bound recovers the transform in every one of 50 random draws; a single start
+    converges to a wrong minimum in 1 of 50 noise-free and 2 of 50 noisy draws.
 
     Returns:
         :class:`IcpResult` ``(target_T_source (4, 4) float64, fitness, inlier_rmse, iterations)``,
@@ -204,22 +206,63 @@ def icp_multiscale(
     max_iterations: int = 30,
     normal_knn: int = 30,
     target_normals: Optional[Tensor] = None,
+    yaw_seeds_deg: Sequence[float] = (0.0,),
+    max_deviation: Optional[Tuple[float, float]] = None,
     **kwargs,
 ) -> IcpResult:
     """:func:`icp_point_to_plane` coarse to fine: one run per gate distance, each starting
     from the previous result; the target normals are estimated once. Returns the last run's
     result with ``iterations`` summed over the runs. Extra keyword arguments go to every run
-    (the robust-kernel scale defaults to each run's gate distance)."""
+    (the robust-kernel scale defaults to each run's gate distance).
+
+    Multi-hypothesis start, for initial errors near the edge of ICP's basin: the schedule runs
+    once from each seed ``Rz(yaw) @ init`` (``yaw_seeds_deg``, about the target frame's z axis,
+    the vehicle's up axis; the joint yaw is what a wrong articulation angle gets wrong) and the
+    hypothesis with the highest fitness at the last gate wins (the same gate for all, so their
+    fitness is comparable; ties: lower inlier RMSE). ``max_deviation = (degrees, metres)``, the
+    most the answer may differ from ``init_target_T_source`` (the init's uncertainty, with a
+    margin), discards hypotheses beyond it first: on a street of evenly spaced poles, a start
+    past the basin can slide a whole spacing along the street and still overlap *more* (higher
+    fitness) than the right answer. If every hypothesis is discarded, the best of all is returned.
+    ``iterations`` then sums over every hypothesis.
+    """
     if not distances:
         raise ValueError("icp_multiscale: 'distances' must list at least one gate distance")
+    if not yaw_seeds_deg:
+        raise ValueError("icp_multiscale: 'yaw_seeds_deg' must list at least one yaw (0.0: the initial guess itself)")
+    if max_deviation is not None and (len(max_deviation) != 2 or min(max_deviation) <= 0):
+        raise ValueError(f"icp_multiscale: 'max_deviation' must be (degrees, metres), both positive, got {max_deviation}")
     if target_normals is None:
         target_normals = estimate_normals(target, normal_knn)
-    T = init_target_T_source
-    total = 0
-    for d in distances:
-        res = icp_point_to_plane(source, target, T, d, max_iterations, target_normals=target_normals, **kwargs)
-        T, total = res.target_T_source, total + res.iterations
-    return IcpResult(res.target_T_source, res.fitness, res.inlier_rmse, total)
+    init = torch.eye(4, dtype=torch.float64) if init_target_T_source is None else init_target_T_source.double()
+    results, total = [], 0
+    for yaw in yaw_seeds_deg:
+        T = _yaw_matrix(yaw) @ init
+        for d in distances:
+            res = icp_point_to_plane(source, target, T, d, max_iterations, target_normals=target_normals, **kwargs)
+            T, total = res.target_T_source, total + res.iterations
+        results.append(res)
+    if len(results) == 1:
+        return IcpResult(res.target_T_source, res.fitness, res.inlier_rmse, total)
+    keep = results
+    if max_deviation is not None:
+        keep = [r for r in results if _within(init, r.target_T_source, *max_deviation)] or results
+    best = max(keep, key=lambda r: (r.fitness, -r.inlier_rmse))
+    return IcpResult(best.target_T_source, best.fitness, best.inlier_rmse, total)
+
+
+def _yaw_matrix(deg: float) -> Tensor:
+    a = torch.tensor(math.radians(deg), dtype=torch.float64)
+    T = torch.eye(4, dtype=torch.float64)
+    T[0, 0], T[0, 1], T[1, 0], T[1, 1] = a.cos(), -a.sin(), a.sin(), a.cos()
+    return T
+
+
+def _within(A: Tensor, B: Tensor, max_deg: float, max_m: float) -> bool:
+    """Whether B differs from A by at most max_deg (rotation angle) and max_m (translation)."""
+    E = torch.linalg.solve(A, B)
+    c = float(((torch.trace(E[:3, :3]) - 1) / 2).clamp(-1, 1))
+    return math.degrees(math.acos(c)) <= max_deg and float(E[:3, 3].norm()) <= max_m
 
 
 def estimate_normals(points: Tensor, knn: int = 30, min_eigen_ratio: float = 0.0) -> Tensor:

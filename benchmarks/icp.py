@@ -190,48 +190,75 @@ def notes(rows) -> str:
 
 # ---------------------------------------------------------------- accuracy study
 
-def accuracy(draws=20, out_dir=None):
-    """Registration error from the identity over random 15 deg / 1 m starts (tests/test_icp.py setup)."""
+def accuracy(draws=50, out_dir=None):
+    """Registration error from the identity over random 15 deg / 1 m starts (tests/test_icp.py setup),
+    single start and multi-hypothesis start (the test's yaw seeds and deviation bound)."""
     sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "tests"))
-    from test_icp import KNN as T_KNN, SCHEDULE, partial_pair, perturbation
+    from test_icp import KNN as T_KNN, MAX_DEVIATION, SCHEDULE, YAW_SEEDS, partial_pair, perturbation
     from test_icp import pose_error as err
 
     scene = street_scene(0)
     L = torch.eye(4, dtype=torch.float64)
     L[2, 3] = 2.0
+    methods = {"single": dict(), "multi": dict(yaw_seeds_deg=YAW_SEEDS, max_deviation=MAX_DEVIATION)}
     rows = []
     for noise in (0.0, 0.02):
         for d in range(draws):
             D = perturbation(d, full=d % 4 == 0)
             src, tgt = partial_pair(scene, L, D, noise=noise, seed=d)
-            t = time.perf_counter()
-            r = articu_ops.icp_multiscale(src, tgt, None, SCHEDULE, normal_knn=T_KNN)
-            rot, trans = err(D, r.target_T_source)
+            normals = articu_ops.estimate_normals(tgt, T_KNN)
             start = err(D, torch.eye(4, dtype=torch.float64))
-            rows.append({"noise_m": noise, "draw": d, "start_rot_deg": start[0], "start_trans_m": start[1],
-                         "rot_err_deg": rot, "trans_err_m": trans, "fitness": r.fitness, "iterations": r.iterations,
-                         "seconds": time.perf_counter() - t})
-            print(rows[-1], flush=True)
+            for method, kw in methods.items():
+                t = time.perf_counter()
+                r = articu_ops.icp_multiscale(src, tgt, None, SCHEDULE, target_normals=normals, **kw)
+                rot, trans = err(D, r.target_T_source)
+                rows.append({"noise_m": noise, "draw": d, "method": method, "start_rot_deg": start[0],
+                             "start_trans_m": start[1], "rot_err_deg": rot, "trans_err_m": trans, "fitness": r.fitness,
+                             "iterations": r.iterations, "seconds": time.perf_counter() - t})
+                print(rows[-1], flush=True)
     out_dir = out_dir or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
     os.makedirs(out_dir, exist_ok=True)
-    env = {"threads": torch.get_num_threads(), "schedule": SCHEDULE, "normal_knn": T_KNN,
-           "date": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    env = {"threads": torch.get_num_threads(), "schedule": SCHEDULE, "normal_knn": T_KNN, "yaw_seeds_deg": YAW_SEEDS,
+           "max_deviation": MAX_DEVIATION, "draws": draws, "date": time.strftime("%Y-%m-%dT%H:%M:%S")}
     with open(os.path.join(out_dir, "icp-accuracy.json"), "w") as f:
         json.dump({"env": env, "rows": rows}, f, indent=1)
-    lines = [f"ICP accuracy from the identity (tests/test_icp.py setup): 50% overlap, 10% outliers, "
-             f"schedule {SCHEDULE} m, {T_KNN}-NN normals; every 4th draw starts at the full 15 deg / 1 m.", "",
-             "| noise m | draw | start deg | start m | rot err deg | trans err cm | fitness | iterations |",
-             "|---|---|---|---|---|---|---|---|"]
-    for r in rows:
-        lines.append(f"| {r['noise_m']} | {r['draw']} | {r['start_rot_deg']:.2f} | {r['start_trans_m']:.2f} | "
-                     f"{r['rot_err_deg']:.3f} | {100 * r['trans_err_m']:.2f} | {r['fitness']:.3f} | {r['iterations']} |")
-    for noise in (0.0, 0.02):
-        ok = [r for r in rows if r["noise_m"] == noise and r["rot_err_deg"] < 1.0]
-        lines.append(f"\nnoise {noise} m: {len(ok)}/{draws} converged (< 1 deg); among them max "
-                     f"{max(r['rot_err_deg'] for r in ok):.3f} deg / {100 * max(r['trans_err_m'] for r in ok):.2f} cm")
+    text = accuracy_markdown(env, rows)
     with open(os.path.join(out_dir, "icp-accuracy.md"), "w") as f:
-        f.write("\n".join(lines) + "\n")
-    print("\n".join(lines[-2:]))
+        f.write(text)
+    print(text[text.index("noise 0.0 m, single"):])
+
+
+def accuracy_markdown(env, rows) -> str:
+    draws = env["draws"]
+    lines = [f"ICP accuracy from the identity (tests/test_icp.py setup): 50% overlap, 10% outliers, "
+             f"schedule {tuple(env['schedule'])} m, {env['normal_knn']}-NN normals; every 4th draw starts at the full "
+             f"15 deg / 1 m. single: one start; multi: yaw seeds {tuple(env['yaw_seeds_deg'])} deg, answers beyond "
+             f"{env['max_deviation'][0]} deg / {env['max_deviation'][1]} m of the start discarded, highest fitness at "
+             f"the last gate wins. {env['threads']} threads; seconds per registration include every hypothesis.", "",
+             "| noise m | draw | start deg | start m | single: rot err deg | trans err cm | multi: rot err deg | "
+             "trans err cm | fitness | iterations | seconds |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    by = {(r["noise_m"], r["draw"], r["method"]): r for r in rows}
+    for noise in (0.0, 0.02):
+        for d in range(draws):
+            a, b = by[(noise, d, "single")], by[(noise, d, "multi")]
+            lines.append(f"| {noise} | {d} | {a['start_rot_deg']:.2f} | {a['start_trans_m']:.2f} | "
+                         f"{a['rot_err_deg']:.3f} | {100 * a['trans_err_m']:.2f} | {b['rot_err_deg']:.3f} | "
+                         f"{100 * b['trans_err_m']:.2f} | {b['fitness']:.3f} | {b['iterations']} | {b['seconds']:.2f} |")
+    lines.append("")
+    if env.get("note"):
+        lines += [env["note"], ""]
+    for noise in (0.0, 0.02):
+        for method in ("single", "multi"):
+            sel = [r for r in rows if r["noise_m"] == noise and r["method"] == method]
+            ok = [r for r in sel if r["rot_err_deg"] < 1.0 and r["trans_err_m"] < 0.1]
+            rot = max(sel, key=lambda r: r["rot_err_deg"])
+            trans = max(sel, key=lambda r: r["trans_err_m"])
+            lines.append(f"noise {noise} m, {method}: {len(ok)}/{draws} converged (< 1 deg and < 10 cm); max over all "
+                         f"draws {rot['rot_err_deg']:.3f} deg (draw {rot['draw']}) / {100 * trans['trans_err_m']:.2f} cm "
+                         f"(draw {trans['draw']}); median {statistics.median(r['seconds'] for r in sel):.2f} s per "
+                         "registration\n")
+    return "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":
