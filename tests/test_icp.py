@@ -4,15 +4,15 @@ Known transforms: random rotations up to 15 deg about random axes and translatio
 1 m (every fourth draw at the full 15 deg and 1 m), ~50% overlap (two half-sweeps a
 quarter turn apart), 10% uniform outliers, registered from the identity through the
 coarse-to-fine SCHEDULE with 30-neighbour normals and the multi-hypothesis start
-(YAW_SEEDS, MAX_DEVIATION). A single start falls into a wrong minimum on 2 of the 100
-draws of the 50-draw study (benchmarks/results/icp-accuracy.md: draw 12 rotates away,
-noisy draw 32 slides one pole spacing along the street with a *higher* fitness); with
-the seeds every draw converges. Asserted on draws 0-39: 1 cm / 0.1 deg noise-free, and
-with 2 cm range noise 0.4 deg / 2.5 cm (measured max 0.055 deg / 0.69 cm and 0.37 deg /
-1.8 cm). Draws 40-49 of the study are harder: draw 45 ends 1.1 cm off noise-free and 4.5
-cm off with noise, and ICP started at the true transform ends at the same place, so that
-is the objective's own minimum (the street's long axis is pinned only by poles, cars
-and gaps between buildings), not a convergence failure.
+(YAW_SEEDS, MAX_DEVIATION). A single start falls into a wrong minimum on 3 of the 100
+draws of the 50-draw study (benchmarks/results/icp-accuracy.md: draw 12 rotates away with
+and without noise, noisy draw 32 slides one pole spacing along the street with a *higher*
+fitness); with the seeds every draw converges. Asserted on draws 0-39: 1 cm / 0.1 deg
+noise-free, and with 2 cm range noise 0.4 deg / 2.5 cm (measured max 0.055 deg / 0.69 cm
+and 0.37 deg / 1.8 cm). Draws 40-49 of the study are harder: draw 45 ends 1.1 cm off
+noise-free and 4.5 cm off with noise, and ICP started at the true transform ends at the
+same place, so that is the objective's own minimum (the street's long axis is pinned only
+by poles, cars and gaps between buildings), not a convergence failure.
 """
 import math
 
