@@ -15,6 +15,7 @@ same place, so that is the objective's own minimum (the street's long axis is pi
 by poles, cars and gaps between buildings), not a convergence failure.
 """
 import math
+import os
 
 import pytest
 import torch
@@ -79,7 +80,11 @@ def partial_pair(scene, W_T_target, D, noise, seed, outliers=0.1):
     return src, tgt
 
 
-DRAWS = range(40)
+# The first 4 draws plus the three where a single start failed (12, 17, 32): each registration
+# runs 3 seeds x 5 gates, so all 40 take ~10 min on 2 loaded cores; ARTICU_ICP_DRAWS=40 runs
+# them all. The 50-draw study of both starts is benchmarks/icp.py (results/icp-accuracy.md).
+_N_DRAWS = int(os.environ.get("ARTICU_ICP_DRAWS", "4"))
+DRAWS = sorted(set(range(_N_DRAWS)) | {12, 17, 32})
 
 
 @pytest.mark.parametrize("seed", DRAWS)
