@@ -29,6 +29,17 @@ from train.data.format import DatasetError
 from train.data.render import LABEL_DYNAMIC, LABEL_OWN_VEHICLE, points_to_camera_depth
 
 
+def resize(x: Tensor, height: int, width: int, mode: str) -> Tensor:
+    """``(N, C, h, w)`` -> ``(N, C, height, width)``: ``"bilinear"`` (images, priors; antialiased
+    when shrinking) or ``"nearest"`` (labels, dense depth: ``nearest-exact``)."""
+    if tuple(x.shape[-2:]) == (height, width):
+        return x
+    if mode == "bilinear":
+        return F.interpolate(x, size=(height, width), mode="bilinear", align_corners=False,
+                             antialias=x.shape[-1] > width)
+    return F.interpolate(x, size=(height, width), mode="nearest-exact")
+
+
 @dataclass(frozen=True)
 class ColourAugment:
     """Colour jitter of the network input (``images_aug`` only), one draw per sample shared by
@@ -183,12 +194,7 @@ class RigDataset(Dataset):
         return None if name is None else self._frame_dir(si, k) / name
 
     def _resize(self, x: Tensor, mode: str) -> Tensor:
-        if tuple(x.shape[-2:]) == (self.height, self.width):
-            return x
-        if mode == "bilinear":
-            return F.interpolate(x, size=(self.height, self.width), mode="bilinear", align_corners=False,
-                                 antialias=x.shape[-1] > self.width)
-        return F.interpolate(x, size=(self.height, self.width), mode="nearest-exact")
+        return resize(x, self.height, self.width, mode)
 
     def _lidar(self, si: int, k: int, meta: Dict) -> Dict[str, Tensor]:
         lid = fmt.field(meta, "lidar", meta["_path"])

@@ -1,0 +1,215 @@
+"""Public-dataset adapters (KITTI raw, DDAD, nuScenes) against fixtures in the real formats made
+from one synthetic car_6cam recording: every adapter's sample must equal the rig loader's sample
+of the same rendered frames (images, K, E, motion, LiDAR depth), and its LiDAR must land on the
+renderer's dense depth."""
+import json
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from articu_ops.poses import rigid_inverse
+from train.data import format as fmt
+from train.data.adapters.base import quaternion_matrix, rigid, scale_intrinsics
+from train.data.adapters.evaluation import KITTI_EIGEN, EvalProtocol, depth_metrics, garg_crop_mask
+from train.data.adapters.kitti import KittiRaw, oxts_pose
+from train.data.format import DatasetError
+from train.data.generate import GeneratorConfig, generate
+from train.data.loader import RigDataset
+
+H, W, FRAMES = 48, 80, 4
+CFG = GeneratorConfig(rig="car_6cam", height=H, width=W, lidar_azimuth_steps=512, movers=0, seed=3)
+
+
+@pytest.fixture(scope="module")
+def rig_dir(tmp_path_factory):
+    root = tmp_path_factory.mktemp("car6")
+    generate(root, 1, FRAMES, CFG, progress=False)
+    return root
+
+
+def _frame(rig_dir, k):
+    d = rig_dir / "seq_0000" / fmt.frame_name(k)
+    return d, json.loads((d / fmt.FRAME_JSON).read_text())
+
+
+def _world_T_body(meta):
+    return torch.tensor(meta["world_T_body"]["car"], dtype=torch.float64)
+
+
+def _rot(axis, a):
+    c, s = math.cos(a), math.sin(a)
+    i, j = [(1, 2), (2, 0), (0, 1)][axis]
+    R = torch.eye(3, dtype=torch.float64)
+    R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
+    return R
+
+
+def _numbers(x):
+    return " ".join(repr(float(v)) for v in torch.as_tensor(x).reshape(-1).tolist())
+
+
+def _assert_same_sample(a, b, cams, atol_pose=1e-5):
+    """Adapter sample ``a`` against rig-loader sample ``b`` restricted to cameras ``cams``."""
+    assert torch.equal(a["images"], b["images"][:, cams])
+    torch.testing.assert_close(a["K"], b["K"][cams], atol=1e-4, rtol=0)
+    torch.testing.assert_close(a["E"], b["E"][cams], atol=atol_pose, rtol=0)
+    torch.testing.assert_close(a["gt_body_motion"], b["gt_body_motion"], atol=atol_pose, rtol=0)
+    torch.testing.assert_close(a["ref_T_body"], b["ref_T_body"])
+    la, lb = a["depth_lidar"], b["depth_lidar"][cams]
+    both = (la > 0) & (lb > 0)
+    assert (la > 0).sum() > 20 and ((la > 0) == (lb > 0)).float().mean() > 0.995
+    assert (la - lb).abs()[both].max() < 1e-3
+
+
+def _lands_on_dense(sample, rig_sample, cams):
+    lid, dense = sample["depth_lidar"], rig_sample["depth_gt"][cams]
+    both = (lid > 0) & (dense > 0)
+    rel = ((lid - dense).abs() / dense)[both]
+    assert both.sum() > 20 and (rel < 0.05).float().mean() > 0.6
+
+
+# ---------------------------------------------------------------- evaluation helpers
+
+def test_garg_crop_and_metrics():
+    m = garg_crop_mask(375, 1242)
+    rows, cols = m.any(1).nonzero().flatten(), m.any(0).nonzero().flatten()
+    assert (int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1) == (153, 371, 44, 1197)
+    g = torch.rand(2, 1, 8, 10, generator=torch.Generator().manual_seed(0), dtype=torch.float64) * 50 + 1
+    g[0, 0, 0, 0] = 0  # no ground truth: ignored
+    out = depth_metrics(2 * g, g, EvalProtocol(max_depth=100, median_scaling=True))
+    assert float(out["abs_rel"]) < 1e-12 and float(out["a1"]) == 1 and abs(float(out["ratio"]) - 0.5) < 1e-12
+    out = depth_metrics(2 * g, g, EvalProtocol(max_depth=200))
+    assert abs(float(out["abs_rel"]) - 1) < 1e-12 and float(out["a1"]) == 0
+    assert abs(float(out["rmse_log"]) - math.log(2)) < 1e-12
+    # The cap drops ground truth beyond it; a larger prediction is clamped to it.
+    out = depth_metrics(torch.full_like(g, 1000.0), g, EvalProtocol(max_depth=30))
+    keep = (g > 0) & (g <= 30)
+    ref = torch.stack([((30 - g[i][keep[i]]) / g[i][keep[i]]).mean() for i in range(2)]).mean()
+    assert abs(float(out["abs_rel"]) - float(ref)) < 1e-12
+
+
+def test_scale_intrinsics_matches_rig():
+    from articu_ops.rig import load_rig
+    rig = load_rig("car_6cam")
+    K = scale_intrinsics(rig.K(), [(c.height, c.width) for c in rig.cameras], 48, 80)
+    torch.testing.assert_close(K, rig.intrinsics(48, 80))
+
+
+# ---------------------------------------------------------------- KITTI raw
+
+KITTI_DRIVE = "2011_09_26/2011_09_26_drive_0001_sync"
+LAT0, LON0 = 49.0, 8.4
+
+
+def write_kitti(rig_dir, out, cam=0):
+    """KITTI raw layout of the rig recording's camera ``cam`` (as image_02) and its LiDAR."""
+    ds = RigDataset(rig_dir)
+    rig = ds.rig
+    date = out / KITTI_DRIVE.split("/")[0]
+    drive = out / KITTI_DRIVE
+    for sub in ("image_02/data", "velodyne_points/data", "oxts/data"):
+        (drive / sub).mkdir(parents=True, exist_ok=True)
+    K = rig.intrinsics(H, W)[cam]
+    t2 = torch.tensor([0.06, -0.01, 0.002], dtype=torch.float64)   # rectified camera 2 vs camera 0
+    R_rect = _rot(1, 0.01) @ _rot(0, -0.004)
+    P = torch.cat([K, (K @ t2)[:, None]], 1)
+    velo_to_cam = rigid_inverse(rigid(R_rect, [0, 0, 0])) @ rigid(torch.eye(3), -t2) @ rigid_inverse(rig.E()[cam])
+    (date / "calib_cam_to_cam.txt").write_text(
+        f"calib_time: 09-Jan-2012 13:57:47\nS_rect_02: {W}.0 {H}.0\nR_rect_00: {_numbers(R_rect)}\n"
+        f"P_rect_02: {_numbers(P)}\n")
+    (date / "calib_velo_to_cam.txt").write_text(
+        f"calib_time: 15-Mar-2012 11:37:16\nR: {_numbers(velo_to_cam[:3, :3])}\nT: {_numbers(velo_to_cam[:3, 3])}\n")
+    velo_T_imu = rigid(_rot(2, 0.02), [-0.8, 0.3, -0.9])
+    (date / "calib_imu_to_velo.txt").write_text(
+        f"R: {_numbers(velo_T_imu[:3, :3])}\nT: {_numbers(velo_T_imu[:3, 3])}\n")
+    scale = math.cos(math.radians(LAT0))
+    r = scale * 6378137.0
+    _, meta0 = _frame(rig_dir, 0)
+    p0 = (_world_T_body(meta0) @ velo_T_imu)[:3, 3]
+    offset = torch.tensor([r * math.radians(LON0), r * math.log(math.tan(math.radians(90 + LAT0) / 2)), 110.0],
+                          dtype=torch.float64) - p0
+    for k in range(FRAMES):
+        d, meta = _frame(rig_dir, k)
+        shutil.copy(d / meta["cameras"][rig.camera_names[cam]]["image"], drive / "image_02/data" / f"{k:010d}.png")
+        pts = np.load(d / meta["lidar"]["car"])
+        refl = np.linspace(0, 1, len(pts), dtype=np.float32)[:, None]
+        np.hstack([pts, refl]).astype(np.float32).tofile(drive / "velodyne_points/data" / f"{k:010d}.bin")
+        T = _world_T_body(meta) @ velo_T_imu
+        R, t = T[:3, :3], T[:3, 3] + offset
+        lat = math.degrees(2 * math.atan(math.exp(float(t[1]) / r))) - 90
+        lon = math.degrees(float(t[0]) / r)
+        rpy = (math.atan2(R[2, 1], R[2, 2]), -math.asin(R[2, 0]), math.atan2(R[1, 0], R[0, 0]))
+        rec = [lat, lon, float(t[2]), *rpy] + [0.0] * 24
+        (drive / "oxts/data" / f"{k:010d}.txt").write_text(" ".join(repr(v) for v in rec) + "\n")
+    return ds
+
+
+@pytest.fixture(scope="module")
+def kitti_dir(rig_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("kitti")
+    write_kitti(rig_dir, out)
+    return out
+
+
+def test_oxts_pose_matches_devkit_formula():
+    # A record at the equator-free reference: zero angles give identity rotation; yaw turns about z.
+    rec = np.array([LAT0, LON0, 100.0, 0.0, 0.0, 0.3])
+    T = oxts_pose(rec, math.cos(math.radians(LAT0)))
+    torch.testing.assert_close(T[:3, :3], _rot(2, 0.3))
+    r = 6378137.0 * math.cos(math.radians(LAT0))
+    assert abs(float(T[0, 3]) - r * LON0 * math.pi / 180) < 1e-6 and float(T[2, 3]) == 100.0
+
+
+def test_kitti_matches_rig_loader(kitti_dir, rig_dir):
+    ds = KittiRaw(kitti_dir)
+    ref = RigDataset(rig_dir)
+    assert len(ds) == FRAMES - 2 and ds.rig.n_cams == 1 and (ds.height, ds.width) == (H, W)
+    for i in range(len(ds)):
+        s, r = ds[i], ref[i]
+        _assert_same_sample(s, r, [0])
+        _lands_on_dense(s, r, [0])
+        assert s["articulation"].shape == (3, 0) and s["camera_height"].tolist() == [pytest.approx(1.65)]
+        torch.testing.assert_close(ds.gt_depth(i)[:, 0], s["depth_lidar"][0])
+
+
+def test_kitti_split_file_and_resize(kitti_dir, rig_dir, tmp_path):
+    split = tmp_path / "eigen_test_files.txt"
+    split.write_text(f"{KITTI_DRIVE} 2 l\n\n{KITTI_DRIVE} 0000000001 l\n")
+    ds = KittiRaw(kitti_dir, split, taus=(), height=24, width=40)
+    assert len(ds) == 2 and ds.entries[0] == (KITTI_DRIVE, 2, "l")
+    s = ds[0]
+    assert s["images"].shape == (1, 1, 3, 24, 40) and s["gt_body_motion"].shape == (0, 1, 4, 4)
+    torch.testing.assert_close(s["K"][0].double(), RigDataset(rig_dir).rig.intrinsics(24, 40)[0], atol=1e-5, rtol=0)
+    # Evaluating the dense ground truth against the LiDAR one: near-perfect under the protocol.
+    dense = RigDataset(rig_dir, taus=(-1, 1))[1]["depth_gt"][:1]
+    m = depth_metrics(dense, ds.gt_depth(0), KITTI_EIGEN)
+    assert float(m["a1"]) > 0.9 and abs(float(m["ratio"]) - 1) < 0.05
+
+
+def test_kitti_errors_name_the_file(kitti_dir, tmp_path):
+    bad = tmp_path / "kitti"
+    shutil.copytree(kitti_dir, bad)
+    date = bad / KITTI_DRIVE.split("/")[0]
+    text = (date / "calib_cam_to_cam.txt").read_text()
+    (date / "calib_cam_to_cam.txt").write_text(text.replace("P_rect_02", "P_rect_99"))
+    with pytest.raises(DatasetError, match=r"calib_cam_to_cam.txt: missing entry 'P_rect_02'"):
+        KittiRaw(bad)
+    (date / "calib_cam_to_cam.txt").write_text(text)
+    (bad / KITTI_DRIVE / "oxts/data/0000000002.txt").unlink()
+    with pytest.raises(DatasetError, match=r"0000000002.txt: missing file"):
+        KittiRaw(bad)
+    split = tmp_path / "split.txt"
+    split.write_text(f"{KITTI_DRIVE} 1\n")
+    (bad / KITTI_DRIVE / "velodyne_points/data/0000000001.bin").write_bytes(b"\0" * 6)
+    with pytest.raises(DatasetError, match=r"0000000001.bin: Velodyne scan must hold float32"):
+        KittiRaw(bad, split, taus=())[0]
+    (bad / KITTI_DRIVE / "image_02/data/0000000001.png").write_bytes(b"not a png")
+    with pytest.raises(DatasetError, match=r"0000000001.png: corrupt or unreadable image"):
+        KittiRaw(bad, split, taus=())
+    split.write_text(f"{KITTI_DRIVE} x1 l\n")
+    with pytest.raises(DatasetError, match=r"split.txt: line 1"):
+        KittiRaw(bad, split)
