@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from PIL import Image
 import torch
 
 from articu_ops.poses import rigid_inverse
@@ -213,3 +214,152 @@ def test_kitti_errors_name_the_file(kitti_dir, tmp_path):
     split.write_text(f"{KITTI_DRIVE} x1 l\n")
     with pytest.raises(DatasetError, match=r"split.txt: line 1"):
         KittiRaw(bad, split)
+
+
+# ---------------------------------------------------------------- DDAD
+
+def _dgp_pose(T):
+    R = T[:3, :3]
+    # Rotation matrix -> unit quaternion (Shepperd: largest diagonal term first).
+    tr = float(R.trace())
+    if tr > 0:
+        w = math.sqrt(1 + tr) / 2
+        x, y, z = ((R[2, 1] - R[1, 2]) / (4 * w), (R[0, 2] - R[2, 0]) / (4 * w), (R[1, 0] - R[0, 1]) / (4 * w))
+    else:
+        i = int(torch.argmax(torch.diagonal(R)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        q = [0.0, 0.0, 0.0]
+        q[i] = math.sqrt(1 + R[i, i] - R[j, j] - R[k, k]) / 2
+        w = float(R[k, j] - R[j, k]) / (4 * q[i])
+        q[j] = float(R[j, i] + R[i, j]) / (4 * q[i])
+        q[k] = float(R[k, i] + R[i, k]) / (4 * q[i])
+        x, y, z = q
+    t = T[:3, 3].tolist()
+    return {"translation": {"x": t[0], "y": t[1], "z": t[2]},
+            "rotation": {"qw": float(w), "qx": float(x), "qy": float(y), "qz": float(z)}}
+
+
+VEHICLE_T_LIDAR = rigid(_rot(2, 0.03), [1.2, 0.0, 1.9])   # vehicle frame on the ground under the LiDAR
+
+
+def write_ddad(rig_dir, out, mask_dir=None):
+    """dgp layout of the rig recording (one scene, 'train' split), optional static masks from the labels."""
+    ds = RigDataset(rig_dir)
+    rig = ds.rig
+    scene_dir = out / "000000"
+    calib_key = "a1b2c3"
+    (scene_dir / "calibration").mkdir(parents=True)
+    K = rig.intrinsics(H, W)
+    V_T_C = VEHICLE_T_LIDAR[None] @ rig.E()
+    calib = {"names": list(rig.camera_names) + ["LIDAR"],
+             "intrinsics": [{"fx": float(k[0, 0]), "fy": float(k[1, 1]), "cx": float(k[0, 2]), "cy": float(k[1, 2]),
+                             "skew": 0.0, "fov": 0.0} for k in K] + [{}],
+             "extrinsics": [_dgp_pose(T) for T in V_T_C] + [_dgp_pose(VEHICLE_T_LIDAR)]}
+    (scene_dir / "calibration" / f"{calib_key}.json").write_text(json.dumps(calib))
+    data, samples = [], []
+    for k in reversed(range(FRAMES)):  # samples stored out of time order: the reader sorts them
+        d, meta = _frame(rig_dir, k)
+        ts = 1561645829693649 + 100000 * k
+        keys = []
+        for c in rig.camera_names:
+            rel = f"rgb/{c}/{ts}.png"
+            (scene_dir / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy(d / meta["cameras"][c]["image"], scene_dir / rel)
+            key = f"{c}-{k}"
+            data.append({"id": {"name": c, "timestamp": str(ts), "index": str(k)}, "key": key,
+                         "datum": {"image": {"filename": rel, "height": H, "width": W, "channels": 3,
+                                             "pose": _dgp_pose(_world_T_body(meta) @ rig.E()[rig.camera_index(c)])}}})
+            keys.append(key)
+        rel = f"point_cloud/LIDAR/{ts}.npz"
+        (scene_dir / rel).parent.mkdir(parents=True, exist_ok=True)
+        pts = np.load(d / meta["lidar"]["car"])
+        np.savez_compressed(scene_dir / rel, data=np.hstack([pts, np.ones((len(pts), 1), np.float32)]))
+        data.append({"id": {"name": "LIDAR", "timestamp": str(ts), "index": str(k)}, "key": f"L-{k}",
+                     "datum": {"point_cloud": {"filename": rel, "point_format": ["X", "Y", "Z", "INTENSITY"],
+                                               "pose": _dgp_pose(_world_T_body(meta))}}})
+        samples.append({"id": {"log": "", "timestamp": str(ts), "index": str(k)}, "datum_keys": keys + [f"L-{k}"],
+                        "calibration_key": calib_key})
+    (scene_dir / "scene_0f1e2d.json").write_text(json.dumps({"name": "000000", "samples": samples, "data": data}))
+    (out / "ddad.json").write_text(json.dumps({"scene_splits": {"0": {"filenames": ["000000/scene_0f1e2d.json"]},
+                                                                "1": {"filenames": []}}}))
+    if mask_dir is not None:
+        d, meta = _frame(rig_dir, 0)
+        (mask_dir / "000000").mkdir(parents=True)
+        for c in rig.camera_names:
+            Image.fromarray((hand_made_mask(rig_dir, c)[0].numpy() * 255).astype(np.uint8)).save(
+                mask_dir / "000000" / f"{c}.png")
+
+
+def hand_made_mask(rig_dir, camera):
+    """(1, H, W) {0, 1}: the rendered self-occlusion (label 2) plus a bonnet band, for the cameras'
+    last rows (the car_6cam body is barely in view at this size)."""
+    d, meta = _frame(rig_dir, 0)
+    m = (fmt.read_label(d / meta["cameras"][camera]["label"]) != 2).float()
+    m[:, H - 3 - int(camera[-1]) % 3:] = 0
+    return m
+
+
+@pytest.fixture(scope="module")
+def ddad_dir(rig_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("ddad")
+    write_ddad(rig_dir, out, out / "masks")
+    return out
+
+
+def test_dgp_quaternion_round_trip():
+    for R in (_rot(2, 0.3) @ _rot(0, 2.9), _rot(1, math.pi), _rot(0, -1.0) @ _rot(2, 3.0)):
+        q = _dgp_pose(rigid(R, [0, 0, 0]))["rotation"]
+        torch.testing.assert_close(quaternion_matrix(q["qw"], q["qx"], q["qy"], q["qz"]), R)
+
+
+def test_ddad_matches_rig_loader(ddad_dir, rig_dir):
+    from train.data.adapters.ddad import DDAD
+    ds = DDAD(ddad_dir, "train", mask_dir=ddad_dir / "masks")
+    ref = RigDataset(rig_dir, mask_source="label")
+    assert len(ds) == FRAMES - 2 and ds.rig.n_cams == 6 and ds.rig.bodies[0].ring == ref.rig.bodies[0].ring
+    torch.testing.assert_close(ds.rig.E(), ref.rig.E(), atol=1e-9, rtol=0)
+    cams = list(range(6))
+    for i in range(len(ds)):
+        s, r = ds[i], ref[i]
+        _assert_same_sample(s, r, cams)
+        _lands_on_dense(s, r, cams)
+        expected = torch.stack([hand_made_mask(rig_dir, c) for c in ref.rig.camera_names])
+        assert torch.equal(s["mask"], expected[None].expand(3, -1, -1, -1, -1))
+        assert (s["mask"] == 0).any()
+        torch.testing.assert_close(s["camera_height"], r["camera_height"], atol=1e-6, rtol=0)
+    # The range option drops far returns; no masks without mask files.
+    near = DDAD(ddad_dir, "train", max_depth=10.0)[0]
+    full = ds[0]
+    assert near["depth_lidar"].max() <= 10 and (near["depth_lidar"] > 0).sum() < (full["depth_lidar"] > 0).sum()
+    keep = full["depth_lidar"] <= 10
+    assert torch.equal(near["depth_lidar"], torch.where(keep, full["depth_lidar"], torch.zeros(())))
+    assert near["mask"].eq(1).all() and len(DDAD(ddad_dir, ["000000/scene_0f1e2d.json"], taus=(-1,))) == FRAMES - 1
+
+
+def test_ddad_errors_name_the_file(ddad_dir, tmp_path):
+    from train.data.adapters.ddad import DDAD
+    bad = tmp_path / "ddad"
+    shutil.copytree(ddad_dir, bad)
+    calib = bad / "000000/calibration/a1b2c3.json"
+    good = calib.read_text()
+    calib.write_text(good[:40])
+    with pytest.raises(DatasetError, match=r"a1b2c3.json: corrupt JSON"):
+        DDAD(bad)
+    d = json.loads(good)
+    del d["intrinsics"][0]["fx"]
+    calib.write_text(json.dumps(d))
+    with pytest.raises(DatasetError, match=r"a1b2c3.json intrinsics of CAMERA_01: malformed intrinsics"):
+        DDAD(bad)
+    calib.write_text(good)
+    for p in (bad / "masks/000000").glob("*.png"):  # one mask set for every scene: masks/<camera>.png
+        p.rename(bad / "masks" / p.name)
+    assert torch.equal(DDAD(bad, mask_dir=bad / "masks")[0]["mask"], DDAD(ddad_dir, mask_dir=ddad_dir / "masks")[0]["mask"])
+    (bad / "masks/CAMERA_01.png").unlink()
+    with pytest.raises(DatasetError, match=r"CAMERA_01.png: missing mask file"):
+        DDAD(bad, mask_dir=bad / "masks")
+    img = bad / "000000/rgb/CAMERA_07" / f"{1561645829693649 + 100000}.png"  # frame 1: in sample 0
+    img.unlink()
+    with pytest.raises(DatasetError, match=f"{img.name}: missing file"):
+        DDAD(bad)[0]
+    with pytest.raises(ValueError, match="argument 'split'"):
+        DDAD(bad, "everything")
