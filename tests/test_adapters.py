@@ -4,6 +4,7 @@ of the same rendered frames (images, K, E, motion, LiDAR depth), and its LiDAR m
 renderer's dense depth."""
 import json
 import math
+import re
 import shutil
 from pathlib import Path
 
@@ -53,9 +54,14 @@ def _numbers(x):
     return " ".join(repr(float(v)) for v in torch.as_tensor(x).reshape(-1).tolist())
 
 
-def _assert_same_sample(a, b, cams, atol_pose=1e-5):
-    """Adapter sample ``a`` against rig-loader sample ``b`` restricted to cameras ``cams``."""
-    assert torch.equal(a["images"], b["images"][:, cams])
+def _assert_same_sample(a, b, cams, atol_pose=1e-5, jpeg=False):
+    """Adapter sample ``a`` against rig-loader sample ``b`` restricted to cameras ``cams``
+    (``jpeg``: images through a quality-100 4:4:4 JPEG, a few levels off)."""
+    if jpeg:
+        err = (a["images"] - b["images"][:, cams]).abs()
+        assert err.mean() < 2 / 255 and err.max() < 0.15
+    else:
+        assert torch.equal(a["images"], b["images"][:, cams])
     torch.testing.assert_close(a["K"], b["K"][cams], atol=1e-4, rtol=0)
     torch.testing.assert_close(a["E"], b["E"][cams], atol=atol_pose, rtol=0)
     torch.testing.assert_close(a["gt_body_motion"], b["gt_body_motion"], atol=atol_pose, rtol=0)
@@ -363,3 +369,156 @@ def test_ddad_errors_name_the_file(ddad_dir, tmp_path):
         DDAD(bad)[0]
     with pytest.raises(ValueError, match="argument 'split'"):
         DDAD(bad, "everything")
+
+
+# ---------------------------------------------------------------- nuScenes
+
+NUSC_CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_RIGHT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_FRONT_LEFT")
+KEYFRAMES = (0, 2)  # frames 1 and 3 are sweeps
+
+
+def _nusc_pose(T):
+    q = _dgp_pose(T)["rotation"]
+    return {"rotation": [q["qw"], q["qx"], q["qy"], q["qz"]], "translation": T[:3, 3].tolist()}
+
+
+def write_nuscenes(rig_dir, out, version="v1.0-mini"):
+    """Devkit tables of the rig recording: scene-0001 (moving; keyframes 0 and 2, sweeps 1 and 3)
+    and scene-0002 (the car parked at frame 2's pose: static, filtered)."""
+    rig = RigDataset(rig_dir).rig
+    ring = rig.bodies[0].ring
+    tables = {t: [] for t in ("scene", "sample", "sample_data", "calibrated_sensor", "ego_pose", "sensor", "log",
+                              "category", "attribute", "visibility", "instance", "sample_annotation", "map")}
+    channels = NUSC_CAMERAS + ("LIDAR_TOP",)
+    K = rig.intrinsics(H, W)
+    for i, ch in enumerate(channels):
+        tables["sensor"].append({"token": f"sensor-{ch}", "channel": ch, "modality": "lidar" if i == 6 else "camera"})
+        if i < 6:
+            c = rig.camera_index(ring[i])
+            cs = dict(_nusc_pose(VEHICLE_T_LIDAR @ rig.E()[c]), camera_intrinsic=K[c].tolist())
+        else:
+            cs = dict(_nusc_pose(VEHICLE_T_LIDAR), camera_intrinsic=[])
+        tables["calibrated_sensor"].append(dict(cs, token=f"cs-{ch}", sensor_token=f"sensor-{ch}"))
+    for si, (scene, frames) in enumerate((("scene-0001", [0, 1, 2, 3]), ("scene-0002", [2, 2, 2, 2]))):
+        sample_tok = lambda j: f"{scene}-sample-{j}"
+        keys = [j for j in range(4) if j in KEYFRAMES]
+        for n, j in enumerate(keys):
+            tables["sample"].append({"token": sample_tok(j), "timestamp": 1532402927647951 + 50000 * j,
+                                     "scene_token": scene, "prev": sample_tok(keys[n - 1]) if n else "",
+                                     "next": sample_tok(keys[n + 1]) if n + 1 < len(keys) else ""})
+        tables["scene"].append({"token": scene, "name": scene, "log_token": "log", "nbr_samples": len(keys),
+                                "first_sample_token": sample_tok(keys[0]), "last_sample_token": sample_tok(keys[-1]),
+                                "description": ""})
+        for ch_i, ch in enumerate(channels):
+            tok = lambda j: f"{scene}-{ch}-{j}"
+            for j, k in enumerate(frames):
+                d, meta = _frame(rig_dir, k)
+                ts = 1532402927647951 + 50000 * j
+                key = j in KEYFRAMES
+                folder = "samples" if key else "sweeps"
+                if ch_i < 6:
+                    rel = f"{folder}/{ch}/n015-2018-07-24-11-22-45+0800__{ch}__{ts}_{si}.jpg"
+                    (out / rel).parent.mkdir(parents=True, exist_ok=True)
+                    Image.open(d / meta["cameras"][ring[ch_i]]["image"]).save(out / rel, quality=100, subsampling=0)
+                else:
+                    rel = f"{folder}/{ch}/n015-2018-07-24-11-22-45+0800__{ch}__{ts}_{si}.pcd.bin"
+                    (out / rel).parent.mkdir(parents=True, exist_ok=True)
+                    pts = np.load(d / meta["lidar"]["car"])
+                    extra = np.zeros((len(pts), 2), np.float32)
+                    np.hstack([pts, extra]).astype(np.float32).tofile(out / rel)
+                world_T_ego = _world_T_body(meta) @ rigid_inverse(VEHICLE_T_LIDAR)
+                tables["ego_pose"].append(dict(_nusc_pose(world_T_ego), token=f"ego-{tok(j)}", timestamp=ts))
+                tables["sample_data"].append({
+                    "token": tok(j), "sample_token": sample_tok(j if key else j - 1), "ego_pose_token": f"ego-{tok(j)}",
+                    "calibrated_sensor_token": f"cs-{ch}", "timestamp": ts, "fileformat": rel.split(".", 1)[1],
+                    "is_key_frame": key, "height": H if ch_i < 6 else 0, "width": W if ch_i < 6 else 0,
+                    "filename": rel, "prev": tok(j - 1) if j else "", "next": tok(j + 1) if j < 3 else ""})
+    tables["log"].append({"token": "log", "logfile": "", "vehicle": "n015", "date_captured": "2018-07-24",
+                          "location": "singapore-onenorth"})
+    tables["map"].append({"token": "map", "log_tokens": ["log"], "category": "semantic_prior",
+                          "filename": "maps/none.png"})
+    (out / "maps").mkdir()
+    Image.fromarray(np.zeros((4, 4), np.uint8)).save(out / "maps/none.png")
+    (out / version).mkdir(parents=True)
+    for name, rows in tables.items():
+        (out / version / f"{name}.json").write_text(json.dumps(rows))
+
+
+@pytest.fixture(scope="module")
+def nusc_dir(rig_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("nuscenes")
+    write_nuscenes(rig_dir, out)
+    return out
+
+
+def test_nuscenes_matches_rig_loader(nusc_dir, rig_dir):
+    from train.data.adapters.nuscenes import NuScenes
+    ds = NuScenes(nusc_dir, "v1.0-mini")
+    ref = RigDataset(rig_dir)
+    # Keyframe 0 lacks a previous sweep; scene-0002's keyframe 2 is static.
+    assert len(ds) == 1 and ds.sample_tokens == ["scene-0001-sample-2"] and ds.n_static == 1
+    cams = [ref.rig.camera_index(c) for c in ref.rig.bodies[0].ring]
+    s, r = ds[0], ref[1]  # both: target frame 2, context frames 1 and 3
+    _assert_same_sample(s, r, cams, jpeg=True)
+    _lands_on_dense(s, r, cams)
+    torch.testing.assert_close(s["camera_height"], r["camera_height"][cams], atol=1e-6, rtol=0)
+    assert len(NuScenes(nusc_dir, "v1.0-mini", min_translation=0.0)) == 2
+    # Split by scene name or by sample token.
+    assert NuScenes(nusc_dir, "v1.0-mini", split=["scene-0001"]).sample_tokens == ["scene-0001-sample-2"]
+    assert len(NuScenes(nusc_dir, "v1.0-mini", split=["scene-0001-sample-0"], taus=())) == 1
+
+
+def test_nuscenes_errors_name_the_table(nusc_dir, tmp_path):
+    from train.data.adapters.nuscenes import NuScenes
+    bad = tmp_path / "nusc"
+    shutil.copytree(nusc_dir, bad)
+    (bad / "v1.0-mini/ego_pose.json").unlink()
+    with pytest.raises(DatasetError, match=r"v1.0-mini/ego_pose.json: missing file"):
+        NuScenes(bad, "v1.0-mini")
+    shutil.copy(nusc_dir / "v1.0-mini/ego_pose.json", bad / "v1.0-mini/ego_pose.json")
+    rows = json.loads((bad / "v1.0-mini/calibrated_sensor.json").read_text())
+    rows[0]["camera_intrinsic"] = [[1, 0], [0, 1]]
+    (bad / "v1.0-mini/calibrated_sensor.json").write_text(json.dumps(rows))
+    with pytest.raises(DatasetError, match=r"calibrated_sensor.json: record 'cs-CAM_FRONT'.*3x3"):
+        NuScenes(bad, "v1.0-mini")
+    shutil.copy(nusc_dir / "v1.0-mini/calibrated_sensor.json", bad / "v1.0-mini/calibrated_sensor.json")
+    rows = json.loads((bad / "v1.0-mini/sample_data.json").read_text())
+    rows[1]["ego_pose_token"] = "nowhere"
+    (bad / "v1.0-mini/sample_data.json").write_text(json.dumps(rows))
+    with pytest.raises(DatasetError, match=r"ego_pose.json: no record with token 'nowhere'"):
+        NuScenes(bad, "v1.0-mini")
+    shutil.copy(nusc_dir / "v1.0-mini/sample_data.json", bad / "v1.0-mini/sample_data.json")
+    with pytest.raises(DatasetError, match=r"'scene-9' is neither a sample token nor a scene name"):
+        NuScenes(bad, "v1.0-mini", split=["scene-9"])
+    lidar = next((bad / "samples/LIDAR_TOP").glob("*__1532402927747951_0.pcd.bin"))
+    lidar.write_bytes(b"\0" * 8)
+    with pytest.raises(DatasetError, match=re.escape(lidar.name) + ": LiDAR sweep must hold"):
+        NuScenes(bad, "v1.0-mini")[0]
+
+
+def test_nuscenes_devkit_reads_the_fixture(nusc_dir):
+    """Cross-check of the fixture's tables with the official devkit (skipped where not installed)."""
+    devkit = pytest.importorskip("nuscenes.nuscenes")
+    from train.data.adapters.nuscenes import NuScenes
+    nusc = devkit.NuScenes(version="v1.0-mini", dataroot=str(nusc_dir), verbose=False)
+    ds = NuScenes(nusc_dir, "v1.0-mini")
+    sample = nusc.get("sample", ds.sample_tokens[0])
+    for i, ch in enumerate(NUSC_CAMERAS):
+        sd = nusc.get("sample_data", sample["data"][ch])
+        cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+        path, _, K = nusc.get_sample_data(sd["token"])
+        assert Path(path) == ds.samples[0][1].images[i]
+        torch.testing.assert_close(torch.tensor(K, dtype=torch.float32), ds[0]["K"][i], atol=1e-4, rtol=0)
+        assert nusc.get("sensor", cs["sensor_token"])["channel"] == ch
+    # The devkit's LiDAR-to-image map lands where the adapter's LiDAR depth is.
+    s = ds[0]
+    for i, ch in enumerate(NUSC_CAMERAS):
+        uv, depth, _ = nusc.explorer.map_pointcloud_to_image(sample["data"]["LIDAR_TOP"], sample["data"][ch],
+                                                              min_dist=1.0)
+        u, v = np.round(uv[0]).astype(int), np.round(uv[1]).astype(int)
+        ours = s["depth_lidar"][i, 0].numpy()[v, u]
+        assert len(depth) > 20 and (ours > 0).all() and (ours <= depth + 1e-3).all()
+        nearest = np.full((H, W), np.inf)
+        np.minimum.at(nearest, (v, u), depth)  # the closest point per pixel, as the adapter keeps
+        inner = (u >= 2) & (u < W - 2) & (v >= 2) & (v < H - 2)  # the devkit drops points within 1 px of the edge
+        assert np.abs(ours - nearest[v, u])[inner].max() < 1e-3
