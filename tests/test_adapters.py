@@ -522,3 +522,80 @@ def test_nuscenes_devkit_reads_the_fixture(nusc_dir):
         np.minimum.at(nearest, (v, u), depth)  # the closest point per pixel, as the adapter keeps
         inner = (u >= 2) & (u < W - 2) & (v >= 2) & (v < H - 2)  # the devkit drops points within 1 px of the edge
         assert np.abs(ours - nearest[v, u])[inner].max() < 1e-3
+
+
+# ---------------------------------------------------------------- prior tool
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tmp_path_factory):
+    """A randomly initialised, very small Depth Anything (V2 architecture) saved like a real checkpoint."""
+    tf = pytest.importorskip("transformers")
+    bb = tf.Dinov2Config(hidden_size=32, num_hidden_layers=4, num_attention_heads=2, intermediate_size=64,
+                         patch_size=14, image_size=70, out_indices=[1, 2, 3, 4], reshape_hidden_states=False)
+    cfg = tf.DepthAnythingConfig(backbone_config=bb, reassemble_hidden_size=32, neck_hidden_sizes=[8, 16, 32, 32],
+                                 fusion_hidden_size=16, head_hidden_size=8, patch_size=14)
+    torch.manual_seed(0)
+    model = tf.DepthAnythingForDepthEstimation(cfg).eval()
+    with torch.no_grad():
+        for p in model.parameters():
+            p.normal_(0, 0.2)  # the default init's output is ~0 (final ReLU): make the priors non-trivial
+    path = tmp_path_factory.mktemp("tiny_da")
+    model.save_pretrained(path)
+    return path
+
+
+def test_prior_tool_missing_checkpoint(kitti_dir, tmp_path, capsys):
+    from train.data.prior_tool import main
+    assert main(["--dataset", "kitti", "--root", str(kitti_dir), "--checkpoint", str(tmp_path / "nothing"),
+                 "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert str(tmp_path / "nothing") in err and "config.json" in err and "nothing is downloaded" in err
+    with pytest.raises(DatasetError, match=r"priors/.*image_02/data/0000000000.png.npy: missing prior cache file"):
+        KittiRaw(kitti_dir, prior="cache")[0]
+
+
+def test_prior_tool_caches_resumes_and_feeds_the_loader(kitti_dir, tiny_checkpoint, tmp_path):
+    from transformers import DepthAnythingForDepthEstimation
+    from train.data.prior_tool import main, normalise
+    root = tmp_path / "kitti"
+    shutil.copytree(kitti_dir, root)
+    args = ["--dataset", "kitti", "--root", str(root), "--checkpoint", str(tiny_checkpoint), "--device", "cpu",
+            "--batch-size", "3", "--input-height", "28", "--threads", "1", "--quiet"]
+    assert main(args) == 0
+    cache = sorted((root / "priors").rglob("*.npy"))
+    assert [p.name for p in cache] == [f"{k:010d}.png.npy" for k in range(FRAMES)]
+    # Each cache file is the model's output for that image alone (batching changes nothing): input
+    # 28 x 42 (28 rows, 80 * 28 / 48 = 46.7 -> 42 columns, patch multiples), ImageNet normalisation.
+    model = DepthAnythingForDepthEstimation.from_pretrained(str(tiny_checkpoint), local_files_only=True).eval()
+    mean, std = torch.tensor([0.485, 0.456, 0.406])[:, None, None], torch.tensor([0.229, 0.224, 0.225])[:, None, None]
+    for k, p in enumerate(cache):
+        img = fmt.read_image(root / KITTI_DRIVE / "image_02/data" / f"{k:010d}.png")[None]
+        x = torch.nn.functional.interpolate(img, size=(28, 42), mode="bicubic", align_corners=False,
+                                            antialias=True).clamp(0, 1)
+        with torch.no_grad():
+            ref = model(pixel_values=(x - mean) / std).predicted_depth[0].clamp(min=0)
+        got = torch.from_numpy(np.load(p).astype(np.float32))
+        assert got.shape == (28, 42) and got.std() > 0
+        torch.testing.assert_close(got, ref, atol=2e-3 * float(ref.abs().max()) + 1e-6, rtol=1e-2)
+    # transformers' own processor normalises the same way.
+    proc = pytest.importorskip("transformers").DPTImageProcessor(do_resize=False, do_rescale=False, do_normalize=True,
+                                                                 image_mean=[0.485, 0.456, 0.406],
+                                                                 image_std=[0.229, 0.224, 0.225], do_pad=False)
+    x = torch.rand(3, 28, 42, generator=torch.Generator().manual_seed(1))
+    ours = normalise(x[None])[0]
+    theirs = torch.as_tensor(np.asarray(proc(x.numpy(), return_tensors="np", input_data_format="channels_first")
+                                        ["pixel_values"][0]))
+    torch.testing.assert_close(ours, theirs, atol=1e-5, rtol=0)
+    # Resumable: only the missing file is redone, to the same values.
+    before = np.load(cache[2])
+    cache[2].unlink()
+    from train.data.prior_tool import open_dataset, run
+    stats = run(open_dataset("kitti", root, None, ""), model, torch.device("cpu"), 3, 28, progress=False)
+    assert stats == {"written": 1, "skipped": FRAMES - 1}
+    np.testing.assert_allclose(np.load(cache[2]).astype(np.float32), before.astype(np.float32), rtol=4e-3, atol=1e-3)
+    # The adapter reads the cache, resized to the training resolution.
+    s = KittiRaw(root, prior="cache")[0]
+    for slot, k in enumerate((0, 1, 2)):
+        up = torch.nn.functional.interpolate(torch.from_numpy(np.load(cache[k]).astype(np.float32))[None, None],
+                                             size=(H, W), mode="bilinear", align_corners=False)
+        torch.testing.assert_close(s["prior"][slot, 0], up[0], atol=1e-6, rtol=0)

@@ -124,8 +124,9 @@ def _sequence_meta(cfg: GeneratorConfig, rig: Rig, index: int, n_frames: int) ->
 class Progress:
     """One status line on stderr, rewritten in place (no dependency on a progress-bar package)."""
 
-    def __init__(self, total: int, enabled: bool = True):
+    def __init__(self, total: int, enabled: bool = True, unit: str = "frames"):
         self.total, self.enabled, self.done, self.skipped, self.t0 = total, enabled, 0, 0, time.monotonic()
+        self.unit = unit
 
     def step(self, skipped: bool, label: str):
         self.done += 1
@@ -137,8 +138,8 @@ class Progress:
         rate = made / dt if dt > 0 and made else 0.0
         eta = (self.total - self.done) / rate if rate > 0 else math.nan
         bar = "#" * int(30 * self.done / max(self.total, 1))
-        sys.stderr.write(f"\r[{bar:<30}] {self.done}/{self.total} frames ({self.skipped} skipped) "
-                         f"{rate:.2f} frames/s ETA {eta:.0f} s  {label}   ")
+        sys.stderr.write(f"\r[{bar:<30}] {self.done}/{self.total} {self.unit} ({self.skipped} skipped) "
+                         f"{rate:.2f} {self.unit}/s ETA {eta:.0f} s  {label}   ")
         if self.done == self.total:
             sys.stderr.write("\n")
         sys.stderr.flush()
