@@ -599,3 +599,30 @@ def test_prior_tool_caches_resumes_and_feeds_the_loader(kitti_dir, tiny_checkpoi
         up = torch.nn.functional.interpolate(torch.from_numpy(np.load(cache[k]).astype(np.float32))[None, None],
                                              size=(H, W), mode="bilinear", align_corners=False)
         torch.testing.assert_close(s["prior"][slot, 0], up[0], atol=1e-6, rtol=0)
+
+
+# ---------------------------------------------------------------- trainer factories
+
+def test_factories_build_the_adapters(kitti_dir, ddad_dir, nusc_dir, tmp_path):
+    from types import SimpleNamespace
+    from torch.utils.data import DataLoader
+    from train.data.adapters import factories
+    cfg = lambda root, train="train": SimpleNamespace(
+        data=SimpleNamespace(root=str(root), height=24, width=40, augment=True, split_train=train),
+        objective=SimpleNamespace(taus=(-1, 1)), train=SimpleNamespace(seed=0))
+    split = tmp_path / "kitti_train.txt"
+    split.write_text(f"{KITTI_DRIVE} 1 l\n{KITTI_DRIVE} 2 l\n")
+    k = factories.kitti(cfg(kitti_dir, str(split)), str(split))  # data.split_train = a split file
+    assert len(k) == 2 and k.augment is not None and k.prior == "none"
+    with pytest.raises(DatasetError, match=r"splits/eigen/test_files.txt: missing split file"):
+        factories.kitti(cfg(kitti_dir), "test")
+    d = factories.ddad(cfg(ddad_dir), "train")
+    assert d.augment is not None and (d[0]["mask"] == 0).any()  # masks from ROOT/masks
+    with pytest.raises(DatasetError, match="no samples"):  # the fixture's val split is empty
+        factories.ddad(cfg(ddad_dir), "val")
+    (nusc_dir / "splits").mkdir(exist_ok=True)
+    (nusc_dir / "splits/val.txt").write_text("scene-0001\n")
+    n = factories.nuscenes(cfg(nusc_dir), "val")
+    assert n.tables.dir.name == "v1.0-mini" and len(n) == 1
+    batch = next(iter(DataLoader(d, batch_size=2)))  # default collate, as the trainer batches
+    assert batch["images"].shape == (2, 3, 6, 3, 24, 40) and batch["articulation"].shape == (2, 3, 0)
