@@ -626,3 +626,41 @@ def test_factories_build_the_adapters(kitti_dir, ddad_dir, nusc_dir, tmp_path):
     assert n.tables.dir.name == "v1.0-mini" and len(n) == 1
     batch = next(iter(DataLoader(d, batch_size=2)))  # default collate, as the trainer batches
     assert batch["images"].shape == (2, 3, 6, 3, 24, 40) and batch["articulation"].shape == (2, 3, 0)
+
+
+def test_adapter_rigs_give_the_ring_contexts(kitti_dir, ddad_dir, nusc_dir):
+    from articu_ops.contexts import Kind, build_context_graph
+    from articu_ops.rig import load_rig
+    from train.data.adapters.ddad import DDAD
+    from train.data.adapters.nuscenes import NuScenes
+    car = build_context_graph(load_rig("car_6cam"))
+    ring_pairs = car.pairs(Kind.WV_SPATIAL)
+    assert len(ring_pairs) == 6 and not car.pairs(Kind.CV_SPATIAL)
+    assert build_context_graph(DDAD(ddad_dir).rig).pairs(Kind.WV_SPATIAL) == ring_pairs
+    to_car = dict(zip(NUSC_CAMERAS, load_rig("car_6cam").bodies[0].ring))
+    nusc = build_context_graph(NuScenes(nusc_dir, "v1.0-mini").rig).pairs(Kind.WV_SPATIAL)
+    assert frozenset(frozenset(to_car[c] for c in p) for p in nusc) == ring_pairs
+    mono = build_context_graph(KittiRaw(kitti_dir).rig)
+    assert {e.kind for e in mono.edges} == {Kind.TEMPORAL}
+
+
+def test_ddad_point_format_selects_the_columns(ddad_dir, tmp_path):
+    from train.data.adapters.ddad import DDAD
+    root = tmp_path / "ddad"
+    shutil.copytree(ddad_dir, root)
+    scene_file = root / "000000/scene_0f1e2d.json"
+    scene = json.loads(scene_file.read_text())
+    for d in scene["data"]:
+        pc = d["datum"].get("point_cloud")
+        if pc:
+            pc["point_format"] = ["INTENSITY", "Z", "X", "Y"]
+            a = np.load(root / "000000" / pc["filename"])["data"]
+            np.savez_compressed(root / "000000" / pc["filename"], data=a[:, [3, 2, 0, 1]])
+    scene_file.write_text(json.dumps(scene))
+    assert torch.equal(DDAD(root)[0]["depth_lidar"], DDAD(ddad_dir)[0]["depth_lidar"])
+    for d in scene["data"]:
+        if "point_cloud" in d["datum"]:
+            d["datum"]["point_cloud"]["point_format"] = ["X", "Y", "INTENSITY"]
+    scene_file.write_text(json.dumps(scene))
+    with pytest.raises(DatasetError, match=r"scene_0f1e2d.json sample 0: LiDAR point_format .* lacks X, Y or Z"):
+        DDAD(root)

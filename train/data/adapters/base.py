@@ -22,7 +22,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Tuple, Union
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -264,7 +264,5 @@ class OneBodyDataset(Dataset):
         }
 
 
-PathLike = Union[str, Path]
-
 __all__ = ["Frame", "OneBodyDataset", "scale_intrinsics", "quaternion_matrix", "rigid", "image_size", "read_mask",
-           "prior_file", "read_prior_cache", "PRIOR_DIR", "PathLike"]
+           "prior_file", "read_prior_cache", "PRIOR_DIR"]

@@ -126,6 +126,7 @@ class DDAD(OneBodyDataset):
         else:
             scenes = list(split)
         self.cameras, self.mask_dir = tuple(cameras), Path(mask_dir) if mask_dir is not None else None
+        self._columns: Dict[Path, Tuple[int, ...]] = {}  # LiDAR file -> X, Y, Z columns (its point_format)
         offsets = sorted(tuple(taus) + (0,))
         samples: List[Tuple[Frame, ...]] = []
         heights = None
@@ -200,17 +201,18 @@ class DDAD(OneBodyDataset):
                 heights = torch.tensor([float(V_T_S[c][2, 3]) + vehicle_height for c in self.cameras])
             fmt_names = lid.get("point_format", ["X", "Y", "Z"])
             try:
-                self._columns = tuple(list(fmt_names).index(a) for a in ("X", "Y", "Z"))
+                columns = tuple(list(fmt_names).index(a) for a in ("X", "Y", "Z"))
             except ValueError:
                 raise DatasetError(f"{where}: LiDAR point_format {fmt_names} lacks X, Y or Z") from None
+            lidar_file = scene_dir / fmt.field(lid, "filename", where)
+            self._columns[lidar_file] = columns
             frames.append(Frame(images=tuple(imgs), image_sizes=tuple(sizes), K=torch.stack(Ks),
                                 world_T_cam=torch.stack(W_T_C), world_T_body=world_T_lidar,
-                                lidar=scene_dir / fmt.field(lid, "filename", where), world_T_lidar=world_T_lidar,
-                                masks=masks, where=where))
+                                lidar=lidar_file, world_T_lidar=world_T_lidar, masks=masks, where=where))
         return frames, heights
 
     def read_points(self, path: Path) -> Tensor:
-        return read_npz_points(path, getattr(self, "_columns", (0, 1, 2)))
+        return read_npz_points(path, self._columns.get(path, (0, 1, 2)))
 
 
 __all__ = ["DDAD", "CAMERAS", "RING", "LIDAR", "read_pose", "read_intrinsics", "read_calibration", "read_npz_points"]

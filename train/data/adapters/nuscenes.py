@@ -29,7 +29,6 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from articu_ops.poses import rigid_inverse
 from train.data import format as fmt
 from train.data.adapters.base import Frame, OneBodyDataset, quaternion_matrix, rigid
 from train.data.format import DatasetError
