@@ -382,9 +382,10 @@ def _nusc_pose(T):
     return {"rotation": [q["qw"], q["qx"], q["qy"], q["qz"]], "translation": T[:3, 3].tolist()}
 
 
-def write_nuscenes(rig_dir, out, version="v1.0-mini"):
+def write_nuscenes(rig_dir, out, version="v1.0-mini", early=None):
     """Devkit tables of the rig recording: scene-0001 (moving; keyframes 0 and 2, sweeps 1 and 3)
-    and scene-0002 (the car parked at frame 2's pose: static, filtered)."""
+    and scene-0002 (the car parked at frame 2's pose: static, filtered). ``early``: a channel
+    whose keyframe-2 datum is frame 1's (image and ego pose), as if it fired 0.1 s early."""
     rig = RigDataset(rig_dir).rig
     ring = rig.bodies[0].ring
     tables = {t: [] for t in ("scene", "sample", "sample_data", "calibrated_sensor", "ego_pose", "sensor", "log",
@@ -412,6 +413,8 @@ def write_nuscenes(rig_dir, out, version="v1.0-mini"):
         for ch_i, ch in enumerate(channels):
             tok = lambda j: f"{scene}-{ch}-{j}"
             for j, k in enumerate(frames):
+                if ch == early and si == 0 and j == 2:
+                    k = 1
                 d, meta = _frame(rig_dir, k)
                 ts = 1532402927647951 + 50000 * j
                 key = j in KEYFRAMES
@@ -466,6 +469,30 @@ def test_nuscenes_matches_rig_loader(nusc_dir, rig_dir):
     # Split by scene name or by sample token.
     assert NuScenes(nusc_dir, "v1.0-mini", split=["scene-0001"]).sample_tokens == ["scene-0001-sample-2"]
     assert len(NuScenes(nusc_dir, "v1.0-mini", split=["scene-0001-sample-0"], taus=())) == 1
+
+
+def test_nuscenes_sensors_keep_their_own_time(rig_dir, tmp_path):
+    """A camera firing before the LiDAR: its E holds its own pose in the body frame, and the
+    keyframe sweep lands on the depth the camera saw at its own time (static scene)."""
+    from train.data.adapters.nuscenes import NuScenes
+    write_nuscenes(rig_dir, tmp_path, early="CAM_BACK")
+    s = NuScenes(tmp_path, "v1.0-mini")[0]
+    ref = RigDataset(rig_dir)
+    c = NUSC_CAMERAS.index("CAM_BACK")
+    rc = ref.rig.camera_index(ref.rig.bodies[0].ring[c])
+    W1, W2 = (_world_T_body(_frame(rig_dir, k)[1]) for k in (1, 2))
+    torch.testing.assert_close(s["E"][c].double(), rigid_inverse(W2) @ W1 @ ref.rig.E()[rc], atol=1e-5, rtol=0)
+    # The sweep of frame 2 seen from the camera's true pose at frame 1 (poses of the frame files).
+    from train.data.render import points_to_camera_depth
+    d2, meta2 = _frame(rig_dir, 2)
+    pts = torch.from_numpy(np.load(d2 / meta2["lidar"]["car"]))
+    expect = points_to_camera_depth(pts, rigid_inverse(W1 @ ref.rig.E()[rc]) @ W2, ref.K[rc].double(), H, W)
+    lid = s["depth_lidar"][c]
+    assert ((lid > 0) == (expect > 0)).float().mean() > 0.995 and (lid - expect).abs()[(lid > 0) & (expect > 0)].max() < 1e-3
+    # ... lands on what the camera saw then, closer than on the frame-2 depth.
+    rel = lambda dense: ((lid - dense).abs() / dense.clamp(min=1e-6))[(lid > 0) & (dense > 0)]
+    then, now = rel(ref[0]["depth_gt"][rc]), rel(ref[1]["depth_gt"][rc])
+    assert (then < 0.05).float().mean() > 0.85 and then.median() < 0.7 * now.median()
 
 
 def test_nuscenes_errors_name_the_table(nusc_dir, tmp_path):
