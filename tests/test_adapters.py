@@ -216,7 +216,7 @@ def test_kitti_errors_name_the_file(kitti_dir, tmp_path):
         KittiRaw(bad, split, taus=())[0]
     (bad / KITTI_DRIVE / "image_02/data/0000000001.png").write_bytes(b"not a png")
     with pytest.raises(DatasetError, match=r"0000000001.png: corrupt or unreadable image"):
-        KittiRaw(bad, split, taus=())
+        KittiRaw(bad, split, taus=())[0]
     split.write_text(f"{KITTI_DRIVE} x1 l\n")
     with pytest.raises(DatasetError, match=r"split.txt: line 1"):
         KittiRaw(bad, split)

@@ -162,6 +162,7 @@ class KittiRaw(OneBodyDataset):
         else:
             entries = list(split)
         self._scale: Dict[Path, float] = {}
+        self._sizes: Dict[Tuple[Path, str], Tuple[int, int]] = {}
         samples = [tuple(self._frame(root, drive, k + o, side) for o in offsets) for drive, k, side in entries]
         self._setup(root, samples, ["image_02"], ["image_02"], torch.tensor([camera_height]), "kitti_raw",
                     height, width, taus, min_depth, max_depth, augment, prior, seed)
@@ -177,7 +178,10 @@ class KittiRaw(OneBodyDataset):
             self._scale[drive_dir] = math.cos(math.radians(lat0))
         world_T_imu = oxts_pose(read_oxts(drive_dir / "oxts" / "data" / f"{k:010d}.txt"), self._scale[drive_dir])
         world_T_velo = world_T_imu @ rigid_inverse(_rt(date_dir / "calib_imu_to_velo.txt"))
-        return Frame(images=(image,), image_sizes=(image_size(image),), K=K[None],
+        key = (drive_dir, side)  # one image size per drive: read one header, not every frame's
+        if key not in self._sizes:
+            self._sizes[key] = image_size(image)
+        return Frame(images=(image,), image_sizes=(self._sizes[key],), K=K[None],
                      world_T_cam=(world_T_velo @ rigid_inverse(cam_T_velo))[None], world_T_body=world_T_velo,
                      lidar=drive_dir / "velodyne_points" / "data" / f"{k:010d}.bin", world_T_lidar=world_T_velo,
                      where=f"{drive} {k}")
