@@ -1,0 +1,1 @@
+"""Training driver of ArticuSurDepth on articu_ops: networks, objective, training, evaluation."""

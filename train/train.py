@@ -1,0 +1,399 @@
+"""Training loop: ``python -m train.train`` (one process) or ``torchrun --nproc_per_node=N -m train.train``.
+
+* Adam (0.9, 0.999), lr 1e-4, step decay by epoch or step (``train.lr_step``, ``lr_gamma``).
+* Mixed precision on GPU (``train.amp``): the networks run under bf16 autocast, the
+  objective in float32.
+* A progress line with the loss terms every ``log_every`` steps; ``<out>/metrics.jsonl``
+  holds every step's losses; TensorBoard scalars and image grids (depth, normals, a warped
+  source, masks) under ``<out>/tb``.
+* Checkpoints written atomically (temporary file + rename) every ``ckpt_every`` steps and
+  at the end: ``<out>/checkpoints/last.pt`` (+ ``step_XXXXXXX.pt``). ``--resume`` continues
+  from ``last.pt``: weights, optimiser, schedule, RNG states and the position in the epoch's
+  sample order, so on CPU the losses are the same step for step as an uninterrupted run
+  (with ``data.num_workers=0`` or a dataset that seeds its augmentation by sample index).
+* Data parallel under torchrun: gloo on CPU, NCCL on GPUs, ``train.batch_size`` rigs per
+  process; every process reads its own slice of the same per-epoch permutation.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import math
+import os
+import random
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable, Dict, List, Optional
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import Tensor
+
+from train.config import Config, apply_overrides
+from train.nets import SurroundModel
+from train.objective import Objective
+
+
+# ---------------------------------------------------------------- distributed set-up
+
+class Dist:
+    def __init__(self, rank=0, world=1, local_rank=0, device=torch.device("cpu")):
+        self.rank, self.world, self.local_rank, self.device = rank, world, local_rank, device
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    def mean(self, x: Tensor) -> Tensor:
+        if self.world == 1:
+            return x
+        x = x.detach().clone()
+        dist.all_reduce(x)
+        return x / self.world
+
+
+def setup_distributed(device: str = "auto") -> Dist:
+    """Reads torchrun's environment (RANK, WORLD_SIZE, LOCAL_RANK); initialises the group once."""
+    want_cuda = torch.cuda.is_available() if device == "auto" else device == "cuda"
+    if device == "cuda" and not torch.cuda.is_available():
+        raise RuntimeError("train.device=cuda but no CUDA device is visible")
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank, local = int(os.environ.get("RANK", "0")), int(os.environ.get("LOCAL_RANK", "0"))
+    dev = torch.device("cuda", local) if want_cuda else torch.device("cpu")
+    if want_cuda:
+        torch.cuda.set_device(dev)
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if want_cuda else "gloo")
+    return Dist(rank, world, local, dev)
+
+
+# ---------------------------------------------------------------- data order
+
+def epoch_batches(n: int, batch_size: int, world: int, rank: int, seed: int, epoch: int) -> List[List[int]]:
+    """This process's batches of one epoch: a seeded permutation cut into global batches of
+    ``batch_size * world`` (the incomplete last one dropped), rank r taking its slice."""
+    g = torch.Generator().manual_seed(seed * 1000003 + epoch)
+    perm = torch.randperm(n, generator=g).tolist()
+    gb = batch_size * world
+    return [perm[k * gb + rank * batch_size: k * gb + (rank + 1) * batch_size] for k in range(n // gb)]
+
+
+def collate(samples):
+    return torch.utils.data.default_collate(samples)
+
+
+def to_device(batch: Dict[str, Tensor], device) -> Dict[str, Tensor]:
+    return {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
+
+
+# ---------------------------------------------------------------- datasets
+
+def load_dataset(cfg: Config, split: str, factory: Optional[str] = None):
+    """The rig dataset of ``split``: ``factory`` ``module:function(cfg, split)`` if given (tests,
+    custom data), else the on-disk dataset of train.data."""
+    if factory:
+        mod, fn = factory.split(":")
+        return getattr(importlib.import_module(mod), fn)(cfg, split)
+    try:
+        data = importlib.import_module("train.data")
+    except ImportError as e:
+        raise RuntimeError("train.data (the rig dataset loader, issue 6) is not installed; pass --dataset-factory "
+                           "module:function") from e
+    return data.build_dataset(cfg, split) if hasattr(data, "build_dataset") else _default_dataset(data, cfg, split)
+
+
+def _default_dataset(data, cfg: Config, split: str):
+    cls = getattr(data, "RigDataset")
+    return cls(os.path.join(cfg.data.root, split) if os.path.isdir(os.path.join(cfg.data.root, split)) else cfg.data.root,
+               height=cfg.data.height, width=cfg.data.width)
+
+
+# ---------------------------------------------------------------- model / optimiser / checkpoints
+
+def build(cfg: Config, rig, d: Dist, steps_per_epoch: int):
+    model = SurroundModel(rig, cfg.model, cfg.objective.taus).to(d.device)
+    if cfg.model.norm == "syncbatch" and d.world > 1:
+        model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.train.lr, betas=tuple(cfg.train.betas))
+    t = cfg.train
+    if t.lr_step_unit not in ("epoch", "step"):
+        raise ValueError(f"train.lr_step_unit must be 'epoch' or 'step', got {t.lr_step_unit!r}")
+
+    def factor(step: int) -> float:
+        unit = step // max(steps_per_epoch, 1) if t.lr_step_unit == "epoch" else step
+        return t.lr_gamma ** (unit // max(t.lr_step, 1))
+
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
+    return model, opt, sched
+
+
+def rng_state() -> Dict[str, Any]:
+    s = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+    if torch.cuda.is_available():
+        s["cuda"] = torch.cuda.get_rng_state_all()
+    return s
+
+
+def set_rng_state(s: Dict[str, Any]) -> None:
+    torch.set_rng_state(s["torch"])
+    np.random.set_state(s["numpy"])
+    random.setstate(s["python"])
+    if "cuda" in s and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(s["cuda"])
+
+
+def atomic_save(obj: Any, path: Path) -> None:
+    """Write to a temporary file in the same folder, flush to disk, then rename over ``path``."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+    with open(tmp, "wb") as f:
+        torch.save(obj, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def unwrap(model):
+    return model.module if hasattr(model, "module") else model
+
+
+def save_checkpoint(out: Path, model, opt, sched, step: int, cfg: Config, keep_step_file: bool = True) -> Path:
+    state = {"model": unwrap(model).state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+             "step": step, "rng": rng_state(), "config": cfg.to_dict()}
+    last = out / "checkpoints" / "last.pt"
+    atomic_save(state, last)
+    if keep_step_file:
+        atomic_save(state, out / "checkpoints" / f"step_{step:07d}.pt")
+    return last
+
+
+def load_model(path: str, rig=None, device="cpu"):
+    """A trained :class:`SurroundModel` and its :class:`Config` from a checkpoint."""
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    cfg = Config.from_dict(state["config"])
+    if rig is None:
+        from articu_ops.rig import load_rig
+        rig = load_rig(cfg.data.rig)
+    model = SurroundModel(rig, cfg.model, cfg.objective.taus)
+    model.load_state_dict(state["model"])
+    return model.to(device), cfg
+
+
+# ---------------------------------------------------------------- logging
+
+class Logger:
+    def __init__(self, out: Path, enabled: bool, resume_step: Optional[int], total_steps: int, tensorboard: bool = True):
+        self.enabled, self.total = enabled, total_steps
+        self.metrics = out / "metrics.jsonl"
+        self.tb = None
+        self.t0, self.last_step = time.time(), None
+        if not enabled:
+            return
+        out.mkdir(parents=True, exist_ok=True)
+        if resume_step is not None and self.metrics.exists():
+            # Drop what a killed run logged after its last checkpoint.
+            keep = [l for l in self.metrics.read_text().splitlines() if l and json.loads(l)["step"] <= resume_step]
+            self.metrics.write_text("".join(l + "\n" for l in keep))
+        elif resume_step is None and self.metrics.exists():
+            self.metrics.unlink()
+        if tensorboard:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+                self.tb = SummaryWriter(str(out / "tb"))
+            except ImportError:
+                print("train: tensorboard is not installed; no TensorBoard logs", file=sys.stderr)
+
+    def step(self, step: int, epoch: int, loss: float, terms: Dict[str, float], lr: float, log_line: bool):
+        if not self.enabled:
+            return
+        rec = {"step": step, "epoch": epoch, "loss": loss, "lr": lr, **terms}
+        with open(self.metrics, "a") as f:
+            f.write(json.dumps(rec) + "\n")
+        if self.tb is not None:
+            self.tb.add_scalar("loss/total", loss, step)
+            for k, v in terms.items():
+                self.tb.add_scalar(f"loss/{k}", v, step)
+            self.tb.add_scalar("lr", lr, step)
+        if log_line:
+            now = time.time()
+            rate = (now - self.t0) / max(step - (self.last_step or 0), 1)
+            self.t0, self.last_step = now, step
+            width = 24
+            done = int(width * step / max(self.total, 1))
+            bar = "#" * done + "." * (width - done)
+            parts = " ".join(f"{k} {v:.4g}" for k, v in terms.items())
+            print(f"[{bar}] step {step}/{self.total} ep {epoch} loss {loss:.4f} | {parts} | {rate:.2f} s/step", flush=True)
+
+    def images(self, step: int, batch, depth: Tensor, aux: Dict[str, Tensor], warped: Optional[Tensor]):
+        if self.tb is None:
+            return
+        from train import vis
+        n = batch["images"].shape[2]
+        ncol = min(n, 5)
+        self.tb.add_image("depth", vis.grid(vis.disparity_colors(depth[:n]), ncol), step)
+        self.tb.add_image("normals", vis.grid(vis.normal_colors(aux["normals"][:n]), ncol), step)
+        if "mask" in batch:
+            self.tb.add_image("mask", vis.grid(batch["mask"][0, batch["images"].shape[1] // 2].float().cpu().expand(-1, 3, -1, -1), ncol), step)
+        if warped is not None:
+            self.tb.add_image("warped_source", vis.grid(warped.clamp(0, 1).cpu(), ncol), step)
+
+    def close(self):
+        if self.tb is not None:
+            self.tb.close()
+
+
+def warped_sources(objective: Objective, batch, depth: Tensor, motion: Tensor) -> Optional[Tensor]:
+    """The source at the first tau of every camera of the first rig warped into it with the
+    predicted depth and pose (for the image log)."""
+    from articu_ops.reference import warp_image
+    if not objective.cfg.temporal:
+        return None
+    with torch.no_grad():
+        rows = objective.graph.compose(body_motion=motion[:1].float(), ref_T_body=batch["ref_T_body"][:1, objective.slot_t].float(),
+                                       K=batch["K"][:1].float())
+        first = [k for k in range(rows.n_rows) if int(rows.kind[k]) == 0 and int(rows.tau[k]) == objective.cfg.taus[0]]
+        idx = torch.tensor(first, device=depth.device)
+        pool = batch["images"][:1].float().flatten(0, 2)
+        warped, valid = warp_image(pool[rows.source[idx]], depth[rows.target[idx]], rows.K_tgt_inv[idx],
+                                   rows.src_T_tgt[idx], rows.K_src[idx], "zeros")
+        return warped * valid
+
+
+# ---------------------------------------------------------------- the loop
+
+def train(cfg: Config, dataset, resume: bool = False, stop_after: Optional[int] = None, die_after: Optional[int] = None,
+          d: Optional[Dist] = None, log: bool = True) -> List[Dict[str, float]]:
+    """Train on ``dataset`` (SAMPLE_SPEC items); returns this run's per-step records.
+
+    ``stop_after``: return after that many steps in this call (checkpointing first);
+    ``die_after``: hard-exit the process after that step (tests of kill + resume)."""
+    d = d or setup_distributed(cfg.train.device)
+    t = cfg.train
+    if t.threads:
+        torch.set_num_threads(t.threads)
+    if t.deterministic:
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+        torch.use_deterministic_algorithms(True, warn_only=True)
+    out = Path(t.out)
+    rig = dataset.rig
+    steps_per_epoch = len(dataset) // (t.batch_size * d.world)
+    if steps_per_epoch == 0:
+        raise ValueError(f"dataset has {len(dataset)} samples: fewer than one global batch "
+                         f"(train.batch_size={t.batch_size} x {d.world} processes)")
+    total = t.max_steps if t.max_steps is not None else t.epochs * steps_per_epoch
+    torch.manual_seed(t.seed)
+    random.seed(t.seed)
+    np.random.seed(t.seed)
+    model, opt, sched = build(cfg, rig, d, steps_per_epoch)
+    objective = Objective(rig, cfg.objective)
+    step = 0
+    ckpt = out / "checkpoints" / "last.pt"
+    if resume:
+        if not ckpt.exists():
+            raise FileNotFoundError(f"--resume: no checkpoint at {ckpt}")
+        state = torch.load(ckpt, map_location="cpu", weights_only=False)
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        step = state["step"]
+        set_rng_state(state["rng"])
+    elif d.main:
+        out.mkdir(parents=True, exist_ok=True)
+        cfg.save(str(out / "config.json"))
+    if d.world > 1:
+        kw = {"device_ids": [d.local_rank]} if d.device.type == "cuda" else {}
+        model = torch.nn.parallel.DistributedDataParallel(model, **kw)
+    logger = Logger(out, d.main and log, step if resume else None, total)
+    if d.main and log and objective.dropped:
+        for k, v in objective.dropped.items():
+            print(f"train: {v}: term dropped", flush=True)
+    amp = t.amp and d.device.type == "cuda"
+    model.train()
+    history = []
+    done_here = 0
+    while step < total:
+        epoch, k0 = divmod(step, steps_per_epoch)
+        batches = epoch_batches(len(dataset), t.batch_size, d.world, d.rank, t.seed, epoch)[k0:]
+        loader = torch.utils.data.DataLoader(dataset, batch_sampler=batches, collate_fn=collate,
+                                             num_workers=cfg.data.num_workers, pin_memory=d.device.type == "cuda",
+                                             # own generator: creating the iterator must not draw from the global RNG
+                                             generator=torch.Generator().manual_seed(t.seed * 7919 + epoch))
+        for batch in loader:
+            batch = to_device(batch, d.device)
+            with torch.autocast("cuda", dtype=torch.bfloat16, enabled=amp):
+                disp, depth, motion = model(batch["images_aug"], batch["K"])
+            loss, terms, aux = objective(batch, disp, depth, motion)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sched.step()
+            step += 1
+            done_here += 1
+            lr = opt.param_groups[0]["lr"]
+            vals = torch.stack([loss.detach()] + [v.detach().float() for v in terms.values()])
+            vals = d.mean(vals).tolist()
+            rec = {"step": step, "loss": vals[0], **dict(zip(terms, vals[1:]))}
+            history.append(rec)
+            logger.step(step, epoch, vals[0], dict(zip(terms, vals[1:])), lr,
+                        step % t.log_every == 0 or step == 1 or step == total)
+            if d.main and log and t.image_every and (step % t.image_every == 0 or step == 1):
+                logger.images(step, batch, depth[0].detach(), aux,
+                              warped_sources(objective, batch, depth[0].detach(), motion.detach()) if motion is not None else None)
+            last = step == total or (stop_after is not None and done_here >= stop_after)
+            if d.main and (step % t.ckpt_every == 0 or last):
+                save_checkpoint(out, model, opt, sched, step, cfg, keep_step_file=True)
+            if d.world > 1 and (step % t.ckpt_every == 0 or last):
+                dist.barrier()
+            if die_after is not None and step >= die_after:
+                os._exit(17)  # a hard kill: no cleanup, nothing flushed beyond what is on disk
+            if last:
+                break
+        if stop_after is not None and done_here >= stop_after:
+            break
+    logger.close()
+    return history
+
+
+# ---------------------------------------------------------------- CLI
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(prog="python -m train.train", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", help="JSON config (train.config.Config); defaults otherwise")
+    p.add_argument("--out", help="run folder (train.out)")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override a config value, e.g. objective.w_sdc=0 (repeatable)")
+    p.add_argument("--resume", action="store_true", help="continue from <out>/checkpoints/last.pt")
+    p.add_argument("--dataset-factory", help="module:function(cfg, split) returning the training dataset")
+    p.add_argument("--eval", action="store_true", help="evaluate on the validation split at the end")
+    p.add_argument("--die-after-step", type=int, help=argparse.SUPPRESS)
+    return p.parse_args(argv)
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    cfg = Config.load(args.config) if args.config else Config()
+    if args.resume and args.config is None and args.out and (Path(args.out) / "config.json").exists():
+        cfg = Config.load(str(Path(args.out) / "config.json"))
+    if args.out:
+        cfg.train.out = args.out
+    apply_overrides(cfg, args.set)
+    if cfg.train.threads is None and cfg.train.device != "cuda":
+        torch.set_num_threads(max(1, (os.cpu_count() or 1) // int(os.environ.get("LOCAL_WORLD_SIZE", "1"))))
+    d = setup_distributed(cfg.train.device)
+    ds = load_dataset(cfg, cfg.data.split_train, args.dataset_factory)
+    train(cfg, ds, resume=args.resume, die_after=args.die_after_step, d=d)
+    if args.eval and d.main:
+        from train.evaluate import evaluate_checkpoint
+        val = load_dataset(cfg, cfg.data.split_val, args.dataset_factory)
+        evaluate_checkpoint(str(Path(cfg.train.out) / "checkpoints" / "last.pt"), val, cfg.eval,
+                            str(Path(cfg.train.out) / "eval"))
+    if dist.is_initialized():
+        dist.destroy_process_group()
+
+
+if __name__ == "__main__":
+    main()
