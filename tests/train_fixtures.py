@@ -124,9 +124,19 @@ class FakeRigDataset(torch.utils.data.Dataset):
 
 @lru_cache(maxsize=4)
 def cached_dataset(n_samples=4, height=24, width=40, seed=0) -> FakeRigDataset:
+    """The fixture with its rendered frames cached in memory and on disk (temp folder), so
+    test processes (the CLI and DDP tests spawn some) render each frame once."""
+    import tempfile
     ds = FakeRigDataset(n_samples, height, width, seed=seed)
-    for i in range(len(ds)):
-        ds[i]
+    path = os.path.join(tempfile.gettempdir(), f"articu_train_fixture_v1_{n_samples}_{height}_{width}_{seed}.pt")
+    if os.path.exists(path):
+        ds._frames = torch.load(path, weights_only=False)
+    else:
+        for i in range(len(ds)):
+            ds[i]
+        tmp = f"{path}.{os.getpid()}"
+        torch.save(ds._frames, tmp)
+        os.replace(tmp, path)
     return ds
 
 

@@ -26,10 +26,17 @@ class ModelConfig:
     max_depth: float = 120.0
     focal_scale: float = 300.0          # CVCDepth's depth *= fx / 300, with fx of a 640-wide image (below)
     focal_ref_width: int = 640          # fx is rescaled to this width first, so the range does not shrink at low resolution
+    init_depth: Optional[float] = 10.0  # disparity head bias giving this depth (m) at init; None: monodepth2's 0
+                                        # (~0.2 m: fine monocularly, but spatial contexts with metric extrinsics
+                                        # then see no overlap and give no gradient until depth grows)
     scales: Tuple[int, ...] = (0,)      # decoder output scales used by the loss (CVCDepth: [0]; monodepth2: 0-3)
     pose: str = "joint"                 # joint: all cameras of a body, learnable weights (GeoSurDepth / paper J_f-J_r)
                                         # single: one camera per body (the paper's C6-C4 variant)
     pose_cameras: Tuple[str, ...] = ("C6", "C4")   # for pose=single: one camera name per body, body order
+    pose_rot_scale: float = 0.01        # decoder output -> axis-angle (monodepth2: 0.01)
+    pose_trans_scale: float = 1.0       # decoder output -> metres; monodepth2's 0.01 suits its ~0.2 m initial depth,
+                                        # metric scale (extrinsics, init_depth) needs metre motions from the start
+    pose_scale: float = 1.0             # pose encoder input resized by this factor (monodepth2: 1; <1 saves CPU time)
 
 
 @dataclass

@@ -122,10 +122,17 @@ def disp_to_depth(disp: Tensor, min_depth: float, max_depth: float) -> Tensor:
 class DepthNet(nn.Module):
     def __init__(self, layers: int = 18, scales: Sequence[int] = (0,), norm: str = "batch",
                  weights: Optional[str] = None, min_depth: float = 0.1, max_depth: float = 120.0,
-                 focal_scale: float = 300.0, focal_ref_width: int = 640):
+                 focal_scale: float = 300.0, focal_ref_width: int = 640, init_depth: Optional[float] = None):
         super().__init__()
         self.encoder = resnet_encoder(layers, 1, norm, weights)
         self.decoder = DepthDecoder([64, 64, 128, 256, 512], scales)
+        if init_depth is not None:
+            if not min_depth < init_depth < max_depth:
+                raise ValueError(f"model.init_depth must lie in (min_depth, max_depth) = ({min_depth}, {max_depth}), got {init_depth}")
+            lo, hi = 1.0 / max_depth, 1.0 / min_depth
+            s = (1.0 / init_depth - lo) / (hi - lo)
+            for head in self.decoder.heads.values():
+                nn.init.constant_(head.bias, math.log(s / (1 - s)))
         self.min_depth, self.max_depth = min_depth, max_depth
         self.focal_scale, self.focal_ref_width = focal_scale, focal_ref_width
 
@@ -162,10 +169,11 @@ def axis_angle_to_matrix(v: Tensor) -> Tensor:
 
 
 class PoseDecoder(nn.Module):
-    """monodepth2's pose decoder: squeeze, two 3x3 convs, 6 numbers per tau, global mean, x0.01."""
-    def __init__(self, channels: int, n_taus: int):
+    """monodepth2's pose decoder: squeeze, two 3x3 convs, 6 numbers, global mean, scaled
+    (rotation x rot_scale as axis-angle, translation x trans_scale metres)."""
+    def __init__(self, channels: int, n_taus: int, rot_scale: float = 0.01, trans_scale: float = 0.01):
         super().__init__()
-        self.n_taus = n_taus
+        self.n_taus, self.rot_scale, self.trans_scale = n_taus, rot_scale, trans_scale
         self.net = nn.Sequential(
             nn.Conv2d(channels, 256, 1), nn.ReLU(inplace=True),
             nn.Conv2d(256, 256, 3, padding=1), nn.ReLU(inplace=True),
@@ -175,21 +183,23 @@ class PoseDecoder(nn.Module):
 
     def forward(self, feat: Tensor) -> Tensor:
         """``(N, C, h, w)`` -> ``(N, 4, 4)`` rigid motions."""
-        out = 0.01 * self.net(feat).mean((2, 3))
-        return make_pose(axis_angle_to_matrix(out[:, :3]), out[:, 3:])
+        out = self.net(feat).mean((2, 3))
+        return make_pose(axis_angle_to_matrix(self.rot_scale * out[:, :3]), self.trans_scale * out[:, 3:])
 
 
 class PoseNet(nn.Module):
     """Body motions ``(B, n_taus, n_bodies, 4, 4)`` from the image pairs (t, tau) of a rig."""
     def __init__(self, rig: Rig, n_taus: int, layers: int = 18, norm: str = "batch", weights: Optional[str] = None,
-                 mode: str = "joint", pose_cameras: Sequence[str] = ("C6", "C4")):
+                 mode: str = "joint", pose_cameras: Sequence[str] = ("C6", "C4"), input_scale: float = 1.0,
+                 rot_scale: float = 0.01, trans_scale: float = 0.01):
         super().__init__()
+        self.input_scale = input_scale
         if mode not in ("joint", "single"):
             raise ValueError(f"model.pose must be 'joint' or 'single', got {mode!r}")
         self.mode, self.n_taus = mode, n_taus
         self.n_bodies, self.n_cams = rig.n_bodies, rig.n_cams
         self.encoder = resnet_encoder(layers, 2, norm, weights)
-        self.decoder = PoseDecoder(512, n_taus)
+        self.decoder = PoseDecoder(512, n_taus, rot_scale, trans_scale)
         cam_body = rig.cam_body()
         self.register_buffer("cam_body", cam_body, persistent=False)
         if mode == "joint":
@@ -214,6 +224,8 @@ class PoseNet(nn.Module):
         tgt = images[:, slot_t, cams]                                            # (B, n, 3, H, W)
         pairs = torch.stack([torch.cat([tgt, images[:, s, cams]], 2) for s in slots_tau], 1)   # (B, T, n, 6, H, W)
         x = (pairs.flatten(0, 2) - _MEAN) / _STD
+        if self.input_scale != 1.0:
+            x = F.interpolate(x, scale_factor=self.input_scale, mode="bilinear", align_corners=False, antialias=True)
         feat = encode(self.encoder, x)[-1]
         feat = feat.view(B, self.n_taus, n, *feat.shape[1:])
         if self.mode == "joint":
@@ -235,10 +247,11 @@ class SurroundModel(nn.Module):
     def __init__(self, rig: Rig, cfg, taus: Sequence[int]):
         super().__init__()
         self.depth_net = DepthNet(cfg.layers, cfg.scales, cfg.norm, cfg.weights, cfg.min_depth, cfg.max_depth,
-                                  cfg.focal_scale, cfg.focal_ref_width)
+                                  cfg.focal_scale, cfg.focal_ref_width, cfg.init_depth)
         self.slots = tuple(sorted(set(taus) | {0}))
         self.taus = tuple(taus)
-        self.pose_net = PoseNet(rig, len(taus), cfg.layers, cfg.norm, cfg.weights, cfg.pose, cfg.pose_cameras)
+        self.pose_net = PoseNet(rig, len(taus), cfg.layers, cfg.norm, cfg.weights, cfg.pose, cfg.pose_cameras,
+                                cfg.pose_scale, cfg.pose_rot_scale, cfg.pose_trans_scale)
 
     def forward(self, images_aug: Tensor, K: Tensor, with_pose: bool = True):
         """``images_aug (B, n_slots, n_cams, 3, H, W)``, ``K (B, n_cams, 3, 3)`` ->

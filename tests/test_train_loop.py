@@ -1,0 +1,89 @@
+"""Training loop: overfitting one batch lowers the loss; a killed run resumed from its
+checkpoint gives the same losses step for step as an uninterrupted one (CPU); evaluation
+and its files on a trained checkpoint."""
+import json
+import os
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import pytest
+import torch
+
+from train.config import Config
+from train.train import epoch_batches, train
+from train_fixtures import cached_dataset, small_config
+
+ROOT = Path(__file__).resolve().parent.parent
+torch.set_num_threads(1)
+
+
+def test_overfit_one_batch_lowers_the_loss(tmp_path):
+    ds = cached_dataset(1, 24, 40, 0)
+    cfg = small_config(tmp_path, train__max_steps=30, train__lr=1e-3, train__ckpt_every=1000, train__threads=1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        h = train(cfg, ds, log=False)
+    losses = [r["loss"] for r in h]
+    first, last = sum(losses[:3]) / 3, sum(losses[-3:]) / 3
+    assert last < 0.8 * first, losses
+
+
+def test_epoch_batches_cover_each_sample_once_across_ranks():
+    one = epoch_batches(10, 2, 1, 0, seed=3, epoch=1)
+    parts = [epoch_batches(10, 1, 2, r, seed=3, epoch=1) for r in range(2)]
+    assert sorted(i for b in one for i in b) == list(range(10))
+    # Rank r's k-th batch is the r-th half of the single process's k-th global batch.
+    assert [p[k] + q[k] for k, (p, q) in enumerate(zip(*parts))] == one
+    assert epoch_batches(10, 2, 1, 0, 3, 2) != one
+
+
+def _cli(out, extra, env_extra=None):
+    env = dict(os.environ, PYTHONPATH=f"{ROOT}:{ROOT / 'tests'}", ARTICU_FAKE_SAMPLES="3", OMP_NUM_THREADS="1")
+    cmd = [sys.executable, "-W", "ignore", "-m", "train.train", "--out", str(out), "--dataset-factory",
+           "train_fixtures:make_dataset", "--set", "data.height=24", "--set", "data.width=40",
+           "--set", "train.threads=1", "--set", "objective.allow_missing=true", "--set", "train.image_every=3",
+           "--set", "train.log_every=1", "--set", "train.max_steps=5", "--set", "train.ckpt_every=2"] + extra
+    return subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+
+
+def _losses(out):
+    return [json.loads(l) for l in (Path(out) / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_kill_and_resume_gives_identical_losses(tmp_path):
+    full = _cli(tmp_path / "full", [])
+    assert full.returncode == 0, full.stderr[-3000:]
+    # Killed hard after step 3 (checkpoint at step 2, step 3 logged but lost).
+    killed = _cli(tmp_path / "killed", ["--die-after-step", "3"])
+    assert killed.returncode == 17, killed.stderr[-3000:]
+    assert len(_losses(tmp_path / "killed")) == 3
+    state = torch.load(tmp_path / "killed" / "checkpoints" / "last.pt", weights_only=False)
+    assert state["step"] == 2
+    resumed = _cli(tmp_path / "killed", ["--resume"])
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    a, b = _losses(tmp_path / "full"), _losses(tmp_path / "killed")
+    assert [r["step"] for r in b] == [1, 2, 3, 4, 5]
+    for ra, rb in zip(a, b):
+        assert ra == rb, (ra, rb)           # bit-identical losses and terms
+    # The progress line and TensorBoard files exist; no temporary checkpoint is left behind.
+    assert "step 5/5" in resumed.stdout
+    assert any((tmp_path / "full" / "tb").iterdir())
+    assert not [p for p in (tmp_path / "killed" / "checkpoints").iterdir() if ".tmp" in p.name]
+
+
+def test_evaluate_checkpoint_writes_metrics_and_pngs(tmp_path):
+    from train.evaluate import evaluate_checkpoint
+    from train.config import EvalConfig
+    ds = cached_dataset(1, 24, 40, 0)
+    cfg = small_config(tmp_path, train__max_steps=1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        train(cfg, ds, log=False)
+    res = evaluate_checkpoint(str(tmp_path / "checkpoints" / "last.pt"), ds, EvalConfig(num_vis=1), str(tmp_path / "eval"))
+    assert set(res["metric"]) == set(ds.rig.camera_names) | {"mean"}
+    assert 0 < res["metric"]["mean"]["abs_rel"] < 10
+    assert json.loads((tmp_path / "eval" / "metrics.json").read_text())["metric"]["mean"]["abs_rel"] == res["metric"]["mean"]["abs_rel"]
+    assert "| **mean** |" in (tmp_path / "eval" / "metrics.md").read_text()
+    assert list((tmp_path / "eval" / "vis").glob("*.png"))
