@@ -182,3 +182,98 @@ def photometric_loss(target_images, target_depth, source_images, contexts, src_T
         empty = target_images.new_zeros((0, 1, H, W))
         return empty, empty.bool(), empty.int()
     return torch.cat(losses), torch.cat(valids), torch.cat(selections)
+
+
+# ---- pointwise geometric terms ----------------------------------------------------
+# References of articu_ops.pointwise from the formulas: NaN-masked nansum means, torch.diff,
+# float-mask products and the paper's acos angle, independently of the
+# boolean-select broadcasts there. No host syncs, so they also serve as the eager baseline.
+
+def _nan_mean(x: Tensor, keep: Tensor) -> Tensor:
+    """Per-image mean over the kept pixels of (N,1,H,W), (N,1,1,1); 0 where none is kept."""
+    total = torch.where(keep, x, torch.full_like(x, float("nan"))).nansum((2, 3), keepdim=True)
+    return total / keep.sum((2, 3), keepdim=True).clamp_min(1)
+
+
+def pseudo_depth_from_prior(prior: Tensor, min_ratio: float = 1e-2) -> Tensor:
+    """Reference of :func:`articu_ops.pointwise.pseudo_depth_from_prior`."""
+    positive = torch.isfinite(prior) & (prior > 0)
+    scale = _nan_mean(prior, positive)
+    keep = positive & (prior > min_ratio * scale)
+    safe = torch.where(keep, prior, torch.ones_like(prior))
+    return (scale / safe) * keep.to(prior.dtype)
+
+
+def _unit_normals(n: Tensor) -> Tuple[Tensor, Tensor]:
+    """Unit vectors of the finite, non-zero normals of (N,3,H,W); zero elsewhere."""
+    # |n| by vecdot: linalg.vector_norm / F.normalize over dim 1 are ~200x slower on CPU here.
+    ok = torch.isfinite(n).all(1, keepdim=True)
+    safe = torch.where(ok, n, torch.zeros_like(n))
+    sq = torch.linalg.vecdot(safe, safe, dim=1).unsqueeze(1)
+    ok = ok & (sq > torch.finfo(n.dtype).tiny) & torch.isfinite(sq)
+    return safe / torch.where(ok, sq, torch.ones_like(sq)).sqrt(), ok
+
+
+def target_normal_consistency(normals_est: Tensor, normals_prior: Tensor, mask: Tensor = None):
+    """Reference of :func:`articu_ops.pointwise.target_normal_consistency`."""
+    a, ok_a = _unit_normals(normals_est)
+    b, ok_b = _unit_normals(normals_prior)
+    valid = ok_a & ok_b if mask is None else ok_a & ok_b & (mask != 0)
+    cos = torch.linalg.vecdot(a, b, dim=1).unsqueeze(1)
+    return torch.where(valid, 1 - cos.abs(), torch.zeros_like(cos)), valid
+
+
+def _gated_smoothness(disp: Tensor, edge_x: Tensor, edge_y: Tensor, keep: Tensor) -> Tensor:
+    """Mean-normalised disparity, forward differences by torch.diff, weights exp(-edge)
+    (0 where not finite), per-image means over the pairs whose pixels are both kept."""
+    d = torch.where(keep, disp, torch.zeros_like(disp))
+    d = d / (_nan_mean(d, keep) + 1e-7)
+    total = disp.new_zeros(disp.shape[0])
+    for axis, edge in ((-1, edge_x), (-2, edge_y)):
+        if disp.shape[axis] < 2:
+            continue
+        n = disp.shape[axis] - 1
+        pairs = (keep.narrow(axis, 1, n) & keep.narrow(axis, 0, n)).to(disp.dtype)
+        w = torch.exp(-edge)
+        w = torch.where(torch.isfinite(w), w, torch.zeros_like(w))
+        g = torch.diff(d, dim=axis).abs() * w * pairs
+        total = total + g.sum((1, 2, 3)) / pairs.sum((1, 2, 3)).clamp_min(1)
+    return total
+
+
+def edge_aware_smoothness(disp: Tensor, image: Tensor) -> Tensor:
+    """Reference of :func:`articu_ops.pointwise.edge_aware_smoothness` (monodepth2's formula)."""
+    edge_x = torch.diff(image, dim=-1).abs().mean(1, keepdim=True)
+    edge_y = torch.diff(image, dim=-2).abs().mean(1, keepdim=True)
+    return _gated_smoothness(disp, edge_x, edge_y, torch.isfinite(disp))
+
+
+def disparity_smoothness_consistency(disp: Tensor, prior_disp: Tensor, edge_scale: float = 1.0) -> Tensor:
+    """Reference of :func:`articu_ops.pointwise.disparity_smoothness_consistency`."""
+    prior = prior_disp.detach()
+    finite = torch.isfinite(prior)
+    centred = prior - _nan_mean(prior, finite)
+    spread = _nan_mean(centred.abs(), finite).clamp_min(torch.finfo(prior.dtype).tiny)
+    standard = torch.where(finite, centred / spread, torch.zeros_like(prior))
+    edge_x = edge_scale * torch.diff(standard, dim=-1).abs()
+    edge_y = edge_scale * torch.diff(standard, dim=-2).abs()
+    return _gated_smoothness(disp, edge_x, edge_y, torch.isfinite(disp) & finite)
+
+
+def ground_mask(normals: Tensor, depth: Tensor, K_inv: Tensor, s_thr_deg: float = 15.0) -> Tensor:
+    """Reference of :func:`articu_ops.pointwise.ground_mask`: the paper's angle by acos."""
+    unit, ok = _unit_normals(normals)
+    angle = torch.rad2deg(torch.acos(unit[:, 1:2].abs().clamp(max=1)))
+    ok_depth = usable_depth(depth)
+    points = backproject(torch.where(ok_depth, depth, torch.ones_like(depth)), K_inv)
+    return ok & ok_depth & (angle < s_thr_deg) & (points[:, 1:2] > 0)
+
+
+def camera_height_loss(depth: Tensor, K_inv: Tensor, normals_est: Tensor, ground: Tensor, h_gt: Tensor):
+    """Reference of :func:`articu_ops.pointwise.camera_height_loss`."""
+    unit, ok = _unit_normals(normals_est)
+    ok_depth = usable_depth(depth)
+    points = backproject(torch.where(ok_depth, depth, torch.zeros_like(depth)), K_inv)
+    height = torch.linalg.vecdot(unit, points, dim=1).unsqueeze(1).abs()
+    valid = ok & ok_depth & (ground != 0)
+    return torch.where(valid, (height - h_gt[:, None, None, None]).abs(), torch.zeros_like(height)), valid
