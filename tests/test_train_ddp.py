@@ -52,9 +52,15 @@ def test_two_gloo_processes_match_one_process(tmp_path):
     w_ddp = torch.load(tmp_path / "ddp" / "checkpoints" / "last.pt", weights_only=False)["model"]
     w_one = torch.load(tmp_path / "one" / "checkpoints" / "last.pt", weights_only=False)["model"]
     for k, v in w_one.items():
-        # Adam normalises the step: gradients equal to float rounding can still differ by a
-        # fraction of lr (1e-4) where the gradient is ~0; 1e-5 is a tenth of one step.
-        torch.testing.assert_close(w_ddp[k], v, rtol=1e-3, atol=1e-5)
+        # Adam normalises the step: where a gradient is ~0, rounding-level differences of it
+        # still move the weight by up to lr (1e-4) per step. So: nearly every weight equal to
+        # 1e-6, and none off by more than the steps could move it.
+        if not v.is_floating_point():
+            assert torch.equal(w_ddp[k], v), k
+            continue
+        diff = (w_ddp[k] - v).abs()
+        assert float((diff > 1e-6).float().mean()) < 2e-3, (k, float((diff > 1e-6).float().mean()))
+        assert float(diff.max()) <= 2 * 1e-4 * STEPS, k
     # The runs did train (weights moved from the seed's initialisation).
     from train.nets import SurroundModel
     torch.manual_seed(0)
