@@ -51,6 +51,7 @@ def test_two_gloo_processes_match_one_process(tmp_path):
             assert abs(a[k] - b[k]) <= 1e-4 * max(1.0, abs(b[k])), (k, a[k], b[k])
     w_ddp = torch.load(tmp_path / "ddp" / "checkpoints" / "last.pt", weights_only=False)["model"]
     w_one = torch.load(tmp_path / "one" / "checkpoints" / "last.pt", weights_only=False)["model"]
+    off = total = 0
     for k, v in w_one.items():
         # Adam normalises the step: where a gradient is ~0, rounding-level differences of it
         # still move the weight by up to lr (1e-4) per step. So: nearly every weight equal to
@@ -59,8 +60,10 @@ def test_two_gloo_processes_match_one_process(tmp_path):
             assert torch.equal(w_ddp[k], v), k
             continue
         diff = (w_ddp[k] - v).abs()
-        assert float((diff > 1e-6).float().mean()) < 2e-3, (k, float((diff > 1e-6).float().mean()))
+        off += int((diff > 1e-6).sum())
+        total += diff.numel()
         assert float(diff.max()) <= 2 * 1e-4 * STEPS, k
+    assert off < 1e-3 * total, (off, total)
     # The runs did train (weights moved from the seed's initialisation).
     from train.nets import SurroundModel
     torch.manual_seed(0)
