@@ -91,6 +91,9 @@ class DataConfig:
     split_train: str = "train"
     split_val: str = "val"
     num_workers: int = 0
+    val_sequences: int = 1        # the last N sequences of the dataset are the evaluation split
+    augment: bool = True          # colour augmentation of the network input (train split only)
+    mask_source: str = "label"    # label (stored self-occlusion labels) | boxes (ray-cast body boxes)
     ref_pose_source: str = "angle"   # angle (ball joint) | icp: T_LiLj source of the dataset
 
 
@@ -99,6 +102,7 @@ class TrainConfig:
     out: str = "runs/default"
     epochs: int = 20              # paper: 20
     max_steps: Optional[int] = None   # stop after this many optimiser steps (short schedules); None: epochs
+    max_minutes: Optional[float] = None   # wall-clock cap of one run (checkpoints and stops); None: none
     batch_size: int = 1           # per process (paper: 1 per GPU)
     lr: float = 1e-4              # paper / all peers
     betas: Tuple[float, float] = (0.9, 0.999)   # paper

@@ -102,13 +102,28 @@ def load_dataset(cfg: Config, split: str, factory: Optional[str] = None):
     except ImportError as e:
         raise RuntimeError("train.data (the rig dataset loader, issue 6) is not installed; pass --dataset-factory "
                            "module:function") from e
-    return data.build_dataset(cfg, split) if hasattr(data, "build_dataset") else _default_dataset(data, cfg, split)
+    return rig_dataset(cfg, split)
 
 
-def _default_dataset(data, cfg: Config, split: str):
-    cls = getattr(data, "RigDataset")
-    return cls(os.path.join(cfg.data.root, split) if os.path.isdir(os.path.join(cfg.data.root, split)) else cfg.data.root,
-               height=cfg.data.height, width=cfg.data.width)
+def rig_dataset(cfg: Config, split: str):
+    """train.data's RigDataset of ``data.root``: the last ``data.val_sequences`` sequences are
+    the evaluation split (``data.split_val``), the others the training split."""
+    from train.data.loader import ColourAugment, RigDataset
+    root = Path(cfg.data.root)
+    meta = json.loads((root / "dataset.json").read_text())
+    seqs = list(meta["sequences"])
+    n_val = cfg.data.val_sequences
+    if not 0 < n_val < len(seqs):
+        raise ValueError(f"data.val_sequences={n_val}: the dataset {root} has {len(seqs)} sequences; "
+                         "need at least one for each split")
+    if split not in (cfg.data.split_train, cfg.data.split_val):
+        raise ValueError(f"unknown split {split!r} (data.split_train={cfg.data.split_train!r}, "
+                         f"data.split_val={cfg.data.split_val!r})")
+    is_train = split == cfg.data.split_train
+    return RigDataset(root, cfg.data.height, cfg.data.width, taus=cfg.objective.taus,
+                      pose_source=cfg.data.ref_pose_source, mask_source=cfg.data.mask_source,
+                      augment=ColourAugment() if is_train and cfg.data.augment else None,
+                      sequences=seqs[:-n_val] if is_train else seqs[-n_val:], seed=cfg.train.seed)
 
 
 # ---------------------------------------------------------------- model / optimiser / checkpoints
@@ -314,6 +329,7 @@ def train(cfg: Config, dataset, resume: bool = False, stop_after: Optional[int] 
     model.train()
     history = []
     done_here = 0
+    t_start = time.time()
     while step < total:
         epoch, k0 = divmod(step, steps_per_epoch)
         batches = epoch_batches(len(dataset), t.batch_size, d.world, d.rank, t.seed, epoch)[k0:]
@@ -342,7 +358,16 @@ def train(cfg: Config, dataset, resume: bool = False, stop_after: Optional[int] 
             if d.main and log and t.image_every and (step % t.image_every == 0 or step == 1):
                 logger.images(step, batch, depth[0].detach(), aux,
                               warped_sources(objective, batch, depth[0].detach(), motion.detach()) if motion is not None else None)
-            last = step == total or (stop_after is not None and done_here >= stop_after)
+            out_of_time = t.max_minutes is not None and time.time() - t_start > 60 * t.max_minutes
+            if d.world > 1 and t.max_minutes is not None:   # every rank stops at the same step
+                flag = torch.tensor(float(out_of_time), device=d.device)
+                dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+                out_of_time = bool(flag > 0)
+            if out_of_time and d.main and log:
+                print(f"train: wall-clock cap of {t.max_minutes} min reached at step {step}/{total}", flush=True)
+            last = step == total or (stop_after is not None and done_here >= stop_after) or out_of_time
+            if out_of_time:
+                stop_after = done_here
             if d.main and (step % t.ckpt_every == 0 or last):
                 save_checkpoint(out, model, opt, sched, step, cfg, keep_step_file=True)
             if d.world > 1 and (step % t.ckpt_every == 0 or last):
