@@ -1,0 +1,175 @@
+"""Seconds per training step and peak memory, split into networks and objective.
+
+    python -m train.benchmark --height 384 --width 640 --batches 1,2,4,8 [--amp] [--out DIR]
+
+Inputs are SAMPLE_SPEC batches of the default 10-camera rig with smooth random images and
+priors, all-visible masks and a turning articulation (``--data DIR`` uses real samples of a
+generated dataset instead). For each batch size: ``networks`` = depth + pose forward and
+backward (loss = a dummy sum of their outputs), ``objective`` = the full objective forward
+and backward on detached network outputs, ``step`` = the whole training step (forward,
+objective, backward, Adam). Times are medians over ``--steps`` after ``--warmup``
+(CUDA synchronised); peak memory is ``torch.cuda.max_memory_allocated`` per part. A batch
+size that runs out of memory ends the sweep (the previous one is the largest that fits).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import time
+import warnings
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+
+from articu_ops.poses import body_poses, make_pose, rotation_from_ypr
+from articu_ops.rig import load_rig
+from train.config import Config, apply_overrides
+from train.nets import SurroundModel
+from train.objective import Objective
+
+
+def synthetic_batch(rig, B: int, H: int, W: int, taus=(-1, 1), device="cpu", seed=0):
+    g = torch.Generator().manual_seed(seed)
+    S, n = len(taus) + 1, rig.n_cams
+
+    def smooth(*shape, cells=12):
+        coarse = torch.rand(*shape[:-2], cells, cells * W // H, generator=g)
+        return F.interpolate(coarse.flatten(0, -3)[:, None], size=(H, W), mode="bicubic", align_corners=False
+                             ).view(*shape).clamp(0, 1)
+
+    images = smooth(B, S, n, 3, H, W)
+    angle = torch.full((B, S, 1), 0.2)
+    ref = torch.stack([body_poses(rig, angle[:, s]) for s in range(S)], 1).float()
+    motion = make_pose(rotation_from_ypr(torch.tensor([0.01, 0.0, 0.0])), torch.tensor([0.5, 0.0, 0.0]))
+    motion = motion.expand(B, len(taus), rig.n_bodies, 4, 4).clone().float()
+    batch = dict(images=images, images_aug=images, K=rig.intrinsics(H, W).float().expand(B, n, 3, 3).clone(),
+                 E=rig.E().float().expand(B, n, 4, 4).clone(), ref_T_body=ref, articulation=angle,
+                 gt_body_motion=motion, mask=torch.ones(B, S, n, 1, H, W), prior=0.05 + smooth(B, S, n, 1, H, W),
+                 depth_gt=10 * smooth(B, n, 1, H, W), camera_height=rig.camera_heights().float().expand(B, n).clone())
+    return {k: v.to(device) for k, v in batch.items()}
+
+
+def _time(fn, steps, warmup, cuda):
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(steps):
+        if cuda:
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        fn()
+        if cuda:
+            torch.cuda.synchronize()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def measure(cfg: Config, rig, B: int, device, steps: int, warmup: int, batch=None):
+    cuda = device.type == "cuda"
+    torch.manual_seed(0)
+    model = SurroundModel(rig, cfg.model, cfg.objective.taus).to(device)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        objective = Objective(rig, cfg.objective)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+    batch = batch or synthetic_batch(rig, B, cfg.data.height, cfg.data.width, cfg.objective.taus, device)
+    amp = cfg.train.amp and cuda
+    out = {"batch": B}
+
+    def forward():
+        with torch.autocast("cuda", dtype=torch.bfloat16, enabled=amp):
+            return model(batch["images_aug"], batch["K"])
+
+    def nets():
+        disp, depth, motion = forward()
+        (sum(d.float().mean() for d in disp.values()) + sum(d.mean() for d in depth.values()) + motion.sum()).backward()
+
+    disp, depth, motion = forward()
+    dd = {s: v.detach().float().requires_grad_() for s, v in disp.items()}
+    dp = {s: v.detach().float().requires_grad_() for s, v in depth.items()}
+    mo = motion.detach().float().requires_grad_()
+    del disp, depth, motion
+
+    def obj():
+        loss, _, _ = objective(batch, dd, dp, mo)
+        loss.backward()
+
+    def step():
+        disp, depth, motion = forward()
+        loss, _, _ = objective(batch, disp, depth, motion)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+
+    for name, fn in (("networks", nets), ("objective", obj), ("step", step)):
+        if cuda:
+            torch.cuda.empty_cache()
+            torch.cuda.reset_peak_memory_stats()
+        out[f"{name}_s"] = _time(fn, steps, warmup, cuda)
+        if cuda:
+            out[f"{name}_peak_gib"] = torch.cuda.max_memory_allocated() / 2 ** 30
+        model.zero_grad(set_to_none=True)
+    out["dropped_terms"] = sorted(objective.dropped)
+    return out
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="python -m train.benchmark", description=__doc__.split("\n\n")[0])
+    p.add_argument("--height", type=int, default=384)
+    p.add_argument("--width", type=int, default=640)
+    p.add_argument("--batches", default="1,2,4,8")
+    p.add_argument("--steps", type=int, default=5)
+    p.add_argument("--warmup", type=int, default=2)
+    p.add_argument("--amp", action="store_true")
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--threads", type=int, default=os.cpu_count() or 1)
+    p.add_argument("--out", help="folder for benchmark.json / benchmark.md")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    cfg = Config()
+    cfg.data.height, cfg.data.width, cfg.train.amp = args.height, args.width, args.amp
+    cfg.objective.allow_missing = True
+    apply_overrides(cfg, args.set)
+    rig = load_rig(cfg.data.rig)
+    device = torch.device(args.device)
+    name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU, {args.threads} threads"
+    rows = []
+    for B in [int(b) for b in args.batches.split(",")]:
+        try:
+            r = measure(cfg, rig, B, device, args.steps, args.warmup)
+        except torch.OutOfMemoryError:
+            print(f"benchmark: batch {B} does not fit on {name}", flush=True)
+            rows.append({"batch": B, "oom": True})
+            break
+        rows.append(r)
+        print(json.dumps(r), flush=True)
+        if device.type == "cuda":
+            torch.cuda.empty_cache()
+    head = (f"### Training step at {args.height}x{args.width}, {rig.n_cams} cameras, full objective, "
+            f"{'bf16 AMP' if args.amp else 'fp32'}, ResNet-{cfg.model.layers}; {name}\n")
+    lines = [head, "| batch | step s | networks s | objective s | step peak GiB | networks peak GiB | objective peak GiB |",
+             "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        if r.get("oom"):
+            lines.append(f"| {r['batch']} | out of memory | | | | | |")
+            continue
+        g = lambda k: f"{r[k]:.2f}" if k in r else "-"  # noqa: E731
+        lines.append(f"| {r['batch']} | {r['step_s']:.3f} | {r['networks_s']:.3f} | {r['objective_s']:.3f} | "
+                     f"{g('step_peak_gib')} | {g('networks_peak_gib')} | {g('objective_peak_gib')} |")
+    dropped = rows[0].get("dropped_terms") if rows and not rows[0].get("oom") else None
+    if dropped:
+        lines.append(f"\nTerms dropped (op not installed): {', '.join(dropped)}")
+    text = "\n".join(lines) + "\n"
+    print(text)
+    if args.out:
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+        (Path(args.out) / "benchmark.json").write_text(json.dumps({"device": name, "rows": rows}, indent=2))
+        (Path(args.out) / "benchmark.md").write_text(text)
+
+
+if __name__ == "__main__":
+    main()
