@@ -116,7 +116,7 @@ class TrainConfig:
     ckpt_every: int = 500
     device: str = "auto"          # auto | cpu | cuda
     threads: Optional[int] = None
-    deterministic: bool = True    # torch deterministic algorithms (CPU resume is exact either way)
+    deterministic: bool = True    # torch deterministic algorithms on CPU (exact resume)
 
 
 @dataclass

@@ -92,7 +92,7 @@ def evaluate(model, dataset, cfg: EvalConfig = EvalConfig(), device="cpu", out_d
     vis = []
     loader = torch.utils.data.DataLoader(dataset, batch_size=1, shuffle=False, collate_fn=torch.utils.data.default_collate)
     for i, batch in enumerate(loader):
-        batch = {k: v.to(device) for k, v in batch.items()}
+        batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
         pred = predict_depth(model, batch)
         gt = batch[key]
         mask = (1 - batch["dynamic"]) if cfg.mask_dynamic and "dynamic" in batch else None

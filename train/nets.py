@@ -109,7 +109,9 @@ class DepthDecoder(nn.Module):
                 x = torch.cat([x, skip], 1)
             x = self.up1[k](x)
             if i in self.scales:
-                out[i] = torch.sigmoid(self.heads[str(i)](x))
+                # Heads in float32 under AMP: a bf16 sigmoid near depth 10 m would quantise depth at ~0.4%.
+                with torch.autocast(x.device.type, enabled=False):
+                    out[i] = torch.sigmoid(self.heads[str(i)](x.float()))
         return out
 
 
@@ -182,9 +184,10 @@ class PoseDecoder(nn.Module):
         )
 
     def forward(self, feat: Tensor) -> Tensor:
-        """``(N, C, h, w)`` -> ``(N, 4, 4)`` rigid motions."""
-        out = self.net(feat).mean((2, 3))
-        return make_pose(axis_angle_to_matrix(self.rot_scale * out[:, :3]), self.trans_scale * out[:, 3:])
+        """``(N, C, h, w)`` -> ``(N, 4, 4)`` rigid motions (float32 even under AMP)."""
+        with torch.autocast(feat.device.type, enabled=False):
+            out = self.net(feat.float()).mean((2, 3))
+            return make_pose(axis_angle_to_matrix(self.rot_scale * out[:, :3]), self.trans_scale * out[:, 3:])
 
 
 class PoseNet(nn.Module):
@@ -239,7 +242,8 @@ class PoseNet(nn.Module):
         # single: camera motion -> body (LiDAR) motion, T_L = E T_C E^-1.
         T_C = self.decoder(feat.flatten(0, 2).float()).view(B, self.n_taus, n, 4, 4)
         E = self.E_single.to(T_C.dtype)
-        return E @ T_C @ rigid_inverse(E)
+        with torch.autocast(T_C.device.type, enabled=False):
+            return E @ T_C @ rigid_inverse(E)
 
 
 class SurroundModel(nn.Module):

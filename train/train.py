@@ -200,8 +200,9 @@ def load_model(path: str, rig=None, device="cpu"):
 # ---------------------------------------------------------------- logging
 
 class Logger:
-    def __init__(self, out: Path, enabled: bool, resume_step: Optional[int], total_steps: int, tensorboard: bool = True):
-        self.enabled, self.total = enabled, total_steps
+    def __init__(self, out: Path, enabled: bool, resume_step: Optional[int], total_steps: int, tensorboard: bool = True,
+                 taus=(-1, 1)):
+        self.enabled, self.total, self.taus = enabled, total_steps, tuple(taus)
         self.metrics = out / "metrics.jsonl"
         self.tb = None
         self.t0, self.last_step = time.time(), None
@@ -251,7 +252,8 @@ class Logger:
         self.tb.add_image("depth", vis.grid(vis.disparity_colors(depth[:n]), ncol), step)
         self.tb.add_image("normals", vis.grid(vis.normal_colors(aux["normals"][:n]), ncol), step)
         if "mask" in batch:
-            self.tb.add_image("mask", vis.grid(batch["mask"][0, batch["images"].shape[1] // 2].float().cpu().expand(-1, 3, -1, -1), ncol), step)
+            slot_t = sorted(set(self.taus) | {0}).index(0)
+            self.tb.add_image("mask", vis.grid(batch["mask"][0, slot_t].float().cpu().expand(-1, 3, -1, -1), ncol), step)
         if warped is not None:
             self.tb.add_image("warped_source", vis.grid(warped.clamp(0, 1).cpu(), ncol), step)
 
@@ -289,8 +291,8 @@ def train(cfg: Config, dataset, resume: bool = False, stop_after: Optional[int] 
     t = cfg.train
     if t.threads:
         torch.set_num_threads(t.threads)
-    if t.deterministic:
-        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+    if t.deterministic and d.device.type == "cpu":
+        # Exact CPU resume. (On GPUs deterministic kernels cost speed; resume there is close, not bitwise.)
         torch.use_deterministic_algorithms(True, warn_only=True)
     out = Path(t.out)
     rig = dataset.rig
@@ -321,7 +323,7 @@ def train(cfg: Config, dataset, resume: bool = False, stop_after: Optional[int] 
     if d.world > 1:
         kw = {"device_ids": [d.local_rank]} if d.device.type == "cuda" else {}
         model = torch.nn.parallel.DistributedDataParallel(model, **kw)
-    logger = Logger(out, d.main and log, step if resume else None, total)
+    logger = Logger(out, d.main and log, step if resume else None, total, taus=cfg.objective.taus)
     if d.main and log and objective.dropped:
         for k, v in objective.dropped.items():
             print(f"train: {v}: term dropped", flush=True)
