@@ -43,12 +43,12 @@ def test_two_gloo_processes_match_one_process(tmp_path):
         single = train(_config(tmp_path / "one", 2), ds, log=False)
     ddp = torch.load(tmp_path / "h.pt", weights_only=False)
     assert len(ddp) == len(single) == STEPS
-    # Step 1 agrees to float rounding (~1e-7); later steps may flip a pixel's discrete min /
-    # auto-mask choice, hence 1e-4.
-    for a, b in zip(ddp, single):
+    # Step 1 (same weights) agrees to float rounding; later steps may flip a pixel's discrete
+    # min / auto-mask choice after rounding-level weight differences, hence 1e-3 there.
+    for i, (a, b) in enumerate(zip(ddp, single)):
         assert a.keys() == b.keys()
         for k in a:
-            assert abs(a[k] - b[k]) <= 1e-4 * max(1.0, abs(b[k])), (k, a[k], b[k])
+            assert abs(a[k] - b[k]) <= (1e-5 if i == 0 else 1e-3) * max(1.0, abs(b[k])), (i, k, a[k], b[k])
     w_ddp = torch.load(tmp_path / "ddp" / "checkpoints" / "last.pt", weights_only=False)["model"]
     w_one = torch.load(tmp_path / "one" / "checkpoints" / "last.pt", weights_only=False)["model"]
     off = total = 0

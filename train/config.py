@@ -34,8 +34,9 @@ class ModelConfig:
                                         # single: one camera per body (the paper's C6-C4 variant)
     pose_cameras: Tuple[str, ...] = ("C6", "C4")   # for pose=single: one camera name per body, body order
     pose_rot_scale: float = 0.01        # decoder output -> axis-angle (monodepth2: 0.01)
-    pose_trans_scale: float = 1.0       # decoder output -> metres; monodepth2's 0.01 suits its ~0.2 m initial depth,
-                                        # metric scale (extrinsics, init_depth) needs metre motions from the start
+    pose_trans_scale: float = 0.1       # decoder output -> metres; monodepth2's 0.01 suits its ~0.2 m initial depth
+                                        # (metre motions need large outputs); 1.0 let the translation, and the
+                                        # depth scale with it, drift up 2.5-3x on the short CPU schedule
     pose_scale: float = 1.0             # pose encoder input resized by this factor (monodepth2: 1; <1 saves CPU time)
 
 

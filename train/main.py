@@ -114,10 +114,11 @@ def run(args) -> dict:
     (out / "results.md").write_text(text + "\n" + "\n".join(markdown(r, k) for k, r in results.items()))
     (out / "results.json").write_text(json.dumps({"results": results, "timing": timing,
                                                   "config": cfg.to_dict()}, indent=2))
-    a_un, a_full = results["untrained"]["metric"]["mean"]["abs_rel"], results["full objective"]["metric"]["mean"]["abs_rel"]
-    verdict = "better" if a_full < a_un else "NOT better"
-    print(f"main: trained Abs Rel {a_full:.3f} vs untrained {a_un:.3f}: {verdict}; "
-          f"visualisations under {out}/*/eval/vis", flush=True)
+    for mode in ("metric", "median"):
+        a_un, a_full = (results[k][mode]["mean"]["abs_rel"] for k in ("untrained", "full objective"))
+        print(f"main: {mode} Abs Rel: trained {a_full:.3f} vs untrained {a_un:.3f}: "
+              f"{'better' if a_full < a_un else 'NOT better'}", flush=True)
+    print(f"main: visualisations under {out}/*/eval/vis", flush=True)
     return {"results": results, "timing": timing}
 
 
@@ -130,7 +131,7 @@ def main(argv=None):
     p.add_argument("--sequences", type=int, default=DEFAULT_DATA["sequences"])
     p.add_argument("--frames", type=int, default=DEFAULT_DATA["frames"])
     p.add_argument("--steps", type=int, default=150, help="optimiser steps per training run")
-    p.add_argument("--max-minutes", type=float, default=5.0, help="wall-clock cap of each training run")
+    p.add_argument("--max-minutes", type=float, default=5.5, help="wall-clock cap of each training run")
     p.add_argument("--threads", type=int, default=os.cpu_count() or 1)
     p.add_argument("--cpu", action="store_true", help="train on the CPU even if a GPU is visible")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")

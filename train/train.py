@@ -355,8 +355,14 @@ def train(cfg: Config, dataset, resume: bool = False, stop_after: Optional[int] 
             vals = d.mean(vals).tolist()
             rec = {"step": step, "loss": vals[0], **dict(zip(terms, vals[1:]))}
             history.append(rec)
-            logger.step(step, epoch, vals[0], dict(zip(terms, vals[1:])), lr,
-                        step % t.log_every == 0 or step == 1 or step == total)
+            logged = dict(zip(terms, vals[1:]))
+            if motion is not None:
+                # Diagnostics: predicted vs true body translation per frame (the temporal terms'
+                # scale follows the pose; a drift here is a depth-scale drift).
+                logged["pose_t"] = float(d.mean(motion.detach()[..., :3, 3].norm(dim=-1).mean()))
+                if "gt_body_motion" in batch:
+                    logged["pose_t_gt"] = float(d.mean(batch["gt_body_motion"][..., :3, 3].norm(dim=-1).mean()))
+            logger.step(step, epoch, vals[0], logged, lr, step % t.log_every == 0 or step == 1 or step == total)
             if d.main and log and t.image_every and (step % t.image_every == 0 or step == 1):
                 logger.images(step, batch, depth[0].detach(), aux,
                               warped_sources(objective, batch, depth[0].detach(), motion.detach()) if motion is not None else None)
