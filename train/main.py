@@ -65,6 +65,7 @@ def run(args) -> dict:
     cfg.train.threads = args.threads
     cfg.train.max_minutes = args.max_minutes
     cfg.model.pose_scale = 0.5                 # CPU schedule: pose encoder at half resolution
+    cfg.train.lr = 3e-4                        # short schedule: 3x the paper's 1e-4 (decayed x0.1 at 80%)
     cfg.objective.allow_missing = True         # report and drop any term whose op is not installed
     cfg.eval.num_vis = 3
     apply_overrides(cfg, args.set)
