@@ -239,18 +239,3 @@ def test_variant_switches_change_only_their_term(batch, switch, value, term):
     total_v.backward()
     assert torch.isfinite(depth[0].grad).all() and depth[0].grad.abs().sum() > 0
 
-
-def test_depth_interpolated_nc_is_zero_for_a_consistent_plane():
-    """~L_NC on a fronto-parallel plane seen by two cameras side by side: the source depth
-    reprojected into the target is the same plane, its normals match the prior's, loss ~0."""
-    from train.objective import RowSet, depth_interpolated_nc
-    H, W = 12, 16
-    K = torch.tensor([[10.0, 0, 7.5], [0, 10.0, 5.5], [0, 0, 1]])
-    depth = torch.full((2, 1, H, W), 8.0)
-    X = torch.eye(4)
-    X[0, 3] = -0.5                                             # source 0.5 m to the right
-    rs = RowSet(contexts=torch.tensor([[0, 1, 0]]), src_T_tgt=X[None], K_src=K[None], K_tgt_inv=torch.linalg.inv(K)[None],
-                mvrc=torch.zeros(0, 3, dtype=torch.int64), group_kind=torch.tensor([1]), group_target=torch.tensor([0]))
-    loss, valid = depth_interpolated_nc(depth, depth * 0.3, rs, None)
-    assert valid.sum() > 0.4 * H * W
-    assert float(loss[valid].abs().max()) < 1e-5

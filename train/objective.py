@@ -15,6 +15,7 @@ nc              target-view NC between estimated normals and the prior's normals
 dsc             disparity smoothness consistency with the prior (GeoSurDepth)
 snc             cross-view SNC on spatial contexts (estimated normals, direct interpolation);
                 ``snc_mode="depth"``: GeoSurDepth's depth-interpolation ~L_NC instead
+                (``pointwise.depth_interpolation_normal_consistency``)
 pnc_t/s/st/mvrc pseudo (prior) normal consistency in every context, min over tau
 ch              camera height on the ground mask (prior normals; or estimated: ablation)
 vpc             cross-vehicle pose consistency of the predicted body motions
@@ -39,7 +40,7 @@ from torch import Tensor
 
 import articu_ops
 from articu_ops.contexts import ContextConfig, ContextRows, Kind, build_context_graph
-from articu_ops.poses import rig_vpc_loss, rigid_inverse
+from articu_ops.poses import rig_vpc_loss
 from articu_ops.rig import Rig
 
 from train.config import ObjectiveConfig
@@ -82,6 +83,7 @@ def resolve_ops() -> Dict[str, Optional[Callable]]:
         "disparity_smoothness_consistency": _lookup("pointwise.disparity_smoothness_consistency"),
         "ground_mask": _lookup("pointwise.ground_mask"),
         "camera_height_loss": _lookup("pointwise.camera_height_loss"),
+        "depth_interpolation_normal_consistency": _lookup("pointwise.depth_interpolation_normal_consistency"),
     }
 
 
@@ -201,7 +203,7 @@ class Objective:
         for name in list(self.weights):
             need = TERM_OPS.get(name, ())
             if name == "snc" and cfg.snc_mode == "depth":
-                need = ("pseudo_depth_from_prior",)
+                need = ("pseudo_depth_from_prior", "depth_interpolation_normal_consistency")
             missing = [op for op in need if self.ops.get(op) is None]
             if name == "vpc" and not rig.joints:
                 missing = ["a joint (one-body rig)"]
@@ -302,9 +304,13 @@ class Objective:
                 loss, valid, _ = self.ops["normal_consistency"](
                     normals, D0, normals, rs.contexts, rs.src_T_tgt, rs.K_src, rs.K_tgt_inv, rs.mvrc, _groups(rs),
                     tmask, tmask)
-            else:
-                loss, valid = depth_interpolated_nc(D0, pseudo_t, rs, tmask)
-            terms["snc"] = articu_ops.masked_mean(loss, valid, rs.group_target, nT)
+                terms["snc"] = articu_ops.masked_mean(loss, valid, rs.group_target, nT)
+            else:   # GeoSurDepth's ~L_NC: one row per spatial group, reduced per target camera
+                loss, valid = self.ops["depth_interpolation_normal_consistency"](
+                    D0, D0, pseudo_t, pseudo_t, rs.contexts, rs.src_T_tgt, rs.K_src, rs.K_tgt_inv)
+                if tmask is not None:
+                    valid = valid & (tmask[rs.contexts[:, 0]] != 0)
+                terms["snc"] = articu_ops.masked_mean(loss, valid, rs.contexts[:, 0], nT)
 
         pnc = [t for t in PNC_KINDS if t in w]
         if pnc:
@@ -350,35 +356,3 @@ class Objective:
             return self.ops["ground_mask"](normals, depth, K_inv)
         return self.ops["ground_mask"](normals, depth, K_inv, self.cfg.ground_thr_deg)
 
-
-def depth_interpolated_nc(depth: Tensor, pseudo: Tensor, rs: RowSet, tmask: Optional[Tensor]):
-    """GeoSurDepth's ~L_NC (the paper's ablation "with ~L_NC"): the source depth (and the
-    source pseudo depth) is reprojected into the target view by modified backward warping
-    (lift the source, move it into the target camera, keep z, sample at p'), normals are
-    taken of the reprojected depth maps, and compared, ``NC(N~_j, N~_j^DA)``."""
-    tgt, src = rs.contexts[:, 0], rs.contexts[:, 1]
-    K_src_inv = torch.linalg.inv(rs.K_src)
-    K_tgt = torch.linalg.inv(rs.K_tgt_inv)
-    tgt_T_src = rigid_inverse(rs.src_T_tgt)
-    H, W = depth.shape[-2:]
-    scale = torch.tensor([2.0 / (W - 1), 2.0 / (H - 1)], dtype=depth.dtype, device=depth.device)
-
-    def reprojected_normals(src_depth, tgt_depth):
-        coords, _, valid = articu_ops.reproject(tgt_depth[tgt], rs.K_tgt_inv, rs.src_T_tgt, rs.K_src)
-        _, z_in_tgt, _ = articu_ops.reproject(src_depth[src], K_src_inv, tgt_T_src, K_tgt)
-        d = F.grid_sample(z_in_tgt, coords * scale - 1, mode="bilinear", padding_mode="zeros", align_corners=True)
-        d = torch.where(valid, d, torch.zeros_like(d))
-        return articu_ops.depth_to_normals(d, rs.K_tgt_inv), valid
-
-    n_est, valid = reprojected_normals(depth, depth)
-    with torch.no_grad():
-        n_da, _ = reprojected_normals(pseudo, pseudo)
-    cos = (n_est * n_da).sum(1, keepdim=True)
-    ok = valid & (n_est.abs().sum(1, keepdim=True) > 0) & (n_da.abs().sum(1, keepdim=True) > 0)
-    if tmask is not None:
-        ok = ok & (tmask[tgt] != 0)
-    loss = torch.where(ok, 1 - cos.abs(), torch.zeros_like(cos))
-    # Spatial groups hold one row each, numbered in row order: the maps are already per group.
-    if not torch.equal(rs.contexts[:, 2], torch.arange(rs.n_groups, device=loss.device)):
-        raise ValueError("depth_interpolated_nc expects one spatial row per group, in row order")
-    return loss, ok
