@@ -5,6 +5,7 @@ intrinsics K (B,3,3), rigid poses a_T_b (B,4,4) mapping points of frame b into
 frame a (last row taken as [0,0,0,1]). Pixel (u, v) has its centre at integer
 coordinates (``align_corners=True``); u runs along W, v along H.
 """
+import math
 from typing import NamedTuple, Optional, Sequence, Tuple
 
 import torch
@@ -126,6 +127,104 @@ def photometric_loss(
     )
 
 
+def depth_consistency(
+    target_depth: Tensor,
+    source_depth: Tensor,
+    contexts: Tensor,
+    src_T_tgt: Tensor,
+    K_src: Tensor,
+    K_tgt_inv: Tensor,
+    groups: Tensor,
+    target_mask: Optional[Tensor] = None,
+    source_mask: Optional[Tensor] = None,
+    eps: float = 1e-3,
+    deterministic: bool = False,
+    mvrc: Optional[Tensor] = None,
+) -> Tuple[Tensor, Tensor, Tensor]:
+    """Spatial depth consistency (SDC, CVCDepth's "pre" form) of every context row in one call.
+
+    For each row the *source* depth is lifted to 3D with ``K_src^-1``, moved into the target
+    camera by ``tgt_T_src = src_T_tgt^-1`` and its z kept as a map over source pixels; that
+    map is sampled bilinearly at ``p' = K_src src_T_tgt D(p) K_tgt^-1 p`` and compared with the
+    target depth: ``|D_tgt(p) - D~(p')|`` in metres. Validity as for
+    :func:`photometric_loss` (z > eps, inside the source image, source mask), and a tap of
+    positive weight must have a usable source depth. Groups reduce by ``min`` or ``mean``
+    exactly like the photometric op (auto-mask not allowed); an optional MVRC row compares
+    the two sampled depth maps, ``|D~_a - D~_b|``.
+
+    Args:
+        target_depth: ``(N, 1, H, W)`` float32/float64 (differentiable).
+        source_depth: ``(M, 1, H, W)`` pool indexed by ``contexts[:, 1]`` (differentiable,
+            scattered gradient); for spatial rows at time t the targets' own depths.
+        contexts, src_T_tgt, K_src, K_tgt_inv, groups, target_mask, source_mask, eps: as for
+            :func:`photometric_loss`; ``groups[:, 1]`` (auto-mask) must be 0, padding is unused.
+        deterministic: CUDA only: accumulate the scattered source gradient in int64 fixed
+            point (bitwise reproducible; also taken under ``torch.use_deterministic_algorithms``)
+            instead of float atomics. Off by default: it costs 31-47% more fwd+bwd time on an
+            H100 (benchmarks/results). The CPU is always deterministic. The depth and pose
+            gradients are deterministic either way (gather form, fixed-order sums).
+        mvrc: optional ``(R, 3)`` rows ``(context_a, context_b, group)``.
+
+    Returns:
+        ``loss (G, 1, H, W)``, ``valid`` bool, ``selection`` int32 (as :func:`photometric_loss`).
+        Gradients reach both depths and ``src_T_tgt``; intrinsics are data.
+    """
+    if mvrc is None:
+        mvrc = contexts.new_zeros((0, 3))
+    return torch.ops.articu.geometric_consistency(
+        0, target_depth, None, source_depth, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask,
+        source_mask, eps, deterministic)
+
+
+def normal_consistency(
+    target_normals: Tensor,
+    target_depth: Tensor,
+    source_normals: Tensor,
+    contexts: Tensor,
+    src_T_tgt: Tensor,
+    K_src: Tensor,
+    K_tgt_inv: Tensor,
+    mvrc: Tensor,
+    groups: Tensor,
+    target_mask: Optional[Tensor] = None,
+    source_mask: Optional[Tensor] = None,
+    eps: float = 1e-3,
+    deterministic: bool = False,
+) -> Tuple[Tensor, Tensor, Tensor]:
+    """Rotation-compensated normal consistency of every context row in one call (SNC, PNC).
+
+    For each row the source normal map is sampled bilinearly at
+    ``p' = K_src src_T_tgt D(p) K_tgt^-1 p`` (the paper's direct interpolation), renormalised
+    and rotated into the target camera, ``N~ = R^T S / |S|`` (``R`` of ``src_T_tgt``: for the
+    rows of :mod:`articu_ops.contexts` these are the paper's ``R^T``, ``R_ij^T`` and
+    ``(R_j,t tau R_ij)^T``); the error is ``NC = 1 - |N_tgt . N~|``. An MVRC row gives
+    ``1 - |N~_a . N~_b|`` between two sampled maps (the PNC MVRC form). Groups reduce by
+    ``min`` (e.g. over tau) or ``mean`` exactly like :func:`photometric_loss`.
+
+    A candidate is invalid where the warp is (z > eps, inside, source mask), where the target
+    normal or a tap of positive weight is undefined (``|n|^2 <= 1/4``; undefined normals of
+    :func:`depth_to_normals` are zero) or where ``|S|^2 <= 1/4`` (taps disagreeing wildly).
+
+    SNC: both maps from the estimated depths (:func:`depth_to_normals`); gradients flow to
+    both normal maps (the source one scattered), to ``target_depth`` through ``p'`` and to
+    ``src_T_tgt`` through ``p'`` and ``R``. PNC: both maps are prior (pseudo) normals without
+    grad; only the depth and the pose receive gradients.
+
+    Args:
+        target_normals: ``(N, 3, H, W)`` unit (or zero) normals of the targets.
+        target_depth: ``(N, 1, H, W)`` depth that projects the target pixels.
+        source_normals: ``(M, 3, H, W)`` pool indexed by ``contexts[:, 1]``.
+        Others: as for :func:`photometric_loss` (auto-mask must be 0, padding unused);
+        ``deterministic`` as for :func:`depth_consistency`.
+
+    Returns:
+        ``loss (G, 1, H, W)``, ``valid`` bool, ``selection`` int32.
+    """
+    return torch.ops.articu.geometric_consistency(
+        1, target_depth, target_normals, source_normals, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups,
+        target_mask, source_mask, eps, deterministic)
+
+
 class IcpResult(NamedTuple):
     target_T_source: Tensor   # (4, 4) float64
     fitness: float            # fraction of source points with a target point within the gate
@@ -174,10 +273,11 @@ def icp_point_to_plane(
             nearest neighbours' covariance when omitted (30 by default: on sparse 32-beam
             rings 20 neighbours often lie along one ring and give noisy normals).
 
-    Accuracy on ray-cast 32-beam street sweeps (tests/test_icp.py): from the identity with
-    up to 15 deg / 1 m error, ~50% overlap and 10% outliers, :func:`icp_multiscale` recovers
-    the transform to 0.06 deg / 0.7 cm noise-free and 0.15 deg / 1.8 cm with 2 cm range noise
-    in 19 of 20 random draws; one full 15 deg / 1 m start converges to a wrong minimum.
+    Accuracy on ray-cast 32-beam street sweeps (tests/test_icp.py, benchmarks/results/
+    icp-accuracy.md): from the identity with up to 15 deg / 1 m error, ~50% overlap and 10%
+    outliers, :func:`icp_multiscale` with yaw seeds (0, +-7.5 deg) and a 22.5 deg / 1.5 m
+    deviation bound recovers the transform in every one of 50 random draws; a single start
+    converges to a wrong minimum in 1 of 50 noise-free and 2 of 50 noisy draws.
 
     Returns:
         :class:`IcpResult` ``(target_T_source (4, 4) float64, fitness, inlier_rmse, iterations)``,
@@ -204,22 +304,63 @@ def icp_multiscale(
     max_iterations: int = 30,
     normal_knn: int = 30,
     target_normals: Optional[Tensor] = None,
+    yaw_seeds_deg: Sequence[float] = (0.0,),
+    max_deviation: Optional[Tuple[float, float]] = None,
     **kwargs,
 ) -> IcpResult:
     """:func:`icp_point_to_plane` coarse to fine: one run per gate distance, each starting
     from the previous result; the target normals are estimated once. Returns the last run's
     result with ``iterations`` summed over the runs. Extra keyword arguments go to every run
-    (the robust-kernel scale defaults to each run's gate distance)."""
+    (the robust-kernel scale defaults to each run's gate distance).
+
+    Multi-hypothesis start, for initial errors near the edge of ICP's basin: the schedule runs
+    once from each seed ``Rz(yaw) @ init`` (``yaw_seeds_deg``, about the target frame's z axis,
+    the vehicle's up axis; the joint yaw is what a wrong articulation angle gets wrong) and the
+    hypothesis with the highest fitness at the last gate wins (the same gate for all, so their
+    fitness is comparable; ties: lower inlier RMSE). ``max_deviation = (degrees, metres)``, the
+    most the answer may differ from ``init_target_T_source`` (the init's uncertainty, with a
+    margin), discards hypotheses beyond it first: on a street of evenly spaced poles, a start
+    past the basin can slide a whole spacing along the street and still overlap *more* (higher
+    fitness) than the right answer. If every hypothesis is discarded, the best of all is returned.
+    ``iterations`` then sums over every hypothesis.
+    """
     if not distances:
         raise ValueError("icp_multiscale: 'distances' must list at least one gate distance")
+    if not yaw_seeds_deg:
+        raise ValueError("icp_multiscale: 'yaw_seeds_deg' must list at least one yaw (0.0: the initial guess itself)")
+    if max_deviation is not None and (len(max_deviation) != 2 or min(max_deviation) <= 0):
+        raise ValueError(f"icp_multiscale: 'max_deviation' must be (degrees, metres), both positive, got {max_deviation}")
     if target_normals is None:
         target_normals = estimate_normals(target, normal_knn)
-    T = init_target_T_source
-    total = 0
-    for d in distances:
-        res = icp_point_to_plane(source, target, T, d, max_iterations, target_normals=target_normals, **kwargs)
-        T, total = res.target_T_source, total + res.iterations
-    return IcpResult(res.target_T_source, res.fitness, res.inlier_rmse, total)
+    init = torch.eye(4, dtype=torch.float64) if init_target_T_source is None else init_target_T_source.double()
+    results, total = [], 0
+    for yaw in yaw_seeds_deg:
+        T = _yaw_matrix(yaw) @ init
+        for d in distances:
+            res = icp_point_to_plane(source, target, T, d, max_iterations, target_normals=target_normals, **kwargs)
+            T, total = res.target_T_source, total + res.iterations
+        results.append(res)
+    if len(results) == 1:
+        return IcpResult(res.target_T_source, res.fitness, res.inlier_rmse, total)
+    keep = results
+    if max_deviation is not None:
+        keep = [r for r in results if _within(init, r.target_T_source, *max_deviation)] or results
+    best = max(keep, key=lambda r: (r.fitness, -r.inlier_rmse))
+    return IcpResult(best.target_T_source, best.fitness, best.inlier_rmse, total)
+
+
+def _yaw_matrix(deg: float) -> Tensor:
+    a = torch.tensor(math.radians(deg), dtype=torch.float64)
+    T = torch.eye(4, dtype=torch.float64)
+    T[0, 0], T[0, 1], T[1, 0], T[1, 1] = a.cos(), -a.sin(), a.sin(), a.cos()
+    return T
+
+
+def _within(A: Tensor, B: Tensor, max_deg: float, max_m: float) -> bool:
+    """Whether B differs from A by at most max_deg (rotation angle) and max_m (translation)."""
+    E = torch.linalg.solve(A, B)
+    c = float(((torch.trace(E[:3, :3]) - 1) / 2).clamp(-1, 1))
+    return math.degrees(math.acos(c)) <= max_deg and float(E[:3, 3].norm()) <= max_m
 
 
 def estimate_normals(points: Tensor, knn: int = 30, min_eigen_ratio: float = 0.0) -> Tensor:

@@ -29,6 +29,17 @@ from train.data.format import DatasetError
 from train.data.render import LABEL_DYNAMIC, LABEL_OWN_VEHICLE, points_to_camera_depth
 
 
+def resize(x: Tensor, height: int, width: int, mode: str) -> Tensor:
+    """``(N, C, h, w)`` -> ``(N, C, height, width)``: ``"bilinear"`` (images, priors; antialiased
+    when shrinking) or ``"nearest"`` (labels, dense depth: ``nearest-exact``)."""
+    if tuple(x.shape[-2:]) == (height, width):
+        return x
+    if mode == "bilinear":
+        return F.interpolate(x, size=(height, width), mode="bilinear", align_corners=False,
+                             antialias=x.shape[-1] > width)
+    return F.interpolate(x, size=(height, width), mode="nearest-exact")
+
+
 @dataclass(frozen=True)
 class ColourAugment:
     """Colour jitter of the network input (``images_aug`` only), one draw per sample shared by
@@ -183,12 +194,7 @@ class RigDataset(Dataset):
         return None if name is None else self._frame_dir(si, k) / name
 
     def _resize(self, x: Tensor, mode: str) -> Tensor:
-        if tuple(x.shape[-2:]) == (self.height, self.width):
-            return x
-        if mode == "bilinear":
-            return F.interpolate(x, size=(self.height, self.width), mode="bilinear", align_corners=False,
-                                 antialias=x.shape[-1] > self.width)
-        return F.interpolate(x, size=(self.height, self.width), mode="nearest-exact")
+        return resize(x, self.height, self.width, mode)
 
     def _lidar(self, si: int, k: int, meta: Dict) -> Dict[str, Tensor]:
         lid = fmt.field(meta, "lidar", meta["_path"])
@@ -220,6 +226,7 @@ class RigDataset(Dataset):
         names = rig.camera_names
         metas = [self._frame_meta(si, t + o) for o in self.slot_offsets]
         images, priors, masks, ref, angles, world = [], [], [], [], [], []
+        labels_t: Dict[str, Tensor] = {}  # stored-size labels at t, reused for 'dynamic'
         for o, meta in zip(self.slot_offsets, metas):
             k = t + o
             images.append(torch.stack([fmt.read_image(self._cam_file(si, k, meta, c, "image")) for c in names]))
@@ -236,7 +243,10 @@ class RigDataset(Dataset):
             world.append(self._world_T_body(meta))
             labels = [self._cam_file(si, k, meta, c, "label") for c in names]
             if self.mask_source == "label" and all(p is not None for p in labels):
-                lab = self._resize(torch.stack([fmt.read_label(p) for p in labels]).float(), "nearest")
+                raw = [fmt.read_label(p) for p in labels]
+                if o == 0:
+                    labels_t = dict(zip(names, raw))
+                lab = self._resize(torch.stack(raw).float(), "nearest")
                 masks.append((lab != LABEL_OWN_VEHICLE).float())
             else:
                 masks.append(self_occlusion_masks(rig, T[None], H, W, self.K.to(torch.float64))[0].float())
@@ -251,8 +261,8 @@ class RigDataset(Dataset):
             p = self._cam_file(si, t, meta_t, c, "depth")
             depth.append(fmt.read_depth(p, scale) if p is not None else torch.zeros(1, *self.stored_size))
             lp = self._cam_file(si, t, meta_t, c, "label")
-            dynamic.append((fmt.read_label(lp) == LABEL_DYNAMIC).float() if lp is not None
-                           else torch.zeros(1, *self.stored_size))
+            lab = labels_t.get(c) if c in labels_t else (fmt.read_label(lp) if lp is not None else None)
+            dynamic.append((lab == LABEL_DYNAMIC).float() if lab is not None else torch.zeros(1, *self.stored_size))
         depth_gt = self._resize(torch.stack(depth), "nearest")
         dynamic = self._resize(torch.stack(dynamic), "nearest")
         # Sparse LiDAR depth at t: both bodies' sweeps in every camera (ground-truth body poses at t).
