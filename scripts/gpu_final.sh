@@ -1,0 +1,21 @@
+#!/usr/bin/env bash
+# One GPU call after scripts/gpu_check.sh's first build: the CUDA tests, the cost of the
+# deterministic scatter, and the training step at paper scale (fp32 and bf16 AMP).
+# The GPU image has its own torch; nothing is installed. Results under $OUT (flat: the
+# device tool returns at most 8 files).
+set -uo pipefail
+OUT="${OUT:-build/gpu}"
+mkdir -p "$OUT"
+PY="${PY:-python3}"
+export PYTHONUNBUFFERED=1 MAX_JOBS="$(nproc)"
+{
+  nvidia-smi --query-gpu=name,driver_version,clocks.max.sm,memory.total --format=csv
+  git log --oneline -1
+  "$PY" setup.py build_ext --inplace > "$OUT/build.log" 2>&1 && echo "build ok" || { tail -20 "$OUT/build.log"; exit 1; }
+  timeout 240 "$PY" -m pytest -q -p no:cacheprovider tests -k cuda 2>&1 | tail -n 15
+  timeout 60 "$PY" -m benchmarks.geometric_consistency --device cuda --out "$OUT" | tail -n 6
+  for amp in "" "--amp"; do
+    timeout 150 "$PY" -m train.benchmark --height 384 --width 640 --batches "${TRAIN_BATCHES:-1,2,4,8}" --steps 5 \
+      --warmup 2 $amp --out "$OUT/train${amp:+-amp}" 2>&1 | tail -n 14
+  done
+} 2>&1 | tee "$OUT/summary.txt"
