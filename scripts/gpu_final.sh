@@ -15,7 +15,8 @@ export PYTHONUNBUFFERED=1 MAX_JOBS="$(nproc)"
   timeout 200 "$PY" -m pytest -q -p no:cacheprovider ${PYTEST_FILES:-tests} -k cuda 2>&1 | tail -n 15
   timeout 60 "$PY" -m benchmarks.geometric_consistency --device cuda --out "$OUT" | tail -n 6
   timeout 120 "$PY" -m benchmarks.run --device cuda --ops geometric_consistency --out "$OUT" > /tmp/gc.log 2>&1; echo "consistency bench: $?"
-  for amp in ${TRAIN_MODES:-"" "--amp"}; do
+  for mode in ${TRAIN_MODES:-fp32 amp}; do
+    amp=""; [ "$mode" = amp ] && amp="--amp"
     timeout 150 "$PY" -m train.benchmark --height 384 --width 640 --batches "${TRAIN_BATCHES:-1,2,4}" --steps 5 \
       --warmup 2 $amp --out "$OUT/train${amp:+-amp}" 2>&1 | tail -n 14
   done
