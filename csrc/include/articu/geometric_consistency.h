@@ -184,14 +184,13 @@ ARTICU_HD void pair_error_vjp(int kind, const Vec3<acc_t>& a, const Vec3<acc_t>&
   }
 }
 
-// Chains dL/d(sampled value of context k) into dL/dD_t (returned, through p'),
-// dL/dT_k (pose_grad, top 3x4) and the source field (scatter(index, value)).
+// Chains dL/d(sampled value s of context k at (x, y), from sample_context) into
+// dL/dD_t (returned, through p'), dL/dT_k (pose_grad, top 3x4) and the source
+// field (scatter(index, value)).
 template <typename scalar_t, typename acc_t, typename Scatter>
-ARTICU_HD acc_t sample_backward(const Data<scalar_t>& d, const Plan& plan, int k, int x, int y, Vec3<acc_t> g,
-                                acc_t pose_grad[kPoseGrads], const Scatter& scatter) {
+ARTICU_HD acc_t sample_backward(const Data<scalar_t>& d, const Plan& plan, int k, int x, int y, const Sample<acc_t>& s,
+                                Vec3<acc_t> g, acc_t pose_grad[kPoseGrads], const Scatter& scatter) {
   if (g.x == acc_t(0) && g.y == acc_t(0) && g.z == acc_t(0)) return acc_t(0);
-  Sample<acc_t> s;
-  sample_context<scalar_t, acc_t>(d, plan, k, x, y, s);
   if (!s.value.valid) return acc_t(0);
   const acc_t* T = s.p.T;
   const long plane = static_cast<long>(d.H) * d.W;
@@ -354,9 +353,9 @@ ARTICU_HD void backward_tile(const Exec& ex, const ReducePose& reduce_pose, cons
         const acc_t G = is_min ? up : up / acc_t(sel);
         Vec3<acc_t> ga, gb;
         pair_error_vjp(d.kind, a.value.v, b.v, G, ga, gb);
-        acc_t gd = sample_backward<scalar_t, acc_t>(d, plan, ctx_a, x, y, ga, pose_a, scatter);
+        acc_t gd = sample_backward<scalar_t, acc_t>(d, plan, ctx_a, x, y, a, ga, pose_a, scatter);
         if (ctx_b >= 0) {
-          gd += sample_backward<scalar_t, acc_t>(d, plan, ctx_b, x, y, gb, pose_b, scatter);
+          gd += sample_backward<scalar_t, acc_t>(d, plan, ctx_b, x, y, second, gb, pose_b, scatter);
         } else if (d.kind == kDepth) {
           gd += gb.x;  // the target depth compared directly
         } else {
