@@ -104,6 +104,18 @@ def image_size(path: Path) -> Tuple[int, int]:
         raise DatasetError(f"{path}: corrupt or unreadable image ({type(e).__name__}: {e})") from e
 
 
+def read_float32_points(path: Path, fields: Sequence[str], what: str) -> Tensor:
+    """``(P, 3)`` float32 x, y, z of a raw LiDAR file of float32 records ``fields`` (x, y, z first)."""
+    if not path.is_file():
+        raise DatasetError(f"{path}: missing file")
+    a = np.fromfile(path, dtype=np.float32)
+    n = len(fields)
+    if a.size % n:
+        raise DatasetError(f"{path}: {what} must hold float32 ({', '.join(fields)}) records, "
+                           f"got {a.size} floats (not a multiple of {n})")
+    return torch.from_numpy(a.reshape(-1, n)[:, :3].copy())
+
+
 def read_mask(path: Path) -> Tensor:
     """``(1, H, W)`` float {0, 1} from an 8-bit mask (non-zero = visible)."""
     return (fmt.read_label(path) > 0).float()

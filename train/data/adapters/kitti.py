@@ -31,7 +31,7 @@ import torch
 from torch import Tensor
 
 from articu_ops.poses import rigid_inverse
-from train.data.adapters.base import Frame, OneBodyDataset, image_size, rigid
+from train.data.adapters.base import Frame, OneBodyDataset, image_size, read_float32_points, rigid
 from train.data.format import DatasetError
 from train.data.loader import ColourAugment
 
@@ -108,13 +108,7 @@ def oxts_pose(record: np.ndarray, scale: float) -> Tensor:
 
 def read_velodyne(path: Path) -> Tensor:
     """``(P, 3)`` float32 points of a Velodyne ``.bin`` (float32 x, y, z, reflectance)."""
-    if not path.is_file():
-        raise DatasetError(f"{path}: missing file")
-    a = np.fromfile(path, dtype=np.float32)
-    if a.size % 4:
-        raise DatasetError(f"{path}: Velodyne scan must hold float32 (x, y, z, reflectance) records, "
-                           f"got {a.size} floats (not a multiple of 4)")
-    return torch.from_numpy(a.reshape(-1, 4)[:, :3].copy())
+    return read_float32_points(path, ("x", "y", "z", "reflectance"), "Velodyne scan")
 
 
 def read_split(path: Path) -> List[Tuple[str, int, str]]:

@@ -25,12 +25,11 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple, Union
 
-import numpy as np
 import torch
 from torch import Tensor
 
 from train.data import format as fmt
-from train.data.adapters.base import Frame, OneBodyDataset, quaternion_matrix, rigid
+from train.data.adapters.base import Frame, OneBodyDataset, quaternion_matrix, read_float32_points, rigid
 from train.data.format import DatasetError
 from train.data.loader import ColourAugment
 
@@ -78,13 +77,7 @@ class Tables:
 
 def read_pcd_bin(path: Path) -> Tensor:
     """``(P, 3)`` float32 x, y, z of a nuScenes LiDAR ``.pcd.bin`` (float32 records of 5)."""
-    if not path.is_file():
-        raise DatasetError(f"{path}: missing file")
-    a = np.fromfile(path, dtype=np.float32)
-    if a.size % 5:
-        raise DatasetError(f"{path}: LiDAR sweep must hold float32 (x, y, z, intensity, ring) records, "
-                           f"got {a.size} floats (not a multiple of 5)")
-    return torch.from_numpy(a.reshape(-1, 5)[:, :3].copy())
+    return read_float32_points(path, ("x", "y", "z", "intensity", "ring"), "LiDAR sweep")
 
 
 class NuScenes(OneBodyDataset):
