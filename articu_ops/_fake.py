@@ -54,8 +54,9 @@ def _reproject_backward_fake(grad_coords, grad_z_src, depth, K_tgt_inv, src_T_tg
     )
 
 
-def _group_maps(like, groups):
+def _group_maps(op, like, groups):
     """(loss, valid, selection) of a context op: (G, 1, H, W) float / bool / int32."""
+    torch._check(groups.dim() == 2 and groups.size(1) == 3, lambda: f"{op}: 'groups' must be (G, 3)")
     H, W = like.shape[-2:]
     G = groups.size(0)
     return (like.new_empty((G, 1, H, W)), like.new_empty((G, 1, H, W), dtype=torch.bool),
@@ -67,8 +68,7 @@ def _photometric_loss_fake(target_images, target_depth, source_images, contexts,
                            groups, target_mask=None, source_mask=None, eps=1e-3):
     op = "articu::photometric_loss"
     torch._check(target_images.dim() == 4 and target_images.size(1) == 3, lambda: f"{op}: 'target_images' must be (N, 3, H, W)")
-    torch._check(groups.dim() == 2 and groups.size(1) == 3, lambda: f"{op}: 'groups' must be (G, 3)")
-    return _group_maps(target_images, groups)
+    return _group_maps(op, target_images, groups)
 
 
 @torch.library.register_fake("articu::_photometric_loss_backward")
@@ -87,8 +87,7 @@ def _geometric_consistency_fake(kind, target_depth, target_normals, source_field
                                 deterministic=False):
     op = "articu::geometric_consistency"
     torch._check(target_depth.dim() == 4 and target_depth.size(1) == 1, lambda: f"{op}: 'target_depth' must be (N, 1, H, W)")
-    torch._check(groups.dim() == 2 and groups.size(1) == 3, lambda: f"{op}: 'groups' must be (G, 3)")
-    return _group_maps(target_depth, groups)
+    return _group_maps(op, target_depth, groups)
 
 
 @torch.library.register_fake("articu::_geometric_consistency_backward")
