@@ -30,6 +30,7 @@ def test_metrics_range_clamp_and_median():
     pred = torch.tensor([2.0, 4.0, 8.0, 1.0, 1.0])
     metric = depth_metrics(pred, gt, 0.1, 100.0)
     assert metric["abs_rel"] == pytest.approx(1.0)      # every prediction is twice the truth
+    assert metric["scale"] == pytest.approx(2.0)        # median(pred) / median(gt) of the valid pixels
     med = depth_metrics(pred, gt, 0.1, 100.0, median_scaling=True)
     assert med["abs_rel"] == pytest.approx(0.0, abs=1e-12)
     assert med["a1"] == 1.0

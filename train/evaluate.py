@@ -39,6 +39,7 @@ def depth_metrics(pred: Tensor, gt: Tensor, min_depth: float = 0.1, max_depth: f
         return None
     g = gt[valid].double()
     p = pred[valid].double()
+    scale = float(p.median() / g.median().clamp_min(1e-12))   # the raw prediction's scale (diagnostic)
     if median_scaling:
         p = p * (g.median() / p.median().clamp_min(1e-12))
     p = p.clamp(min_depth, max_depth)
@@ -51,6 +52,7 @@ def depth_metrics(pred: Tensor, gt: Tensor, min_depth: float = 0.1, max_depth: f
         "a1": float((ratio < 1.25).double().mean()),
         "a2": float((ratio < 1.25 ** 2).double().mean()),
         "a3": float((ratio < 1.25 ** 3).double().mean()),
+        "scale": scale,
     }
 
 
@@ -59,11 +61,11 @@ def aggregate(per_image: Dict[str, List[Dict[str, float]]]) -> Dict[str, Dict[st
     out = {}
     for cam, rows in per_image.items():
         if rows:
-            out[cam] = {m: sum(r[m] for r in rows) / len(rows) for m in METRICS}
+            out[cam] = {m: sum(r[m] for r in rows) / len(rows) for m in METRICS + ("scale",) if m in rows[0]}
             out[cam]["images"] = len(rows)
     cams = [c for c in out]
     if cams:
-        out["mean"] = {m: sum(out[c][m] for c in cams) / len(cams) for m in METRICS}
+        out["mean"] = {m: sum(out[c][m] for c in cams) / len(cams) for m in out[cams[0]]}
         out["mean"]["images"] = sum(out[c]["images"] for c in cams)
     return out
 

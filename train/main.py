@@ -52,8 +52,8 @@ def untrained_model(cfg: Config, rig):
     return SurroundModel(rig, cfg.model, cfg.objective.taus)
 
 
-def run(args) -> dict:
-    t_start = time.time()
+def main_config(args) -> Config:
+    """The main job's configuration: the short CPU schedule on top of the defaults."""
     cfg = Config()
     cfg.data.height, cfg.data.width = args.height, args.width
     cfg.data.root = args.data
@@ -69,6 +69,12 @@ def run(args) -> dict:
     cfg.objective.allow_missing = True         # report and drop any term whose op is not installed
     cfg.eval.num_vis = 3
     apply_overrides(cfg, args.set)
+    return cfg
+
+
+def run(args) -> dict:
+    t_start = time.time()
+    cfg = main_config(args)
     torch.set_num_threads(args.threads)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -123,7 +129,7 @@ def run(args) -> dict:
     return {"results": results, "timing": timing}
 
 
-def main(argv=None):
+def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m train.main", description=__doc__.split("\n\n")[0])
     p.add_argument("--out", default="runs/main")
     p.add_argument("--data", default="data/synthetic_main", help="dataset folder (generated if missing)")
@@ -136,7 +142,11 @@ def main(argv=None):
     p.add_argument("--threads", type=int, default=os.cpu_count() or 1)
     p.add_argument("--cpu", action="store_true", help="train on the CPU even if a GPU is visible")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
-    run(p.parse_args(argv))
+    return p
+
+
+def main(argv=None):
+    run(parser().parse_args(argv))
 
 
 if __name__ == "__main__":

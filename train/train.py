@@ -362,6 +362,7 @@ def train(cfg: Config, dataset, resume: bool = False, stop_after: Optional[int] 
                 logged["pose_t"] = float(d.mean(motion.detach()[..., :3, 3].norm(dim=-1).mean()))
                 if "gt_body_motion" in batch:
                     logged["pose_t_gt"] = float(d.mean(batch["gt_body_motion"][..., :3, 3].norm(dim=-1).mean()))
+                rec.update({k: logged[k] for k in ("pose_t", "pose_t_gt") if k in logged})
             logger.step(step, epoch, vals[0], logged, lr, step % t.log_every == 0 or step == 1 or step == total)
             if d.main and log and t.image_every and (step % t.image_every == 0 or step == 1):
                 logger.images(step, batch, depth[0].detach(), aux,
