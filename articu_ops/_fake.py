@@ -104,3 +104,24 @@ def _geometric_consistency_backward_fake(kind, grad_loss, selection, target_dept
         source,
         torch.empty_like(src_T_tgt, memory_format=torch.contiguous_format),
     )
+
+
+@torch.library.register_fake("articu::smoothness")
+def _smoothness_fake(disp, image, prior_disp=None, edge_scale=1.0):
+    op = "articu::smoothness"
+    torch._check(disp.dim() == 4 and disp.size(1) == 1, lambda: f"{op}: 'disp' must be (N, 1, H, W)")
+    torch._check(disp.dtype in (torch.float32, torch.float64), lambda: f"{op}: 'disp' must be float32 or float64")
+    torch._check(image is not None or prior_disp is not None, lambda: f"{op}: give 'image', 'prior_disp' or both")
+    for name, t in (("image", image), ("prior_disp", prior_disp)):
+        if t is not None:
+            torch._check(t.dim() == 4 and t.size(0) == disp.size(0) and t.shape[2:] == disp.shape[2:],
+                         lambda: f"{op}: '{name}' must be (N, C, H, W) like 'disp'")
+            torch._check(t.dtype == disp.dtype, lambda: f"{op}: '{name}' must have the dtype of 'disp'")
+    N = disp.size(0)
+    return (disp.new_empty((N if image is not None else 0,)), disp.new_empty((N if prior_disp is not None else 0,)),
+            disp.new_empty((N, 8)))
+
+
+@torch.library.register_fake("articu::_smoothness_backward")
+def _smoothness_backward_fake(grad_smoothness, grad_dsc, disp, image, prior_disp, stats, edge_scale):
+    return torch.empty_like(disp, memory_format=torch.contiguous_format)

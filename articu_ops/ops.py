@@ -371,3 +371,42 @@ def estimate_normals(points: Tensor, knn: int = 30, min_eigen_ratio: float = 0.0
     if points.device.type != "cpu":
         raise ValueError(f"estimate_normals runs on the CPU only: argument 'points' is on {points.device}")
     return torch.ops.articu.estimate_normals(points, knn, min_eigen_ratio)
+
+
+def smoothness(disp: Tensor, image: Optional[Tensor] = None, prior_disp: Optional[Tensor] = None,
+               edge_scale: float = 1.0) -> Tuple[Tensor, Tensor]:
+    """Edge-aware smoothness and disparity smoothness consistency (DSC) per image, fused.
+
+    On the mean-normalised disparity ``d = disp / (mean(disp) + 1e-7)`` (mean over the
+    finite pixels, non-finite ones count as 0 and are left out of every pair)::
+
+        smoothness = mean |d_x| exp(-mean_c |I_x|)        + mean |d_y| exp(-mean_c |I_y|)
+        dsc        = mean |d_x| exp(-edge_scale |p_x|)    + mean |d_y| exp(-edge_scale |p_y|)
+
+    with forward differences to the right / lower neighbour, means over the pairs whose
+    pixels are valid (finite disparity, and for DSC finite prior), a non-finite weight
+    counted as an edge (0), and ``p`` the prior standardised by its mean and mean absolute
+    deviation (0 where not finite). These are exactly
+    :func:`articu_ops.pointwise.edge_aware_smoothness` (monodepth2) and
+    :func:`articu_ops.pointwise.disparity_smoothness_consistency`, whose docstrings give the
+    reasons; one call computes both for the same disparity (one read of it).
+
+    Args:
+        disp: ``(N, 1, H, W)`` disparity, float32 or float64 (float16 / bfloat16 run in
+            float32 and are cast back); the only input that receives a gradient.
+        image: ``(N, C, H, W)`` image of the smoothness term, or None to skip it.
+        prior_disp: ``(N, 1, H, W)`` prior disparity of DSC, or None to skip it.
+        edge_scale: sharpness of the prior-edge gate, ``>= 0``.
+
+    Returns:
+        ``(smoothness, dsc)``, each ``(N,)``, or ``(0,)`` for a skipped term. Deterministic
+        (fixed-order reductions on both backends).
+    """
+    if isinstance(disp, Tensor) and disp.dtype in (torch.float16, torch.bfloat16):
+        up = lambda t: None if t is None else t.float()  # noqa: E731
+        s, d = smoothness(disp.float(), up(image), up(prior_disp), edge_scale)
+        return s.to(disp.dtype), d.to(disp.dtype)
+    image = image.detach() if isinstance(image, Tensor) else image
+    prior_disp = prior_disp.detach() if isinstance(prior_disp, Tensor) else prior_disp
+    s, d, _ = torch.ops.articu.smoothness(disp, image, prior_disp, float(edge_scale))
+    return s, d

@@ -1,7 +1,8 @@
 """Pointwise geometric terms of the ArticuSurDepth objective (issue 4).
 
 Per-pixel (or per-image) terms that need no warp, written as compositions of torch ops
-and :func:`articu_ops.depth_to_normals`:
+and :func:`articu_ops.depth_to_normals`; the two smoothness terms run in the fused
+:func:`articu_ops.smoothness` op:
 
 * :func:`pseudo_depth_from_prior` turns the foundation model's relative inverse depth into
   a depth map that gives its surface normals ("pseudo normals");
@@ -35,6 +36,8 @@ from typing import Optional, Sequence, Tuple
 import torch
 from torch import Tensor
 
+from articu_ops.ops import smoothness
+
 # 15 deg: the rigs' cameras pitch 5 deg down (rigs/*.json), roads add a few degrees of grade
 # and bank, and pseudo normals carry a few degrees of noise plus the tilt of the prior's
 # unknown shift (see pseudo_depth_from_prior); 15 deg still rejects walls, kerb faces and
@@ -43,8 +46,6 @@ DEFAULT_GROUND_ANGLE_DEG = 15.0
 # Smallest prior disparity kept, relative to the image's mean disparity: beyond ~100x the
 # typical depth (sky, far background) the prior has no usable surface orientation.
 DEFAULT_MIN_PRIOR_RATIO = 1e-2
-# monodepth2's guard in the mean normalisation of disparity.
-_MEAN_EPS = 1e-7
 
 
 # ---------------------------------------------------------------- argument checks
@@ -107,43 +108,6 @@ def _finite_mean(x: Tensor, finite: Tensor) -> Tensor:
     """Per-image mean of ``x`` over the ``finite`` pixels, ``(N, 1, 1, 1)`` (0 where none)."""
     x = torch.where(finite, x, 0.0)
     return x.sum((2, 3), keepdim=True) / finite.sum((2, 3), keepdim=True).clamp_min(1)
-
-
-def _mean_normalised(disp: Tensor) -> Tuple[Tensor, Tensor]:
-    """monodepth2's ``disp / (mean(disp) + 1e-7)`` per image, over the finite pixels."""
-    finite = torch.isfinite(disp)
-    d = torch.where(finite, disp, 0.0)
-    return d / (_finite_mean(d, finite) + _MEAN_EPS), finite
-
-
-def _weighted_gradient_mean(d: Tensor, ok: Tensor, weight_x: Tensor, weight_y: Tensor) -> Tensor:
-    """``mean |d_x| w_x + mean |d_y| w_y`` per image over neighbour pairs with both pixels ``ok``."""
-    out = d.new_zeros(d.shape[0])
-    for dim, w in ((3, weight_x), (2, weight_y)):
-        n = d.shape[dim]
-        if n < 2:
-            continue
-        a, b = d.narrow(dim, 0, n - 1), d.narrow(dim, 1, n - 1)
-        pair = ok.narrow(dim, 0, n - 1) & ok.narrow(dim, 1, n - 1)
-        term = torch.where(pair, (a - b).abs() * w, 0.0)
-        out = out + term.flatten(1).sum(1) / pair.flatten(1).sum(1).clamp_min(1)
-    return out
-
-
-def _edge_weights(x: Tensor, scale: float = 1.0) -> Tuple[Tensor, Tensor]:
-    """``exp(-scale * mean_c |x_a - x_b|)`` for right and lower neighbours; 0 (an edge) where
-    the difference is not finite, so no NaN multiplies the disparity gradient."""
-    out = []
-    for dim in (3, 2):
-        n = x.shape[dim]
-        if n < 2:
-            out.append(x.new_zeros(()))
-            continue
-        g = (x.narrow(dim, 0, n - 1) - x.narrow(dim, 1, n - 1)).abs()
-        g = g.mean(1, keepdim=True) if x.shape[1] > 1 else g
-        w = torch.exp(-scale * g)
-        out.append(torch.where(torch.isfinite(w), w, 0.0))
-    return out[0], out[1]
 
 
 # ---------------------------------------------------------------- the terms
@@ -236,14 +200,13 @@ def edge_aware_smoothness(disp: Tensor, image: Tensor) -> Tensor:
         image: ``(N, C, H, W)`` target image, same dtype and device (data).
 
     Returns:
-        ``(N,)`` loss per image.
+        ``(N,)`` loss per image. Runs :func:`articu_ops.smoothness` (the image is data: no
+        gradient reaches it).
     """
     fn = "edge_aware_smoothness"
     _check_first(fn, "disp", disp, 1)
     _check(fn, "image", image, [("N", disp.shape[0]), ("C", -1), ("H", disp.shape[2]), ("W", disp.shape[3])], disp)
-    d, ok = _mean_normalised(disp)
-    w_x, w_y = _edge_weights(image)
-    return _weighted_gradient_mean(d, ok, w_x, w_y)
+    return smoothness(disp, image=image)[0]
 
 
 def disparity_smoothness_consistency(disp: Tensor, prior_disp: Tensor, edge_scale: float = 1.0) -> Tensor:
@@ -273,19 +236,13 @@ def disparity_smoothness_consistency(disp: Tensor, prior_disp: Tensor, edge_scal
         edge_scale: sharpness of the prior-edge gate.
 
     Returns:
-        ``(N,)`` loss per image.
+        ``(N,)`` loss per image. Runs :func:`articu_ops.smoothness`; to get both terms of
+        one disparity in one pass, call that directly.
     """
     fn = "disparity_smoothness_consistency"
     _check_first(fn, "disp", disp, 1)
     _check_map(fn, "prior_disp", prior_disp, 1, disp)
-    d, ok = _mean_normalised(disp)
-    with torch.no_grad():
-        finite = torch.isfinite(prior_disp)
-        centred = prior_disp - _finite_mean(prior_disp, finite)
-        spread = _finite_mean(centred.abs(), finite)
-        p = torch.where(finite, centred / spread.clamp_min(torch.finfo(disp.dtype).tiny), 0.0)
-        w_x, w_y = _edge_weights(p, edge_scale)
-    return _weighted_gradient_mean(d, ok & finite, w_x, w_y)
+    return smoothness(disp, prior_disp=prior_disp, edge_scale=edge_scale)[1]
 
 
 def ground_mask(normals: Tensor, depth: Tensor, K_inv: Tensor,

@@ -383,10 +383,12 @@ def target_normal_consistency(normals_est: Tensor, normals_prior: Tensor, mask: 
 
 
 def _gated_smoothness(disp: Tensor, edge_x: Tensor, edge_y: Tensor, keep: Tensor) -> Tensor:
-    """Mean-normalised disparity, forward differences by torch.diff, weights exp(-edge)
-    (0 where not finite), per-image means over the pairs whose pixels are both kept."""
-    d = torch.where(keep, disp, torch.zeros_like(disp))
-    d = d / (_nan_mean(d, keep) + 1e-7)
+    """Mean-normalised disparity (mean over its finite pixels, whatever ``keep`` drops: DSC
+    uses the ``d`` of the smoothness term), forward differences by torch.diff, weights
+    exp(-edge) (0 where not finite), per-image means over the pairs whose pixels are both kept."""
+    finite = torch.isfinite(disp)
+    d = torch.where(finite, disp, torch.zeros_like(disp))
+    d = d / (_nan_mean(d, finite) + 1e-7)
     total = disp.new_zeros(disp.shape[0])
     for axis, edge in ((-1, edge_x), (-2, edge_y)):
         if disp.shape[axis] < 2:

@@ -1,0 +1,182 @@
+// CPU kernels of articu::smoothness: at::parallel_for over image rows. Every
+// reduction writes per-row partials that are summed in row order afterwards, so
+// the result does not depend on the thread count.
+#include "articu/smoothness_host.h"
+#include "articu/smoothness.h"
+#include "cpu/parallel_rows.h"
+
+#include <ATen/Dispatch.h>
+#include <ATen/Parallel.h>
+#include <ATen/ops/empty.h>
+#include <ATen/ops/empty_like.h>
+#include <ATen/ops/zeros.h>
+#include <torch/library.h>
+
+#include <array>
+#include <vector>
+
+namespace articu {
+namespace {
+
+using detail::SmoothnessInputs;
+
+// Per-row partial sums (values of type V, K per row) of B images of H rows.
+template <typename V, int K>
+struct RowSums {
+  int64_t B, H;
+  std::vector<V> rows;
+  RowSums(int64_t B_, int64_t H_) : B(B_), H(H_), rows(B_ * H_ * K, V(0)) {}
+  V* row(int64_t r) { return rows.data() + r * K; }
+  // Totals of image b, rows in order.
+  std::array<V, K> total(int64_t b) const {
+    std::array<V, K> t{};
+    for (int64_t r = b * H; r < (b + 1) * H; ++r)
+      for (int k = 0; k < K; ++k) t[k] += rows[r * K + k];
+    return t;
+  }
+};
+
+template <typename scalar_t>
+SmoothnessImage<scalar_t> image_view(const SmoothnessInputs& in, int64_t b) {
+  const int64_t plane = in.H * in.W;
+  SmoothnessImage<scalar_t> im{};
+  im.disp = in.disp.data_ptr<scalar_t>() + b * plane;
+  im.image = in.image.defined() ? in.image.data_ptr<scalar_t>() + b * in.C * plane : nullptr;
+  im.prior = in.prior.defined() ? in.prior.data_ptr<scalar_t>() + b * plane : nullptr;
+  im.C = static_cast<int>(in.C), im.H = static_cast<int>(in.H), im.W = static_cast<int>(in.W);
+  im.edge_scale = static_cast<scalar_t>(in.edge_scale);
+  return im;
+}
+
+// Runs body(b, v, im) over every row v of every image b in parallel.
+template <typename scalar_t, typename Body>
+void for_rows(const std::vector<SmoothnessImage<scalar_t>>& ims, int64_t H, int64_t W, const Body& body) {
+  const int64_t B = static_cast<int64_t>(ims.size());
+  at::parallel_for(0, B * H, row_grain(W), [&](int64_t begin, int64_t end) {
+    for (int64_t r = begin; r < end; ++r) body(r, static_cast<int>(r % H), ims[r / H]);
+  });
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> smoothness_cpu(const at::Tensor& disp_in,
+                                                              const std::optional<at::Tensor>& image_in,
+                                                              const std::optional<at::Tensor>& prior_in,
+                                                              double edge_scale) {
+  const auto in = detail::smoothness_inputs(disp_in, image_in, prior_in, edge_scale);
+  if (in.disp.numel() == 0) return detail::empty_smoothness_outputs(in);
+  const int64_t B = in.N, H = in.H, W = in.W;
+  const bool has_image = in.image.defined(), has_prior = in.prior.defined();
+  auto opt = in.disp.options();
+  auto smooth = at::empty({has_image ? B : 0}, opt), dsc = at::empty({has_prior ? B : 0}, opt);
+  auto stats = at::empty({B, kNumSmoothnessStats}, opt);
+  AT_DISPATCH_FLOATING_TYPES(in.disp.scalar_type(), "smoothness_cpu", [&] {
+    using T = scalar_t;
+    std::vector<SmoothnessImage<T>> ims;
+    for (int64_t b = 0; b < B; ++b) ims.push_back(image_view<T>(in, b));
+    // 1. Sums and counts of the finite disparities and prior values.
+    RowSums<T, 2> sums(B, H);
+    RowSums<int64_t, 2> counts(B, H);
+    for_rows(ims, H, W, [&](int64_t r, int v, const SmoothnessImage<T>& im) {
+      T* s = sums.row(r);
+      int64_t* n = counts.row(r);
+      for (int64_t i = int64_t(v) * W; i < int64_t(v + 1) * W; ++i) {
+        if (is_finite_value(im.disp[i])) s[0] += im.disp[i], n[0] += 1;
+        if (im.prior && is_finite_value(im.prior[i])) s[1] += im.prior[i], n[1] += 1;
+      }
+    });
+    T* st = stats.data_ptr<T>();
+    for (int64_t b = 0; b < B; ++b) {
+      const auto s = sums.total(b);
+      const auto n = counts.total(b);
+      ims[b].scale = disparity_scale(s[0], n[0]);
+      ims[b].prior_mean = counted_mean(s[1], n[1]);
+      st[b * kNumSmoothnessStats + kStatScale] = ims[b].scale;
+      st[b * kNumSmoothnessStats + kStatFinite] = static_cast<T>(n[0]);
+      st[b * kNumSmoothnessStats + kStatPriorMean] = ims[b].prior_mean;
+    }
+    // 2. The prior's mean absolute deviation (needs its mean).
+    if (has_prior) {
+      RowSums<T, 1> dev(B, H);
+      for_rows(ims, H, W, [&](int64_t r, int v, const SmoothnessImage<T>& im) {
+        T* s = dev.row(r);
+        for (int64_t i = int64_t(v) * W; i < int64_t(v + 1) * W; ++i)
+          if (is_finite_value(im.prior[i])) s[0] += std::abs(im.prior[i] - im.prior_mean);
+      });
+      for (int64_t b = 0; b < B; ++b) ims[b].prior_spread = prior_spread(dev.total(b)[0], counts.total(b)[1]);
+    } else {
+      for (auto& im : ims) im.prior_spread = T(1);
+    }
+    // 3. The weighted differences of every pair and the pair counts.
+    RowSums<T, kSmoothnessSums> terms(B, H);
+    RowSums<int64_t, kSmoothnessSums> pairs(B, H);
+    for_rows(ims, H, W, [&](int64_t r, int v, const SmoothnessImage<T>& im) {
+      for (int u = 0; u < W; ++u) smoothness_pixel_forward(im, u, v, terms.row(r), pairs.row(r));
+    });
+    T *out_s = smooth.data_ptr<T>(), *out_d = dsc.data_ptr<T>();
+    for (int64_t b = 0; b < B; ++b) {
+      const auto t = terms.total(b);
+      const auto n = pairs.total(b);
+      T* row = st + b * kNumSmoothnessStats;
+      row[kStatPriorSpread] = ims[b].prior_spread;
+      for (int k = 0; k < kSmoothnessSums; ++k) row[kStatPairsSmoothX + k] = static_cast<T>(n[k]);
+      if (has_image) out_s[b] = T(0) + counted_mean(t[0], n[0]) + counted_mean(t[1], n[1]);
+      if (has_prior) out_d[b] = T(0) + counted_mean(t[2], n[2]) + counted_mean(t[3], n[3]);
+    }
+  });
+  return {smooth, dsc, stats};
+}
+
+at::Tensor smoothness_backward_cpu(const at::Tensor& grad_smoothness, const at::Tensor& grad_dsc,
+                                   const at::Tensor& disp_in, const std::optional<at::Tensor>& image_in,
+                                   const std::optional<at::Tensor>& prior_in, const at::Tensor& stats_in,
+                                   double edge_scale) {
+  const auto in = detail::smoothness_backward_inputs(grad_smoothness, grad_dsc, disp_in, image_in, prior_in, stats_in,
+                                                     edge_scale);
+  auto grad_disp = at::empty_like(in.disp);
+  if (in.disp.numel() == 0) return grad_disp;
+  const int64_t B = in.N, H = in.H, W = in.W;
+  AT_DISPATCH_FLOATING_TYPES(in.disp.scalar_type(), "smoothness_backward_cpu", [&] {
+    using T = scalar_t;
+    const T* st = in.stats.data_ptr<T>();
+    const T *gs = in.grad_smoothness.data_ptr<T>(), *gd = in.grad_dsc.data_ptr<T>();
+    std::vector<SmoothnessImage<T>> ims;
+    std::vector<SmoothnessCoefs<T>> coefs;
+    for (int64_t b = 0; b < B; ++b) {
+      auto im = image_view<T>(in, b);
+      const T* row = st + b * kNumSmoothnessStats;
+      im.scale = row[kStatScale], im.prior_mean = row[kStatPriorMean], im.prior_spread = row[kStatPriorSpread];
+      ims.push_back(im);
+      coefs.push_back(smoothness_coefs(row, im.image ? gs[b] : T(0), im.prior ? gd[b] : T(0)));
+    }
+    T* g = grad_disp.data_ptr<T>();
+    // 1. G = dL/dd per pixel (gathered from its pairs) and sum G d per row.
+    RowSums<T, 1> weighted(B, H);
+    for_rows(ims, H, W, [&](int64_t r, int v, const SmoothnessImage<T>& im) {
+      const auto& k = coefs[r / H];
+      T* gr = g + r * W;
+      const T* dr = im.disp + int64_t(v) * W;
+      for (int u = 0; u < W; ++u) {
+        gr[u] = smoothness_pixel_grad(im, k, u, v);
+        if (gr[u] != T(0)) weighted.row(r)[0] += gr[u] * (dr[u] / im.scale);
+      }
+    });
+    // 2. The mean normalisation's per-image term.
+    std::vector<T> sum_G_d(B);
+    for (int64_t b = 0; b < B; ++b) sum_G_d[b] = weighted.total(b)[0];
+    for_rows(ims, H, W, [&](int64_t r, int v, const SmoothnessImage<T>& im) {
+      const int64_t b = r / H;
+      const T n = st[b * kNumSmoothnessStats + kStatFinite];
+      T* gr = g + r * W;
+      const T* dr = im.disp + int64_t(v) * W;
+      for (int u = 0; u < W; ++u) gr[u] = smoothness_disp_grad(gr[u], dr[u], sum_G_d[b], n, im.scale);
+    });
+  });
+  return grad_disp;
+}
+
+}  // namespace
+}  // namespace articu
+
+TORCH_LIBRARY_IMPL(articu, CPU, m) {
+  m.impl("smoothness", &articu::smoothness_cpu);
+  m.impl("_smoothness_backward", &articu::smoothness_backward_cpu);
+}

@@ -1,0 +1,172 @@
+// Per-pixel maths of articu::smoothness (edge-aware smoothness and DSC of the
+// mean-normalised disparity), shared by the CPU loop and the CUDA threads.
+//
+// Per image, with d0 = disp where finite else 0, s = mean_finite(d0) + 1e-7 and
+// d = d0 / s, every neighbour pair (a, b) (right and lower neighbour) adds
+//   |d_a - d_b| w_ab / P_k
+// to its term, P_k being the number of valid pairs of that direction. The
+// smoothness weight is exp(-mean_c |I_a - I_b|) over the image channels, the
+// DSC weight exp(-edge_scale |p_a - p_b|) on the standardised prior
+// p = (prior - mean) / mean|prior - mean| (0 where not finite). A non-finite
+// weight counts as an edge (0). A pixel owns its right and lower pairs in the
+// forward; the backward gathers the four pairs that touch it.
+#pragma once
+
+#include "articu/geometry.h"
+
+#include <cmath>
+#include <limits>
+
+namespace articu {
+
+// Layout of the per-image statistics the forward returns and the backward reads.
+enum SmoothnessStat : int {
+  kStatScale = 0,      // s = mean of the finite disparities + 1e-7
+  kStatFinite,         // number of finite disparities
+  kStatPriorMean,      // mean of the finite prior values
+  kStatPriorSpread,    // their mean absolute deviation, clamped to the smallest normal
+  kStatPairsSmoothX,   // valid pairs of each term and direction
+  kStatPairsSmoothY,
+  kStatPairsDscX,
+  kStatPairsDscY,
+  kNumSmoothnessStats
+};
+constexpr double kSmoothnessMeanEps = 1e-7;  // monodepth2's guard
+
+// Forward sums of the pairs a pixel owns: [smooth x, smooth y, dsc x, dsc y].
+constexpr int kSmoothnessSums = 4;
+
+// Mean over n counted values, 0 where there are none (torch's sum / count.clamp_min(1)).
+template <typename T, typename Count>
+ARTICU_HD T counted_mean(T sum, Count n) {
+  return sum / static_cast<T>(n > 1 ? n : 1);
+}
+
+// s of the mean normalisation from the sum and count of the finite disparities.
+template <typename T, typename Count>
+ARTICU_HD T disparity_scale(T sum, Count n) {
+  return counted_mean(sum, n) + static_cast<T>(kSmoothnessMeanEps);
+}
+
+// The prior's mean absolute deviation, clamped so that the division stays finite.
+template <typename T, typename Count>
+ARTICU_HD T prior_spread(T abs_dev_sum, Count n) {
+  const T spread = counted_mean(abs_dev_sum, n);
+  return spread > std::numeric_limits<T>::min() ? spread : std::numeric_limits<T>::min();
+}
+
+// One image of the inputs. image / prior are nullptr when the term is off.
+template <typename T>
+struct SmoothnessImage {
+  const T* disp;   // (H, W)
+  const T* image;  // (C, H, W)
+  const T* prior;  // (H, W)
+  int C, H, W;
+  T scale;         // s
+  T prior_mean, prior_spread, edge_scale;
+};
+
+// exp(-mean_c |I_a - I_b|); 0 where not finite.
+template <typename T>
+ARTICU_HD T image_edge_weight(const SmoothnessImage<T>& im, long a, long b) {
+  const long plane = static_cast<long>(im.H) * im.W;
+  T g = 0;
+  for (int c = 0; c < im.C; ++c) g += std::abs(im.image[c * plane + a] - im.image[c * plane + b]);
+  const T w = std::exp(-(g / static_cast<T>(im.C)));
+  return is_finite_value(w) ? w : T(0);
+}
+
+// The standardised prior of pixel i, 0 where the prior is not finite.
+template <typename T>
+ARTICU_HD T standard_prior(const SmoothnessImage<T>& im, long i) {
+  const T p = im.prior[i];
+  return is_finite_value(p) ? (p - im.prior_mean) / im.prior_spread : T(0);
+}
+
+template <typename T>
+ARTICU_HD T prior_edge_weight(const SmoothnessImage<T>& im, long a, long b) {
+  const T w = std::exp(-im.edge_scale * std::abs(standard_prior(im, a) - standard_prior(im, b)));
+  return is_finite_value(w) ? w : T(0);
+}
+
+// The pair (a, b) of one direction: adds |d_a - d_b| w and the pair to the sums
+// and counts of each term that is on and for which both pixels are valid.
+template <typename T, typename Count>
+ARTICU_HD void smoothness_pair_forward(const SmoothnessImage<T>& im, long a, long b, int dir, T* sums, Count* counts) {
+  const T da = im.disp[a], db = im.disp[b];
+  if (!is_finite_value(da) || !is_finite_value(db)) return;
+  const T diff = std::abs(da / im.scale - db / im.scale);
+  if (im.image) {
+    sums[dir] += diff * image_edge_weight(im, a, b);
+    counts[dir] += 1;
+  }
+  if (im.prior && is_finite_value(im.prior[a]) && is_finite_value(im.prior[b])) {
+    sums[2 + dir] += diff * prior_edge_weight(im, a, b);
+    counts[2 + dir] += 1;
+  }
+}
+
+// Forward contribution of pixel (u, v): its right (dir 0) and lower (dir 1) pairs.
+template <typename T, typename Count>
+ARTICU_HD void smoothness_pixel_forward(const SmoothnessImage<T>& im, int u, int v, T* sums, Count* counts) {
+  const long i = static_cast<long>(v) * im.W + u;
+  if (u + 1 < im.W) smoothness_pair_forward(im, i, i + 1, 0, sums, counts);
+  if (v + 1 < im.H) smoothness_pair_forward(im, i, i + im.W, 1, sums, counts);
+}
+
+// Per-pair weights of the loss: upstream gradient / pair count of each term
+// and direction, in the order of the forward sums.
+template <typename T>
+struct SmoothnessCoefs {
+  T c[kSmoothnessSums];
+};
+
+// From one image's stats row and the upstream gradients of its two losses.
+template <typename T>
+ARTICU_HD SmoothnessCoefs<T> smoothness_coefs(const T* stats, T grad_smoothness, T grad_dsc) {
+  SmoothnessCoefs<T> k;
+  for (int t = 0; t < kSmoothnessSums; ++t) {
+    const T pairs = stats[kStatPairsSmoothX + t];
+    k.c[t] = (t < 2 ? grad_smoothness : grad_dsc) / (pairs > T(1) ? pairs : T(1));
+  }
+  return k;
+}
+
+// d loss / d d_i (d = normalised disparity) from the pairs (i, j) in one
+// direction: the derivative of |d_i - d_j| is sign(d_i - d_j), 0 at a tie (as torch's abs).
+template <typename T>
+ARTICU_HD T smoothness_pair_grad(const SmoothnessImage<T>& im, const SmoothnessCoefs<T>& k, long i, long j, int dir) {
+  const T di = im.disp[i], dj = im.disp[j];
+  if (!is_finite_value(dj)) return T(0);
+  const T diff = di / im.scale - dj / im.scale;
+  const T sign = diff > T(0) ? T(1) : (diff < T(0) ? T(-1) : T(0));
+  if (sign == T(0)) return T(0);
+  T g = 0;
+  if (im.image) g += k.c[dir] * image_edge_weight(im, i, j);
+  if (im.prior && is_finite_value(im.prior[i]) && is_finite_value(im.prior[j])) g += k.c[2 + dir] * prior_edge_weight(im, i, j);
+  return sign * g;
+}
+
+// Gather form: d loss / d d at pixel (u, v) from the up to four pairs touching it; 0 where
+// the disparity is not finite.
+template <typename T>
+ARTICU_HD T smoothness_pixel_grad(const SmoothnessImage<T>& im, const SmoothnessCoefs<T>& k, int u, int v) {
+  const long i = static_cast<long>(v) * im.W + u;
+  if (!is_finite_value(im.disp[i])) return T(0);
+  T g = 0;
+  if (u + 1 < im.W) g += smoothness_pair_grad(im, k, i, i + 1, 0);
+  if (u > 0) g += smoothness_pair_grad(im, k, i, i - 1, 0);
+  if (v + 1 < im.H) g += smoothness_pair_grad(im, k, i, i + im.W, 1);
+  if (v > 0) g += smoothness_pair_grad(im, k, i, i - im.W, 1);
+  return g;
+}
+
+// d loss / d disp_i from G_i = d loss / d d_i. With d_j = d0_j / s and
+// s = sum_finite d0 / n + eps: dL/dd0_i = (G_i - (sum_j G_j d_j) / n) / s for finite i.
+template <typename T>
+ARTICU_HD T smoothness_disp_grad(T G_i, T disp_i, T sum_G_d, T n_finite, T scale) {
+  if (!is_finite_value(disp_i)) return T(0);
+  return (G_i - sum_G_d / n_finite) / scale;
+}
+
+}  // namespace articu
