@@ -13,6 +13,7 @@
 #include <torch/library.h>
 
 #include <array>
+#include <utility>
 #include <vector>
 
 namespace articu {
@@ -56,6 +57,36 @@ void for_rows(const std::vector<SmoothnessImage<scalar_t>>& ims, int64_t H, int6
     for (int64_t r = begin; r < end; ++r) body(r, static_cast<int>(r % H), ims[r / H]);
   });
 }
+
+// The pair weights around the current row of a task: right neighbours (x),
+// lower (down) and upper (up) neighbours; the lower row of one row is the upper
+// row of the next.
+template <typename T>
+struct RowWeights {
+  std::vector<T> x, down, up;
+  explicit RowWeights(int64_t W) : x(W, T(0)), down(W, T(0)), up(W, T(0)) {}
+  template <typename Weight>
+  void advance(const SmoothnessImage<T>& im, int v, bool fresh, Weight weight) {
+    const long W = im.W, row = static_cast<long>(v) * W;
+    if (fresh) {
+      if (v > 0)
+        for (long u = 0; u < W; ++u) up[u] = weight(im, row + u, row - W + u);
+    } else {
+      std::swap(up, down);
+    }
+    for (long u = 0; u + 1 < W; ++u) x[u] = weight(im, row + u, row + u + 1);
+    if (v + 1 < im.H)
+      for (long u = 0; u < W; ++u) down[u] = weight(im, row + u, row + W + u);
+  }
+  // Weights of pixel u's pairs in the order of smoothness_grad_from_weights (unused slots
+  // hold stale values; the neighbour list masks them).
+  void pixel(int u, T (&w)[4]) const {
+    w[0] = x[u];
+    w[1] = u > 0 ? x[u - 1] : T(0);
+    w[2] = down[u];
+    w[3] = up[u];
+  }
+};
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> smoothness_cpu(const at::Tensor& disp_in,
                                                               const std::optional<at::Tensor>& image_in,
@@ -148,15 +179,33 @@ at::Tensor smoothness_backward_cpu(const at::Tensor& grad_smoothness, const at::
       coefs.push_back(smoothness_coefs(row, im.image ? gs[b] : T(0), im.prior ? gd[b] : T(0)));
     }
     T* g = grad_disp.data_ptr<T>();
-    // 1. G = dL/dd per pixel (gathered from its pairs) and sum G d per row.
+    // 1. G = dL/dd per pixel (gathered from its pairs) and sum G d per row. A task walks
+    // consecutive rows and keeps the pair weights of the rows it has seen: every weight
+    // is computed about once (the same value the per-pixel form computes, as the weights are
+    // symmetric), not once per pixel of the pair.
     RowSums<T, 1> weighted(B, H);
-    for_rows(ims, H, W, [&](int64_t r, int v, const SmoothnessImage<T>& im) {
-      const auto& k = coefs[r / H];
-      T* gr = g + r * W;
-      const T* dr = im.disp + int64_t(v) * W;
-      for (int u = 0; u < W; ++u) {
-        gr[u] = smoothness_pixel_grad(im, k, u, v);
-        if (gr[u] != T(0)) weighted.row(r)[0] += gr[u] * (dr[u] / im.scale);
+    at::parallel_for(0, B * H, row_grain(W), [&](int64_t begin, int64_t end) {
+      RowWeights<T> w_smooth(W), w_dsc(W);
+      for (int64_t r = begin; r < end; ++r) {
+        const auto& im = ims[r / H];
+        const auto& k = coefs[r / H];
+        const int v = static_cast<int>(r % H);
+        const bool fresh = r == begin || v == 0;
+        if (im.image) w_smooth.advance(im, v, fresh, image_edge_weight<T>);
+        if (im.prior) w_dsc.advance(im, v, fresh, prior_edge_weight<T>);
+        T* gr = g + r * W;
+        const T* dr = im.disp + int64_t(v) * W;
+        T sum = 0;
+        for (int u = 0; u < W; ++u) {
+          long nb[4];
+          smoothness_neighbours(im, u, v, nb);
+          T ws[4], wd[4];
+          w_smooth.pixel(u, ws);
+          w_dsc.pixel(u, wd);
+          gr[u] = smoothness_grad_from_weights(im, k, static_cast<long>(v) * W + u, nb, ws, wd);
+          if (gr[u] != T(0)) sum += gr[u] * (dr[u] / im.scale);
+        }
+        weighted.row(r)[0] = sum;
       }
     });
     // 2. The mean normalisation's per-image term.

@@ -132,33 +132,55 @@ ARTICU_HD SmoothnessCoefs<T> smoothness_coefs(const T* stats, T grad_smoothness,
   return k;
 }
 
-// d loss / d d_i (d = normalised disparity) from the pairs (i, j) in one
-// direction: the derivative of |d_i - d_j| is sign(d_i - d_j), 0 at a tie (as torch's abs).
+// The gather of pixel i: its neighbours nb (right, left, lower, upper; -1 where
+// there is none) and the weights of those pairs for each term (w_smooth, w_dsc).
+// d|d_i - d_j| / d d_i = sign(d_i - d_j), 0 at a tie as torch's abs.
 template <typename T>
-ARTICU_HD T smoothness_pair_grad(const SmoothnessImage<T>& im, const SmoothnessCoefs<T>& k, long i, long j, int dir) {
-  const T di = im.disp[i], dj = im.disp[j];
-  if (!is_finite_value(dj)) return T(0);
-  const T diff = di / im.scale - dj / im.scale;
-  const T sign = diff > T(0) ? T(1) : (diff < T(0) ? T(-1) : T(0));
-  if (sign == T(0)) return T(0);
+ARTICU_HD T smoothness_grad_from_weights(const SmoothnessImage<T>& im, const SmoothnessCoefs<T>& k, long i,
+                                         const long (&nb)[4], const T (&w_smooth)[4], const T (&w_dsc)[4]) {
+  const T di = im.disp[i];
+  if (!is_finite_value(di)) return T(0);
+  const bool prior_i = im.prior && is_finite_value(im.prior[i]);
   T g = 0;
-  if (im.image) g += k.c[dir] * image_edge_weight(im, i, j);
-  if (im.prior && is_finite_value(im.prior[i]) && is_finite_value(im.prior[j])) g += k.c[2 + dir] * prior_edge_weight(im, i, j);
-  return sign * g;
+  for (int n = 0; n < 4; ++n) {
+    const long j = nb[n];
+    if (j < 0 || !is_finite_value(im.disp[j])) continue;
+    const T diff = di / im.scale - im.disp[j] / im.scale;
+    if (diff == T(0)) continue;
+    const int dir = n / 2;
+    T t = 0;
+    if (im.image) t += k.c[dir] * w_smooth[n];
+    if (prior_i && is_finite_value(im.prior[j])) t += k.c[2 + dir] * w_dsc[n];
+    g += diff > T(0) ? t : -t;
+  }
+  return g;
 }
 
-// Gather form: d loss / d d at pixel (u, v) from the up to four pairs touching it; 0 where
-// the disparity is not finite.
+// The neighbours of pixel (u, v) in the order of smoothness_grad_from_weights.
+template <typename T>
+ARTICU_HD void smoothness_neighbours(const SmoothnessImage<T>& im, int u, int v, long (&nb)[4]) {
+  const long i = static_cast<long>(v) * im.W + u;
+  nb[0] = u + 1 < im.W ? i + 1 : -1;
+  nb[1] = u > 0 ? i - 1 : -1;
+  nb[2] = v + 1 < im.H ? i + im.W : -1;
+  nb[3] = v > 0 ? i - im.W : -1;
+}
+
+// Gather form: d loss / d d at pixel (u, v) from the up to four pairs touching it,
+// their weights computed here; 0 where the disparity is not finite.
 template <typename T>
 ARTICU_HD T smoothness_pixel_grad(const SmoothnessImage<T>& im, const SmoothnessCoefs<T>& k, int u, int v) {
   const long i = static_cast<long>(v) * im.W + u;
   if (!is_finite_value(im.disp[i])) return T(0);
-  T g = 0;
-  if (u + 1 < im.W) g += smoothness_pair_grad(im, k, i, i + 1, 0);
-  if (u > 0) g += smoothness_pair_grad(im, k, i, i - 1, 0);
-  if (v + 1 < im.H) g += smoothness_pair_grad(im, k, i, i + im.W, 1);
-  if (v > 0) g += smoothness_pair_grad(im, k, i, i - im.W, 1);
-  return g;
+  long nb[4];
+  smoothness_neighbours(im, u, v, nb);
+  T w_smooth[4] = {0, 0, 0, 0}, w_dsc[4] = {0, 0, 0, 0};
+  for (int n = 0; n < 4; ++n) {
+    if (nb[n] < 0) continue;
+    if (im.image) w_smooth[n] = image_edge_weight(im, i, nb[n]);
+    if (im.prior) w_dsc[n] = prior_edge_weight(im, i, nb[n]);
+  }
+  return smoothness_grad_from_weights(im, k, i, nb, w_smooth, w_dsc);
 }
 
 // d loss / d disp_i from G_i = d loss / d d_i. With d_j = d0_j / s and
