@@ -125,3 +125,33 @@ def _smoothness_fake(disp, image, prior_disp=None, edge_scale=1.0):
 @torch.library.register_fake("articu::_smoothness_backward")
 def _smoothness_backward_fake(grad_smoothness, grad_dsc, disp, image, prior_disp, stats, edge_scale):
     return torch.empty_like(disp, memory_format=torch.contiguous_format)
+
+
+@torch.library.register_fake("articu::normal_terms")
+def _normal_terms_fake(normals_est, normals_prior=None, nc_mask=None, depth=None, K_inv=None, ground=None, h_gt=None):
+    op = "articu::normal_terms"
+    torch._check(normals_est.dim() == 4 and normals_est.size(1) == 3, lambda: f"{op}: 'normals_est' must be (N, 3, H, W)")
+    ch = depth is not None and K_inv is not None and ground is not None and h_gt is not None
+    torch._check(normals_prior is not None or ch, lambda: f"{op}: give 'normals_prior', the camera height inputs or both")
+    N, _, H, W = normals_est.shape
+
+    def maps(on):
+        if not on:
+            return normals_est.new_empty((0,)), normals_est.new_empty((0,), dtype=torch.bool)
+        return normals_est.new_empty((N, 1, H, W)), normals_est.new_empty((N, 1, H, W), dtype=torch.bool)
+
+    return (*maps(normals_prior is not None), *maps(ch))
+
+
+@torch.library.register_fake("articu::_normal_terms_backward")
+def _normal_terms_backward_fake(grad_nc, grad_ch, normals_est, normals_prior, nc_mask, depth, K_inv, ground, h_gt,
+                                need_param_grads):
+    ch = depth is not None
+    empty = normals_est.new_empty((0,))
+    return (
+        torch.empty_like(normals_est, memory_format=torch.contiguous_format),
+        torch.empty_like(normals_est, memory_format=torch.contiguous_format) if normals_prior is not None else empty,
+        torch.empty_like(depth, memory_format=torch.contiguous_format) if ch else empty,
+        K_inv.new_empty((normals_est.size(0), 3, 3)) if ch else normals_est.new_empty((0,)),
+        h_gt.new_empty((normals_est.size(0),)) if ch else normals_est.new_empty((0,)),
+    )

@@ -410,3 +410,22 @@ def smoothness(disp: Tensor, image: Optional[Tensor] = None, prior_disp: Optiona
     prior_disp = prior_disp.detach() if isinstance(prior_disp, Tensor) else prior_disp
     s, d, _ = torch.ops.articu.smoothness(disp, image, prior_disp, float(edge_scale))
     return s, d
+
+
+def normal_terms(normals_est: Tensor, normals_prior: Optional[Tensor] = None, nc_mask: Optional[Tensor] = None,
+                 depth: Optional[Tensor] = None, K_inv: Optional[Tensor] = None, ground: Optional[Tensor] = None,
+                 h_gt: Optional[Tensor] = None) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Target-view normal consistency and camera height loss per pixel, fused.
+
+    * ``nc = 1 - |a . b|`` with ``a, b`` the unit estimated / prior normals, valid where both
+      are finite and non-zero and ``nc_mask`` (optional, nonzero = use) is set: exactly
+      :func:`articu_ops.pointwise.target_normal_consistency`; on when ``normals_prior`` is given.
+    * ``ch = |h - h_gt|`` with ``h = |D (a . K^-1 p)|``, valid on the ``ground`` pixels with a
+      usable depth and a defined normal: exactly :func:`articu_ops.pointwise.camera_height_loss`;
+      on when ``depth (N,1,H,W)``, ``K_inv (N,3,3)``, ``ground (N,1,H,W)`` and ``h_gt (N,)`` are given.
+
+    Returns ``(nc, nc_valid, ch, ch_valid)``, each ``(N, 1, H, W)`` (loss 0 where invalid),
+    or ``(0,)`` for a term that is off. Gradients reach both normal maps, the depth, ``K_inv``
+    and ``h_gt`` (per-image sums in fixed row order: deterministic).
+    """
+    return torch.ops.articu.normal_terms(normals_est, normals_prior, nc_mask, depth, K_inv, ground, h_gt)

@@ -1,8 +1,8 @@
 """Pointwise geometric terms of the ArticuSurDepth objective (issue 4).
 
 Per-pixel (or per-image) terms that need no warp, written as compositions of torch ops
-and :func:`articu_ops.depth_to_normals`; the two smoothness terms run in the fused
-:func:`articu_ops.smoothness` op:
+and :func:`articu_ops.depth_to_normals`; the two smoothness terms run the fused
+:func:`articu_ops.smoothness` op, target NC and camera height :func:`articu_ops.normal_terms`:
 
 * :func:`pseudo_depth_from_prior` turns the foundation model's relative inverse depth into
   a depth map that gives its surface normals ("pseudo normals");
@@ -36,7 +36,7 @@ from typing import Optional, Sequence, Tuple
 import torch
 from torch import Tensor
 
-from articu_ops.ops import smoothness
+from articu_ops.ops import normal_terms, smoothness
 
 # 15 deg: the rigs' cameras pitch 5 deg down (rigs/*.json), roads add a few degrees of grade
 # and bank, and pseudo normals carry a few degrees of noise plus the tilt of the prior's
@@ -83,17 +83,6 @@ def _check_first(fn: str, name: str, t, channels: int) -> None:
 
 def _usable(depth: Tensor) -> Tensor:
     return torch.isfinite(depth) & (depth > 0)
-
-
-def _unit_or_zero(n: Tensor) -> Tuple[Tensor, Tensor]:
-    """``(n / |n|, ok)``: zero, tiny or non-finite (or overflowing) vectors give 0 and
-    ``ok = False``. The bad vectors are replaced before any differentiable arithmetic, so no
-    NaN reaches autograd; the test runs on ``|n|^2``, much cheaper than ``isfinite(n).all(1)``."""
-    with torch.no_grad():
-        sq = (n * n).sum(1, keepdim=True)
-        ok = torch.isfinite(sq) & (sq > torch.finfo(n.dtype).tiny)
-    n = torch.where(ok, n, 0.0)
-    return n * torch.rsqrt(torch.where(ok, (n * n).sum(1, keepdim=True), 1.0)), ok
 
 
 def _rays(K_inv: Tensor, H: int, W: int) -> Tensor:
@@ -172,14 +161,10 @@ def target_normal_consistency(normals_est: Tensor, normals_prior: Tensor,
     fn = "target_normal_consistency"
     _check_first(fn, "normals_est", normals_est, 3)
     _check_map(fn, "normals_prior", normals_prior, 3, normals_est)
-    a, ok_a = _unit_or_zero(normals_est)
-    b, ok_b = _unit_or_zero(normals_prior)
-    valid = ok_a & ok_b
     if mask is not None:
         _check_map(fn, "mask", mask, 1, normals_est, floating=False)
-        valid = valid & (mask != 0)
-    loss = 1 - (a * b).sum(1, keepdim=True).abs()
-    return torch.where(valid, loss, 0.0), valid
+    loss, valid, _, _ = normal_terms(normals_est, normals_prior, mask)
+    return loss, valid
 
 
 def edge_aware_smoothness(disp: Tensor, image: Tensor) -> Tensor:
@@ -312,14 +297,8 @@ def camera_height_loss(depth: Tensor, K_inv: Tensor, normals_est: Tensor, ground
     _check_map(fn, "normals_est", normals_est, 3, depth)
     _check_map(fn, "ground", ground, 1, depth, floating=False)
     _check(fn, "h_gt", h_gt, [("N", depth.shape[0])], depth)
-    n, ok = _unit_or_zero(normals_est)
-    usable = _usable(depth)
-    d = torch.where(usable, depth, 0.0)
-    H, W = depth.shape[2:]
-    h = (d * (n * _rays(K_inv, H, W)).sum(1, keepdim=True)).abs()
-    valid = (ground != 0) & usable & ok
-    loss = (h - h_gt.view(-1, 1, 1, 1)).abs()
-    return torch.where(valid, loss, 0.0), valid
+    _, _, loss, valid = normal_terms(normals_est, depth=depth, K_inv=K_inv, ground=ground, h_gt=h_gt)
+    return loss, valid
 
 
 # ---- depth-interpolation normal reprojection (GeoSurDepth's spatial NC; the paper's comparison row)

@@ -9,7 +9,7 @@ import torch
 from benchmarks import harness
 
 ALL_OPS = ("depth_to_normals", "reproject", "photometric_loss", "geometric_consistency", "icp", "pointwise",
-           "smoothness")
+           "smoothness", "normal_terms")
 BUDGETS = {  # (device, quick) -> per-(impl, pass) timing budget
     ("cpu", False): harness.Budget(warmup=1, min_repeats=5, max_repeats=50, seconds=1.5),
     ("cpu", True): harness.Budget(warmup=1, min_repeats=3, max_repeats=10, seconds=0.2),
