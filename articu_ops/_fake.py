@@ -145,12 +145,13 @@ def _normal_terms_fake(normals_est, normals_prior=None, nc_mask=None, depth=None
 
 @torch.library.register_fake("articu::_normal_terms_backward")
 def _normal_terms_backward_fake(grad_nc, grad_ch, normals_est, normals_prior, nc_mask, depth, K_inv, ground, h_gt,
-                                need_param_grads):
+                                need_prior_grad, need_param_grads):
     ch = depth is not None
     empty = normals_est.new_empty((0,))
     return (
         torch.empty_like(normals_est, memory_format=torch.contiguous_format),
-        torch.empty_like(normals_est, memory_format=torch.contiguous_format) if normals_prior is not None else empty,
+        (torch.empty_like(normals_est, memory_format=torch.contiguous_format)
+         if normals_prior is not None and need_prior_grad else empty),
         torch.empty_like(depth, memory_format=torch.contiguous_format) if ch else empty,
         K_inv.new_empty((normals_est.size(0), 3, 3)) if ch else normals_est.new_empty((0,)),
         h_gt.new_empty((normals_est.size(0),)) if ch else normals_est.new_empty((0,)),

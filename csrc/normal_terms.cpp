@@ -31,13 +31,13 @@ Outputs call_forward(const at::Tensor& est, const OptTensor& prior, const OptTen
 
 Grads call_backward(const at::Tensor& grad_nc, const at::Tensor& grad_ch, const at::Tensor& est, const OptTensor& prior,
                     const OptTensor& nc_mask, const OptTensor& depth, const OptTensor& K_inv, const OptTensor& ground,
-                    const OptTensor& h_gt, bool need_param_grads) {
+                    const OptTensor& h_gt, bool need_prior_grad, bool need_param_grads) {
   static auto op = c10::Dispatcher::singleton()
                        .findSchemaOrThrow("articu::_normal_terms_backward", "")
                        .typed<Grads(const at::Tensor&, const at::Tensor&, const at::Tensor&, const OptTensor&,
                                     const OptTensor&, const OptTensor&, const OptTensor&, const OptTensor&,
-                                    const OptTensor&, bool)>();
-  return op.call(grad_nc, grad_ch, est, prior, nc_mask, depth, K_inv, ground, h_gt, need_param_grads);
+                                    const OptTensor&, bool, bool)>();
+  return op.call(grad_nc, grad_ch, est, prior, nc_mask, depth, K_inv, ground, h_gt, need_prior_grad, need_param_grads);
 }
 
 class NormalTermsFunction : public torch::autograd::Function<NormalTermsFunction> {
@@ -72,7 +72,7 @@ class NormalTermsFunction : public torch::autograd::Function<NormalTermsFunction
     if (!(needs(0) || needs(1) || needs(3) || need_params)) return out;
     auto upstream = [&](const at::Tensor& g) { return g.defined() ? g : at::empty({0}, est.options()); };
     auto [g_est, g_prior, g_depth, g_K_inv, g_h_gt] = call_backward(
-        upstream(grads[0]), upstream(grads[2]), est, opt[0], opt[1], opt[2], opt[3], opt[4], opt[5], need_params);
+        upstream(grads[0]), upstream(grads[2]), est, opt[0], opt[1], opt[2], opt[3], opt[4], opt[5], needs(1), need_params);
     if (needs(0)) out[0] = g_est;
     if (needs(1)) out[1] = g_prior;
     if (needs(3)) out[3] = g_depth;
@@ -166,9 +166,10 @@ Outputs empty_normal_terms_outputs(const NormalTermsInputs& in) {
   return {map(in.nc, opt), map(in.nc, opt.dtype(at::kBool)), map(in.ch, opt), map(in.ch, opt.dtype(at::kBool))};
 }
 
-std::tuple<at::Tensor, at::Tensor, at::Tensor> empty_normal_terms_grads(const NormalTermsInputs& in) {
+std::tuple<at::Tensor, at::Tensor, at::Tensor> empty_normal_terms_grads(const NormalTermsInputs& in, bool prior) {
   const auto opt = in.est.options();
-  return {at::empty({in.N, 3, in.H, in.W}, opt), in.nc ? at::empty({in.N, 3, in.H, in.W}, opt) : at::empty({0}, opt),
+  return {at::empty({in.N, 3, in.H, in.W}, opt),
+          in.nc && prior ? at::empty({in.N, 3, in.H, in.W}, opt) : at::empty({0}, opt),
           in.ch ? at::empty({in.N, 1, in.H, in.W}, opt) : at::empty({0}, opt)};
 }
 
@@ -195,7 +196,8 @@ TORCH_LIBRARY_FRAGMENT(articu, m) {
       "-> (Tensor nc, Tensor nc_valid, Tensor ch, Tensor ch_valid)");
   m.def(
       "_normal_terms_backward(Tensor grad_nc, Tensor grad_ch, Tensor normals_est, Tensor? normals_prior, "
-      "Tensor? nc_mask, Tensor? depth, Tensor? K_inv, Tensor? ground, Tensor? h_gt, bool need_param_grads) "
+      "Tensor? nc_mask, Tensor? depth, Tensor? K_inv, Tensor? ground, Tensor? h_gt, bool need_prior_grad, "
+      "bool need_param_grads) "
       "-> (Tensor grad_normals_est, Tensor grad_normals_prior, Tensor grad_depth, Tensor grad_K_inv, "
       "Tensor grad_h_gt)");
 }

@@ -126,7 +126,7 @@ def test_opcheck(device):
     grads = (torch.randn(2, 1, 4, 5, device=device), torch.randn(2, 1, 4, 5, device=device))
     for need in (False, True):
         torch.library.opcheck(torch.ops.articu._normal_terms_backward,
-                              (*grads, est, prior, mask, depth, K_inv, ground, h_gt, need))
+                              (*grads, est, prior, mask, depth, K_inv, ground, h_gt, need, need))
 
 
 def test_compile_fullgraph(device):
@@ -217,3 +217,14 @@ def test_cuda_matches_cpu(dtype):
             assert torch.equal(cuda_t.cpu(), cpu_t)
         else:
             torch.testing.assert_close(cuda_t.cpu(), cpu_t, atol=tol, rtol=tol)
+
+
+def test_backward_skips_gradients_nobody_needs(device):
+    est, prior, mask, depth, K_inv, ground, h_gt = inputs(device=device)
+    grads = (torch.randn(2, 1, 6, 7, dtype=est.dtype, device=device),) * 2
+    g_est, g_prior, g_depth, g_K, g_h = torch.ops.articu._normal_terms_backward(
+        *grads, est, prior, mask, depth, K_inv, ground, h_gt, False, False)
+    assert g_prior.numel() == 0 and g_est.shape == est.shape and g_depth.shape == depth.shape
+    assert (g_K == 0).all() and (g_h == 0).all()
+    full = torch.ops.articu._normal_terms_backward(*grads, est, prior, mask, depth, K_inv, ground, h_gt, True, True)
+    assert torch.equal(full[0], g_est) and full[1].shape == prior.shape and full[3].abs().sum() > 0

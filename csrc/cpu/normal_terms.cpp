@@ -67,10 +67,11 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> normal_te
     const at::Tensor& grad_nc, const at::Tensor& grad_ch, const at::Tensor& est_in,
     const std::optional<at::Tensor>& prior_in, const std::optional<at::Tensor>& nc_mask_in,
     const std::optional<at::Tensor>& depth_in, const std::optional<at::Tensor>& K_inv_in,
-    const std::optional<at::Tensor>& ground_in, const std::optional<at::Tensor>& h_gt_in, bool need_param_grads) {
+    const std::optional<at::Tensor>& ground_in, const std::optional<at::Tensor>& h_gt_in, bool need_prior_grad,
+    bool need_param_grads) {
   const auto in = detail::normal_terms_backward_inputs(grad_nc, grad_ch, est_in, prior_in, nc_mask_in, depth_in,
                                                        K_inv_in, ground_in, h_gt_in);
-  auto grads = detail::empty_normal_terms_grads(in);
+  auto grads = detail::empty_normal_terms_grads(in, need_prior_grad);
   at::Tensor &g_est = std::get<0>(grads), &g_prior = std::get<1>(grads), &g_depth = std::get<2>(grads);
   const int64_t N = in.N, H = in.H, W = in.W, plane = H * W;
   RowPartials partials(N, H, kNormalTermsParamGrads, in.est.options(),
@@ -81,7 +82,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> normal_te
       const auto x = data_of<T>(in);
       const T* gnc = in.grad_nc.defined() ? in.grad_nc.data_ptr<T>() : nullptr;
       const T* gch = in.grad_ch.defined() ? in.grad_ch.data_ptr<T>() : nullptr;
-      T *ge = g_est.data_ptr<T>(), *gp = in.nc ? g_prior.data_ptr<T>() : nullptr,
+      T *ge = g_est.data_ptr<T>(), *gp = g_prior.numel() ? g_prior.data_ptr<T>() : nullptr,
         *gd = in.ch ? g_depth.data_ptr<T>() : nullptr;
       T* part = static_cast<T*>(partials.data());
       at::parallel_for(0, N * H, row_grain(W), [&](int64_t begin, int64_t end) {

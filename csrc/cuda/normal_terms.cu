@@ -104,11 +104,12 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> normal_te
     const at::Tensor& grad_nc, const at::Tensor& grad_ch, const at::Tensor& est_in,
     const std::optional<at::Tensor>& prior_in, const std::optional<at::Tensor>& nc_mask_in,
     const std::optional<at::Tensor>& depth_in, const std::optional<at::Tensor>& K_inv_in,
-    const std::optional<at::Tensor>& ground_in, const std::optional<at::Tensor>& h_gt_in, bool need_param_grads) {
+    const std::optional<at::Tensor>& ground_in, const std::optional<at::Tensor>& h_gt_in, bool need_prior_grad,
+    bool need_param_grads) {
   const c10::cuda::CUDAGuard guard(est_in.device());
   const auto in = detail::normal_terms_backward_inputs(grad_nc, grad_ch, est_in, prior_in, nc_mask_in, depth_in,
                                                        K_inv_in, ground_in, h_gt_in);
-  auto grads = detail::empty_normal_terms_grads(in);
+  auto grads = detail::empty_normal_terms_grads(in, need_prior_grad);
   at::Tensor &g_est = std::get<0>(grads), &g_prior = std::get<1>(grads), &g_depth = std::get<2>(grads);
   const int64_t rows = in.N * in.H;
   RowPartials partials(in.N, in.H, kNormalTermsParamGrads, in.est.options(),
@@ -123,7 +124,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> normal_te
             <<<cuda::grid_for_rows(rows), cuda::kThreads, 0, stream>>>(
                 data_of<T>(in), rows, in.grad_nc.defined() ? in.grad_nc.data_ptr<T>() : nullptr,
                 in.grad_ch.defined() ? in.grad_ch.data_ptr<T>() : nullptr, g_est.data_ptr<T>(),
-                in.nc ? g_prior.data_ptr<T>() : nullptr, in.ch ? g_depth.data_ptr<T>() : nullptr, part);
+                g_prior.numel() ? g_prior.data_ptr<T>() : nullptr, in.ch ? g_depth.data_ptr<T>() : nullptr, part);
       };
       if (part) launch(std::true_type{});
       else launch(std::false_type{});

@@ -40,8 +40,9 @@ NormalTermsInputs normal_terms_backward_inputs(
     const std::optional<at::Tensor>& ground, const std::optional<at::Tensor>& h_gt);
 // Uninitialised outputs (nc, nc_valid, ch, ch_valid) of `in`.
 std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> empty_normal_terms_outputs(const NormalTermsInputs& in);
-// (grad_normals_est, grad_normals_prior, grad_depth) of `in`, the unused ones (0,).
-std::tuple<at::Tensor, at::Tensor, at::Tensor> empty_normal_terms_grads(const NormalTermsInputs& in);
+// (grad_normals_est, grad_normals_prior, grad_depth) of `in`, the unused ones (0,);
+// grad_normals_prior only with `prior`.
+std::tuple<at::Tensor, at::Tensor, at::Tensor> empty_normal_terms_grads(const NormalTermsInputs& in, bool prior);
 // (B, 10) row-summed parameter totals -> (grad_K_inv (B,3,3), grad_h_gt (B,)).
 std::tuple<at::Tensor, at::Tensor> split_normal_terms_param_grads(const at::Tensor& totals, bool ch);
 }  // namespace detail
