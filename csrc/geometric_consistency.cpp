@@ -209,7 +209,9 @@ at::Tensor consistency_scatter_bound(const ConsistencyInputs& in) {
     const auto K_inv = std::get<0>(at::linalg_inv_ex(in.K_src.to(at::kDouble)));
     bound = at::linalg_vector_norm(K_inv.matmul(corners), 2, at::IntArrayRef{1}, false, at::kDouble).max();
   } else {
-    bound = 2 * at::linalg_vector_norm(in.target_normals, 2, at::IntArrayRef{1}, false, at::kDouble).max().clamp_min(1.0);
+    // max |N_t| as the root of the largest squared norm: linalg_vector_norm over dim 1
+    // costs ~20x more on the CPU (28 ms at 10x3x96x160, a third of the SNC backward).
+    bound = 2 * in.target_normals.to(at::kDouble).square().sum(1).amax().sqrt().clamp_min(1.0);
   }
   // The factor 2 covers the MVRC rows (two sampled sides); no copy of grad_loss is made.
   return 2 * bound * at::linalg_vector_norm(in.grad_loss, 1, std::nullopt, false, at::kDouble);

@@ -1,15 +1,20 @@
 // CPU kernels of articu::geometric_consistency: pixels of a group (forward) or of a
 // target tile (backward) spread with at::parallel_for. The source field's scattered
-// gradient always accumulates in fixed point (int64 atomics): deterministic for any
-// thread count.
+// gradient always accumulates in fixed point (int64) in buffers private to each
+// worker, summed at the end: deterministic for any thread count.
 #include "articu/consistency_host.h"
 #include "articu/geometric_consistency.h"
 #include "articu/ops.h"
 
 #include <ATen/Dispatch.h>
 #include <ATen/Parallel.h>
+#if defined(__SSE2__)
+#include <emmintrin.h>
+#endif
+#include <ATen/ops/zeros.h>
 #include <torch/library.h>
 
+#include <algorithm>
 #include <cmath>
 #include <vector>
 
@@ -20,6 +25,7 @@ namespace cs = consistency;
 namespace ph = photometric;
 
 constexpr int64_t kTile = 4096;  // pixels per backward task
+constexpr int64_t kScatterBudget = int64_t(256) << 20;  // bytes of private fixed-point buffers
 
 struct CpuExec {
   template <typename F>
@@ -36,15 +42,51 @@ struct CpuPoseReduce {
   }
 };
 
+// The per-pixel maths inlined whole into the pixel loops: GCC otherwise keeps
+// sample_context / matvec3 as calls and passes their structs through memory.
+#define ARTICU_CPU_FLATTEN __attribute__((flatten))
+
+template <typename scalar_t>
+ARTICU_CPU_FLATTEN void forward_range(const cs::Data<scalar_t>& data, const ph::Plan& plan, int64_t pixels,
+                                      int64_t begin, int64_t end, scalar_t* loss, bool* valid, int* selection) {
+  for (int64_t task = begin; task < end; ++task)
+    cs::forward_pixel<scalar_t, scalar_t>(data, plan, static_cast<int>(task / pixels), task % pixels, loss, valid,
+                                          selection);
+}
+
+// Nearest integer (ties to even, the default rounding mode), as llrint but inlined.
+inline int64_t round_to_int64(double x) {
+#if defined(__SSE2__)
+  return _mm_cvtsd_si64(_mm_set_sd(x));
+#else
+  return std::llrint(x);
+#endif
+}
+
+// Fixed-point scatter into a buffer private to one worker: plain adds, no atomics.
+// Integer sums do not depend on their order, so the workers' buffers summed in any
+// order give the same bits for every thread count.
 struct FixedPointScatter {
   int64_t* out;
   double scale;
   template <typename T>
   void operator()(long idx, T value) const {
-    if (out) __atomic_fetch_add(out + idx, static_cast<int64_t>(std::llrint(static_cast<double>(value) * scale)),
-                                __ATOMIC_RELAXED);
+    if (out) out[idx] += round_to_int64(static_cast<double>(value) * scale);
   }
 };
+
+// One target tile of the backward.
+template <typename scalar_t, typename Scatter>
+ARTICU_CPU_FLATTEN void backward_task(const Scatter& scatter, const cs::Data<scalar_t>& data, const ph::Plan& plan,
+                                      int64_t pixels, int64_t tiles, int64_t task, const scalar_t* grad_loss,
+                                      const int* selection, scalar_t* depth_tile, scalar_t* field_tile,
+                                      scalar_t* grad_depth, scalar_t* grad_normals, scalar_t* pose_partials) {
+  const int64_t tile = task % tiles, p0 = tile * kTile;
+  const int count = static_cast<int>(std::min<int64_t>(kTile, pixels - p0));
+  cs::backward_tile<scalar_t, scalar_t>(CpuExec{}, CpuPoseReduce{}, scatter, data, plan, static_cast<int>(task / tiles),
+                                        p0, count, static_cast<int>(tile), static_cast<int>(tiles), grad_loss,
+                                        selection, depth_tile, field_tile, grad_depth, grad_normals, pose_partials);
+}
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> geometric_consistency_cpu(
     int64_t kind, const at::Tensor& target_depth, const std::optional<at::Tensor>& target_normals,
@@ -64,9 +106,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> geometric_consistency_cpu(
     bool* valid_ptr = valid.data_ptr<bool>();
     int* sel_ptr = selection.data_ptr<int>();
     at::parallel_for(0, in.plan.G * pixels, 1024, [&](int64_t begin, int64_t end) {
-      for (int64_t task = begin; task < end; ++task)
-        cs::forward_pixel<scalar_t, scalar_t>(data, plan, static_cast<int>(task / pixels), task % pixels, loss_ptr,
-                                              valid_ptr, sel_ptr);
+      forward_range(data, plan, pixels, begin, end, loss_ptr, valid_ptr, sel_ptr);
     });
   });
   return {loss, valid, selection};
@@ -84,10 +124,20 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> geometric_consistency
   const int64_t pixels = in.H * in.W, tiles = (pixels + kTile - 1) / kTile;
   detail::ConsistencyGrads grads(in, tiles, normals_grad, source_grad, /*fixed_point=*/true);
   const auto scale = detail::fixed_point_scale(detail::consistency_scatter_bound(in));
-  if (in.N * pixels > 0 && in.plan.C > 0) {
+  const int64_t tasks = in.N * tiles;
+  if (tasks > 0 && in.plan.C > 0) {
     const auto plan = detail::plan_view(in.plan);
-    const FixedPointScatter scatter{source_grad ? grads.source_fixed.data_ptr<int64_t>() : nullptr,
-                                    scale.item<double>()};
+    // One fixed-point buffer per worker (at most kScatterBudget bytes in all); worker b
+    // takes the tasks b, b + workers, ...
+    const int64_t field_bytes = in.source_field.numel() * static_cast<int64_t>(sizeof(int64_t));
+    const int64_t workers = std::max<int64_t>(
+        1, std::min<int64_t>({at::get_num_threads(), tasks, source_grad ? kScatterBudget / std::max<int64_t>(field_bytes, 1) : tasks}));
+    at::Tensor private_fixed;
+    if (source_grad)
+      private_fixed = workers > 1 ? at::zeros({workers, in.source_field.numel()}, grads.source_fixed.options())
+                                  : grads.source_fixed.view({1, -1});
+    int64_t* fixed_base = source_grad ? private_fixed.data_ptr<int64_t>() : nullptr;
+    const double fixed_scale = scale.item<double>();
     AT_DISPATCH_FLOATING_TYPES(in.target_depth.scalar_type(), "geometric_consistency_backward_cpu", [&] {
       const auto data = detail::consistency_data<scalar_t>(in);
       const scalar_t* g = in.grad_loss.data_ptr<scalar_t>();
@@ -95,18 +145,17 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> geometric_consistency
       scalar_t* gd = grads.depth.data_ptr<scalar_t>();
       scalar_t* gn = grads.normals.numel() ? grads.normals.data_ptr<scalar_t>() : nullptr;
       scalar_t* part = grads.partials.data_ptr<scalar_t>();
-      at::parallel_for(0, in.N * tiles, 1, [&](int64_t begin, int64_t end) {
+      at::parallel_for(0, workers, 1, [&](int64_t begin, int64_t end) {
         std::vector<scalar_t> depth_tile(kTile), field_tile(3 * kTile);
-        for (int64_t task = begin; task < end; ++task) {
-          const int64_t tile = task % tiles, p0 = tile * kTile;
-          const int count = static_cast<int>(std::min<int64_t>(kTile, pixels - p0));
-          cs::backward_tile<scalar_t, scalar_t>(CpuExec{}, CpuPoseReduce{}, scatter, data, plan,
-                                                static_cast<int>(task / tiles), p0, count, static_cast<int>(tile),
-                                                static_cast<int>(tiles), g, sel, depth_tile.data(), field_tile.data(),
-                                                gd, gn, part);
+        for (int64_t b = begin; b < end; ++b) {
+          const FixedPointScatter scatter{source_grad ? fixed_base + b * in.source_field.numel() : nullptr, fixed_scale};
+          for (int64_t task = b; task < tasks; task += workers)
+            backward_task(scatter, data, plan, pixels, tiles, task, g, sel, depth_tile.data(), field_tile.data(), gd,
+                          gn, part);
         }
       });
     });
+    if (source_grad && workers > 1) grads.source_fixed = private_fixed.sum(0).view(in.source_field.sizes());
   }
   return grads.finish(scale);
 }
