@@ -24,7 +24,8 @@ namespace {
 namespace cs = consistency;
 namespace ph = photometric;
 
-constexpr int64_t kTile = 4096;  // pixels per backward task
+constexpr int64_t kTile = 4096;          // pixels per backward task
+constexpr int64_t kForwardChunk = 512;   // pixels per forward task
 constexpr int64_t kScatterBudget = int64_t(256) << 20;  // bytes of private fixed-point buffers
 
 struct CpuExec {
@@ -46,12 +47,56 @@ struct CpuPoseReduce {
 // sample_context / matvec3 as calls and passes their structs through memory.
 #define ARTICU_CPU_FLATTEN __attribute__((flatten))
 
+// The context rows of each target (CSR) and each row's slot among its target's rows.
+struct TargetRows {
+  std::vector<int> offsets, rows, slot;
+  int most = 0;  // rows of the busiest target
+  TargetRows(const ph::Plan& plan, int64_t N, int64_t C) : offsets(N + 1, 0), slot(C) {
+    for (int64_t k = 0; k < C; ++k) ++offsets[plan.ctx_target[k] + 1];
+    for (int64_t n = 0; n < N; ++n) {
+      most = std::max(most, offsets[n + 1]);
+      offsets[n + 1] += offsets[n];
+    }
+    rows.resize(C);
+    std::vector<int> fill(offsets.begin(), offsets.end() - 1);
+    for (int64_t k = 0; k < C; ++k) {
+      const int n = plan.ctx_target[k];
+      slot[k] = fill[n] - offsets[n];
+      rows[fill[n]++] = static_cast<int>(k);
+    }
+  }
+};
+
+// Forward of every group of target n at the pixels [begin, end) of n: each context
+// row is sampled once per pixel (MVRC rows reuse the samples of their two rows, which
+// the photometric plan's PNC sets sample again and again otherwise), then each group
+// reduces its candidates exactly as cs::forward_pixel does.
 template <typename scalar_t>
-ARTICU_CPU_FLATTEN void forward_range(const cs::Data<scalar_t>& data, const ph::Plan& plan, int64_t pixels,
-                                      int64_t begin, int64_t end, scalar_t* loss, bool* valid, int* selection) {
-  for (int64_t task = begin; task < end; ++task)
-    cs::forward_pixel<scalar_t, scalar_t>(data, plan, static_cast<int>(task / pixels), task % pixels, loss, valid,
-                                          selection);
+ARTICU_CPU_FLATTEN void forward_target(const cs::Data<scalar_t>& d, const ph::Plan& plan, const TargetRows& tr, int n,
+                                       int64_t begin, int64_t end, cs::Value<scalar_t>* values, scalar_t* loss,
+                                       bool* valid, int* selection) {
+  const int first_row = tr.offsets[n], rows = tr.offsets[n + 1] - first_row;
+  for (int64_t i = begin; i < end; ++i) {
+    const int x = static_cast<int>(i % d.W), y = static_cast<int>(i / d.W);
+    for (int r = 0; r < rows; ++r) {
+      cs::Sample<scalar_t> s;
+      cs::sample_context<scalar_t, scalar_t>(d, plan, tr.rows[first_row + r], x, y, s);
+      values[r] = s.value;
+    }
+    const cs::Value<scalar_t> target = cs::target_value<scalar_t, scalar_t>(d, n, x, y);
+    for (int gi = plan.target_offsets[n]; gi < plan.target_offsets[n + 1]; ++gi) {
+      const int g = plan.target_groups[gi], first = plan.group_offsets[g], last = plan.group_offsets[g + 1];
+      cs::GroupReduction<scalar_t> group(plan.group_reduce[g] == ph::kMin);
+      for (int j = first; j < last; ++j) {
+        const int member = plan.group_members[j];
+        const bool mvrc = member < 0;
+        const cs::Value<scalar_t>& a = values[tr.slot[mvrc ? plan.mvrc_a[-(member + 1)] : member]];
+        const cs::Value<scalar_t>& b = mvrc ? values[tr.slot[plan.mvrc_b[-(member + 1)]]] : target;
+        if (a.valid && b.valid) group.add(cs::pair_error(d.kind, a.v, b.v), j - first);
+      }
+      group.write(d, g, n, i, loss, valid, selection);
+    }
+  }
 }
 
 // Nearest integer (ties to even, the default rounding mode), as llrint but inlined.
@@ -99,14 +144,22 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> geometric_consistency_cpu(
   auto [loss, valid, selection] = detail::empty_consistency_outputs(in);
   if (loss.numel() == 0) return {loss, valid, selection};
   const auto plan = detail::plan_view(in.plan);
+  const TargetRows rows(plan, in.N, in.plan.C);
   const int64_t pixels = in.H * in.W;
   AT_DISPATCH_FLOATING_TYPES(in.target_depth.scalar_type(), "geometric_consistency_cpu", [&] {
     const auto data = detail::consistency_data<scalar_t>(in);
     scalar_t* loss_ptr = loss.data_ptr<scalar_t>();
     bool* valid_ptr = valid.data_ptr<bool>();
     int* sel_ptr = selection.data_ptr<int>();
-    at::parallel_for(0, in.plan.G * pixels, 1024, [&](int64_t begin, int64_t end) {
-      forward_range(data, plan, pixels, begin, end, loss_ptr, valid_ptr, sel_ptr);
+    // Tasks of kForwardChunk pixels of one target.
+    const int64_t chunks = (pixels + kForwardChunk - 1) / kForwardChunk;
+    at::parallel_for(0, in.N * chunks, 1, [&](int64_t begin, int64_t end) {
+      std::vector<cs::Value<scalar_t>> values(std::max(rows.most, 1));
+      for (int64_t task = begin; task < end; ++task) {
+        const int64_t p0 = task % chunks * kForwardChunk;
+        forward_target(data, plan, rows, static_cast<int>(task / chunks), p0, std::min(p0 + kForwardChunk, pixels),
+                       values.data(), loss_ptr, valid_ptr, sel_ptr);
+      }
     });
   });
   return {loss, valid, selection};

@@ -277,33 +277,49 @@ ARTICU_HD bool candidate_error(const Data<scalar_t>& d, const Plan& plan, int me
   return true;
 }
 
-// Forward of group g at pixel index i (y * W + x): loss, valid, selection
-// (min groups: winning member in group order or -1; mean groups: valid count).
-template <typename scalar_t, typename acc_t>
-ARTICU_HD void forward_pixel(const Data<scalar_t>& d, const Plan& plan, int g, long i, scalar_t* loss, bool* valid,
-                             int* selection) {
-  const int x = static_cast<int>(i % d.W), y = static_cast<int>(i / d.W);
-  const int n = plan.group_target[g], first = plan.group_offsets[g], last = plan.group_offsets[g + 1];
-  const bool is_min = plan.group_reduce[g] == kMin;
-  acc_t best = acc_t(INFINITY), sum = 0;
-  int best_member = -1, count = 0;
-  for (int j = first; j < last; ++j) {
-    acc_t e;
-    if (!candidate_error<scalar_t, acc_t>(d, plan, plan.group_members[j], n, x, y, e)) continue;
+// The running min (or mean) of one group's candidates at one pixel, and its outputs:
+// loss, valid, selection (min groups: winning member in group order or -1; mean
+// groups: valid count).
+template <typename acc_t>
+struct GroupReduction {
+  bool is_min;
+  acc_t best, sum;
+  int best_member, count;
+  ARTICU_HD explicit GroupReduction(bool min) : is_min(min), best(acc_t(INFINITY)), sum(0), best_member(-1), count(0) {}
+  // Candidate `member` (its index in the group) with error e.
+  ARTICU_HD void add(acc_t e, int member) {
     if (is_min) {
-      if (e < best) best = e, best_member = j - first;
+      if (e < best) best = e, best_member = member;
     } else {
       sum += e;
       ++count;
     }
   }
-  bool ok = is_min ? best_member >= 0 : count > 0;
-  const long plane = static_cast<long>(d.H) * d.W;
-  if (d.target_mask && d.target_mask[n * plane + i] == 0) ok = false;
-  const long out = g * plane + i;
-  loss[out] = static_cast<scalar_t>(ok ? (is_min ? best : sum / acc_t(count)) : acc_t(0));
-  valid[out] = ok;
-  selection[out] = is_min ? (ok ? best_member : -1) : (ok ? count : 0);
+  template <typename scalar_t>
+  ARTICU_HD void write(const Data<scalar_t>& d, int g, int n, long i, scalar_t* loss, bool* valid,
+                       int* selection) const {
+    bool ok = is_min ? best_member >= 0 : count > 0;
+    const long plane = static_cast<long>(d.H) * d.W;
+    if (d.target_mask && d.target_mask[n * plane + i] == 0) ok = false;
+    const long out = g * plane + i;
+    loss[out] = static_cast<scalar_t>(ok ? (is_min ? best : sum / acc_t(count)) : acc_t(0));
+    valid[out] = ok;
+    selection[out] = is_min ? (ok ? best_member : -1) : (ok ? count : 0);
+  }
+};
+
+// Forward of group g at pixel index i (y * W + x).
+template <typename scalar_t, typename acc_t>
+ARTICU_HD void forward_pixel(const Data<scalar_t>& d, const Plan& plan, int g, long i, scalar_t* loss, bool* valid,
+                             int* selection) {
+  const int x = static_cast<int>(i % d.W), y = static_cast<int>(i / d.W);
+  const int n = plan.group_target[g], first = plan.group_offsets[g], last = plan.group_offsets[g + 1];
+  GroupReduction<acc_t> group(plan.group_reduce[g] == kMin);
+  for (int j = first; j < last; ++j) {
+    acc_t e;
+    if (candidate_error<scalar_t, acc_t>(d, plan, plan.group_members[j], n, x, y, e)) group.add(e, j - first);
+  }
+  group.write(d, g, n, i, loss, valid, selection);
 }
 
 // Backward of every group of target n over the pixels [p0, p0 + count) of one tile
