@@ -104,3 +104,55 @@ def _geometric_consistency_backward_fake(kind, grad_loss, selection, target_dept
         source,
         torch.empty_like(src_T_tgt, memory_format=torch.contiguous_format),
     )
+
+
+@torch.library.register_fake("articu::smoothness")
+def _smoothness_fake(disp, image, prior_disp=None, edge_scale=1.0):
+    op = "articu::smoothness"
+    torch._check(disp.dim() == 4 and disp.size(1) == 1, lambda: f"{op}: 'disp' must be (N, 1, H, W)")
+    torch._check(disp.dtype in (torch.float32, torch.float64), lambda: f"{op}: 'disp' must be float32 or float64")
+    torch._check(image is not None or prior_disp is not None, lambda: f"{op}: give 'image', 'prior_disp' or both")
+    for name, t in (("image", image), ("prior_disp", prior_disp)):
+        if t is not None:
+            torch._check(t.dim() == 4 and t.size(0) == disp.size(0) and t.shape[2:] == disp.shape[2:],
+                         lambda: f"{op}: '{name}' must be (N, C, H, W) like 'disp'")
+            torch._check(t.dtype == disp.dtype, lambda: f"{op}: '{name}' must have the dtype of 'disp'")
+    N = disp.size(0)
+    return (disp.new_empty((N if image is not None else 0,)), disp.new_empty((N if prior_disp is not None else 0,)),
+            disp.new_empty((N, 8)))
+
+
+@torch.library.register_fake("articu::_smoothness_backward")
+def _smoothness_backward_fake(grad_smoothness, grad_dsc, disp, image, prior_disp, stats, edge_scale):
+    return torch.empty_like(disp, memory_format=torch.contiguous_format)
+
+
+@torch.library.register_fake("articu::normal_terms")
+def _normal_terms_fake(normals_est, normals_prior=None, nc_mask=None, depth=None, K_inv=None, ground=None, h_gt=None):
+    op = "articu::normal_terms"
+    torch._check(normals_est.dim() == 4 and normals_est.size(1) == 3, lambda: f"{op}: 'normals_est' must be (N, 3, H, W)")
+    ch = depth is not None and K_inv is not None and ground is not None and h_gt is not None
+    torch._check(normals_prior is not None or ch, lambda: f"{op}: give 'normals_prior', the camera height inputs or both")
+    N, _, H, W = normals_est.shape
+
+    def maps(on):
+        if not on:
+            return normals_est.new_empty((0,)), normals_est.new_empty((0,), dtype=torch.bool)
+        return normals_est.new_empty((N, 1, H, W)), normals_est.new_empty((N, 1, H, W), dtype=torch.bool)
+
+    return (*maps(normals_prior is not None), *maps(ch))
+
+
+@torch.library.register_fake("articu::_normal_terms_backward")
+def _normal_terms_backward_fake(grad_nc, grad_ch, normals_est, normals_prior, nc_mask, depth, K_inv, ground, h_gt,
+                                need_prior_grad, need_param_grads):
+    ch = depth is not None
+    empty = normals_est.new_empty((0,))
+    return (
+        torch.empty_like(normals_est, memory_format=torch.contiguous_format),
+        (torch.empty_like(normals_est, memory_format=torch.contiguous_format)
+         if normals_prior is not None and need_prior_grad else empty),
+        torch.empty_like(depth, memory_format=torch.contiguous_format) if ch else empty,
+        K_inv.new_empty((normals_est.size(0), 3, 3)) if ch else normals_est.new_empty((0,)),
+        h_gt.new_empty((normals_est.size(0),)) if ch else normals_est.new_empty((0,)),
+    )

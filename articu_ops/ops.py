@@ -371,3 +371,61 @@ def estimate_normals(points: Tensor, knn: int = 30, min_eigen_ratio: float = 0.0
     if points.device.type != "cpu":
         raise ValueError(f"estimate_normals runs on the CPU only: argument 'points' is on {points.device}")
     return torch.ops.articu.estimate_normals(points, knn, min_eigen_ratio)
+
+
+def smoothness(disp: Tensor, image: Optional[Tensor] = None, prior_disp: Optional[Tensor] = None,
+               edge_scale: float = 1.0) -> Tuple[Tensor, Tensor]:
+    """Edge-aware smoothness and disparity smoothness consistency (DSC) per image, fused.
+
+    On the mean-normalised disparity ``d = disp / (mean(disp) + 1e-7)`` (mean over the
+    finite pixels, non-finite ones count as 0 and are left out of every pair)::
+
+        smoothness = mean |d_x| exp(-mean_c |I_x|)        + mean |d_y| exp(-mean_c |I_y|)
+        dsc        = mean |d_x| exp(-edge_scale |p_x|)    + mean |d_y| exp(-edge_scale |p_y|)
+
+    with forward differences to the right / lower neighbour, means over the pairs whose
+    pixels are valid (finite disparity, and for DSC finite prior), a non-finite weight
+    counted as an edge (0), and ``p`` the prior standardised by its mean and mean absolute
+    deviation (0 where not finite). These are exactly
+    :func:`articu_ops.pointwise.edge_aware_smoothness` (monodepth2) and
+    :func:`articu_ops.pointwise.disparity_smoothness_consistency`, whose docstrings give the
+    reasons; one call computes both for the same disparity (one read of it).
+
+    Args:
+        disp: ``(N, 1, H, W)`` disparity, float32 or float64 (float16 / bfloat16 run in
+            float32 and are cast back); the only input that receives a gradient.
+        image: ``(N, C, H, W)`` image of the smoothness term, or None to skip it.
+        prior_disp: ``(N, 1, H, W)`` prior disparity of DSC, or None to skip it.
+        edge_scale: sharpness of the prior-edge gate, ``>= 0``.
+
+    Returns:
+        ``(smoothness, dsc)``, each ``(N,)``, or ``(0,)`` for a skipped term. Deterministic
+        (fixed-order reductions on both backends).
+    """
+    if isinstance(disp, Tensor) and disp.dtype in (torch.float16, torch.bfloat16):
+        up = lambda t: None if t is None else t.float()  # noqa: E731
+        s, d = smoothness(disp.float(), up(image), up(prior_disp), edge_scale)
+        return s.to(disp.dtype), d.to(disp.dtype)
+    image = image.detach() if isinstance(image, Tensor) else image
+    prior_disp = prior_disp.detach() if isinstance(prior_disp, Tensor) else prior_disp
+    s, d, _ = torch.ops.articu.smoothness(disp, image, prior_disp, float(edge_scale))
+    return s, d
+
+
+def normal_terms(normals_est: Tensor, normals_prior: Optional[Tensor] = None, nc_mask: Optional[Tensor] = None,
+                 depth: Optional[Tensor] = None, K_inv: Optional[Tensor] = None, ground: Optional[Tensor] = None,
+                 h_gt: Optional[Tensor] = None) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Target-view normal consistency and camera height loss per pixel, fused.
+
+    * ``nc = 1 - |a . b|`` with ``a, b`` the unit estimated / prior normals, valid where both
+      are finite and non-zero and ``nc_mask`` (optional, nonzero = use) is set: exactly
+      :func:`articu_ops.pointwise.target_normal_consistency`; on when ``normals_prior`` is given.
+    * ``ch = |h - h_gt|`` with ``h = |D (a . K^-1 p)|``, valid on the ``ground`` pixels with a
+      usable depth and a defined normal: exactly :func:`articu_ops.pointwise.camera_height_loss`;
+      on when ``depth (N,1,H,W)``, ``K_inv (N,3,3)``, ``ground (N,1,H,W)`` and ``h_gt (N,)`` are given.
+
+    Returns ``(nc, nc_valid, ch, ch_valid)``, each ``(N, 1, H, W)`` (loss 0 where invalid),
+    or ``(0,)`` for a term that is off. Gradients reach both normal maps, the depth, ``K_inv``
+    and ``h_gt`` (per-image sums in fixed row order: deterministic).
+    """
+    return torch.ops.articu.normal_terms(normals_est, normals_prior, nc_mask, depth, K_inv, ground, h_gt)

@@ -1,15 +1,20 @@
 // CPU kernels of articu::geometric_consistency: pixels of a group (forward) or of a
 // target tile (backward) spread with at::parallel_for. The source field's scattered
-// gradient always accumulates in fixed point (int64 atomics): deterministic for any
-// thread count.
+// gradient always accumulates in fixed point (int64) in buffers private to each
+// worker, summed at the end: deterministic for any thread count.
 #include "articu/consistency_host.h"
 #include "articu/geometric_consistency.h"
 #include "articu/ops.h"
 
 #include <ATen/Dispatch.h>
 #include <ATen/Parallel.h>
+#if defined(__SSE2__)
+#include <emmintrin.h>
+#endif
+#include <ATen/ops/zeros.h>
 #include <torch/library.h>
 
+#include <algorithm>
 #include <cmath>
 #include <vector>
 
@@ -19,7 +24,9 @@ namespace {
 namespace cs = consistency;
 namespace ph = photometric;
 
-constexpr int64_t kTile = 4096;  // pixels per backward task
+constexpr int64_t kTile = 4096;          // pixels per backward task
+constexpr int64_t kForwardChunk = 512;   // pixels per forward task
+constexpr int64_t kScatterBudget = int64_t(256) << 20;  // bytes of private fixed-point buffers
 
 struct CpuExec {
   template <typename F>
@@ -36,15 +43,95 @@ struct CpuPoseReduce {
   }
 };
 
+// The per-pixel maths inlined whole into the pixel loops: GCC otherwise keeps
+// sample_context / matvec3 as calls and passes their structs through memory.
+#define ARTICU_CPU_FLATTEN __attribute__((flatten))
+
+// The context rows of each target (CSR) and each row's slot among its target's rows.
+struct TargetRows {
+  std::vector<int> offsets, rows, slot;
+  int most = 0;  // rows of the busiest target
+  TargetRows(const ph::Plan& plan, int64_t N, int64_t C) : offsets(N + 1, 0), slot(C) {
+    for (int64_t k = 0; k < C; ++k) ++offsets[plan.ctx_target[k] + 1];
+    for (int64_t n = 0; n < N; ++n) {
+      most = std::max(most, offsets[n + 1]);
+      offsets[n + 1] += offsets[n];
+    }
+    rows.resize(C);
+    std::vector<int> fill(offsets.begin(), offsets.end() - 1);
+    for (int64_t k = 0; k < C; ++k) {
+      const int n = plan.ctx_target[k];
+      slot[k] = fill[n] - offsets[n];
+      rows[fill[n]++] = static_cast<int>(k);
+    }
+  }
+};
+
+// Forward of every group of target n at the pixels [begin, end) of n: each context
+// row is sampled once per pixel (MVRC rows reuse the samples of their two rows, which
+// the photometric plan's PNC sets sample again and again otherwise), then each group
+// reduces its candidates exactly as cs::forward_pixel does.
+template <typename scalar_t>
+ARTICU_CPU_FLATTEN void forward_target(const cs::Data<scalar_t>& d, const ph::Plan& plan, const TargetRows& tr, int n,
+                                       int64_t begin, int64_t end, cs::Value<scalar_t>* values, scalar_t* loss,
+                                       bool* valid, int* selection) {
+  const int first_row = tr.offsets[n], rows = tr.offsets[n + 1] - first_row;
+  for (int64_t i = begin; i < end; ++i) {
+    const int x = static_cast<int>(i % d.W), y = static_cast<int>(i / d.W);
+    for (int r = 0; r < rows; ++r) {
+      cs::Sample<scalar_t> s;
+      cs::sample_context<scalar_t, scalar_t>(d, plan, tr.rows[first_row + r], x, y, s);
+      values[r] = s.value;
+    }
+    const cs::Value<scalar_t> target = cs::target_value<scalar_t, scalar_t>(d, n, x, y);
+    for (int gi = plan.target_offsets[n]; gi < plan.target_offsets[n + 1]; ++gi) {
+      const int g = plan.target_groups[gi], first = plan.group_offsets[g], last = plan.group_offsets[g + 1];
+      cs::GroupReduction<scalar_t> group(plan.group_reduce[g] == ph::kMin);
+      for (int j = first; j < last; ++j) {
+        const int member = plan.group_members[j];
+        const bool mvrc = member < 0;
+        const cs::Value<scalar_t>& a = values[tr.slot[mvrc ? plan.mvrc_a[-(member + 1)] : member]];
+        const cs::Value<scalar_t>& b = mvrc ? values[tr.slot[plan.mvrc_b[-(member + 1)]]] : target;
+        if (a.valid && b.valid) group.add(cs::pair_error(d.kind, a.v, b.v), j - first);
+      }
+      group.write(d, g, n, i, loss, valid, selection);
+    }
+  }
+}
+
+// Nearest integer (ties to even, the default rounding mode), as llrint but inlined.
+inline int64_t round_to_int64(double x) {
+#if defined(__SSE2__)
+  return _mm_cvtsd_si64(_mm_set_sd(x));
+#else
+  return std::llrint(x);
+#endif
+}
+
+// Fixed-point scatter into a buffer private to one worker: plain adds, no atomics.
+// Integer sums do not depend on their order, so the workers' buffers summed in any
+// order give the same bits for every thread count.
 struct FixedPointScatter {
   int64_t* out;
   double scale;
   template <typename T>
   void operator()(long idx, T value) const {
-    if (out) __atomic_fetch_add(out + idx, static_cast<int64_t>(std::llrint(static_cast<double>(value) * scale)),
-                                __ATOMIC_RELAXED);
+    if (out) out[idx] += round_to_int64(static_cast<double>(value) * scale);
   }
 };
+
+// One target tile of the backward.
+template <typename scalar_t, typename Scatter>
+ARTICU_CPU_FLATTEN void backward_task(const Scatter& scatter, const cs::Data<scalar_t>& data, const ph::Plan& plan,
+                                      int64_t pixels, int64_t tiles, int64_t task, const scalar_t* grad_loss,
+                                      const int* selection, scalar_t* depth_tile, scalar_t* field_tile,
+                                      scalar_t* grad_depth, scalar_t* grad_normals, scalar_t* pose_partials) {
+  const int64_t tile = task % tiles, p0 = tile * kTile;
+  const int count = static_cast<int>(std::min<int64_t>(kTile, pixels - p0));
+  cs::backward_tile<scalar_t, scalar_t>(CpuExec{}, CpuPoseReduce{}, scatter, data, plan, static_cast<int>(task / tiles),
+                                        p0, count, static_cast<int>(tile), static_cast<int>(tiles), grad_loss,
+                                        selection, depth_tile, field_tile, grad_depth, grad_normals, pose_partials);
+}
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> geometric_consistency_cpu(
     int64_t kind, const at::Tensor& target_depth, const std::optional<at::Tensor>& target_normals,
@@ -57,16 +144,22 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> geometric_consistency_cpu(
   auto [loss, valid, selection] = detail::empty_consistency_outputs(in);
   if (loss.numel() == 0) return {loss, valid, selection};
   const auto plan = detail::plan_view(in.plan);
+  const TargetRows rows(plan, in.N, in.plan.C);
   const int64_t pixels = in.H * in.W;
   AT_DISPATCH_FLOATING_TYPES(in.target_depth.scalar_type(), "geometric_consistency_cpu", [&] {
     const auto data = detail::consistency_data<scalar_t>(in);
     scalar_t* loss_ptr = loss.data_ptr<scalar_t>();
     bool* valid_ptr = valid.data_ptr<bool>();
     int* sel_ptr = selection.data_ptr<int>();
-    at::parallel_for(0, in.plan.G * pixels, 1024, [&](int64_t begin, int64_t end) {
-      for (int64_t task = begin; task < end; ++task)
-        cs::forward_pixel<scalar_t, scalar_t>(data, plan, static_cast<int>(task / pixels), task % pixels, loss_ptr,
-                                              valid_ptr, sel_ptr);
+    // Tasks of kForwardChunk pixels of one target.
+    const int64_t chunks = (pixels + kForwardChunk - 1) / kForwardChunk;
+    at::parallel_for(0, in.N * chunks, 1, [&](int64_t begin, int64_t end) {
+      std::vector<cs::Value<scalar_t>> values(std::max(rows.most, 1));
+      for (int64_t task = begin; task < end; ++task) {
+        const int64_t p0 = task % chunks * kForwardChunk;
+        forward_target(data, plan, rows, static_cast<int>(task / chunks), p0, std::min(p0 + kForwardChunk, pixels),
+                       values.data(), loss_ptr, valid_ptr, sel_ptr);
+      }
     });
   });
   return {loss, valid, selection};
@@ -84,10 +177,20 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> geometric_consistency
   const int64_t pixels = in.H * in.W, tiles = (pixels + kTile - 1) / kTile;
   detail::ConsistencyGrads grads(in, tiles, normals_grad, source_grad, /*fixed_point=*/true);
   const auto scale = detail::fixed_point_scale(detail::consistency_scatter_bound(in));
-  if (in.N * pixels > 0 && in.plan.C > 0) {
+  const int64_t tasks = in.N * tiles;
+  if (tasks > 0 && in.plan.C > 0) {
     const auto plan = detail::plan_view(in.plan);
-    const FixedPointScatter scatter{source_grad ? grads.source_fixed.data_ptr<int64_t>() : nullptr,
-                                    scale.item<double>()};
+    // One fixed-point buffer per worker (at most kScatterBudget bytes in all); worker b
+    // takes the tasks b, b + workers, ...
+    const int64_t field_bytes = in.source_field.numel() * static_cast<int64_t>(sizeof(int64_t));
+    const int64_t workers = std::max<int64_t>(
+        1, std::min<int64_t>({at::get_num_threads(), tasks, source_grad ? kScatterBudget / std::max<int64_t>(field_bytes, 1) : tasks}));
+    at::Tensor private_fixed;
+    if (source_grad)
+      private_fixed = workers > 1 ? at::zeros({workers, in.source_field.numel()}, grads.source_fixed.options())
+                                  : grads.source_fixed.view({1, -1});
+    int64_t* fixed_base = source_grad ? private_fixed.data_ptr<int64_t>() : nullptr;
+    const double fixed_scale = scale.item<double>();
     AT_DISPATCH_FLOATING_TYPES(in.target_depth.scalar_type(), "geometric_consistency_backward_cpu", [&] {
       const auto data = detail::consistency_data<scalar_t>(in);
       const scalar_t* g = in.grad_loss.data_ptr<scalar_t>();
@@ -95,18 +198,17 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> geometric_consistency
       scalar_t* gd = grads.depth.data_ptr<scalar_t>();
       scalar_t* gn = grads.normals.numel() ? grads.normals.data_ptr<scalar_t>() : nullptr;
       scalar_t* part = grads.partials.data_ptr<scalar_t>();
-      at::parallel_for(0, in.N * tiles, 1, [&](int64_t begin, int64_t end) {
+      at::parallel_for(0, workers, 1, [&](int64_t begin, int64_t end) {
         std::vector<scalar_t> depth_tile(kTile), field_tile(3 * kTile);
-        for (int64_t task = begin; task < end; ++task) {
-          const int64_t tile = task % tiles, p0 = tile * kTile;
-          const int count = static_cast<int>(std::min<int64_t>(kTile, pixels - p0));
-          cs::backward_tile<scalar_t, scalar_t>(CpuExec{}, CpuPoseReduce{}, scatter, data, plan,
-                                                static_cast<int>(task / tiles), p0, count, static_cast<int>(tile),
-                                                static_cast<int>(tiles), g, sel, depth_tile.data(), field_tile.data(),
-                                                gd, gn, part);
+        for (int64_t b = begin; b < end; ++b) {
+          const FixedPointScatter scatter{source_grad ? fixed_base + b * in.source_field.numel() : nullptr, fixed_scale};
+          for (int64_t task = b; task < tasks; task += workers)
+            backward_task(scatter, data, plan, pixels, tiles, task, g, sel, depth_tile.data(), field_tile.data(), gd,
+                          gn, part);
         }
       });
     });
+    if (source_grad && workers > 1) grads.source_fixed = private_fixed.sum(0).view(in.source_field.sizes());
   }
   return grads.finish(scale);
 }
