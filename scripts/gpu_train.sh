@@ -1,31 +1,34 @@
 #!/usr/bin/env bash
-# GPU measurements of the training driver (issue 7), results under $OUT (default build/gpu_train):
-#   1. seconds per step and peak memory at paper scale (10 cameras, 384x640, full objective),
-#      batch 1 and up to the largest batch that fits, split into networks vs objective,
-#      fp32 and bf16 AMP;
-#   2. the ablation table (train.ablations) on a generated synthetic dataset.
-# Usage: bash scripts/gpu_train.sh [bench|ablations|all]   (default all)
-set -euo pipefail
-ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
-cd "$ROOT"
-. scripts/setup.sh
-OUT="${OUT:-$ROOT/build/gpu_train}"
-mkdir -p "$OUT"
-what="${1:-all}"
-nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$OUT/gpu.txt" 2>&1 || true
-
-if [ "$what" = bench ] || [ "$what" = all ]; then
-  "$VENV_PY" -m train.benchmark --height 384 --width 640 --batches 1,2,4,8,12,16 --steps 5 --warmup 2 \
-      --out "$OUT/bench_fp32" 2>&1 | tee "$OUT/bench_fp32.log"
-  "$VENV_PY" -m train.benchmark --height 384 --width 640 --batches 1,2,4,8,12,16 --steps 5 --warmup 2 --amp \
-      --out "$OUT/bench_amp" 2>&1 | tee "$OUT/bench_amp.log"
-fi
-
-if [ "$what" = ablations ] || [ "$what" = all ]; then
-  # 14 rows x ~60 s: 128x224, 5 sequences x 60 frames (4 train, 1 eval), 300 steps x batch 2, bf16.
-  "$VENV_PY" -m train.ablations --out "$OUT/ablations" --data "$OUT/data_ablation" \
-      --height 128 --width 224 --sequences 5 --frames 60 --steps 300 --batch-size 2 --max-minutes 1.5 \
-      2>&1 | tee "$OUT/ablations.log"
-  cp "$OUT/ablations/ablations.md" "$OUT/ablations.md" 2>/dev/null || true
-fi
-echo "gpu_train: results under $OUT"
+# Second GPU call (after scripts/gpu_validate.sh built the extension on the same machine):
+#   1. the training step at paper scale with bf16 AMP (fp32 is in gpu_validate.sh);
+#   2. the main job's schedule check (train.tune) on GPU;
+#   3. the ablation table (train.ablations) on a generated synthetic dataset.
+# The GPU image has its own torch; nothing is installed. Results: one tarball under $OUT.
+set -uo pipefail
+OUT="${OUT:-build/gpu}"
+RES=build/gpu_train
+rm -rf "$RES"; mkdir -p "$RES" "$OUT"
+PY="${PY:-python3}"
+export PYTHONUNBUFFERED=1 CPATH="$PWD/build/device_include${CPATH:+:$CPATH}"
+export TORCHINDUCTOR_CACHE_DIR="$(mktemp -d)"
+. scripts/gpu_lib.sh
+{
+  nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
+  git log --oneline -1
+  if [ -n "${AMP_BENCH:-}" ]; then
+    step 120 $RES/train-amp.log $PY -m train.benchmark --height 384 --width 640 --batches ${TRAIN_BATCHES:-1,4,8} \
+        --steps 5 --warmup 2 --amp --out $RES/train-amp
+    tail -n 6 $RES/train-amp.log
+  fi
+  if [ -n "${TUNE:-base,chp,chp_x3,chp_x10,chp_x3_spatial_x3,ch_x10}" ]; then
+    step ${TUNE_TIMEOUT:-200} $RES/tune.log $PY -m train.tune --out $RES/tune --data build/data_main --max-minutes 0.5 \
+        --variants ${TUNE:-base,chp,chp_x3,chp_x10,chp_x3_spatial_x3,ch_x10}
+    tail -n 9 $RES/tune.log
+  fi
+  # 14 rows: 128x224, 5 sequences x 60 frames (4 train, 1 eval), 300 steps x batch 2 (capped per row).
+  step ${ABL_TIMEOUT:-400} $RES/ablations.log $PY -m train.ablations --out $RES/ablations --data build/data_ablation \
+      --height 128 --width 224 --sequences 5 --frames 60 --steps 300 --batch-size 2 --max-minutes ${ABL_MINUTES:-0.3}
+  cat $RES/ablations/ablations.md 2>/dev/null | head -n 24
+} 2>&1 | tee "$RES/summary.txt"
+cp "$RES/summary.txt" "$OUT/"
+tar czf "$OUT/results.tgz" -C build gpu_train

@@ -1,33 +1,40 @@
 #!/usr/bin/env bash
-# One GPU call: build, the whole test suite, memcheck of the consistency op, the consistency
-# and pointwise benchmarks (with the deterministic-scatter cost) and the training step at paper
-# scale. Everything lands in one tarball under $OUT (the device tool returns few files).
+# One GPU call: build, the CUDA tests, sanitizers on the newest kernels, the consistency /
+# smoothness / normal-terms / pointwise benchmarks and the training step at paper scale.
+# Everything lands in one tarball under $OUT (the device tool returns few files).
 set -uo pipefail
 OUT="${OUT:-build/gpu}"
 RES=build/gpu_res
 rm -rf "$RES"; mkdir -p "$RES" "$OUT"
 PY="${PY:-python3}"
+. scripts/gpu_lib.sh
 export PYTHONUNBUFFERED=1 MAX_JOBS="$(nproc)" CPATH="$PWD/build/device_include${CPATH:+:$CPATH}"
-t() { local s=$SECONDS; "$@"; echo "   ($((SECONDS - s)) s, exit $?)"; }
+# Custom-op schemas are not part of inductor's cache key: a fresh cache per run.
+export TORCHINDUCTOR_CACHE_DIR="$(mktemp -d)"
 {
   nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
   git log --oneline -1
-  t bash -c "$PY setup.py build_ext --inplace > $RES/build.log 2>&1" || { tail -30 $RES/build.log; }
-  t bash -c "timeout ${PYTEST_TIMEOUT:-300} $PY -m pytest -q -p no:cacheprovider ${PYTEST_FILES:-tests} > $RES/pytest.log 2>&1"
-  tail -n 8 $RES/pytest.log
-  t bash -c "timeout 120 compute-sanitizer --tool memcheck $PY -m pytest -q -p no:cacheprovider tests/test_geometric_consistency.py -k cuda > $RES/memcheck.log 2>&1"
-  grep -E "passed|ERROR SUMMARY" $RES/memcheck.log | tail -n 3
-  if [ -n "${BENCH:-1}" ]; then
-    t bash -c "timeout 90 $PY -m benchmarks.geometric_consistency --device cuda --out $RES > $RES/determinism.log 2>&1"
-    tail -n 8 $RES/determinism.log
-    t bash -c "timeout 150 $PY -m benchmarks.run --device cuda --ops ${BENCH_OPS:-geometric_consistency,pointwise} --out $RES > $RES/bench.log 2>&1"
-    tail -n 30 $RES/bench.log
-  fi
+  step 200 $RES/build.log $PY setup.py build_ext --inplace
+  step 240 $RES/pytest.log $PY -m pytest -q -p no:cacheprovider ${PYTEST_FILES:-tests} -k "${PYTEST_K:-cuda}"
+  tail -n 6 $RES/pytest.log
+  SAN="tests/test_geometric_consistency.py tests/test_smoothness.py tests/test_normal_terms.py"
+  step 120 $RES/memcheck.log compute-sanitizer --tool memcheck $PY -m pytest -q -p no:cacheprovider $SAN -k cuda
+  grep -E "passed|failed|ERROR SUMMARY" $RES/memcheck.log | tail -n 3
+  step 60 $RES/racecheck.log compute-sanitizer --tool racecheck $PY -m pytest -q -p no:cacheprovider \
+      tests/test_smoothness.py tests/test_normal_terms.py -k "cuda and (matches_cpu or deterministic)"
+  grep -E "passed|failed|ERROR SUMMARY|hazard" $RES/racecheck.log | tail -n 3
+  step 150 $RES/bench.log $PY -m benchmarks.run --device cuda --ops ${BENCH_OPS:-geometric_consistency,smoothness,normal_terms,pointwise} --out $RES
+  grep -h "| articu |" $RES/*.md | sed 's/| 10cam-384x640[^|]*//; s/| B10x384x640 //' | cut -c1-170 | tail -n 40
   for mode in ${TRAIN_MODES:-fp32 amp}; do
     amp=""; [ "$mode" = amp ] && amp="--amp"
-    t bash -c "timeout 150 $PY -m train.benchmark --height 384 --width 640 --batches ${TRAIN_BATCHES:-1,2,4,8} --steps 5 --warmup 2 $amp --out $RES/train-$mode > $RES/train-$mode.log 2>&1"
-    tail -n 10 $RES/train-$mode.log
+    step 100 $RES/train-$mode.log $PY -m train.benchmark --height 384 --width 640 --batches ${TRAIN_BATCHES:-1,2,4,8} \
+        --steps 5 --warmup 2 $amp --out $RES/train-$mode
+    tail -n 7 $RES/train-$mode.log
   done
+  if [ -n "${DETERMINISM:-}" ]; then
+    step 90 $RES/determinism.log $PY -m benchmarks.geometric_consistency --device cuda --out $RES
+    tail -n 8 $RES/determinism.log
+  fi
 } 2>&1 | tee "$RES/summary.txt"
 cp "$RES/summary.txt" "$OUT/"
 tar czf "$OUT/results.tgz" -C build gpu_res

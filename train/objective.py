@@ -198,6 +198,8 @@ class Objective:
             raise ValueError(f"objective.snc_mode must be 'direct' or 'depth', got {cfg.snc_mode!r}")
         if cfg.ch_mask not in ("prior", "estimated"):
             raise ValueError(f"objective.ch_mask must be 'prior' or 'estimated', got {cfg.ch_mask!r}")
+        if cfg.ch_normals not in ("prior", "estimated"):
+            raise ValueError(f"objective.ch_normals must be 'prior' or 'estimated', got {cfg.ch_normals!r}")
         self.weights = {k: float(v) for k, v in cfg.term_weights().items() if v != 0}
         self.dropped: Dict[str, str] = {}
         for name in list(self.weights):
@@ -329,7 +331,8 @@ class Objective:
             if tmask is not None:
                 ground = ground & (tmask != 0)
             h = batch["camera_height"].float().flatten(0, 1)
-            loss, valid = self.ops["camera_height_loss"](D0, K_inv, normals, ground, h)
+            n_h = normals if self.cfg.ch_normals == "estimated" else prior_normals_t
+            loss, valid = self.ops["camera_height_loss"](D0, K_inv, n_h, ground, h)
             terms["ch"] = articu_ops.masked_mean(loss, valid, torch.arange(nT, device=loss.device), nT)
             aux["ground"] = ground
 

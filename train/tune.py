@@ -30,6 +30,11 @@ VARIANTS = {
     "spatial_x3_ch_x3": ["objective.w_photo_wv_s=0.1", "objective.w_photo_cv_s=0.1", "objective.w_ch=0.03"],
     "lr_1e-4": ["train.lr=1e-4"],
     "sdc_x10": ["objective.w_sdc=0.01"],
+    "chp": ["objective.ch_normals=prior"],
+    "chp_x3": ["objective.ch_normals=prior", "objective.w_ch=0.03"],
+    "chp_x10": ["objective.ch_normals=prior", "objective.w_ch=0.1"],
+    "chp_x3_spatial_x3": ["objective.ch_normals=prior", "objective.w_ch=0.03", "objective.w_photo_wv_s=0.1",
+                          "objective.w_photo_cv_s=0.1"],
 }
 
 

@@ -20,7 +20,10 @@ inline void check_arg(const char* op, const char* name, const at::Tensor& t,
   bool ok = t.dim() == static_cast<int64_t>(shape.size());
   if (ok) {
     int64_t i = 0;
-    for (int64_t s : shape) ok = ok && (s < 0 || t.size(i++) == s);
+    for (int64_t s : shape) {   // s < 0: any size; the index advances either way
+      ok = ok && (s < 0 || t.size(i) == s);
+      ++i;
+    }
   }
   TORCH_CHECK(ok, op, ": argument '", name, "' must have shape ", shape_names, ", got ", t.sizes());
   TORCH_CHECK(t.scalar_type() == like.scalar_type(), op, ": argument '", name, "' must have dtype ",
