@@ -1,8 +1,19 @@
+import glob
+import hashlib
 import os
 import sys
+import tempfile
 
-import pytest
-import torch
+# Inductor's on-disk cache does not key on custom-op schemas: a cache filled by an older
+# build of the extension replays calls with the old arguments. Key the cache on the
+# extension binary itself (unless the caller chose a cache folder).
+if "TORCHINDUCTOR_CACHE_DIR" not in os.environ:
+    _so = sorted(glob.glob(os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "articu_ops", "_C*.so")))
+    _key = hashlib.sha1(open(_so[0], "rb").read()).hexdigest()[:16] if _so else "none"
+    os.environ["TORCHINDUCTOR_CACHE_DIR"] = os.path.join(tempfile.gettempdir(), f"articu_inductor_{_key}")
+
+import pytest  # noqa: E402
+import torch  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
