@@ -260,8 +260,12 @@ def test_cuda_float_atomics_path_agrees(kind):
     w = torch.randn(args["groups"].shape[0], 1, 32, 40, device="cuda", dtype=torch.float64)
     det = grads(kind, articu_ops, {**args, "deterministic": True}, w)
     fast = grads(kind, articu_ops, args, w)
-    with torch.use_deterministic_algorithms(True):   # takes the fixed-point path by itself
+    was = torch.are_deterministic_algorithms_enabled()
+    torch.use_deterministic_algorithms(True)   # takes the fixed-point path by itself (not a context manager)
+    try:
         forced = grads(kind, articu_ops, args, w)
+    finally:
+        torch.use_deterministic_algorithms(was)
     for a, b in zip(det, forced):
         assert torch.equal(a, b)
     for a, b in zip(det, fast):
