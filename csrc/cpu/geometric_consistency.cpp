@@ -47,6 +47,17 @@ struct CpuPoseReduce {
 // sample_context / matvec3 as calls and passes their structs through memory.
 #define ARTICU_CPU_FLATTEN __attribute__((flatten))
 
+// Without MVRC rows every row is a candidate of one group only: the forward runs
+// group by group (one source image and one row's constants at a time), which
+// measured 5-20% faster than sampling every row per pixel (forward_target).
+template <typename scalar_t>
+ARTICU_CPU_FLATTEN void forward_groups(const cs::Data<scalar_t>& data, const ph::Plan& plan, int64_t pixels,
+                                      int64_t begin, int64_t end, scalar_t* loss, bool* valid, int* selection) {
+  for (int64_t task = begin; task < end; ++task)
+    cs::forward_pixel<scalar_t, scalar_t>(data, plan, static_cast<int>(task / pixels), task % pixels, loss, valid,
+                                          selection);
+}
+
 // The context rows of each target (CSR) and each row's slot among its target's rows.
 struct TargetRows {
   std::vector<int> offsets, rows, slot;
@@ -67,10 +78,11 @@ struct TargetRows {
   }
 };
 
-// Forward of every group of target n at the pixels [begin, end) of n: each context
-// row is sampled once per pixel (MVRC rows reuse the samples of their two rows, which
-// the photometric plan's PNC sets sample again and again otherwise), then each group
-// reduces its candidates exactly as cs::forward_pixel does.
+// With MVRC rows: the forward of every group of target n at the pixels [begin, end)
+// of n. Each context row is sampled once per pixel (an MVRC row reuses the samples of
+// its two rows, which forward_groups samples again for it: 328 samples per pixel
+// instead of 152 in the paper's PNC set, ~2x the time), then each group reduces its
+// candidates exactly as cs::forward_pixel does.
 template <typename scalar_t>
 ARTICU_CPU_FLATTEN void forward_target(const cs::Data<scalar_t>& d, const ph::Plan& plan, const TargetRows& tr, int n,
                                        int64_t begin, int64_t end, cs::Value<scalar_t>* values, scalar_t* loss,
@@ -120,17 +132,112 @@ struct FixedPointScatter {
   }
 };
 
-// One target tile of the backward.
+// Without MVRC rows: the shared backward tile (cs::backward_tile), member by member
+// over the tile's pixels.
 template <typename scalar_t, typename Scatter>
-ARTICU_CPU_FLATTEN void backward_task(const Scatter& scatter, const cs::Data<scalar_t>& data, const ph::Plan& plan,
-                                      int64_t pixels, int64_t tiles, int64_t task, const scalar_t* grad_loss,
-                                      const int* selection, scalar_t* depth_tile, scalar_t* field_tile,
+ARTICU_CPU_FLATTEN void backward_members(const Scatter& scatter, const cs::Data<scalar_t>& data, const ph::Plan& plan,
+                                         int n, int64_t p0, int64_t count, int tile, int num_tiles,
+                                         const scalar_t* grad_loss, const int* selection, scalar_t* depth_tile,
+                                         scalar_t* field_tile, scalar_t* grad_depth, scalar_t* grad_normals,
+                                         scalar_t* pose_partials) {
+  cs::backward_tile<scalar_t, scalar_t>(CpuExec{}, CpuPoseReduce{}, scatter, data, plan, n, p0, static_cast<int>(count),
+                                        tile, num_tiles, grad_loss, selection, depth_tile, field_tile, grad_depth,
+                                        grad_normals, pose_partials);
+}
+
+// Per-worker scratch of the backward: one cached sample, its summed value gradient
+// and its pose gradient over the tile per context row of the target.
+template <typename scalar_t>
+struct BackwardScratch {
+  std::vector<cs::Sample<scalar_t>> samples;
+  std::vector<Vec3<scalar_t>> grads;
+  std::vector<scalar_t> pose;
+  std::vector<char> sampled;
+  explicit BackwardScratch(int rows) : samples(rows), grads(rows), pose(rows * ph::kPoseGrads), sampled(rows) {}
+};
+
+// With MVRC rows: the backward of every group of target n over one tile of pixels
+// [p0, p0 + count), pixel by pixel. Each context row needed by a selected candidate
+// is sampled once, the candidates' value gradients are summed per row
+// (sample_backward is linear in them) and chained once per row: 10-25% faster than
+// backward_members on the PNC set, 10-15% slower without MVRC rows. dL/dT of row k over the tile goes to
+// pose_partials[(k * num_tiles + tile) * 12] (fixed order: deterministic, and the
+// same for every thread count); the source field receives scatter(index, value).
+template <typename scalar_t, typename Scatter>
+ARTICU_CPU_FLATTEN void backward_pixels(const Scatter& scatter, const cs::Data<scalar_t>& d, const ph::Plan& plan,
+                                      const TargetRows& tr, int n, int64_t p0, int64_t count, int tile, int num_tiles,
+                                      const scalar_t* grad_loss, const int* selection, BackwardScratch<scalar_t>& sc,
                                       scalar_t* grad_depth, scalar_t* grad_normals, scalar_t* pose_partials) {
-  const int64_t tile = task % tiles, p0 = tile * kTile;
-  const int count = static_cast<int>(std::min<int64_t>(kTile, pixels - p0));
-  cs::backward_tile<scalar_t, scalar_t>(CpuExec{}, CpuPoseReduce{}, scatter, data, plan, static_cast<int>(task / tiles),
-                                        p0, count, static_cast<int>(tile), static_cast<int>(tiles), grad_loss,
-                                        selection, depth_tile, field_tile, grad_depth, grad_normals, pose_partials);
+  const int64_t plane = static_cast<int64_t>(d.H) * d.W;
+  const int first_row = tr.offsets[n], rows = tr.offsets[n + 1] - first_row;
+  std::fill(sc.pose.begin(), sc.pose.begin() + rows * ph::kPoseGrads, scalar_t(0));
+  for (int64_t pix = p0; pix < p0 + count; ++pix) {
+    const int x = static_cast<int>(pix % d.W), y = static_cast<int>(pix / d.W);
+    std::fill(sc.sampled.begin(), sc.sampled.begin() + rows, 0);
+    auto sample = [&](int k) -> const cs::Sample<scalar_t>& {
+      const int r = tr.slot[k];
+      if (!sc.sampled[r]) {
+        cs::sample_context<scalar_t, scalar_t>(d, plan, k, x, y, sc.samples[r]);
+        sc.grads[r] = {0, 0, 0};
+        sc.sampled[r] = 1;
+      }
+      return sc.samples[r];
+    };
+    bool have_target = false;
+    cs::Value<scalar_t> target;
+    Vec3<scalar_t> grad_target{0, 0, 0};  // dL/d(the target's own value)
+    for (int gi = plan.target_offsets[n]; gi < plan.target_offsets[n + 1]; ++gi) {
+      const int g = plan.target_groups[gi];
+      const bool is_min = plan.group_reduce[g] == ph::kMin;
+      const int64_t out = g * plane + pix;
+      const int sel = selection[out];
+      const scalar_t up = grad_loss[out];
+      if (up == scalar_t(0) || (is_min ? sel < 0 : sel <= 0)) continue;
+      const int first = plan.group_offsets[g];
+      const int begin = is_min ? first + sel : first, end = is_min ? begin + 1 : plan.group_offsets[g + 1];
+      const scalar_t G = is_min ? up : up / scalar_t(sel);
+      for (int j = begin; j < end; ++j) {
+        const int member = plan.group_members[j];
+        const int ctx_a = member >= 0 ? member : plan.mvrc_a[-(member + 1)];
+        const int ctx_b = member >= 0 ? -1 : plan.mvrc_b[-(member + 1)];
+        const cs::Sample<scalar_t>& a = sample(ctx_a);
+        cs::Value<scalar_t> b;
+        if (ctx_b >= 0) {
+          b = sample(ctx_b).value;
+        } else {
+          if (!have_target) target = cs::target_value<scalar_t, scalar_t>(d, n, x, y), have_target = true;
+          b = target;
+        }
+        if (!a.value.valid || !b.valid) continue;  // mean groups: this candidate did not count
+        Vec3<scalar_t> ga, gb;
+        cs::pair_error_vjp(d.kind, a.value.v, b.v, G, ga, gb);
+        sc.grads[tr.slot[ctx_a]] = sc.grads[tr.slot[ctx_a]] + ga;
+        if (ctx_b >= 0)
+          sc.grads[tr.slot[ctx_b]] = sc.grads[tr.slot[ctx_b]] + gb;
+        else
+          grad_target = grad_target + gb;
+      }
+    }
+    scalar_t gd = d.kind == cs::kDepth ? grad_target.x : scalar_t(0);  // the target depth compared directly
+    for (int r = 0; r < rows; ++r) {
+      if (!sc.sampled[r]) continue;
+      // A local accumulator (no aliasing with the cached sample) added to the row's tile sum.
+      scalar_t pose[ph::kPoseGrads] = {};
+      gd += cs::sample_backward<scalar_t, scalar_t>(d, plan, tr.rows[first_row + r], x, y, sc.samples[r], sc.grads[r],
+                                                    pose, scatter);
+      for (int q = 0; q < ph::kPoseGrads; ++q) sc.pose[r * ph::kPoseGrads + q] += pose[q];
+    }
+    grad_depth[n * plane + pix] = gd;
+    if (grad_normals && d.kind == cs::kNormal) {
+      grad_normals[(n * 3 + 0) * plane + pix] = grad_target.x;
+      grad_normals[(n * 3 + 1) * plane + pix] = grad_target.y;
+      grad_normals[(n * 3 + 2) * plane + pix] = grad_target.z;
+    }
+  }
+  for (int r = 0; r < rows; ++r) {
+    scalar_t* out = pose_partials + (static_cast<int64_t>(tr.rows[first_row + r]) * num_tiles + tile) * ph::kPoseGrads;
+    for (int q = 0; q < ph::kPoseGrads; ++q) out[q] += sc.pose[r * ph::kPoseGrads + q];
+  }
 }
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> geometric_consistency_cpu(
@@ -151,6 +258,12 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> geometric_consistency_cpu(
     scalar_t* loss_ptr = loss.data_ptr<scalar_t>();
     bool* valid_ptr = valid.data_ptr<bool>();
     int* sel_ptr = selection.data_ptr<int>();
+    if (in.plan.R == 0) {
+      at::parallel_for(0, in.plan.G * pixels, 1024, [&](int64_t begin, int64_t end) {
+        forward_groups(data, plan, pixels, begin, end, loss_ptr, valid_ptr, sel_ptr);
+      });
+      return;
+    }
     // Tasks of kForwardChunk pixels of one target.
     const int64_t chunks = (pixels + kForwardChunk - 1) / kForwardChunk;
     at::parallel_for(0, in.N * chunks, 1, [&](int64_t begin, int64_t end) {
@@ -180,6 +293,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> geometric_consistency
   const int64_t tasks = in.N * tiles;
   if (tasks > 0 && in.plan.C > 0) {
     const auto plan = detail::plan_view(in.plan);
+    const TargetRows rows(plan, in.N, in.plan.C);
     // One fixed-point buffer per worker (at most kScatterBudget bytes in all); worker b
     // takes the tasks b, b + workers, ...
     const int64_t field_bytes = in.source_field.numel() * static_cast<int64_t>(sizeof(int64_t));
@@ -199,12 +313,21 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> geometric_consistency
       scalar_t* gn = grads.normals.numel() ? grads.normals.data_ptr<scalar_t>() : nullptr;
       scalar_t* part = grads.partials.data_ptr<scalar_t>();
       at::parallel_for(0, workers, 1, [&](int64_t begin, int64_t end) {
-        std::vector<scalar_t> depth_tile(kTile), field_tile(3 * kTile);
+        const bool by_pixel = in.plan.R > 0;
+        BackwardScratch<scalar_t> scratch(by_pixel ? std::max(rows.most, 1) : 0);
+        std::vector<scalar_t> depth_tile(by_pixel ? 0 : kTile), field_tile(by_pixel ? 0 : 3 * kTile);
         for (int64_t b = begin; b < end; ++b) {
           const FixedPointScatter scatter{source_grad ? fixed_base + b * in.source_field.numel() : nullptr, fixed_scale};
-          for (int64_t task = b; task < tasks; task += workers)
-            backward_task(scatter, data, plan, pixels, tiles, task, g, sel, depth_tile.data(), field_tile.data(), gd,
-                          gn, part);
+          for (int64_t task = b; task < tasks; task += workers) {
+            const int64_t tile = task % tiles, p0 = tile * kTile, count = std::min<int64_t>(kTile, pixels - p0);
+            const int n = static_cast<int>(task / tiles);
+            if (by_pixel)
+              backward_pixels(scatter, data, plan, rows, n, p0, count, static_cast<int>(tile), static_cast<int>(tiles),
+                              g, sel, scratch, gd, gn, part);
+            else
+              backward_members(scatter, data, plan, n, p0, count, static_cast<int>(tile), static_cast<int>(tiles), g,
+                               sel, depth_tile.data(), field_tile.data(), gd, gn, part);
+          }
         }
       });
     });
