@@ -245,12 +245,15 @@ def icp_point_to_plane(
     trim_fraction: float = 0.0,
     normal_knn: int = 30,
     target_normals: Optional[Tensor] = None,
+    max_plane_rms: float = 0.002,
+    plane_rms_factor: float = 2.0,
 ) -> IcpResult:
     """Rigid registration of two point clouds by point-to-plane ICP (CPU only).
 
     Finds ``target_T_source`` minimising ``sum_k w_k (n_k . (T s_k - q_k))^2`` over the source
     points ``s_k`` whose nearest target point ``q_k`` (KD-tree, nanoflann) lies within
-    ``max_correspondence_distance``; ``n_k`` is the target normal at ``q_k``. Each iteration
+    ``max_correspondence_distance``; ``n_k`` is the target normal at ``q_k`` (a zero normal,
+    where no plane is defined, makes the match count for fitness but constrain nothing). Each iteration
     re-matches, solves the linearised 6-DoF normal equations (rotation vector + translation,
     applied on the left) and stops after ``max_iterations`` or once fitness and inlier RMSE
     change by less than ``relative_fitness`` / ``relative_rmse`` (Open3D's criteria).
@@ -272,12 +275,30 @@ def icp_point_to_plane(
         target_normals: ``(M, 3)`` normals of ``target``; estimated from the ``normal_knn``
             nearest neighbours' covariance when omitted (30 by default: on sparse 32-beam
             rings 20 neighbours often lie along one ring and give noisy normals).
+        max_plane_rms, plane_rms_factor: the plane test of the estimated normals (only
+            used when ``target_normals`` is omitted; see :func:`estimate_normals`): a target
+            point whose neighbourhood lies farther from its fitted plane (RMS) than
+            ``max(max_plane_rms, plane_rms_factor * median over the cloud)`` gets no normal.
+            Default on (2 mm, 2x): see "Edges and corners" below. ``0, 0`` turns it off.
 
+    Edges and corners: two LiDARs sample the same surfaces at different points, so a source
+    point near an edge often matches a target point whose neighbourhood straddles two faces
+    (or a pole's curve, or the foot of a wall), and that blended normal belongs to neither
+    face: its residual is not zero at the true pose. On 32-beam street sweeps under 1% of
+    the matches within a 0.1 m gate sit on the ground (54 of 9110 in tests/test_icp.py draw
+    45: its rings are farther apart than the gate), so these few biased edge terms set the
+    tilt and height: noise-free, the objective's own minimum was 0.046 deg / 1.1 cm off
+    there (ICP started at the true transform walks away to it). Dropping neighbourhoods that
+    fail the plane test (flat faces are ~0 mm thick noise-free and ~13 mm median with 2 cm
+    range noise; edges and corners several cm) puts it within 0.012 deg / 1.2 mm of the
+    truth; with noise the relative threshold (2x the median) keeps the noisy flat faces and
+    still drops the edges.
     Accuracy on ray-cast 32-beam street sweeps (tests/test_icp.py, benchmarks/results/
     icp-accuracy.md): from the identity with up to 15 deg / 1 m error, ~50% overlap and 10%
     outliers, :func:`icp_multiscale` with yaw seeds (0, +-7.5 deg) and a 22.5 deg / 1.5 m
-    deviation bound recovers the transform in every one of 50 random draws; a single start
-    converges to a wrong minimum in 1 of 50 noise-free and 2 of 50 noisy draws.
+    deviation bound recovers the transform in every one of 50 random draws, noise-free within
+    0.012 deg / 0.12 cm (max; median 0.004 deg / 0.04 cm) and with 2 cm range noise within
+    0.31 deg / 2.9 cm (median 0.037 deg / 0.46 cm); a single start fails once, with noise.
 
     Returns:
         :class:`IcpResult` ``(target_T_source (4, 4) float64, fitness, inlier_rmse, iterations)``,
@@ -292,7 +313,8 @@ def icp_point_to_plane(
             raise ValueError(f"icp_point_to_plane runs on the CPU only: argument '{name}' is on {t.device}; pass {name}.cpu()")
     T, fitness, rmse, iterations = torch.ops.articu.icp_point_to_plane(
         source, target, init_target_T_source, max_correspondence_distance, max_iterations, relative_fitness,
-        relative_rmse, robust_kernel, kernel_scale, trim_fraction, normal_knn, target_normals)
+        relative_rmse, robust_kernel, kernel_scale, trim_fraction, normal_knn, target_normals, max_plane_rms,
+        plane_rms_factor)
     return IcpResult(T, fitness, rmse, iterations)
 
 
@@ -306,10 +328,14 @@ def icp_multiscale(
     target_normals: Optional[Tensor] = None,
     yaw_seeds_deg: Sequence[float] = (0.0,),
     max_deviation: Optional[Tuple[float, float]] = None,
+    max_plane_rms: float = 0.002,
+    plane_rms_factor: float = 2.0,
     **kwargs,
 ) -> IcpResult:
     """:func:`icp_point_to_plane` coarse to fine: one run per gate distance, each starting
-    from the previous result; the target normals are estimated once. Returns the last run's
+    from the previous result; the target normals are estimated once (when not given), with
+    the plane test ``max_plane_rms`` / ``plane_rms_factor`` of :func:`icp_point_to_plane`
+    (default on; it drops edge and corner normals that bias the answer). Returns the last run's
     result with ``iterations`` summed over the runs. Extra keyword arguments go to every run
     (the robust-kernel scale defaults to each run's gate distance).
 
@@ -331,7 +357,8 @@ def icp_multiscale(
     if max_deviation is not None and (len(max_deviation) != 2 or min(max_deviation) <= 0):
         raise ValueError(f"icp_multiscale: 'max_deviation' must be (degrees, metres), both positive, got {max_deviation}")
     if target_normals is None:
-        target_normals = estimate_normals(target, normal_knn)
+        target_normals = estimate_normals(target, normal_knn, max_plane_rms=max_plane_rms,
+                                          plane_rms_factor=plane_rms_factor)
     init = torch.eye(4, dtype=torch.float64) if init_target_T_source is None else init_target_T_source.double()
     results, total = [], 0
     for yaw in yaw_seeds_deg:
@@ -363,14 +390,25 @@ def _within(A: Tensor, B: Tensor, max_deg: float, max_m: float) -> bool:
     return math.degrees(math.acos(c)) <= max_deg and float(E[:3, 3].norm()) <= max_m
 
 
-def estimate_normals(points: Tensor, knn: int = 30, min_eigen_ratio: float = 0.0) -> Tensor:
+def estimate_normals(points: Tensor, knn: int = 30, min_eigen_ratio: float = 0.0, max_plane_rms: float = 0.0,
+                     plane_rms_factor: float = 0.0) -> Tensor:
     """Unit normals ``(N, 3)`` float64 of a CPU point cloud ``(N, 3)``: the smallest-eigenvalue
     eigenvector of each point's ``knn`` nearest neighbours' covariance (the point included).
     The sign is arbitrary; zero where the neighbourhood is degenerate: rank < 2, or a line
-    by ``min_eigen_ratio`` (middle over largest covariance eigenvalue at most that)."""
+    by ``min_eigen_ratio`` (middle over largest covariance eigenvalue at most that).
+
+    Plane test, off by default (then the normals equal Open3D's ``estimate_normals``), on
+    when ``max_plane_rms`` (metres) or ``plane_rms_factor`` is positive: zero also where the
+    neighbourhood's RMS distance from its fitted plane, ``sqrt(lambda_min / knn)``, exceeds
+    ``max(max_plane_rms, plane_rms_factor * m)``, ``m`` its median over the points that have a
+    normal. Such neighbourhoods straddle an edge or a corner or curve too much for one plane.
+    The median follows the sensor's noise (most points of a street lie on planes), so
+    ``plane_rms_factor`` keeps noisy flat faces; ``max_plane_rms`` is the floor that applies
+    when the data are (nearly) noise-free and the median is ~0. :func:`icp_point_to_plane`
+    uses ``(0.002, 2.0)`` by default."""
     if points.device.type != "cpu":
         raise ValueError(f"estimate_normals runs on the CPU only: argument 'points' is on {points.device}")
-    return torch.ops.articu.estimate_normals(points, knn, min_eigen_ratio)
+    return torch.ops.articu.estimate_normals(points, knn, min_eigen_ratio, max_plane_rms, plane_rms_factor)
 
 
 def smoothness(disp: Tensor, image: Optional[Tensor] = None, prior_disp: Optional[Tensor] = None,

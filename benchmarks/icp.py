@@ -12,6 +12,7 @@ Run through the CLI (``python -m benchmarks.run --device cpu --ops icp``), or
 ``python -m benchmarks.icp --accuracy`` for the convergence study over random starts
 that tests/test_icp.py quotes (benchmarks/results/icp-accuracy.{json,md}).
 """
+import inspect
 import json
 import math
 import os
@@ -190,6 +191,12 @@ def notes(rows) -> str:
 
 # ---------------------------------------------------------------- accuracy study
 
+# The same study before the plane test (commit 940c28e, every normal kept), for comparison.
+BEFORE = ("Before the plane test (all normals kept): noise-free multi 50/50 converged, max 0.055 deg / 1.12 cm "
+          "(draw 45; 0.81 cm draw 44); noisy multi 50/50, max 0.367 deg / 4.49 cm (draw 45); single start 49/50 "
+          "and 48/50.")
+
+
 def accuracy(draws=50, out_dir=None):
     """Registration error from the identity over random 15 deg / 1 m starts (tests/test_icp.py setup),
     single start and multi-hypothesis start (the test's yaw seeds and deviation bound)."""
@@ -200,13 +207,17 @@ def accuracy(draws=50, out_dir=None):
     scene = street_scene(0)
     L = torch.eye(4, dtype=torch.float64)
     L[2, 3] = 2.0
+    # The normals icp_multiscale would estimate (its default plane test), computed once per draw.
+    sig = inspect.signature(articu_ops.icp_multiscale).parameters
+    plane = {k: sig[k].default for k in ("max_plane_rms", "plane_rms_factor")}
+    load0 = os.getloadavg()
     methods = {"single": dict(), "multi": dict(yaw_seeds_deg=YAW_SEEDS, max_deviation=MAX_DEVIATION)}
     rows = []
     for noise in (0.0, 0.02):
         for d in range(draws):
             D = perturbation(d, full=d % 4 == 0)
             src, tgt = partial_pair(scene, L, D, noise=noise, seed=d)
-            normals = articu_ops.estimate_normals(tgt, T_KNN)
+            normals = articu_ops.estimate_normals(tgt, T_KNN, **plane)
             start = err(D, torch.eye(4, dtype=torch.float64))
             for method, kw in methods.items():
                 t = time.perf_counter()
@@ -219,7 +230,10 @@ def accuracy(draws=50, out_dir=None):
     out_dir = out_dir or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
     os.makedirs(out_dir, exist_ok=True)
     env = {"threads": torch.get_num_threads(), "schedule": SCHEDULE, "normal_knn": T_KNN, "yaw_seeds_deg": YAW_SEEDS,
-           "max_deviation": MAX_DEVIATION, "draws": draws, "date": time.strftime("%Y-%m-%dT%H:%M:%S")}
+           "max_deviation": MAX_DEVIATION, "draws": draws, "date": time.strftime("%Y-%m-%dT%H:%M:%S"), **plane,
+           "loadavg_start": load0, "loadavg_end": os.getloadavg(), "command": "python -m benchmarks.icp --accuracy"}
+    env["note"] = (f"Seconds: wall time on a shared {os.cpu_count()}-core box (load average {load0[0]:.1f} at the start, "
+                   f"{env['loadavg_end'][0]:.1f} at the end), so only their ratios mean much. " + BEFORE)
     with open(os.path.join(out_dir, "icp-accuracy.json"), "w") as f:
         json.dump({"env": env, "rows": rows}, f, indent=1)
     text = accuracy_markdown(env, rows)
@@ -231,7 +245,10 @@ def accuracy(draws=50, out_dir=None):
 def accuracy_markdown(env, rows) -> str:
     draws = env["draws"]
     lines = [f"ICP accuracy from the identity (tests/test_icp.py setup): 50% overlap, 10% outliers, "
-             f"schedule {tuple(env['schedule'])} m, {env['normal_knn']}-NN normals; every 4th draw starts at the full "
+             f"schedule {tuple(env['schedule'])} m, {env['normal_knn']}-NN normals"
+             + (f" with the plane test (max_plane_rms {env['max_plane_rms']} m, plane_rms_factor "
+                f"{env['plane_rms_factor']})" if "max_plane_rms" in env else "") +
+             f"; every 4th draw starts at the full "
              f"15 deg / 1 m. single: one start; multi: yaw seeds {tuple(env['yaw_seeds_deg'])} deg, answers beyond "
              f"{env['max_deviation'][0]} deg / {env['max_deviation'][1]} m of the start discarded, highest fitness at "
              f"the last gate wins. {env['threads']} threads; seconds per registration include every hypothesis.", "",
@@ -263,6 +280,7 @@ def accuracy_markdown(env, rows) -> str:
 
 if __name__ == "__main__":
     if "--accuracy" in sys.argv:
+        torch.set_num_threads(os.cpu_count())
         accuracy()
     else:
         print(__doc__)

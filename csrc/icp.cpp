@@ -15,6 +15,13 @@ namespace {
 constexpr const char* kIcp = "articu::icp_point_to_plane";
 constexpr const char* kNormals = "articu::estimate_normals";
 
+void check_plane_test(const char* op, double max_plane_rms, double plane_rms_factor) {
+  TORCH_CHECK(std::isfinite(max_plane_rms) && max_plane_rms >= 0, op,
+              ": argument 'max_plane_rms' must be a distance >= 0 in metres (0: no absolute floor), got ", max_plane_rms);
+  TORCH_CHECK(std::isfinite(plane_rms_factor) && plane_rms_factor >= 0, op,
+              ": argument 'plane_rms_factor' must be >= 0 (0: no relative test), got ", plane_rms_factor);
+}
+
 void check_cloud(const char* op, const char* name, const at::Tensor& t) {
   TORCH_CHECK(t.defined() && t.dim() == 2 && t.size(1) == 3, op, ": argument '", name,
               "' must have shape (N, 3), got ", t.defined() ? c10::str(t.sizes()) : "undefined");
@@ -34,7 +41,8 @@ namespace detail {
 IcpInputs icp_inputs(const at::Tensor& source, const at::Tensor& target, const at::Tensor& init,
                      double max_correspondence_distance, int64_t max_iterations, double relative_fitness,
                      double relative_rmse, c10::string_view robust_kernel, double kernel_scale, double trim_fraction,
-                     int64_t normal_knn, const std::optional<at::Tensor>& target_normals) {
+                     int64_t normal_knn, const std::optional<at::Tensor>& target_normals, double max_plane_rms,
+                     double plane_rms_factor) {
   check_cloud(kIcp, "source", source);
   check_cloud(kIcp, "target", target);
   TORCH_CHECK(target.size(0) >= 3, kIcp, ": argument 'target' needs at least 3 points, got ", target.size(0));
@@ -78,6 +86,9 @@ IcpInputs icp_inputs(const at::Tensor& source, const at::Tensor& target, const a
   in.kernel = static_cast<int>(kernel);
   in.kernel_scale = kernel_scale > 0 ? kernel_scale : max_correspondence_distance;
   in.trim_fraction = trim_fraction;
+  check_plane_test(kIcp, max_plane_rms, plane_rms_factor);
+  in.max_plane_rms = max_plane_rms;
+  in.plane_rms_factor = plane_rms_factor;
   if (target_normals.has_value() && target_normals->defined()) {
     const auto& n = *target_normals;
     check_cloud(kIcp, "target_normals", n);
@@ -92,12 +103,14 @@ IcpInputs icp_inputs(const at::Tensor& source, const at::Tensor& target, const a
   return in;
 }
 
-at::Tensor normals_inputs(const at::Tensor& points, int64_t knn, double min_eigen_ratio) {
+at::Tensor normals_inputs(const at::Tensor& points, int64_t knn, double min_eigen_ratio, double max_plane_rms,
+                          double plane_rms_factor) {
   check_cloud(kNormals, "points", points);
   TORCH_CHECK(knn >= 3 && knn <= points.size(0), kNormals, ": argument 'knn' must be in [3, ", points.size(0),
               " (points)], got ", knn);
   TORCH_CHECK(min_eigen_ratio >= 0 && min_eigen_ratio < 1, kNormals,
               ": argument 'min_eigen_ratio' must be in [0, 1), got ", min_eigen_ratio);
+  check_plane_test(kNormals, max_plane_rms, plane_rms_factor);
   return as_double(points);
 }
 
@@ -107,21 +120,24 @@ IcpOutputs icp_point_to_plane(const at::Tensor& source, const at::Tensor& target
                               double max_correspondence_distance, int64_t max_iterations, double relative_fitness,
                               double relative_rmse, c10::string_view robust_kernel, double kernel_scale,
                               double trim_fraction, int64_t normal_knn,
-                              const std::optional<at::Tensor>& target_normals) {
+                              const std::optional<at::Tensor>& target_normals, double max_plane_rms,
+                              double plane_rms_factor) {
   static auto op = c10::Dispatcher::singleton()
                        .findSchemaOrThrow("articu::icp_point_to_plane", "")
                        .typed<IcpOutputs(const at::Tensor&, const at::Tensor&, const at::Tensor&, double, int64_t,
                                          double, double, c10::string_view, double, double, int64_t,
-                                         const std::optional<at::Tensor>&)>();
+                                         const std::optional<at::Tensor>&, double, double)>();
   return op.call(source, target, init_target_T_source, max_correspondence_distance, max_iterations, relative_fitness,
-                 relative_rmse, robust_kernel, kernel_scale, trim_fraction, normal_knn, target_normals);
+                 relative_rmse, robust_kernel, kernel_scale, trim_fraction, normal_knn, target_normals, max_plane_rms,
+                 plane_rms_factor);
 }
 
-at::Tensor estimate_normals(const at::Tensor& points, int64_t knn, double min_eigen_ratio) {
+at::Tensor estimate_normals(const at::Tensor& points, int64_t knn, double min_eigen_ratio, double max_plane_rms,
+                            double plane_rms_factor) {
   static auto op = c10::Dispatcher::singleton()
                        .findSchemaOrThrow("articu::estimate_normals", "")
-                       .typed<at::Tensor(const at::Tensor&, int64_t, double)>();
-  return op.call(points, knn, min_eigen_ratio);
+                       .typed<at::Tensor(const at::Tensor&, int64_t, double, double, double)>();
+  return op.call(points, knn, min_eigen_ratio, max_plane_rms, plane_rms_factor);
 }
 
 }  // namespace articu
@@ -130,7 +146,9 @@ TORCH_LIBRARY_FRAGMENT(articu, m) {
   m.def(
       "icp_point_to_plane(Tensor source, Tensor target, Tensor init_target_T_source, float max_correspondence_distance, "
       "int max_iterations=30, float relative_fitness=1e-6, float relative_rmse=1e-6, str robust_kernel=\"tukey\", "
-      "float kernel_scale=0.0, float trim_fraction=0.0, int normal_knn=30, Tensor? target_normals=None) "
+      "float kernel_scale=0.0, float trim_fraction=0.0, int normal_knn=30, Tensor? target_normals=None, "
+      "float max_plane_rms=0.002, float plane_rms_factor=2.0) "
       "-> (Tensor target_T_source, float fitness, float inlier_rmse, int iterations)");
-  m.def("estimate_normals(Tensor points, int knn=30, float min_eigen_ratio=0.0) -> Tensor");
+  m.def("estimate_normals(Tensor points, int knn=30, float min_eigen_ratio=0.0, float max_plane_rms=0.0, "
+        "float plane_rms_factor=0.0) -> Tensor");
 }

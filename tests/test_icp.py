@@ -4,15 +4,15 @@ Known transforms: random rotations up to 15 deg about random axes and translatio
 1 m (every fourth draw at the full 15 deg and 1 m), ~50% overlap (two half-sweeps a
 quarter turn apart), 10% uniform outliers, registered from the identity through the
 coarse-to-fine SCHEDULE with 30-neighbour normals and the multi-hypothesis start
-(YAW_SEEDS, MAX_DEVIATION). A single start falls into a wrong minimum on 3 of the 100
-draws of the 50-draw study (benchmarks/results/icp-accuracy.md: draw 12 rotates away with
-and without noise, noisy draw 32 slides one pole spacing along the street with a *higher*
-fitness); with the seeds every draw converges. Asserted on draws 0-39: 1 cm / 0.1 deg
-noise-free, and with 2 cm range noise 0.4 deg / 2.5 cm (measured max 0.055 deg / 0.69 cm
-and 0.37 deg / 1.8 cm). Draws 40-49 of the study are harder: draw 45 ends 1.1 cm off
-noise-free and 4.5 cm off with noise, and ICP started at the true transform ends at the
-same place, so that is the objective's own minimum (the street's long axis is pinned only
-by poles, cars and gaps between buildings), not a convergence failure.
+(YAW_SEEDS, MAX_DEVIATION). A single start falls into a wrong minimum on 1 of the 100
+draws of the 50-draw study (benchmarks/results/icp-accuracy.md: noisy draw 12 rotates away;
+before the plane test also noise-free draw 12, and noisy draw 32 slid one pole spacing
+along the street with a *higher* fitness); with the seeds every draw converges. The normals' plane test (on by default in
+icp_multiscale) drops target normals of neighbourhoods that straddle edges, corners and
+curves: without it, the objective's own minimum is up to 1.1 cm off noise-free (draw 45,
+even started at the true transform; test_plane_test_removes_the_edge_bias_of_the_minimum).
+Asserted: 1 cm / 0.1 deg noise-free, and with 2 cm range noise 0.4 deg / 3.5 cm (study
+max 0.012 deg / 0.12 cm and 0.31 deg / 2.9 cm, draws 45 and 23/45).
 """
 import math
 import os
@@ -80,11 +80,12 @@ def partial_pair(scene, W_T_target, D, noise, seed, outliers=0.1):
     return src, tgt
 
 
-# The first 4 draws plus the three where a single start failed (12, 17, 32): each registration
-# runs 3 seeds x 5 gates, so all 40 take ~10 min on 2 loaded cores; ARTICU_ICP_DRAWS=40 runs
-# them all. The 50-draw study of both starts is benchmarks/icp.py (results/icp-accuracy.md).
+# The first 4 draws plus the hard ones: where a single start failed (12, 17, 32) and where the
+# edge bias was largest without the plane test (44, 45). Each registration runs 3 seeds x 5
+# gates, so all 50 take ~12 min on 2 loaded cores; ARTICU_ICP_DRAWS=50 runs them all. The
+# 50-draw study of both starts is benchmarks/icp.py (results/icp-accuracy.md).
 _N_DRAWS = int(os.environ.get("ARTICU_ICP_DRAWS", "4"))
-DRAWS = sorted(set(range(_N_DRAWS)) | {12, 17, 32})
+DRAWS = sorted(set(range(_N_DRAWS)) | {12, 17, 32, 44, 45})
 
 
 @pytest.mark.parametrize("seed", DRAWS)
@@ -105,7 +106,20 @@ def test_recovers_known_transforms_with_noise(scene, lidar_pose, seed):
     res = articu_ops.icp_multiscale(src, tgt, None, SCHEDULE, normal_knn=KNN, yaw_seeds_deg=YAW_SEEDS,
                                     max_deviation=MAX_DEVIATION)
     rot, trans = pose_error(D, res.target_T_source)
-    assert rot < 0.4 and trans < 0.025, (rot, trans)
+    assert rot < 0.4 and trans < 0.035, (rot, trans)
+
+
+def test_plane_test_removes_the_edge_bias_of_the_minimum(scene, lidar_pose):
+    """Draw 45, noise-free, started AT the true transform with the last gate: without the plane
+    test ICP walks ~1.1 cm away (the objective's minimum itself is biased by matches whose
+    target normal blends two faces); with it the minimum is within 2 mm of the truth."""
+    D = perturbation(45)
+    src, tgt = partial_pair(scene, lidar_pose, D, noise=0.0, seed=45)
+    off = articu_ops.icp_point_to_plane(src, tgt, D, 0.1, 60, max_plane_rms=0.0, plane_rms_factor=0.0)
+    on = articu_ops.icp_point_to_plane(src, tgt, D, 0.1, 60)
+    assert pose_error(D, off.target_T_source)[1] > 0.008
+    rot, trans = pose_error(D, on.target_T_source)
+    assert rot < 0.02 and trans < 0.002, (rot, trans)
 
 
 def test_multi_hypothesis_start_picks_the_fittest_plausible_answer(scene, lidar_pose):
@@ -227,6 +241,61 @@ def test_normals_against_planes_and_degenerate_neighbourhoods():
     assert articu_ops.estimate_normals(line, 5).abs().max() == 0   # collinear: no plane, zero normal
 
 
+def _plane_rms_reference(pts, knn):
+    """Brute-force k-NN plane fits: (normal, RMS distance from the fitted plane) per point."""
+    idx = torch.cdist(pts, pts).topk(knn, largest=False).indices
+    nb = pts[idx] - pts[idx].mean(1, keepdim=True)
+    ev, V = torch.linalg.eigh(nb.transpose(1, 2) @ nb)
+    return V[:, :, 0], (ev[:, 0].clamp(min=0) / knn).sqrt()
+
+
+def test_plane_test_zeroes_normals_of_edges_and_keeps_faces():
+    """A box corner (three faces, 2 cm grid, 5 mm noise): against brute-force plane fits, the
+    normals kept are exactly those whose RMS is within max(floor, factor * median), equal to
+    the untested ones there; the zeroed ones lie on the edges; the test off changes nothing."""
+    g = torch.Generator().manual_seed(1)
+    u = torch.arange(0, 1.0, 0.02, dtype=torch.float64)
+    a, b = [t.reshape(-1) for t in torch.meshgrid(u, u, indexing="ij")]
+    z = torch.zeros_like(a)
+    pts = torch.cat([torch.stack(f, 1) for f in ((a, b, z), (a, z, b), (z, a, b))])
+    pts = pts + 0.005 * torch.randn(pts.shape, generator=g, dtype=torch.float64)
+    knn = 20
+    ref_n, rms = _plane_rms_reference(pts, knn)
+    plain = articu_ops.estimate_normals(pts, knn)
+    torch.testing.assert_close((plain * ref_n).sum(1).abs(), torch.ones(len(pts), dtype=torch.float64),
+                               atol=1e-6, rtol=0)
+    for floor, factor in ((0.0, 2.0), (0.01, 0.0), (0.012, 1.0)):   # each above the noise (median ~4.6 mm)
+        got = articu_ops.estimate_normals(pts, knn, max_plane_rms=floor, plane_rms_factor=factor)
+        threshold = max(floor, factor * float(rms.sort().values[(len(rms) - 1) // 2]))
+        keep = rms <= threshold
+        near_tie = (rms - threshold).abs() < 1e-9
+        zeroed = got.abs().sum(1) == 0
+        assert torch.equal(zeroed[~near_tie], ~keep[~near_tie]), (floor, factor)
+        assert torch.equal(got[~zeroed], plain[~zeroed])
+        if 0 < keep.double().mean() < 1:
+            # What it drops is near an edge (two coordinates close to 0), what it keeps mostly is not.
+            edge_dist = pts.abs().sort(1).values[:, 1]
+            assert edge_dist[zeroed].median() < 0.06 < edge_dist[~zeroed].median(), (floor, factor)
+    assert torch.equal(articu_ops.estimate_normals(pts, knn, 0.0, 0.0, 0.0), plain)
+
+
+def test_zero_normals_constrain_nothing(scene, lidar_pose):
+    """A target normal of zero leaves its match out of the normal equations but not out of
+    the fitness: the same registration with those target points' normals zeroed by hand
+    equals one whose plane test zeroes them."""
+    src, tgt = partial_pair(scene, lidar_pose, perturbation(3, 3.0, 0.3), noise=0.01, seed=3)
+    src, tgt = src[::4], tgt[::2]
+    tested = articu_ops.estimate_normals(tgt, KNN, max_plane_rms=0.002, plane_rms_factor=2.0)
+    by_hand = articu_ops.estimate_normals(tgt, KNN)
+    by_hand[tested.abs().sum(1) == 0] = 0
+    assert 0 < int((by_hand.abs().sum(1) == 0).sum()) < len(tgt) // 2
+    a = articu_ops.icp_point_to_plane(src, tgt, None, 0.5, 20, target_normals=by_hand)
+    b = articu_ops.icp_point_to_plane(src, tgt, None, 0.5, 20, normal_knn=KNN)   # default plane test inside
+    assert torch.equal(a.target_T_source, b.target_T_source) and (a.fitness, a.iterations) == (b.fitness, b.iterations)
+    d = torch.cdist(transform_points(a.target_T_source, src), tgt).min(1).values
+    assert a.fitness == pytest.approx(float((d <= 0.5).double().mean()), abs=1e-12)
+
+
 def test_bad_input_gives_clear_errors():
     pts = torch.rand(50, 3, dtype=torch.float64)
     op = articu_ops.icp_point_to_plane
@@ -252,6 +321,10 @@ def test_bad_input_gives_clear_errors():
         op(pts, pts[:2])
     with pytest.raises(RuntimeError, match="estimate_normals: argument 'knn' must be in"):
         articu_ops.estimate_normals(pts, 100)
+    with pytest.raises(RuntimeError, match="argument 'max_plane_rms' must be a distance >= 0"):
+        op(pts, pts, max_plane_rms=-0.01)
+    with pytest.raises(RuntimeError, match="argument 'plane_rms_factor' must be >= 0"):
+        articu_ops.estimate_normals(pts, 10, plane_rms_factor=float("nan"))
     if torch.cuda.is_available():
         with pytest.raises(ValueError, match="CPU only: argument 'source' is on cuda"):
             op(pts.cuda(), pts)

@@ -84,8 +84,19 @@ void parallel_blocks(int64_t nb, const F& f) {
 // Unit normals from the k nearest neighbours' covariance (smallest eigenvector);
 // zero where the neighbourhood is (close to) a line: middle / largest eigenvalue
 // at most min_ratio (and always at rank < 2), where no plane is defined.
+// Plane test (on unless `plane` is all zero): zero also where the RMS distance
+// of the neighbourhood from its fitted plane, sqrt(lambda_min / k), exceeds
+// max(plane.max_rms, plane.factor * its median over the defined normals). Such
+// neighbourhoods straddle an edge, a corner or a curved surface: their normal
+// is a blend that belongs to no surface and biases point-to-plane residuals.
+struct PlaneTest {
+  double max_rms = 0, factor = 0;
+  bool on() const { return max_rms > 0 || factor > 0; }
+};
+
 void estimate_normals_into(const Tree& tree, const double* pts, int64_t n, int64_t knn, double min_ratio,
-                           double* out) {
+                           const PlaneTest& plane, double* out) {
+  std::vector<double> rms(plane.on() ? n : 0);
   parallel_blocks(n_blocks(n), [&](int64_t b) {
     std::vector<uint32_t> idx(knn);
     std::vector<double> d2(knn);
@@ -108,11 +119,28 @@ void estimate_normals_into(const Tree& tree, const double* pts, int64_t n, int64
       Eigen::Map<Eigen::Vector3d> nrm(out + 3 * i);
       if (!(ev(1) > std::max(min_ratio, 1e-8) * std::max(ev(2), 1e-300))) {  // 1e-8: rounding of exact lines
         nrm.setZero();
+        if (plane.on()) rms[i] = -1;  // no normal: not part of the median
       } else {
         nrm = es.eigenvectors().col(0).normalized();
+        if (plane.on()) rms[i] = std::sqrt(std::max(ev(0), 0.0) / static_cast<double>(k));
       }
     }
   });
+  if (!plane.on()) return;
+  double threshold = plane.max_rms;
+  if (plane.factor > 0) {
+    std::vector<double> defined;
+    defined.reserve(n);
+    for (double r : rms)
+      if (r >= 0) defined.push_back(r);
+    if (!defined.empty()) {
+      auto mid = defined.begin() + (defined.size() - 1) / 2;  // lower median: deterministic, no averaging
+      std::nth_element(defined.begin(), mid, defined.end());
+      threshold = std::max(threshold, plane.factor * *mid);
+    }
+  }
+  for (int64_t i = 0; i < n; ++i)
+    if (rms[i] > threshold) Eigen::Map<Eigen::Vector3d>(out + 3 * i).setZero();
 }
 
 struct BlockSums {
@@ -127,9 +155,12 @@ struct Weighting {
   double trim_threshold;  // |residual| above it gets no weight
 };
 
+inline bool has_normal(const double* n) { return n[0] != 0 || n[1] != 0 || n[2] != 0; }
+
 // Weighted point-to-plane normal-equation term of one correspondence.
 inline void add_term(icp::NormalEquations& eq, const double* p, const double* n, double r, const Weighting& w) {
   if (std::abs(r) > w.trim_threshold) return;
+  if (!has_normal(n)) return;  // no plane at the match: no constraint
   const double wt = icp::robust_weight(w.kernel, r, w.scale);
   if (wt > 0) eq.add(Eigen::Map<const Eigen::Vector3d>(p), Eigen::Map<const Eigen::Vector3d>(n), r, wt);
 }
@@ -195,13 +226,17 @@ icp::NormalEquations accumulate(int64_t n, const int64_t* corr, const double* re
   return total;
 }
 
-// |residual| below which (1 - trim) of the correspondences lie; +inf without trimming.
-double trim_threshold(int64_t n, const int64_t* corr, const double* res, int64_t count, double trim) {
-  if (trim <= 0 || count == 0) return std::numeric_limits<double>::infinity();
+// |residual| below which (1 - trim) of the correspondences that constrain the pose (a
+// target normal) lie; +inf without trimming. Matches without a normal have residual 0
+// and would otherwise push the threshold down.
+double trim_threshold(int64_t n, const int64_t* corr, const double* res, const double* nrm, double trim) {
+  if (trim <= 0) return std::numeric_limits<double>::infinity();
   std::vector<double> a;
-  a.reserve(count);
+  a.reserve(n);
   for (int64_t i = 0; i < n; ++i)
-    if (corr[i] >= 0) a.push_back(std::abs(res[i]));
+    if (corr[i] >= 0 && has_normal(nrm + 3 * corr[i])) a.push_back(std::abs(res[i]));
+  if (a.empty()) return std::numeric_limits<double>::infinity();
+  const int64_t count = static_cast<int64_t>(a.size());
   const int64_t keep = std::max<int64_t>(1, static_cast<int64_t>(std::ceil((1.0 - trim) * count)));
   std::nth_element(a.begin(), a.begin() + (keep - 1), a.end());
   return a[keep - 1];
@@ -211,10 +246,11 @@ IcpOutputs icp_point_to_plane_cpu(const at::Tensor& source_in, const at::Tensor&
                                   double max_correspondence_distance, int64_t max_iterations, double relative_fitness,
                                   double relative_rmse, c10::string_view robust_kernel, double kernel_scale,
                                   double trim_fraction, int64_t normal_knn,
-                                  const std::optional<at::Tensor>& target_normals_in) {
+                                  const std::optional<at::Tensor>& target_normals_in, double max_plane_rms,
+                                  double plane_rms_factor) {
   const auto in = detail::icp_inputs(source_in, target_in, init_in, max_correspondence_distance, max_iterations,
                                      relative_fitness, relative_rmse, robust_kernel, kernel_scale, trim_fraction,
-                                     normal_knn, target_normals_in);
+                                     normal_knn, target_normals_in, max_plane_rms, plane_rms_factor);
   const int64_t N = in.source.size(0), M = in.target.size(0);
   const double* src = in.source.data_ptr<double>();
   const double* tgt = in.target.data_ptr<double>();
@@ -224,7 +260,8 @@ IcpOutputs icp_point_to_plane_cpu(const at::Tensor& source_in, const at::Tensor&
   at::Tensor normals = in.target_normals;
   if (!normals.defined()) {
     normals = at::empty({M, 3}, in.target.options());
-    estimate_normals_into(tree, tgt, M, in.normal_knn, 0.0, normals.data_ptr<double>());
+    estimate_normals_into(tree, tgt, M, in.normal_knn, 0.0, PlaneTest{in.max_plane_rms, in.plane_rms_factor},
+                          normals.data_ptr<double>());
   }
   const double* nrm = normals.data_ptr<double>();
 
@@ -248,7 +285,7 @@ IcpOutputs icp_point_to_plane_cpu(const at::Tensor& source_in, const at::Tensor&
   for (int64_t it = 0; it < in.max_iterations && c.count >= 6; ++it) {
     icp::NormalEquations eq = c.eq;
     if (trimmed) {
-      const Weighting w{kernel, in.kernel_scale, trim_threshold(N, corr.data(), res.data(), c.count, in.trim_fraction)};
+      const Weighting w{kernel, in.kernel_scale, trim_threshold(N, corr.data(), res.data(), nrm, in.trim_fraction)};
       eq = accumulate(N, corr.data(), res.data(), moved.data(), nrm, w);
     }
     icp::Vec6 x;
@@ -274,13 +311,15 @@ IcpOutputs icp_point_to_plane_cpu(const at::Tensor& source_in, const at::Tensor&
   return {out, fitness, rmse, iterations};
 }
 
-at::Tensor estimate_normals_cpu(const at::Tensor& points_in, int64_t knn, double min_eigen_ratio) {
-  const auto pts = detail::normals_inputs(points_in, knn, min_eigen_ratio);
+at::Tensor estimate_normals_cpu(const at::Tensor& points_in, int64_t knn, double min_eigen_ratio, double max_plane_rms,
+                                double plane_rms_factor) {
+  const auto pts = detail::normals_inputs(points_in, knn, min_eigen_ratio, max_plane_rms, plane_rms_factor);
   const int64_t n = pts.size(0);
   Cloud cloud{pts.data_ptr<double>(), static_cast<size_t>(n)};
   Tree tree(3, cloud, nanoflann::KDTreeSingleIndexAdaptorParams(kLeaf));
   auto out = at::empty({n, 3}, pts.options());
-  estimate_normals_into(tree, pts.data_ptr<double>(), n, knn, min_eigen_ratio, out.data_ptr<double>());
+  estimate_normals_into(tree, pts.data_ptr<double>(), n, knn, min_eigen_ratio, PlaneTest{max_plane_rms, plane_rms_factor},
+                        out.data_ptr<double>());
   return out;
 }
 

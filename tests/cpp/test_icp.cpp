@@ -18,7 +18,8 @@ namespace {
 using articu_test::all_close;
 
 using Icp = articu::IcpOutputs(const at::Tensor&, const at::Tensor&, const at::Tensor&, double, int64_t, double,
-                               double, c10::string_view, double, double, int64_t, const std::optional<at::Tensor>&);
+                               double, c10::string_view, double, double, int64_t, const std::optional<at::Tensor>&,
+                               double, double);
 
 c10::TypedOperatorHandle<Icp> icp_op() {
   return c10::Dispatcher::singleton().findSchemaOrThrow("articu::icp_point_to_plane", "").typed<Icp>();
@@ -80,7 +81,7 @@ TEST(Icp, RecoversAKnownTransformOfTheSameSamples) {
   const auto source = transform(at::linalg_inv(T), target);
   auto [out, fitness, rmse, iterations] =
       icp_op().call(source, target, at::eye(4, at::kDouble), 1.0, 60, 1e-12, 1e-12, "tukey", 0.0, 0.0, 30,
-                    std::nullopt);
+                    std::nullopt, 0.002, 2.0);
   EXPECT_EQ(out.scalar_type(), at::kDouble);
   EXPECT_TRUE(all_close(out, T, 0, 1e-9));
   EXPECT_DOUBLE_EQ(fitness, 1.0);
@@ -127,7 +128,7 @@ TEST(Icp, FitnessAndRmseMatchBruteForceNearestNeighbours) {
   const double gate = 0.3;
   auto [out, fitness, rmse, iterations] =
       icp_op().call(source, target, at::eye(4, at::kDouble), gate, 5, 1e-6, 1e-6, "huber", 0.05, 0.0, 10,
-                    std::nullopt);
+                    std::nullopt, 0.002, 2.0);
   // Fitness and RMSE are reported at the returned transform.
   const auto d = at::cdist(transform(out, source), target).amin(1);
   const auto inl = d <= gate;
@@ -160,7 +161,7 @@ TEST(Icp, TrimmingAndEveryKernelRecoverTheTransform) {
     at::Tensor est = at::eye(4, at::kDouble);
     for (double gate : {1.0, 0.5, 0.1, 0.02})
       est = std::get<0>(icp_op().call(source, target, est, gate, 100, 1e-12, 1e-12, s.kernel, s.scale, s.trim, 30,
-                                      std::nullopt));
+                                      std::nullopt, 0.002, 2.0));
     const auto [rot, trans] = pose_error(T, est);
     // Not exact: the few outliers within the last gate of a plane pull by microns.
     EXPECT_LT(rot, 1e-4) << s.kernel;
@@ -173,7 +174,7 @@ TEST(Icp, ZeroIterationsReturnTheInitialGuessAndItsFitness) {
   const auto T = truth();
   const auto source = transform(at::linalg_inv(T), target);
   auto [out, fitness, rmse, iterations] =
-      icp_op().call(source, target, T, 0.5, 0, 1e-6, 1e-6, "tukey", 0.0, 0.0, 10, std::nullopt);
+      icp_op().call(source, target, T, 0.5, 0, 1e-6, 1e-6, "tukey", 0.0, 0.0, 10, std::nullopt, 0.002, 2.0);
   EXPECT_TRUE(all_close(out, T, 0, 1e-12));
   EXPECT_EQ(iterations, 0);
   EXPECT_DOUBLE_EQ(fitness, 1.0);
@@ -190,6 +191,36 @@ TEST(EstimateNormals, PlaneAndLine) {
   EXPECT_TRUE(all_close(at::matmul(N, n).abs(), at::ones({plane.size(0)}, at::kDouble), 0, 1e-9));
   const auto line = at::linspace(0, 1, 30, at::kDouble).unsqueeze(1) * at::tensor({1.0, 2.0, 3.0}, at::kDouble);
   EXPECT_EQ(articu::estimate_normals(line, 5).abs().max().item<double>(), 0.0);
+}
+
+TEST(EstimateNormals, PlaneTestZeroesOnlyNeighbourhoodsThatStraddleFaces) {
+  // Noise-free, a neighbourhood within one face of the yard is exactly planar (RMS ~0) and
+  // keeps its normal under the plane test (2 mm floor); only neighbourhoods spanning two
+  // faces may lose it, and most of those do (a point of the other face sits >= 0.5 m off
+  // the plane). The yard's faces are axis planes, so "within one face" is: some coordinate
+  // is the same for the point and all its k nearest neighbours (brute force). Grid ties at
+  // the k-th distance: "may lose" counts every tied point, "must mostly lose" none.
+  const int64_t knn = 12;
+  const auto pts = yard(0.5, 0.0);
+  const auto plain = articu::estimate_normals(pts, knn);
+  const auto tested = articu::estimate_normals(pts, knn, 0.0, 0.002, 2.0);
+  const auto D = at::cdist(pts, pts);
+  const auto dk = std::get<0>(D.topk(knn, 1, /*largest=*/false)).select(1, knn - 1).unsqueeze(1);
+  auto straddles = [&](const at::Tensor& member) {  // member (N, N): neighbourhoods
+    at::Tensor planar = at::zeros({pts.size(0)}, at::kBool);
+    for (int64_t a = 0; a < 3; ++a) {
+      const auto c = pts.select(1, a);
+      const auto off = (c.unsqueeze(0) - c.unsqueeze(1)).abs() * member.to(at::kDouble);
+      planar = planar | (off.amax(1) < 1e-9);
+    }
+    return ~planar;
+  };
+  const auto may = straddles(D <= dk + 1e-9), must = straddles(D < dk - 1e-9);
+  const auto zeroed = tested.abs().sum(1) == 0;
+  EXPECT_GT(zeroed.sum().item<int64_t>(), 0);
+  EXPECT_EQ((zeroed & ~may).sum().item<int64_t>(), 0);
+  EXPECT_GE((zeroed & must).sum().item<int64_t>(), must.sum().item<int64_t>() / 2);
+  EXPECT_TRUE(at::equal(tested.index({~zeroed}), plain.index({~zeroed})));  // kept normals: the untested ones
 }
 
 // c10::Error whose message contains `needle`.
@@ -210,7 +241,7 @@ TEST(Icp, BadInputGivesClearErrors) {
   auto call = [&](const at::Tensor& s, const at::Tensor& t, const at::Tensor& init, double gate = 0.5,
                   const char* kernel = "tukey", double trim = 0.0, int64_t knn = 30,
                   const std::optional<at::Tensor>& normals = std::nullopt) {
-    return [=] { icp_op().call(s, t, init, gate, 30, 1e-6, 1e-6, kernel, 0.0, trim, knn, normals); };
+    return [=] { icp_op().call(s, t, init, gate, 30, 1e-6, 1e-6, kernel, 0.0, trim, knn, normals, 0.002, 2.0); };
   };
   EXPECT_TRUE(throws_with(call(pts.narrow(1, 0, 2), pts, I), "argument 'source' must have shape (N, 3), got [50, 2]"));
   EXPECT_TRUE(throws_with(call(pts, pts.to(at::kInt), I), "argument 'target' must be float32 or float64"));
@@ -224,6 +255,11 @@ TEST(Icp, BadInputGivesClearErrors) {
                           "'target_normals' must have shape (M, 3) with M = 50"));
   EXPECT_TRUE(throws_with(call(pts, pts.narrow(0, 0, 2), I), "'target' needs at least 3 points"));
   EXPECT_TRUE(throws_with([&] { articu::estimate_normals(pts, 100); }, "estimate_normals: argument 'knn' must be in"));
+  EXPECT_TRUE(throws_with([&] { articu::icp_point_to_plane(pts, pts, I, 0.5, 30, 1e-6, 1e-6, "tukey", 0.0, 0.0, 30,
+                                                           std::nullopt, -1.0); },
+                          "argument 'max_plane_rms' must be a distance >= 0"));
+  EXPECT_TRUE(throws_with([&] { articu::estimate_normals(pts, 10, 0.0, 0.0, -2.0); },
+                          "argument 'plane_rms_factor' must be >= 0"));
 }
 
 }  // namespace

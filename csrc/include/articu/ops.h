@@ -57,12 +57,16 @@ IcpOutputs icp_point_to_plane(const at::Tensor& source, const at::Tensor& target
                               double relative_fitness = 1e-6, double relative_rmse = 1e-6,
                               c10::string_view robust_kernel = "tukey", double kernel_scale = 0.0,
                               double trim_fraction = 0.0, int64_t normal_knn = 30,
-                              const std::optional<at::Tensor>& target_normals = std::nullopt);
+                              const std::optional<at::Tensor>& target_normals = std::nullopt,
+                              double max_plane_rms = 0.002, double plane_rms_factor = 2.0);
 
 // Unit normals (N,3) float64 of a point cloud from the covariance of each
 // point's `knn` nearest neighbours (CPU only; sign arbitrary); zero where the
-// neighbourhood is a line (middle/largest eigenvalue <= min_eigen_ratio).
-at::Tensor estimate_normals(const at::Tensor& points, int64_t knn = 30, double min_eigen_ratio = 0.0);
+// neighbourhood is a line (middle/largest eigenvalue <= min_eigen_ratio) and,
+// when max_plane_rms or plane_rms_factor is positive, where its RMS distance
+// from the fitted plane exceeds max(max_plane_rms, plane_rms_factor * median).
+at::Tensor estimate_normals(const at::Tensor& points, int64_t knn = 30, double min_eigen_ratio = 0.0,
+                            double max_plane_rms = 0.0, double plane_rms_factor = 0.0);
 
 // Ray-cast images (N,3,H,W) float32, z-depth (N,1,H,W) float32 (0 = sky / beyond
 // max_depth) and tags (N,1,H,W) int32 of the procedural town (CPU only). See
