@@ -73,7 +73,7 @@ class ObjectiveConfig:
     w_ch: float = 0.01            # paper L_CH (metres): no value given; ours (L1 in metres is ~1 at init)
     ch_mask: str = "prior"        # prior: ground from the prior's normals (paper); estimated: from the estimated depth (ablation)
     ch_normals: str = "estimated" # normals in h = N . P: estimated (paper) | prior: the prior's normals, so the term
-                                  # moves only the depth (an untrained net's noisy N inflates |N . P| and drags depth down)
+                                  # moves only the depth (the paper form at 10x weight drags depth far too low early on)
     ground_thr_deg: Optional[float] = None   # s_thr; None: articu_ops.pointwise's default
     w_vpc: float = 0.1            # paper L_VPC: no value; VFDepth's FSM pose-consistency weight 0.1
     vpc_lambda_r: float = 1.0     # paper lambda_R, lambda_t: no values; 1

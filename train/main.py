@@ -68,9 +68,9 @@ def main_config(args) -> Config:
     cfg.train.lr = 3e-4                        # short schedule: 3x the paper's 1e-4 (decayed x0.1 at 80%)
     cfg.objective.allow_missing = True         # report and drop any term whose op is not installed
     # Short schedule: the metric scale must be found in ~2 epochs. CH with the prior's normals
-    # (h = N_prior . P) pulls the ground to its metric depth from the first step; with the
-    # untrained net's own noisy normals it drags depth far too low, and without a stronger CH
-    # the depth scale follows the pose drift upward (benchmarks/results/main-job-schedule-check-*.md).
+    # (h = N_prior . P) pulls the ground to its metric depth from the first step. Measured: the
+    # paper form (the net's own normals) lets the depth scale follow the pose drift upward at
+    # w_ch 0.01 and drags it far too low at 0.1 (benchmarks/results/main-job-schedule-check-*.md).
     cfg.objective.ch_normals = "prior"
     cfg.objective.w_ch = 0.03
     cfg.eval.num_vis = 3
