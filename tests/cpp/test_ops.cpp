@@ -42,9 +42,9 @@ TEST(Registration, EverySchemaIsFound) {
       {"articu::icp_point_to_plane",
        {"source", "target", "init_target_T_source", "max_correspondence_distance", "max_iterations",
         "relative_fitness", "relative_rmse", "robust_kernel", "kernel_scale", "trim_fraction", "normal_knn",
-        "target_normals"},
+        "target_normals", "max_plane_rms", "plane_rms_factor"},
        4},
-      {"articu::estimate_normals", {"points", "knn", "min_eigen_ratio"}, 1},
+      {"articu::estimate_normals", {"points", "knn", "min_eigen_ratio", "max_plane_rms", "plane_rms_factor"}, 1},
   };
   for (const auto& e : ops) {
     const auto op = d.findSchemaOrThrow(e.name, "");
