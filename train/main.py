@@ -28,7 +28,7 @@ import torch
 
 from train.config import Config, apply_overrides, within_vehicle_only
 from train.evaluate import comparison_table, evaluate, markdown
-from train.train import load_dataset, setup_distributed, train
+from train.train import load_dataset, load_model, setup_distributed, train
 
 DEFAULT_DATA = dict(sequences=3, frames=36, val_sequences=1)
 
@@ -78,6 +78,18 @@ def main_config(args) -> Config:
     return cfg
 
 
+def train_and_evaluate(cfg: Config, train_set, val_set, d, eval_dir=None, label: str = "", log: bool = True):
+    """Trains ``cfg`` into ``cfg.train.out``, evaluates its last checkpoint on ``val_set``;
+    returns (per-step history, training seconds, evaluation results)."""
+    t0 = time.time()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        hist = train(cfg, train_set, d=d, log=log)
+    seconds = time.time() - t0
+    model, _ = load_model(str(Path(cfg.train.out) / "checkpoints" / "last.pt"), train_set.rig, d.device)
+    return hist, seconds, evaluate(model, val_set, cfg.eval, d.device, eval_dir, label)
+
+
 def run(args) -> dict:
     t_start = time.time()
     cfg = main_config(args)
@@ -102,15 +114,8 @@ def run(args) -> dict:
     for name, c in runs.items():
         slug = name.replace(" ", "_").replace("-", "_")
         c.train.out = str(out / slug)
-        t0 = time.time()
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            hist = train(c, train_set, d=d)
-        timing[name] = {"seconds": time.time() - t0, "steps": len(hist),
-                        "s_per_step": (time.time() - t0) / max(1, len(hist))}
-        from train.train import load_model
-        model, _ = load_model(str(Path(c.train.out) / "checkpoints" / "last.pt"), train_set.rig, d.device)
-        results[name] = evaluate(model, val_set, c.eval, d.device, str(Path(c.train.out) / "eval"), name)
+        hist, seconds, results[name] = train_and_evaluate(c, train_set, val_set, d, str(Path(c.train.out) / "eval"), name)
+        timing[name] = {"seconds": seconds, "steps": len(hist), "s_per_step": seconds / max(1, len(hist))}
         print(f"main: {name}: {timing[name]['steps']} steps in {timing[name]['seconds']:.0f} s", flush=True)
 
     runs_text = ", ".join(f"{k} {v['steps']} steps ({v['s_per_step']:.1f} s/step)" for k, v in timing.items())

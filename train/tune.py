@@ -11,14 +11,14 @@ from __future__ import annotations
 import copy
 import json
 import time
-import warnings
 from pathlib import Path
 
 import torch
 
-from train.main import ensure_dataset, main_config, parser, untrained_model
+from train.config import apply_overrides
 from train.evaluate import evaluate
-from train.train import load_dataset, setup_distributed, train
+from train.main import ensure_dataset, main_config, parser, train_and_evaluate, untrained_model
+from train.train import load_dataset, setup_distributed
 
 VARIANTS = {
     "base": [],
@@ -59,17 +59,11 @@ def main(argv=None):
         name, _, custom = spec.partition("=")
         overrides = custom.split(";") if custom else VARIANTS[name]
         cfg = copy.deepcopy(base)
-        from train.config import apply_overrides
         apply_overrides(cfg, overrides)
         cfg.train.out = str(out / name)
         cfg.eval.num_vis = 0
         t0 = time.time()
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            hist = train(cfg, train_set, d=d, log=False)
-        from train.train import load_model
-        model, _ = load_model(str(Path(cfg.train.out) / "checkpoints" / "last.pt"), train_set.rig, d.device)
-        r = evaluate(model, val_set, cfg.eval, d.device)
+        hist, _, r = train_and_evaluate(cfg, train_set, val_set, d, log=False)
         tail = hist[-max(1, len(hist) // 10):]
         rows.append({"variant": name, "overrides": overrides, "metric": r["metric"]["mean"], "median": r["median"]["mean"],
                      "pose_t": sum(h.get("pose_t", 0.0) for h in tail) / len(tail),
