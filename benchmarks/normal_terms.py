@@ -2,14 +2,15 @@
 
 Target-view normal consistency, camera height loss and both in one call, at the paper's
 scale (10 cameras, 384x640), against the eager references (articu_ops.reference) and
-``torch.compile`` of them. Inputs as in benchmarks/pointwise.py: normals of a depth and of
+``torch.compile`` of them. Inputs from benchmarks/pointwise.py (``geometry_inputs``): normals of a depth and of
 the prior's pseudo depth, the prior's ground mask, a 1.6 m camera height.
 """
 import torch
 
 import articu_ops
-from articu_ops import pointwise, reference
-from benchmarks.harness import Case, intrinsics, smooth_depth
+from articu_ops import reference
+from benchmarks.harness import Case
+from benchmarks.pointwise import geometry_inputs
 from benchmarks.smoothness import BUDGETS, _max_diff, _total, shapes  # noqa: F401  (same budgets)
 
 OP = "normal_terms"
@@ -17,15 +18,7 @@ OP = "normal_terms"
 
 def cases(device: str, quick: bool):
     for B, H, W in shapes(quick):
-        g = torch.Generator().manual_seed(3)
-        depth = smooth_depth(B, H, W, device)
-        K_inv = torch.linalg.inv(intrinsics(B, H, W, device))
-        prior = (2.0 / depth * (1 + 0.05 * torch.rand(B, 1, H, W, generator=g).to(device)) + 0.1)
-        pseudo = pointwise.pseudo_depth_from_prior(prior)
-        est = articu_ops.depth_to_normals(depth, K_inv)
-        pri = articu_ops.depth_to_normals(pseudo, K_inv)
-        ground = pointwise.ground_mask(pri, pseudo, K_inv)
-        h_gt = torch.full((B,), 1.6, device=device)
+        _, depth, K_inv, _, _, est, pri, ground, h_gt = geometry_inputs(B, H, W, device)
 
         def fused(est, depth):
             nc, nc_valid, ch, ch_valid = articu_ops.normal_terms(est, pri, None, depth, K_inv, ground, h_gt)

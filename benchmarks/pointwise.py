@@ -31,19 +31,26 @@ def _first_sum(out):
     return (out[0] if isinstance(out, tuple) else out).sum()
 
 
+def geometry_inputs(B: int, H: int, W: int, device: str):
+    """What the trainer passes the geometric terms: ``(g, depth, K_inv, prior, pseudo,
+    normals_est, normals_prior, ground, h_gt)``; ``g`` is the generator, for more inputs."""
+    g = torch.Generator().manual_seed(3)
+    depth = smooth_depth(B, H, W, device)
+    K_inv = torch.linalg.inv(intrinsics(B, H, W, device))
+    # A prior: the true disparity with 5% multiplicative noise, arbitrary scale and shift.
+    prior = (2.0 / depth * (1 + 0.05 * torch.rand(B, 1, H, W, generator=g).to(device)) + 0.1)
+    pseudo = pointwise.pseudo_depth_from_prior(prior)
+    normals_est = articu_ops.depth_to_normals(depth, K_inv)
+    normals_prior = articu_ops.depth_to_normals(pseudo, K_inv)
+    ground = pointwise.ground_mask(normals_prior, pseudo, K_inv)
+    h_gt = torch.full((B,), 1.6, device=device)
+    return g, depth, K_inv, prior, pseudo, normals_est, normals_prior, ground, h_gt
+
+
 def cases(device: str, quick: bool):
     for B, H, W in shapes(quick):
-        g = torch.Generator().manual_seed(3)
-        depth = smooth_depth(B, H, W, device)
-        K_inv = torch.linalg.inv(intrinsics(B, H, W, device))
-        # A prior: the true disparity with 5% multiplicative noise, arbitrary scale and shift.
-        prior = (2.0 / depth * (1 + 0.05 * torch.rand(B, 1, H, W, generator=g).to(device)) + 0.1)
-        pseudo = pointwise.pseudo_depth_from_prior(prior)
-        normals_est = articu_ops.depth_to_normals(depth, K_inv)
-        normals_prior = articu_ops.depth_to_normals(pseudo, K_inv)
+        g, depth, K_inv, prior, pseudo, normals_est, normals_prior, ground, h_gt = geometry_inputs(B, H, W, device)
         image = torch.rand(B, 3, H, W, generator=g).to(device)
-        ground = pointwise.ground_mask(normals_prior, pseudo, K_inv)
-        h_gt = torch.full((B,), 1.6, device=device)
         shape = f"B{B}x{H}x{W}"
         table = [
             ("pseudo_depth_from_prior", (prior,), (), pointwise.pseudo_depth_from_prior,
