@@ -25,10 +25,13 @@ export TORCHINDUCTOR_CACHE_DIR="$(mktemp -d)"
         --variants ${TUNE:-base,chp,chp_x3,chp_x10,chp_x3_spatial_x3,ch_x10}
     tail -n 9 $RES/tune.log
   fi
-  # 14 rows: 128x224, 5 sequences x 60 frames (4 train, 1 eval), 300 steps x batch 2 (capped per row).
+  # 14 rows: 128x224, 5 sequences x 60 frames (4 train, 1 eval), 300 steps x batch 2; each row's training is
+  # capped at its share of the time left (--budget-minutes), keeping 60 s for the dataset and the table.
+  abl_budget=$(( (BUDGET - SECONDS - 60) / 6 ))   # tenths of a minute
   step ${ABL_TIMEOUT:-400} $RES/ablations.log $PY -m train.ablations --out $RES/ablations --data build/data_ablation \
-      --height 128 --width 224 --sequences 5 --frames 60 --steps 300 --batch-size 2 --max-minutes ${ABL_MINUTES:-0.3}
+      --height 128 --width 224 --sequences 5 --frames 60 --steps 300 --batch-size 2 \
+      --budget-minutes "$((abl_budget / 10)).$((abl_budget % 10))" --set data.num_workers=${ABL_WORKERS:-6} ${ABL_SET:-}
   cat $RES/ablations/ablations.md 2>/dev/null | head -n 24
 } 2>&1 | tee "$RES/summary.txt"
 cp "$RES/summary.txt" "$OUT/"
-tar czf "$OUT/results.tgz" -C build gpu_train
+tar czf "$OUT/results.tgz" --exclude="*.pt" -C build gpu_train

@@ -18,14 +18,23 @@ export TORCHINDUCTOR_CACHE_DIR="$(mktemp -d)"
   step 240 $RES/pytest.log $PY -m pytest -q -p no:cacheprovider ${PYTEST_FILES:-tests} -k "${PYTEST_K:-cuda}"
   tail -n 6 $RES/pytest.log
   SAN="tests/test_geometric_consistency.py tests/test_smoothness.py tests/test_normal_terms.py"
-  step 120 $RES/memcheck.log compute-sanitizer --tool memcheck $PY -m pytest -q -p no:cacheprovider $SAN -k cuda
+  # gradcheck under memcheck is slow and adds no coverage of new code paths: left out.
+  step ${MEMCHECK_TIMEOUT:-150} $RES/memcheck.log compute-sanitizer --tool memcheck $PY -m pytest -q -p no:cacheprovider $SAN \
+      -k "cuda and not gradcheck"
   grep -E "passed|failed|ERROR SUMMARY" $RES/memcheck.log | tail -n 3
   step 60 $RES/racecheck.log compute-sanitizer --tool racecheck $PY -m pytest -q -p no:cacheprovider \
       tests/test_smoothness.py tests/test_normal_terms.py -k "cuda and (matches_cpu or deterministic)"
   grep -E "passed|failed|ERROR SUMMARY|hazard" $RES/racecheck.log | tail -n 3
-  step 150 $RES/bench.log $PY -m benchmarks.run --device cuda --ops ${BENCH_OPS:-geometric_consistency,smoothness,normal_terms,pointwise} --out $RES
-  grep -h "| articu |" $RES/*.md | sed 's/| 10cam-384x640[^|]*//; s/| B10x384x640 //' | cut -c1-170 | tail -n 40
-  for mode in ${TRAIN_MODES:-fp32 amp}; do
+  if [ -n "${PROFILE_OPS:-}" ]; then   # kernel time vs wall time per case
+    step 120 $RES/profile.log $PY -m benchmarks.profile_cases --ops "$PROFILE_OPS"
+    cat $RES/profile.log
+  fi
+  BENCH_OPS="${BENCH_OPS-geometric_consistency,smoothness,normal_terms,pointwise}"   # empty: no benchmarks
+  if [ -n "$BENCH_OPS" ]; then
+    step 150 $RES/bench.log $PY -m benchmarks.run --device cuda --ops $BENCH_OPS --out $RES
+    grep -h "| articu |" $RES/*.md | sed 's/| 10cam-384x640[^|]*//; s/| B10x384x640 //' | cut -c1-170 | tail -n 40
+  fi
+  for mode in ${TRAIN_MODES-fp32 amp}; do
     amp=""; [ "$mode" = amp ] && amp="--amp"
     step 100 $RES/train-$mode.log $PY -m train.benchmark --height 384 --width 640 --batches ${TRAIN_BATCHES:-1,2,4,8} \
         --steps 5 --warmup 2 $amp --out $RES/train-$mode

@@ -112,6 +112,9 @@ def main(argv=None):
     p.add_argument("--steps", type=int, default=400)
     p.add_argument("--batch-size", type=int, default=2)
     p.add_argument("--max-minutes", type=float, default=None, help="wall-clock cap per row")
+    p.add_argument("--budget-minutes", type=float, default=None,
+                   help="wall-clock budget of all rows still to run: each row's training cap is its share of what is "
+                        "left after the measured per-row overhead (model set-up, evaluation), so every row finishes")
     p.add_argument("--rows", default=",".join(ROWS), help="comma-separated subset of: " + ", ".join(ROWS))
     p.add_argument("--threads", type=int, default=os.cpu_count() or 1)
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
@@ -143,11 +146,16 @@ def main(argv=None):
               f"{args.batch_size}, lr {base.train.lr} (x{base.train.lr_gamma} at step {base.train.lr_step}), "
               f"AMP {base.train.amp}; metric evaluation (dense GT, {base.eval.min_depth}-{base.eval.max_depth} m), "
               "per camera then averaged.")
-    for name in rows:
-        if name in done:
-            continue
+    todo = [n for n in rows if n not in done]
+    deadline = None if args.budget_minutes is None else time.time() + 60 * args.budget_minutes
+    overhead_s = 10.0   # per-row time besides training; re-measured after every row
+    for i, name in enumerate(todo):
         cfg = ROWS[name][2](base)
         cfg.train.out = str(out / name)
+        if deadline is not None:
+            share = (deadline - time.time()) / (len(todo) - i) - overhead_s
+            cap = max(share, 5.0) / 60
+            cfg.train.max_minutes = cap if cfg.train.max_minutes is None else min(cap, cfg.train.max_minutes)
         t0 = time.time()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -159,6 +167,7 @@ def main(argv=None):
         res = evaluate(model, val_set, cfg.eval, d.device, str(out / name / "eval"), name)
         done[name] = {"metrics": res, "steps": len(hist), "s_per_step": secs / max(1, len(hist)),
                       "dropped_terms": sorted(train_objective_dropped(cfg, train_set.rig))}
+        overhead_s = time.time() - t0 - secs
         record.write_text(json.dumps({"header": header, "rows": done}, indent=2))
         (out / "ablations.md").write_text(table(done, header))
         print(f"ablations: {name}: Abs Rel {res['metric']['mean']['abs_rel']:.3f} ({len(hist)} steps, {secs:.0f} s)",
