@@ -26,11 +26,12 @@ export TORCHINDUCTOR_CACHE_DIR="$(mktemp -d)"
     tail -n 9 $RES/tune.log
   fi
   # 14 rows: 128x224, 5 sequences x 60 frames (4 train, 1 eval), 300 steps x batch 2; each row's training is
-  # capped at its share of the time left (--budget-minutes), keeping 60 s for the dataset and the table.
+  # capped at its share of the time left (--budget-minutes), keeping 60 s for the dataset and the table;
+  # ABL_JOBS processes share the GPU (at 128x224, batch 2, one leaves it mostly idle).
   abl_budget=$(( (BUDGET - SECONDS - 60) / 6 ))   # tenths of a minute
   step ${ABL_TIMEOUT:-400} $RES/ablations.log $PY -m train.ablations --out $RES/ablations --data build/data_ablation \
       --height 128 --width 224 --sequences 5 --frames 60 --steps 300 --batch-size 2 \
-      --budget-minutes "$((abl_budget / 10)).$((abl_budget % 10))" --set data.num_workers=${ABL_WORKERS:-6} ${ABL_SET:-}
+      --budget-minutes "$((abl_budget / 10)).$((abl_budget % 10))" --set data.num_workers=${ABL_WORKERS:-4} --jobs ${ABL_JOBS:-3} ${ABL_SET:-}
   cat $RES/ablations/ablations.md 2>/dev/null | head -n 24
 } 2>&1 | tee "$RES/summary.txt"
 cp "$RES/summary.txt" "$OUT/"

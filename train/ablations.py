@@ -26,6 +26,8 @@ import argparse
 import copy
 import json
 import os
+import subprocess
+import sys
 import time
 import warnings
 from pathlib import Path
@@ -118,6 +120,9 @@ def main(argv=None):
     p.add_argument("--rows", default=",".join(ROWS), help="comma-separated subset of: " + ", ".join(ROWS))
     p.add_argument("--threads", type=int, default=os.cpu_count() or 1)
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="rows trained by this many processes at once (a small model leaves one GPU mostly idle); "
+                        "each takes every jobs-th row, the tables are merged in row order")
     args = p.parse_args(argv)
     rows = [r for r in args.rows.split(",") if r]
     unknown = [r for r in rows if r not in ROWS]
@@ -134,6 +139,8 @@ def main(argv=None):
     apply_overrides(base, args.set)
     from train.main import ensure_dataset
     ensure_dataset(Path(args.data), args.height, args.width, args.sequences, args.frames, args.threads)
+    if args.jobs > 1:
+        return run_parallel(args, argv if argv is not None else sys.argv[1:], rows)
     d = setup_distributed(base.train.device)
     train_set, val_set = load_dataset(base, base.data.split_train), load_dataset(base, base.data.split_val)
     out = Path(args.out)
@@ -174,6 +181,46 @@ def main(argv=None):
               flush=True)
     if d.main:
         print(table(done, header))
+
+
+def _without(argv: List[str], flags) -> List[str]:
+    """argv without the given options and their values (``--flag value`` or ``--flag=value``)."""
+    out, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+        elif a in flags:
+            skip = True
+        elif not any(a.startswith(f + "=") for f in flags):
+            out.append(a)
+    return out
+
+
+def run_parallel(args, argv: List[str], rows: List[str]) -> None:
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    base_argv = _without(argv, ("--jobs", "--rows", "--out", "--threads"))
+    threads = max(1, (args.threads or 1) // args.jobs)
+    procs = []
+    for k in range(args.jobs):
+        part = rows[k::args.jobs]
+        if part:
+            cmd = [sys.executable, "-m", "train.ablations", *base_argv, "--rows", ",".join(part),
+                   "--out", str(out / f"part{k}"), "--threads", str(threads)]
+            procs.append(subprocess.Popen(cmd))
+    failed = [p.args for p in procs if p.wait() != 0]
+    done, header = {}, ""
+    parts = [json.loads(f.read_text()) for f in sorted(out.glob("part*/ablations.json"))]
+    for name in rows:   # the table in row order, whichever process trained the row
+        for part in parts:
+            if name in part["rows"]:
+                done[name], header = part["rows"][name], part["header"]
+    header += f" Rows trained by {args.jobs} processes at once on one device."
+    (out / "ablations.json").write_text(json.dumps({"header": header, "rows": done}, indent=2))
+    (out / "ablations.md").write_text(table(done, header))
+    print(table(done, header))
+    if failed:
+        raise SystemExit(f"ablations: {len(failed)} of {len(procs)} processes failed")
 
 
 def train_objective_dropped(cfg: Config, rig) -> List[str]:
