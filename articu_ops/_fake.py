@@ -119,7 +119,7 @@ def _smoothness_fake(disp, image, prior_disp=None, edge_scale=1.0):
             torch._check(t.dtype == disp.dtype, lambda: f"{op}: '{name}' must have the dtype of 'disp'")
     N = disp.size(0)
     return (disp.new_empty((N if image is not None else 0,)), disp.new_empty((N if prior_disp is not None else 0,)),
-            disp.new_empty((N, 8)))
+            disp.new_empty((N, 10)))
 
 
 @torch.library.register_fake("articu::_smoothness_backward")

@@ -128,7 +128,7 @@ SmoothnessInputs smoothness_backward_inputs(const at::Tensor& grad_smoothness, c
   };
   in.grad_smoothness = check_grad("grad_smoothness", grad_smoothness, in.image.defined());
   in.grad_dsc = check_grad("grad_dsc", grad_dsc, in.prior.defined());
-  check_arg(op, "stats", stats, {in.N, kNumSmoothnessStats}, "(N, 8) from articu::smoothness", disp, "disp");
+  check_arg(op, "stats", stats, {in.N, kNumSmoothnessStats}, "(N, 10) from articu::smoothness", disp, "disp");
   in.stats = stats.contiguous();
   return in;
 }

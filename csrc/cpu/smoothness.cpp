@@ -103,9 +103,12 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> smoothness_cpu(const at::Tensor& 
     using T = scalar_t;
     std::vector<SmoothnessImage<T>> ims;
     for (int64_t b = 0; b < B; ++b) ims.push_back(image_view<T>(in, b));
-    // 1. Sums and counts of the finite disparities and prior values.
+    // 1. Sums and counts of the finite disparities and prior values, the smoothness
+    // term's pair sums and every pair count (none of these needs a reduction first).
     RowSums<T, 2> sums(B, H);
     RowSums<int64_t, 2> counts(B, H);
+    RowSums<T, kSmoothnessSums> terms(B, H);
+    RowSums<int64_t, kSmoothnessSums> pairs(B, H);
     for_rows(ims, H, W, [&](int64_t r, int v, const SmoothnessImage<T>& im) {
       T* s = sums.row(r);
       int64_t* n = counts.row(r);
@@ -113,18 +116,17 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> smoothness_cpu(const at::Tensor& 
         if (is_finite_value(im.disp[i])) s[0] += im.disp[i], n[0] += 1;
         if (im.prior && is_finite_value(im.prior[i])) s[1] += im.prior[i], n[1] += 1;
       }
+      for (int u = 0; u < W; ++u)
+        smoothness_pixel_forward(im, u, v, kPartSmooth | kPartDscCounts, terms.row(r), pairs.row(r));
     });
-    T* st = stats.data_ptr<T>();
     for (int64_t b = 0; b < B; ++b) {
       const auto s = sums.total(b);
       const auto n = counts.total(b);
       ims[b].scale = disparity_scale(s[0], n[0]);
       ims[b].prior_mean = counted_mean(s[1], n[1]);
-      st[b * kNumSmoothnessStats + kStatScale] = ims[b].scale;
-      st[b * kNumSmoothnessStats + kStatFinite] = static_cast<T>(n[0]);
-      st[b * kNumSmoothnessStats + kStatPriorMean] = ims[b].prior_mean;
+      ims[b].prior_spread = T(1);
     }
-    // 2. The prior's mean absolute deviation (needs its mean).
+    // 2. The prior's mean absolute deviation (needs its mean), then DSC's pair sums (need it).
     if (has_prior) {
       RowSums<T, 1> dev(B, H);
       for_rows(ims, H, W, [&](int64_t r, int v, const SmoothnessImage<T>& im) {
@@ -133,24 +135,26 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> smoothness_cpu(const at::Tensor& 
           if (is_finite_value(im.prior[i])) s[0] += std::abs(im.prior[i] - im.prior_mean);
       });
       for (int64_t b = 0; b < B; ++b) ims[b].prior_spread = prior_spread(dev.total(b)[0], counts.total(b)[1]);
-    } else {
-      for (auto& im : ims) im.prior_spread = T(1);
+      for_rows(ims, H, W, [&](int64_t r, int v, const SmoothnessImage<T>& im) {
+        int64_t unused[kSmoothnessSums];
+        for (int u = 0; u < W; ++u) smoothness_pixel_forward(im, u, v, kPartDscSums, terms.row(r), unused);
+      });
     }
-    // 3. The weighted differences of every pair and the pair counts.
-    RowSums<T, kSmoothnessSums> terms(B, H);
-    RowSums<int64_t, kSmoothnessSums> pairs(B, H);
-    for_rows(ims, H, W, [&](int64_t r, int v, const SmoothnessImage<T>& im) {
-      for (int u = 0; u < W; ++u) smoothness_pixel_forward(im, u, v, terms.row(r), pairs.row(r));
-    });
-    T *out_s = smooth.data_ptr<T>(), *out_d = dsc.data_ptr<T>();
+    T *st = stats.data_ptr<T>(), *out_s = smooth.data_ptr<T>(), *out_d = dsc.data_ptr<T>();
     for (int64_t b = 0; b < B; ++b) {
       const auto t = terms.total(b);
       const auto n = pairs.total(b);
+      const T scale = ims[b].scale;
       T* row = st + b * kNumSmoothnessStats;
+      row[kStatScale] = scale;
+      row[kStatFinite] = static_cast<T>(counts.total(b)[0]);
+      row[kStatPriorMean] = ims[b].prior_mean;
       row[kStatPriorSpread] = ims[b].prior_spread;
       for (int k = 0; k < kSmoothnessSums; ++k) row[kStatPairsSmoothX + k] = static_cast<T>(n[k]);
-      if (has_image) out_s[b] = T(0) + counted_mean(t[0], n[0]) + counted_mean(t[1], n[1]);
-      if (has_prior) out_d[b] = T(0) + counted_mean(t[2], n[2]) + counted_mean(t[3], n[3]);
+      row[kStatLossSmooth] = has_image ? smoothness_term(t[0], t[1], n[0], n[1], scale) : T(0);
+      row[kStatLossDsc] = has_prior ? smoothness_term(t[2], t[3], n[2], n[3], scale) : T(0);
+      if (has_image) out_s[b] = row[kStatLossSmooth];
+      if (has_prior) out_d[b] = row[kStatLossDsc];
     }
   });
   return {smooth, dsc, stats};
@@ -178,45 +182,38 @@ at::Tensor smoothness_backward_cpu(const at::Tensor& grad_smoothness, const at::
       ims.push_back(im);
       coefs.push_back(smoothness_coefs(row, im.image ? gs[b] : T(0), im.prior ? gd[b] : T(0)));
     }
+    std::vector<T> weighted_loss(B);
+    for (int64_t b = 0; b < B; ++b)
+      weighted_loss[b] = smoothness_weighted_loss(st + b * kNumSmoothnessStats, ims[b].image ? gs[b] : T(0),
+                                                  ims[b].prior ? gd[b] : T(0));
     T* g = grad_disp.data_ptr<T>();
-    // 1. G = dL/dd per pixel (gathered from its pairs) and sum G d per row. A task walks
-    // consecutive rows and keeps the pair weights of the rows it has seen: every weight
-    // is computed about once (the same value the per-pixel form computes, as the weights are
-    // symmetric), not once per pixel of the pair.
-    RowSums<T, 1> weighted(B, H);
+    // G = dL/dd per pixel, gathered from its pairs, then the mean normalisation's term.
+    // A task walks consecutive rows and keeps the pair weights of the rows it has seen:
+    // every weight is computed about once (the same value the per-pixel form computes, as
+    // the weights are symmetric), not once per pixel of the pair.
     at::parallel_for(0, B * H, row_grain(W), [&](int64_t begin, int64_t end) {
       RowWeights<T> w_smooth(W), w_dsc(W);
       for (int64_t r = begin; r < end; ++r) {
-        const auto& im = ims[r / H];
-        const auto& k = coefs[r / H];
+        const int64_t b = r / H;
+        const auto& im = ims[b];
+        const auto& k = coefs[b];
+        const T n = st[b * kNumSmoothnessStats + kStatFinite];
         const int v = static_cast<int>(r % H);
         const bool fresh = r == begin || v == 0;
         if (im.image) w_smooth.advance(im, v, fresh, image_edge_weight<T>);
         if (im.prior) w_dsc.advance(im, v, fresh, prior_edge_weight<T>);
         T* gr = g + r * W;
         const T* dr = im.disp + int64_t(v) * W;
-        T sum = 0;
         for (int u = 0; u < W; ++u) {
           long nb[4];
           smoothness_neighbours(im, u, v, nb);
           T ws[4], wd[4];
           w_smooth.pixel(u, ws);
           w_dsc.pixel(u, wd);
-          gr[u] = smoothness_grad_from_weights(im, k, static_cast<long>(v) * W + u, nb, ws, wd);
-          if (gr[u] != T(0)) sum += gr[u] * (dr[u] / im.scale);
+          const T G = smoothness_grad_from_weights(im, k, static_cast<long>(v) * W + u, nb, ws, wd);
+          gr[u] = smoothness_disp_grad(G, dr[u], weighted_loss[b], n, im.scale);
         }
-        weighted.row(r)[0] = sum;
       }
-    });
-    // 2. The mean normalisation's per-image term.
-    std::vector<T> sum_G_d(B);
-    for (int64_t b = 0; b < B; ++b) sum_G_d[b] = weighted.total(b)[0];
-    for_rows(ims, H, W, [&](int64_t r, int v, const SmoothnessImage<T>& im) {
-      const int64_t b = r / H;
-      const T n = st[b * kNumSmoothnessStats + kStatFinite];
-      T* gr = g + r * W;
-      const T* dr = im.disp + int64_t(v) * W;
-      for (int u = 0; u < W; ++u) gr[u] = smoothness_disp_grad(gr[u], dr[u], sum_G_d[b], n, im.scale);
     });
   });
   return grad_disp;

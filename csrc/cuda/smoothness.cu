@@ -1,9 +1,9 @@
 // CUDA kernels of articu::smoothness. Grid (blocks per image, images); each block
 // covers kPixelsPerBlock consecutive pixels of one image and writes its partial
-// sums to its own slot. Later kernels sum an image's slots in a fixed order, so
-// the results are deterministic (no float atomics).
-//   forward:  stats -> [prior spread] -> pair terms -> per-image totals
-//   backward: gathered dL/dd and sum G d -> the mean normalisation's term
+// sums to its own slot. The block that finishes an image last (a ticket per image)
+// sums its slots in slot order, so the results are deterministic (no float atomics).
+//   forward:  stats + smoothness pairs [-> prior spread -> DSC pairs], losses by the last block
+//   backward: one pass (the mean normalisation's term is the loss itself, see smoothness.h)
 #include "articu/smoothness_host.h"
 #include "articu/smoothness.h"
 #include "cuda/launch.cuh"
@@ -11,6 +11,7 @@
 #include <ATen/Dispatch.h>
 #include <ATen/ops/empty.h>
 #include <ATen/ops/empty_like.h>
+#include <c10/cuda/CUDAException.h>
 #include <c10/cuda/CUDAGuard.h>
 #include <torch/library.h>
 
@@ -23,7 +24,8 @@ constexpr int kPixelsPerThread = 8;
 constexpr int kPixelsPerBlock = cuda::kThreads * kPixelsPerThread;
 
 // Totals over the nblk slots (K values each) of one image, summed by warp 0 in a
-// fixed order; every thread of the block receives them.
+// fixed order; every thread of the block receives them. Loads bypass L1: the
+// slots may have been written by other blocks of this kernel.
 template <int K, typename V>
 __device__ void image_totals(const V* slots, int nblk, V (&out)[K]) {
   __shared__ V totals[K];
@@ -31,7 +33,7 @@ __device__ void image_totals(const V* slots, int nblk, V (&out)[K]) {
 #pragma unroll
     for (int k = 0; k < K; ++k) {
       V v = 0;
-      for (int j = threadIdx.x; j < nblk; j += 32) v += slots[j * K + k];
+      for (int j = threadIdx.x; j < nblk; j += 32) v += __ldcg(slots + j * K + k);
       for (int offset = 16; offset > 0; offset /= 2) v += __shfl_down_sync(0xffffffffu, v, offset);
       if (threadIdx.x == 0) totals[k] = v;
     }
@@ -42,17 +44,36 @@ __device__ void image_totals(const V* slots, int nblk, V (&out)[K]) {
   __syncthreads();  // totals is reused by the next call
 }
 
+// True in every thread of the block that is the last of image blockIdx.y to get
+// here; the slots written before by all blocks of the image are then visible.
+__device__ bool last_block_of_image(unsigned* tickets, int nblk) {
+  __shared__ bool last;
+  __threadfence();
+  __syncthreads();
+  if (threadIdx.x == 0) last = atomicAdd(tickets + blockIdx.y, 1u) == static_cast<unsigned>(nblk - 1);
+  __syncthreads();
+  if (last) __threadfence();
+  return last;
+}
+
+// Float slot layout per block, then int slot layout.
+enum FloatSlot : int { kSlotDisp = 0, kSlotPrior, kSlotPriorDev, kSlotTerms, kFloatSlots = kSlotTerms + kSmoothnessSums };
+enum IntSlot : int { kSlotFinite = 0, kSlotPriorFinite, kSlotPairs, kIntSlots = kSlotPairs + kSmoothnessSums };
+
 template <typename T>
 struct Buffers {
   const T *disp, *image, *prior;  // image / prior nullptr when off
   int C, H, W;
   T edge_scale;
   int nblk;
-  T* stat_sums;      // (B, nblk, 2): finite disparities, finite prior values
-  int* stat_counts;  // (B, nblk, 2)
-  T* prior_dev;      // (B, nblk, 1): sum |prior - mean|
-  T* term_sums;      // (B, nblk, 4)
-  int* pair_counts;  // (B, nblk, 4)
+  T* sums;             // (kFloatSlots, B, nblk): one array per slot kind
+  int* counts;         // (kIntSlots, B, nblk)
+  unsigned* tickets;   // (B), zeroed before each kernel that finishes images
+  T *smooth, *dsc, *stats;
+  __device__ T* sum_slots(int kind, int b) const { return sums + (static_cast<int64_t>(kind) * gridDim.y + b) * nblk; }
+  __device__ int* count_slots(int kind, int b) const {
+    return counts + (static_cast<int64_t>(kind) * gridDim.y + b) * nblk;
+  }
 };
 
 template <typename T>
@@ -68,22 +89,27 @@ __device__ SmoothnessImage<T> image_of(const Buffers<T>& buf, int b) {
   return im;
 }
 
-// The image's s and prior mean (and, after the spread kernel, its spread) from the slots.
+// Totals of one slot kind of image b.
 template <typename T>
-__device__ void load_image_stats(const Buffers<T>& buf, int b, bool with_spread, SmoothnessImage<T>& im,
-                                 int& n_finite, int& n_prior) {
-  T sums[2];
-  int counts[2];
-  image_totals<2>(buf.stat_sums + static_cast<int64_t>(b) * buf.nblk * 2, buf.nblk, sums);
-  image_totals<2>(buf.stat_counts + static_cast<int64_t>(b) * buf.nblk * 2, buf.nblk, counts);
-  im.scale = disparity_scale(sums[0], counts[0]);
-  im.prior_mean = counted_mean(sums[1], counts[1]);
-  n_finite = counts[0], n_prior = counts[1];
-  if (with_spread && im.prior) {
-    T dev[1];
-    image_totals<1>(buf.prior_dev + static_cast<int64_t>(b) * buf.nblk, buf.nblk, dev);
-    im.prior_spread = prior_spread(dev[0], counts[1]);
-  }
+__device__ T total_of(const Buffers<T>& buf, int kind, int b) {
+  T t[1];
+  image_totals<1>(buf.sum_slots(kind, b), buf.nblk, t);
+  return t[0];
+}
+template <typename T>
+__device__ int count_of(const Buffers<T>& buf, int kind, int b) {
+  int t[1];
+  image_totals<1>(buf.count_slots(kind, b), buf.nblk, t);
+  return t[0];
+}
+
+// Writes this block's partial sums (K values) into slots first_kind.. of image b.
+template <int K, typename V, typename Slots>
+__device__ void write_slots(const V (&acc)[K], int first_kind, const Slots& slots_of) {
+  __shared__ V block[K];
+  cuda::block_sum_to<K>(acc, block);
+  if (threadIdx.x < K) slots_of(first_kind + threadIdx.x)[blockIdx.x] = block[threadIdx.x];
+  __syncthreads();
 }
 
 // Runs body(i) for the pixels of this block (i within the image plane).
@@ -96,71 +122,88 @@ __device__ void for_block_pixels(int64_t plane, const Body& body) {
   }
 }
 
+// The last block of an image: the losses and the stats row.
 template <typename T>
-__global__ void smoothness_stats_kernel(Buffers<T> buf) {
+__device__ void finish_image(const Buffers<T>& buf, int b, T prior_mean, T prior_spread) {
+  const T scale = disparity_scale(total_of(buf, kSlotDisp, b), count_of(buf, kSlotFinite, b));
+  const int n_finite = count_of(buf, kSlotFinite, b);
+  T terms[kSmoothnessSums];
+  int pairs[kSmoothnessSums];
+#pragma unroll
+  for (int k = 0; k < kSmoothnessSums; ++k) {
+    terms[k] = total_of(buf, kSlotTerms + k, b);
+    pairs[k] = count_of(buf, kSlotPairs + k, b);
+  }
+  if (threadIdx.x != 0) return;
+  T* row = buf.stats + static_cast<int64_t>(b) * kNumSmoothnessStats;
+  row[kStatScale] = scale;
+  row[kStatFinite] = static_cast<T>(n_finite);
+  row[kStatPriorMean] = prior_mean;
+  row[kStatPriorSpread] = prior_spread;
+  for (int k = 0; k < kSmoothnessSums; ++k) row[kStatPairsSmoothX + k] = static_cast<T>(pairs[k]);
+  row[kStatLossSmooth] = buf.image ? smoothness_term(terms[0], terms[1], pairs[0], pairs[1], scale) : T(0);
+  row[kStatLossDsc] = buf.prior ? smoothness_term(terms[2], terms[3], pairs[2], pairs[3], scale) : T(0);
+  if (buf.image) buf.smooth[b] = row[kStatLossSmooth];
+  if (buf.prior) buf.dsc[b] = row[kStatLossDsc];
+}
+
+// Pass 1: disparity and prior sums and counts, smoothness pair sums, all pair counts.
+// Finishes the images when there is no prior (nothing else to wait for).
+template <typename T>
+__global__ void smoothness_first_kernel(Buffers<T> buf) {
   const int b = blockIdx.y;
   const auto im = image_of(buf, b);
-  T sums[2] = {0, 0};
-  int counts[2] = {0, 0};
-  for_block_pixels(static_cast<int64_t>(buf.H) * buf.W, [&](int64_t i) {
+  T sums[2 + kSmoothnessSums] = {};
+  int counts[2 + kSmoothnessSums] = {};
+  const int W = buf.W;
+  for_block_pixels(static_cast<int64_t>(buf.H) * W, [&](int64_t i) {
     if (is_finite_value(im.disp[i])) sums[0] += im.disp[i], counts[0] += 1;
     if (im.prior && is_finite_value(im.prior[i])) sums[1] += im.prior[i], counts[1] += 1;
+    const int p = static_cast<int>(i);
+    smoothness_pixel_forward(im, p % W, p / W, kPartSmooth | kPartDscCounts, sums + 2, counts + 2);
   });
-  const int64_t slot = static_cast<int64_t>(b) * buf.nblk + blockIdx.x;
-  cuda::block_sum_to<2>(sums, buf.stat_sums + slot * 2);
-  cuda::block_sum_to<2>(counts, buf.stat_counts + slot * 2);
+  T s2[2] = {sums[0], sums[1]};
+  T terms[kSmoothnessSums] = {sums[2], sums[3], sums[4], sums[5]};
+  write_slots(s2, kSlotDisp, [&](int kind) { return buf.sum_slots(kind, b); });
+  write_slots(terms, kSlotTerms, [&](int kind) { return buf.sum_slots(kind, b); });
+  write_slots(counts, kSlotFinite, [&](int kind) { return buf.count_slots(kind, b); });
+  if (!buf.prior && last_block_of_image(buf.tickets, buf.nblk)) finish_image(buf, b, T(0), T(1));
+}
+
+template <typename T>
+__device__ T prior_mean_of(const Buffers<T>& buf, int b) {
+  return counted_mean(total_of(buf, kSlotPrior, b), count_of(buf, kSlotPriorFinite, b));
 }
 
 template <typename T>
 __global__ void smoothness_spread_kernel(Buffers<T> buf) {
   const int b = blockIdx.y;
-  auto im = image_of(buf, b);
-  int n_finite, n_prior;
-  load_image_stats(buf, b, false, im, n_finite, n_prior);
+  const auto im = image_of(buf, b);
+  const T mean = prior_mean_of(buf, b);
   T dev[1] = {0};
   for_block_pixels(static_cast<int64_t>(buf.H) * buf.W, [&](int64_t i) {
-    if (is_finite_value(im.prior[i])) dev[0] += std::abs(im.prior[i] - im.prior_mean);
+    if (is_finite_value(im.prior[i])) dev[0] += std::abs(im.prior[i] - mean);
   });
-  cuda::block_sum_to<1>(dev, buf.prior_dev + static_cast<int64_t>(b) * buf.nblk + blockIdx.x);
+  write_slots(dev, kSlotPriorDev, [&](int kind) { return buf.sum_slots(kind, b); });
 }
 
+// Pass 3 (with a prior): DSC pair sums; its last block per image finishes it.
 template <typename T>
-__global__ void smoothness_pairs_kernel(Buffers<T> buf) {
+__global__ void smoothness_dsc_kernel(Buffers<T> buf) {
   const int b = blockIdx.y;
   auto im = image_of(buf, b);
-  int n_finite, n_prior;
-  load_image_stats(buf, b, true, im, n_finite, n_prior);
-  T sums[kSmoothnessSums] = {0, 0, 0, 0};
-  int counts[kSmoothnessSums] = {0, 0, 0, 0};
-  for_block_pixels(static_cast<int64_t>(buf.H) * buf.W, [&](int64_t i) {
-    smoothness_pixel_forward(im, static_cast<int>(i % buf.W), static_cast<int>(i / buf.W), sums, counts);
+  im.prior_mean = prior_mean_of(buf, b);
+  im.prior_spread = prior_spread(total_of(buf, kSlotPriorDev, b), count_of(buf, kSlotPriorFinite, b));
+  T sums[kSmoothnessSums] = {};
+  int unused[kSmoothnessSums];
+  const int W = buf.W;
+  for_block_pixels(static_cast<int64_t>(buf.H) * W, [&](int64_t i) {
+    const int p = static_cast<int>(i);
+    smoothness_pixel_forward(im, p % W, p / W, kPartDscSums, sums, unused);
   });
-  const int64_t slot = static_cast<int64_t>(b) * buf.nblk + blockIdx.x;
-  cuda::block_sum_to<kSmoothnessSums>(sums, buf.term_sums + slot * kSmoothnessSums);
-  cuda::block_sum_to<kSmoothnessSums>(counts, buf.pair_counts + slot * kSmoothnessSums);
-}
-
-// One warp per image: the losses and the stats row.
-template <typename T>
-__global__ void smoothness_finish_kernel(Buffers<T> buf, T* smooth, T* dsc, T* stats) {
-  const int b = blockIdx.x;
-  auto im = image_of(buf, b);
-  int n_finite, n_prior;
-  load_image_stats(buf, b, true, im, n_finite, n_prior);
-  T sums[kSmoothnessSums];
-  int counts[kSmoothnessSums];
-  image_totals<kSmoothnessSums>(buf.term_sums + static_cast<int64_t>(b) * buf.nblk * kSmoothnessSums, buf.nblk, sums);
-  image_totals<kSmoothnessSums>(buf.pair_counts + static_cast<int64_t>(b) * buf.nblk * kSmoothnessSums, buf.nblk,
-                                counts);
-  if (threadIdx.x != 0) return;
-  T* row = stats + static_cast<int64_t>(b) * kNumSmoothnessStats;
-  row[kStatScale] = im.scale;
-  row[kStatFinite] = static_cast<T>(n_finite);
-  row[kStatPriorMean] = im.prior_mean;
-  row[kStatPriorSpread] = im.prior_spread;
-  for (int k = 0; k < kSmoothnessSums; ++k) row[kStatPairsSmoothX + k] = static_cast<T>(counts[k]);
-  if (im.image) smooth[b] = T(0) + counted_mean(sums[0], counts[0]) + counted_mean(sums[1], counts[1]);
-  if (im.prior) dsc[b] = T(0) + counted_mean(sums[2], counts[2]) + counted_mean(sums[3], counts[3]);
+  T dsc[2] = {sums[2], sums[3]};
+  write_slots(dsc, kSlotTerms + 2, [&](int kind) { return buf.sum_slots(kind, b); });
+  if (last_block_of_image(buf.tickets, buf.nblk)) finish_image(buf, b, im.prior_mean, im.prior_spread);
 }
 
 template <typename T>
@@ -171,35 +214,22 @@ __device__ SmoothnessImage<T> image_with_stats(const Buffers<T>& buf, const T* s
   return im;
 }
 
-// G = dL/dd of every pixel, into grad_disp, and the block's sum of G d.
+// dL/ddisp of every pixel: the gathered G and the mean normalisation's term.
 template <typename T>
 __global__ void smoothness_grad_kernel(Buffers<T> buf, const T* stats, const T* grad_smooth, const T* grad_dsc,
-                                       T* grad_disp, T* weighted) {
+                                       T* grad_disp) {
   const int b = blockIdx.y;
   const auto im = image_with_stats(buf, stats, b);
-  const auto k = smoothness_coefs(stats + static_cast<int64_t>(b) * kNumSmoothnessStats,
-                                  im.image ? grad_smooth[b] : T(0), im.prior ? grad_dsc[b] : T(0));
+  const T* row = stats + static_cast<int64_t>(b) * kNumSmoothnessStats;
+  const T gs = im.image ? grad_smooth[b] : T(0), gd = im.prior ? grad_dsc[b] : T(0);
+  const auto k = smoothness_coefs(row, gs, gd);
+  const T weighted_loss = smoothness_weighted_loss(row, gs, gd), n = row[kStatFinite];
   const int64_t plane = static_cast<int64_t>(buf.H) * buf.W;
-  T acc[1] = {0};
+  const int W = buf.W;
   for_block_pixels(plane, [&](int64_t i) {
-    const T G = smoothness_pixel_grad(im, k, static_cast<int>(i % buf.W), static_cast<int>(i / buf.W));
-    grad_disp[b * plane + i] = G;
-    if (G != T(0)) acc[0] += G * (im.disp[i] / im.scale);
-  });
-  cuda::block_sum_to<1>(acc, weighted + static_cast<int64_t>(b) * buf.nblk + blockIdx.x);
-}
-
-template <typename T>
-__global__ void smoothness_grad_finish_kernel(Buffers<T> buf, const T* stats, const T* weighted, T* grad_disp) {
-  const int b = blockIdx.y;
-  const auto im = image_with_stats(buf, stats, b);
-  T sum_G_d[1];
-  image_totals<1>(weighted + static_cast<int64_t>(b) * buf.nblk, buf.nblk, sum_G_d);
-  const T n = stats[static_cast<int64_t>(b) * kNumSmoothnessStats + kStatFinite];
-  const int64_t plane = static_cast<int64_t>(buf.H) * buf.W;
-  for_block_pixels(plane, [&](int64_t i) {
-    T& g = grad_disp[b * plane + i];
-    g = smoothness_disp_grad(g, im.disp[i], sum_G_d[0], n, im.scale);
+    const int p = static_cast<int>(i);
+    const T G = smoothness_pixel_grad(im, k, p % W, p / W);
+    grad_disp[b * plane + i] = smoothness_disp_grad(G, im.disp[i], weighted_loss, n, im.scale);
   });
 }
 
@@ -237,26 +267,25 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> smoothness_cuda(const at::Tensor&
     using T = scalar_t;
     auto buf = buffers_of<T>(in);
     const int64_t slots = B * buf.nblk;
-    // One float and one int scratch buffer: stat sums (2), prior deviation (1), terms (4).
-    auto scratch = at::empty({slots * (2 + 1 + kSmoothnessSums)}, opt);
-    auto counts = at::empty({slots * (2 + kSmoothnessSums)}, opt.dtype(at::kInt));
-    buf.stat_sums = scratch.data_ptr<T>();
-    buf.prior_dev = buf.stat_sums + slots * 2;
-    buf.term_sums = buf.prior_dev + slots;
-    buf.stat_counts = counts.data_ptr<int>();
-    buf.pair_counts = buf.stat_counts + slots * 2;
+    // One float and one int scratch buffer; the int one ends with the tickets.
+    auto scratch = at::empty({slots * kFloatSlots}, opt);
+    auto ints = at::empty({slots * kIntSlots + B}, opt.dtype(at::kInt));
+    buf.sums = scratch.data_ptr<T>();
+    buf.counts = ints.data_ptr<int>();
+    buf.tickets = reinterpret_cast<unsigned*>(buf.counts + slots * kIntSlots);
+    buf.smooth = has_image ? smooth.data_ptr<T>() : nullptr;
+    buf.dsc = has_prior ? dsc.data_ptr<T>() : nullptr;
+    buf.stats = stats.data_ptr<T>();
+    C10_CUDA_CHECK(cudaMemsetAsync(buf.tickets, 0, B * sizeof(unsigned), stream));
     const dim3 grid(buf.nblk, static_cast<unsigned>(B));
-    smoothness_stats_kernel<T><<<grid, cuda::kThreads, 0, stream>>>(buf);
+    smoothness_first_kernel<T><<<grid, cuda::kThreads, 0, stream>>>(buf);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
     if (has_prior) {
       smoothness_spread_kernel<T><<<grid, cuda::kThreads, 0, stream>>>(buf);
       C10_CUDA_KERNEL_LAUNCH_CHECK();
+      smoothness_dsc_kernel<T><<<grid, cuda::kThreads, 0, stream>>>(buf);
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
     }
-    smoothness_pairs_kernel<T><<<grid, cuda::kThreads, 0, stream>>>(buf);
-    C10_CUDA_KERNEL_LAUNCH_CHECK();
-    smoothness_finish_kernel<T><<<static_cast<unsigned>(B), 32, 0, stream>>>(
-        buf, has_image ? smooth.data_ptr<T>() : nullptr, has_prior ? dsc.data_ptr<T>() : nullptr, stats.data_ptr<T>());
-    C10_CUDA_KERNEL_LAUNCH_CHECK();
   });
   return {smooth, dsc, stats};
 }
@@ -275,15 +304,10 @@ at::Tensor smoothness_backward_cuda(const at::Tensor& grad_smoothness, const at:
   AT_DISPATCH_FLOATING_TYPES(in.disp.scalar_type(), "smoothness_backward_cuda", [&] {
     using T = scalar_t;
     auto buf = buffers_of<T>(in);
-    auto weighted = at::empty({in.N * buf.nblk}, in.disp.options());
-    const T* stats = in.stats.data_ptr<T>();
     const dim3 grid(buf.nblk, static_cast<unsigned>(in.N));
     smoothness_grad_kernel<T><<<grid, cuda::kThreads, 0, stream>>>(
-        buf, stats, in.grad_smoothness.data_ptr<T>(), in.grad_dsc.data_ptr<T>(), grad_disp.data_ptr<T>(),
-        weighted.data_ptr<T>());
-    C10_CUDA_KERNEL_LAUNCH_CHECK();
-    smoothness_grad_finish_kernel<T><<<grid, cuda::kThreads, 0, stream>>>(buf, stats, weighted.data_ptr<T>(),
-                                                                           grad_disp.data_ptr<T>());
+        buf, in.stats.data_ptr<T>(), in.grad_smoothness.data_ptr<T>(), in.grad_dsc.data_ptr<T>(),
+        grad_disp.data_ptr<T>());
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   });
   return grad_disp;

@@ -3,8 +3,10 @@
 //
 // Per image, with d0 = disp where finite else 0, s = mean_finite(d0) + 1e-7 and
 // d = d0 / s, every neighbour pair (a, b) (right and lower neighbour) adds
-//   |d_a - d_b| w_ab / P_k
-// to its term, P_k being the number of valid pairs of that direction. The
+//   |d_a - d_b| w_ab / P_k = |d0_a - d0_b| w_ab / (P_k |s|)
+// to its term, P_k being the number of valid pairs of that direction. The sums
+// run over the raw disparities and the totals are divided by |s|, so that s (a
+// reduction) and the pair sums come from one pass over the image. The
 // smoothness weight is exp(-mean_c |I_a - I_b|) over the image channels, the
 // DSC weight exp(-edge_scale |p_a - p_b|) on the standardised prior
 // p = (prior - mean) / mean|prior - mean| (0 where not finite). A non-finite
@@ -29,6 +31,8 @@ enum SmoothnessStat : int {
   kStatPairsSmoothY,
   kStatPairsDscX,
   kStatPairsDscY,
+  kStatLossSmooth,     // the two losses (the backward's mean-normalisation term)
+  kStatLossDsc,
   kNumSmoothnessStats
 };
 constexpr double kSmoothnessMeanEps = 1e-7;  // monodepth2's guard
@@ -89,29 +93,43 @@ ARTICU_HD T prior_edge_weight(const SmoothnessImage<T>& im, long a, long b) {
   return is_finite_value(w) ? w : T(0);
 }
 
-// The pair (a, b) of one direction: adds |d_a - d_b| w and the pair to the sums
-// and counts of each term that is on and for which both pixels are valid.
+// Which parts of the forward sums a pass computes: the smoothness term needs
+// nothing but the inputs, DSC's weights need the prior's spread (a reduction of
+// its own), its pair counts do not.
+enum SmoothnessParts : int { kPartSmooth = 1, kPartDscCounts = 2, kPartDscSums = 4 };
+
+// The pair (a, b) of one direction: adds |d0_a - d0_b| w and the pair to the sums
+// and counts of each term (of `parts`) that is on and for which both pixels are valid.
 template <typename T, typename Count>
-ARTICU_HD void smoothness_pair_forward(const SmoothnessImage<T>& im, long a, long b, int dir, T* sums, Count* counts) {
+ARTICU_HD void smoothness_pair_forward(const SmoothnessImage<T>& im, long a, long b, int dir, int parts, T* sums,
+                                       Count* counts) {
   const T da = im.disp[a], db = im.disp[b];
   if (!is_finite_value(da) || !is_finite_value(db)) return;
-  const T diff = std::abs(da / im.scale - db / im.scale);
-  if (im.image) {
+  const T diff = std::abs(da - db);
+  if (im.image && (parts & kPartSmooth)) {
     sums[dir] += diff * image_edge_weight(im, a, b);
     counts[dir] += 1;
   }
-  if (im.prior && is_finite_value(im.prior[a]) && is_finite_value(im.prior[b])) {
-    sums[2 + dir] += diff * prior_edge_weight(im, a, b);
-    counts[2 + dir] += 1;
+  if (im.prior && (parts & (kPartDscCounts | kPartDscSums)) && is_finite_value(im.prior[a]) &&
+      is_finite_value(im.prior[b])) {
+    if (parts & kPartDscSums) sums[2 + dir] += diff * prior_edge_weight(im, a, b);
+    if (parts & kPartDscCounts) counts[2 + dir] += 1;
   }
 }
 
 // Forward contribution of pixel (u, v): its right (dir 0) and lower (dir 1) pairs.
 template <typename T, typename Count>
-ARTICU_HD void smoothness_pixel_forward(const SmoothnessImage<T>& im, int u, int v, T* sums, Count* counts) {
+ARTICU_HD void smoothness_pixel_forward(const SmoothnessImage<T>& im, int u, int v, int parts, T* sums,
+                                        Count* counts) {
   const long i = static_cast<long>(v) * im.W + u;
-  if (u + 1 < im.W) smoothness_pair_forward(im, i, i + 1, 0, sums, counts);
-  if (v + 1 < im.H) smoothness_pair_forward(im, i, i + im.W, 1, sums, counts);
+  if (u + 1 < im.W) smoothness_pair_forward(im, i, i + 1, 0, parts, sums, counts);
+  if (v + 1 < im.H) smoothness_pair_forward(im, i, i + im.W, 1, parts, sums, counts);
+}
+
+// One term's loss from its raw pair sums and counts (x and y) and the scale s.
+template <typename T, typename Count>
+ARTICU_HD T smoothness_term(T sum_x, T sum_y, Count pairs_x, Count pairs_y, T scale) {
+  return (counted_mean(sum_x, pairs_x) + counted_mean(sum_y, pairs_y)) / std::abs(scale);
 }
 
 // Per-pair weights of the loss: upstream gradient / pair count of each term
@@ -185,10 +203,18 @@ ARTICU_HD T smoothness_pixel_grad(const SmoothnessImage<T>& im, const Smoothness
 
 // d loss / d disp_i from G_i = d loss / d d_i. With d_j = d0_j / s and
 // s = sum_finite d0 / n + eps: dL/dd0_i = (G_i - (sum_j G_j d_j) / n) / s for finite i.
+// The loss is homogeneous of degree 1 in d (|d_a - d_b| w, w independent of d), so
+// sum_j G_j d_j is the loss itself (weighted by the upstream gradients): no second pass.
 template <typename T>
-ARTICU_HD T smoothness_disp_grad(T G_i, T disp_i, T sum_G_d, T n_finite, T scale) {
+ARTICU_HD T smoothness_disp_grad(T G_i, T disp_i, T weighted_loss, T n_finite, T scale) {
   if (!is_finite_value(disp_i)) return T(0);
-  return (G_i - sum_G_d / n_finite) / scale;
+  return (G_i - weighted_loss / n_finite) / scale;
+}
+
+// That weighted loss of one image from its stats row.
+template <typename T>
+ARTICU_HD T smoothness_weighted_loss(const T* stats, T grad_smoothness, T grad_dsc) {
+  return grad_smoothness * stats[kStatLossSmooth] + grad_dsc * stats[kStatLossDsc];
 }
 
 }  // namespace articu

@@ -11,7 +11,7 @@ namespace articu {
 
 // Per-image edge-aware smoothness (monodepth2, `image` given) and disparity
 // smoothness consistency (`prior_disp` given) of the mean-normalised disparity
-// in one pass: (smoothness (N,) or (0,), dsc (N,) or (0,), stats (N, 8) for the
+// in one pass: (smoothness (N,) or (0,), dsc (N,) or (0,), stats (N, 10) for the
 // backward). Gradients reach `disp` only. See articu_ops.smoothness.
 std::tuple<at::Tensor, at::Tensor, at::Tensor> smoothness(const at::Tensor& disp,
                                                           const std::optional<at::Tensor>& image,
