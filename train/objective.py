@@ -39,6 +39,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 import articu_ops
+from articu_ops import pointwise
 from articu_ops.contexts import ContextConfig, ContextRows, Kind, build_context_graph
 from articu_ops.poses import rig_vpc_loss
 from articu_ops.rig import Rig
@@ -262,18 +263,30 @@ class Objective:
             terms.update(acc)
 
         # --- smoothness (per scale, image at that scale), DSC
+        prior_t = batch["prior"][:, self.slot_t].flatten(0, 1).float() if "prior" in batch else None
+
+        def prior_at(d):
+            return prior_t if d.shape[-2:] == (H, W) else F.interpolate(prior_t, size=d.shape[-2:], mode="area")
+
+        # Both terms of the scale-0 disparity in one call of the fused op (one read of it).
+        fused_dsc = "smooth" in w and "dsc" in w and 0 in scales and \
+            self.ops["edge_aware_smoothness"] is pointwise.edge_aware_smoothness and \
+            self.ops["disparity_smoothness_consistency"] is pointwise.disparity_smoothness_consistency
         if "smooth" in w:
             acc = 0.0
             for s in scales:
                 d = disp[s].float()
                 img = targets if d.shape[-2:] == (H, W) else F.interpolate(targets, size=d.shape[-2:], mode="area")
-                acc = acc + self.ops["edge_aware_smoothness"](d, img).mean() / (2 ** s) / len(scales)
+                if s == 0 and fused_dsc:
+                    smooth, dsc = articu_ops.smoothness(d, img, prior_at(d))
+                    terms["dsc"] = dsc.mean()
+                else:
+                    smooth = self.ops["edge_aware_smoothness"](d, img)
+                acc = acc + smooth.mean() / (2 ** s) / len(scales)
             terms["smooth"] = acc
-        prior_t = batch["prior"][:, self.slot_t].flatten(0, 1).float() if "prior" in batch else None
-        if "dsc" in w:
+        if "dsc" in w and not fused_dsc:
             d0 = disp[0].float()
-            p = prior_t if d0.shape[-2:] == (H, W) else F.interpolate(prior_t, size=d0.shape[-2:], mode="area")
-            terms["dsc"] = self.ops["disparity_smoothness_consistency"](d0, p).mean()
+            terms["dsc"] = self.ops["disparity_smoothness_consistency"](d0, prior_at(d0)).mean()
 
         # --- normals
         normals = articu_ops.depth_to_normals(D0, K_inv)
