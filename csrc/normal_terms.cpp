@@ -53,6 +53,7 @@ class NormalTermsFunction : public torch::autograd::Function<NormalTermsFunction
     const OptTensor* optionals[] = {&prior, &nc_mask, &depth, &K_inv, &ground, &h_gt};
     for (int k = 0; k < 6; ++k) ctx->saved_data[names[k]] = *optionals[k];
     ctx->mark_non_differentiable({nc_valid, ch_valid});
+    ctx->set_materialize_grads(false);  // no zero maps for a term without gradient
     return {nc, nc_valid, ch, ch_valid};
   }
 

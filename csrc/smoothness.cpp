@@ -53,6 +53,7 @@ class SmoothnessFunction : public torch::autograd::Function<SmoothnessFunction> 
     ctx->saved_data["prior_disp"] = prior_disp;
     ctx->saved_data["edge_scale"] = edge_scale;
     ctx->mark_non_differentiable({stats});
+    ctx->set_materialize_grads(false);  // a term without gradient costs nothing in the backward
     return {smooth, dsc, stats};
   }
 
