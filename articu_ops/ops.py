@@ -444,8 +444,8 @@ def smoothness(disp: Tensor, image: Optional[Tensor] = None, prior_disp: Optiona
         up = lambda t: None if t is None else t.float()  # noqa: E731
         s, d = smoothness(disp.float(), up(image), up(prior_disp), edge_scale)
         return s.to(disp.dtype), d.to(disp.dtype)
-    image = image.detach() if isinstance(image, Tensor) else image
-    prior_disp = prior_disp.detach() if isinstance(prior_disp, Tensor) else prior_disp
+    image = image.detach() if isinstance(image, Tensor) and image.requires_grad else image
+    prior_disp = prior_disp.detach() if isinstance(prior_disp, Tensor) and prior_disp.requires_grad else prior_disp
     s, d, _ = torch.ops.articu.smoothness(disp, image, prior_disp, float(edge_scale))
     return s, d
 

@@ -35,7 +35,9 @@ def _max_diff(a, r) -> float:
 
 
 def _total(out):
-    return sum(t.sum() for t in _as_tuple(out))
+    # No `0 +` start: one op fewer per call, for every implementation alike.
+    parts = [t.sum() for t in _as_tuple(out)]
+    return sum(parts[1:], parts[0])
 
 
 def cases(device: str, quick: bool):

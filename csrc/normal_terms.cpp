@@ -1,6 +1,7 @@
 // articu::normal_terms: schema, argument checks, C++ autograd, C++ API.
 #include "articu/checks.h"
 #include "articu/normal_terms_host.h"
+#include "articu/row_partials.h"
 
 #include <ATen/core/dispatch/Dispatcher.h>
 #include <ATen/ops/empty.h>
@@ -152,7 +153,7 @@ NormalTermsInputs normal_terms_backward_inputs(const at::Tensor& grad_nc, const 
     TORCH_CHECK(g.numel() == 0 || (on && g.sizes() == at::IntArrayRef({in.N, 1, in.H, in.W})),
                 "articu::_normal_terms_backward: argument '", name,
                 "' must be empty (no gradient) or (N, 1, H, W) for a term that is on, got ", g.sizes());
-    return g.numel() == 0 ? at::Tensor() : g.to(est.scalar_type()).contiguous();
+    return g.numel() == 0 ? at::Tensor() : g.to(est.scalar_type());  // any strides (read by StridedMap)
   };
   in.grad_nc = check_grad("grad_nc", grad_nc, in.nc);
   in.grad_ch = check_grad("grad_ch", grad_ch, in.ch);
@@ -174,11 +175,11 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> empty_normal_terms_grads(const No
           in.ch ? at::empty({in.N, 1, in.H, in.W}, opt) : at::empty({0}, opt)};
 }
 
-std::tuple<at::Tensor, at::Tensor> split_normal_terms_param_grads(const at::Tensor& totals, bool ch) {
-  if (!ch) return {at::empty({0}, totals.options()), at::empty({0}, totals.options())};
-  const int64_t B = totals.size(0);
-  // Clones: outputs of an op must not share storage.
-  return {totals.narrow(1, 0, 9).reshape({B, 3, 3}).clone(), totals.select(1, 9).clone()};
+std::tuple<at::Tensor, at::Tensor> normal_terms_param_grads(const RowPartials& partials, bool ch,
+                                                            const at::TensorOptions& options) {
+  if (!ch) return {at::empty({0}, options), at::empty({0}, options)};
+  const auto K_inv = partials.totals(0, 9), h_gt = partials.totals(9, 1);
+  return {K_inv.view({K_inv.size(0), 3, 3}), h_gt.view({h_gt.size(0)})};
 }
 
 }  // namespace detail

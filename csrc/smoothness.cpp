@@ -65,12 +65,9 @@ class SmoothnessFunction : public torch::autograd::Function<SmoothnessFunction> 
     const at::Tensor &disp = s[0], &stats = s[1];
     const auto image = ctx->saved_data["image"].toOptional<at::Tensor>();
     const auto prior = ctx->saved_data["prior_disp"].toOptional<at::Tensor>();
-    const int64_t N = disp.size(0);
-    auto upstream = [&](const at::Tensor& g, bool on) {
-      return g.defined() ? g : at::zeros({on ? N : 0}, disp.options());
-    };
-    out[0] = call_backward(upstream(grads[0], given(image)), upstream(grads[1], given(prior)), disp, image, prior,
-                           stats, ctx->saved_data["edge_scale"].toDouble());
+    auto upstream = [&](const at::Tensor& g) { return g.defined() ? g : at::empty({0}, disp.options()); };
+    out[0] = call_backward(upstream(grads[0]), upstream(grads[1]), disp, image, prior, stats,
+                           ctx->saved_data["edge_scale"].toDouble());
     return out;
   }
 };
@@ -123,9 +120,10 @@ SmoothnessInputs smoothness_backward_inputs(const at::Tensor& grad_smoothness, c
   auto in = smoothness_inputs(disp, image, prior_disp, edge_scale);
   const char* op = "articu::_smoothness_backward";
   auto check_grad = [&](const char* name, const at::Tensor& g, bool on) {
-    TORCH_CHECK(g.dim() == 1 && g.size(0) == (on ? in.N : 0), op, ": argument '", name, "' must have shape (",
-                on ? "N" : "0", ",) with N of 'disp', got ", g.sizes());
-    return g.to(disp.scalar_type()).contiguous();
+    TORCH_CHECK(g.dim() == 1 && (g.size(0) == 0 || (on && g.size(0) == in.N)), op, ": argument '", name,
+                "' must have shape ", on ? "(N,) with N of 'disp', or (0,) for no gradient" : "(0,) (term off)",
+                ", got ", g.sizes());
+    return g.to(disp.scalar_type());  // any stride (read by StridedVec)
   };
   in.grad_smoothness = check_grad("grad_smoothness", grad_smoothness, in.image.defined());
   in.grad_dsc = check_grad("grad_dsc", grad_dsc, in.prior.defined());

@@ -228,3 +228,24 @@ def test_backward_skips_gradients_nobody_needs(device):
     assert (g_K == 0).all() and (g_h == 0).all()
     full = torch.ops.articu._normal_terms_backward(*grads, est, prior, mask, depth, K_inv, ground, h_gt, True, True)
     assert torch.equal(full[0], g_est) and full[1].shape == prior.shape and full[3].abs().sum() > 0
+
+
+@pytest.mark.parametrize("layout", ["expanded", "transposed"])
+def test_upstream_gradients_of_any_layout(device, layout):
+    # The backward reads the upstream gradient by its strides: the gradient of a sum is an
+    # expanded scalar, that of a transposed product a transposed view.
+    args = inputs(N=2, H=5, W=8, device=device)
+    w = torch.rand(2, 1, 8, 5, generator=torch.Generator().manual_seed(4), dtype=torch.float64).to(device)
+
+    def loss(nc, ch):
+        if layout == "expanded":
+            return nc.sum() + 2 * ch.sum()
+        return (nc.transpose(2, 3) * w).sum() + (ch.transpose(2, 3) * w).sum()
+
+    grads = []
+    for fn in (both, both_reference):
+        leaves = [a.clone().requires_grad_(i in DIFFERENTIABLE) for i, a in enumerate(args)]
+        out = fn(*leaves)
+        grads.append(torch.autograd.grad(loss(out[0], out[2]), [leaves[i] for i in DIFFERENTIABLE]))
+    for g, r in zip(*grads):
+        torch.testing.assert_close(g, r, atol=1e-11, rtol=1e-11)

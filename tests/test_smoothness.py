@@ -293,3 +293,17 @@ def test_cuda_matches_cpu(dtype):
     tol = 1e-10 if dtype == torch.float64 else 1e-4
     for cpu_t, cuda_t in zip(*results):
         torch.testing.assert_close(cuda_t.cpu(), cpu_t, atol=tol, rtol=tol)
+
+
+@pytest.mark.parametrize("used", ["smoothness", "dsc", "both"])
+def test_upstream_gradients_expanded_or_absent(device, used):
+    # The gradient of a sum arrives expanded (stride 0) and a term that is on but unused
+    # has none: the backward reads the first in place and takes the second as zero.
+    disp, image, prior = inputs(N=3, device=device)
+    leaf, ref_leaf = disp.clone().requires_grad_(), disp.clone().requires_grad_()
+    s, d = articu_ops.smoothness(leaf, image, prior)
+    rs, rd = reference.edge_aware_smoothness(ref_leaf, image), reference.disparity_smoothness_consistency(ref_leaf, prior)
+    pick = {"smoothness": lambda a, b: a.sum(), "dsc": lambda a, b: 3 * b.sum(), "both": lambda a, b: a.sum() + b.mean()}
+    got = torch.autograd.grad(pick[used](s, d), leaf)[0]
+    want = torch.autograd.grad(pick[used](rs, rd), ref_leaf)[0]
+    torch.testing.assert_close(got, want, atol=1e-12, rtol=1e-12)

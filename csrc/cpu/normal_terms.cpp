@@ -2,6 +2,7 @@
 // parameter gradients (K^-1, h_gt) go through per-row partials summed in row order.
 #include "articu/normal_terms.h"
 #include "articu/normal_terms_host.h"
+#include "articu/strided.h"
 #include "articu/row_partials.h"
 #include "cpu/parallel_rows.h"
 
@@ -80,8 +81,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> normal_te
     AT_DISPATCH_FLOATING_TYPES(in.est.scalar_type(), "normal_terms_backward_cpu", [&] {
       using T = scalar_t;
       const auto x = data_of<T>(in);
-      const T* gnc = in.grad_nc.defined() ? in.grad_nc.data_ptr<T>() : nullptr;
-      const T* gch = in.grad_ch.defined() ? in.grad_ch.data_ptr<T>() : nullptr;
+      const auto gnc = strided_map<T>(in.grad_nc), gch = strided_map<T>(in.grad_ch);
       T *ge = g_est.data_ptr<T>(), *gp = g_prior.numel() ? g_prior.data_ptr<T>() : nullptr,
         *gd = in.ch ? g_depth.data_ptr<T>() : nullptr;
       T* part = static_cast<T*>(partials.data());
@@ -95,10 +95,10 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> normal_te
             const int64_t p = int64_t(v) * W + u, i = row * W + u;
             NormalTermsGrads<T> g{};
             bool valid;
-            if (gnc) target_nc_pixel(est, x.prior + b * 3 * plane, plane, p, !x.nc_mask || x.nc_mask[i], valid, gnc[i], &g);
+            if (gnc) target_nc_pixel(est, x.prior + b * 3 * plane, plane, p, !x.nc_mask || x.nc_mask[i], valid, gnc.at(b, v, u), &g);
             if (gch)
               camera_height_pixel(x.depth + b * plane, est, x.K_inv + b * 9, plane, p, u, v, x.ground[i], x.h_gt[b],
-                                  valid, gch[i], &g);
+                                  valid, gch.at(b, v, u), &g);
             const int64_t e = b * 3 * plane + p;
             ge[e] = g.est.x, ge[e + plane] = g.est.y, ge[e + 2 * plane] = g.est.z;
             if (gp) gp[e] = g.prior.x, gp[e + plane] = g.prior.y, gp[e + 2 * plane] = g.prior.z;
@@ -112,7 +112,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> normal_te
       });
     });
   }
-  auto [g_K_inv, g_h_gt] = detail::split_normal_terms_param_grads(partials.totals(), in.ch);
+  auto [g_K_inv, g_h_gt] = detail::normal_terms_param_grads(partials, in.ch, in.est.options());
   return {g_est, g_prior, g_depth, g_K_inv, g_h_gt};
 }
 

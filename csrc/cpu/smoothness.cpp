@@ -3,6 +3,7 @@
 // the result does not depend on the thread count.
 #include "articu/smoothness_host.h"
 #include "articu/smoothness.h"
+#include "articu/strided.h"
 #include "cpu/parallel_rows.h"
 
 #include <ATen/Dispatch.h>
@@ -172,7 +173,7 @@ at::Tensor smoothness_backward_cpu(const at::Tensor& grad_smoothness, const at::
   AT_DISPATCH_FLOATING_TYPES(in.disp.scalar_type(), "smoothness_backward_cpu", [&] {
     using T = scalar_t;
     const T* st = in.stats.data_ptr<T>();
-    const T *gs = in.grad_smoothness.data_ptr<T>(), *gd = in.grad_dsc.data_ptr<T>();
+    const auto gs = strided_vec<T>(in.grad_smoothness), gd = strided_vec<T>(in.grad_dsc);  // absent: 0
     std::vector<SmoothnessImage<T>> ims;
     std::vector<SmoothnessCoefs<T>> coefs;
     for (int64_t b = 0; b < B; ++b) {
@@ -180,12 +181,11 @@ at::Tensor smoothness_backward_cpu(const at::Tensor& grad_smoothness, const at::
       const T* row = st + b * kNumSmoothnessStats;
       im.scale = row[kStatScale], im.prior_mean = row[kStatPriorMean], im.prior_spread = row[kStatPriorSpread];
       ims.push_back(im);
-      coefs.push_back(smoothness_coefs(row, im.image ? gs[b] : T(0), im.prior ? gd[b] : T(0)));
+      coefs.push_back(smoothness_coefs(row, gs.at(b), gd.at(b)));
     }
     std::vector<T> weighted_loss(B);
     for (int64_t b = 0; b < B; ++b)
-      weighted_loss[b] = smoothness_weighted_loss(st + b * kNumSmoothnessStats, ims[b].image ? gs[b] : T(0),
-                                                  ims[b].prior ? gd[b] : T(0));
+      weighted_loss[b] = smoothness_weighted_loss(st + b * kNumSmoothnessStats, gs.at(b), gd.at(b));
     T* g = grad_disp.data_ptr<T>();
     // G = dL/dd per pixel, gathered from its pairs, then the mean normalisation's term.
     // A task walks consecutive rows and keeps the pair weights of the rows it has seen:

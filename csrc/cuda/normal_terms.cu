@@ -3,6 +3,7 @@
 // h_gt) are fixed-order block sums into per-row partials.
 #include "articu/normal_terms.h"
 #include "articu/normal_terms_host.h"
+#include "articu/strided.h"
 #include "articu/row_partials.h"
 #include "cuda/launch.cuh"
 
@@ -45,7 +46,7 @@ __global__ void normal_terms_kernel(NormalTermsData<T> x, int64_t n, T* nc, bool
 }
 
 template <typename T, bool kNeedParams>
-__global__ void normal_terms_backward_kernel(NormalTermsData<T> x, int64_t rows, const T* grad_nc, const T* grad_ch,
+__global__ void normal_terms_backward_kernel(NormalTermsData<T> x, int64_t rows, StridedMap<T> grad_nc, StridedMap<T> grad_ch,
                                              T* grad_est, T* grad_prior, T* grad_depth, T* partials) {
   const int64_t plane = static_cast<int64_t>(x.H) * x.W;
   for (int64_t row = blockIdx.x; row < rows; row += gridDim.x) {
@@ -60,10 +61,10 @@ __global__ void normal_terms_backward_kernel(NormalTermsData<T> x, int64_t rows,
       NormalTermsGrads<T> g{};
       bool valid;
       if (grad_nc)
-        target_nc_pixel(est, x.prior + b * 3 * plane, plane, p, !x.nc_mask || x.nc_mask[i], valid, grad_nc[i], &g);
+        target_nc_pixel(est, x.prior + b * 3 * plane, plane, p, !x.nc_mask || x.nc_mask[i], valid, grad_nc.at(b, v, u), &g);
       if (grad_ch)
         camera_height_pixel(x.depth + b * plane, est, x.K_inv + b * 9, plane, p, u, v, x.ground[i], x.h_gt[b], valid,
-                            grad_ch[i], &g);
+                            grad_ch.at(b, v, u), &g);
       const int64_t e = b * 3 * plane + p;
       grad_est[e] = g.est.x, grad_est[e + plane] = g.est.y, grad_est[e + 2 * plane] = g.est.z;
       if (grad_prior) grad_prior[e] = g.prior.x, grad_prior[e + plane] = g.prior.y, grad_prior[e + 2 * plane] = g.prior.z;
@@ -122,8 +123,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> normal_te
       auto launch = [&](auto need_params) {
         normal_terms_backward_kernel<T, decltype(need_params)::value>
             <<<cuda::grid_for_rows(rows), cuda::kThreads, 0, stream>>>(
-                data_of<T>(in), rows, in.grad_nc.defined() ? in.grad_nc.data_ptr<T>() : nullptr,
-                in.grad_ch.defined() ? in.grad_ch.data_ptr<T>() : nullptr, g_est.data_ptr<T>(),
+                data_of<T>(in), rows, strided_map<T>(in.grad_nc), strided_map<T>(in.grad_ch), g_est.data_ptr<T>(),
                 g_prior.numel() ? g_prior.data_ptr<T>() : nullptr, in.ch ? g_depth.data_ptr<T>() : nullptr, part);
       };
       if (part) launch(std::true_type{});
@@ -131,7 +131,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> normal_te
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     });
   }
-  auto [g_K_inv, g_h_gt] = detail::split_normal_terms_param_grads(partials.totals(), in.ch);
+  auto [g_K_inv, g_h_gt] = detail::normal_terms_param_grads(partials, in.ch, in.est.options());
   return {g_est, g_prior, g_depth, g_K_inv, g_h_gt};
 }
 

@@ -6,6 +6,7 @@
 //   backward: one pass (the mean normalisation's term is the loss itself, see smoothness.h)
 #include "articu/smoothness_host.h"
 #include "articu/smoothness.h"
+#include "articu/strided.h"
 #include "cuda/launch.cuh"
 
 #include <ATen/Dispatch.h>
@@ -216,12 +217,12 @@ __device__ SmoothnessImage<T> image_with_stats(const Buffers<T>& buf, const T* s
 
 // dL/ddisp of every pixel: the gathered G and the mean normalisation's term.
 template <typename T>
-__global__ void smoothness_grad_kernel(Buffers<T> buf, const T* stats, const T* grad_smooth, const T* grad_dsc,
-                                       T* grad_disp) {
+__global__ void smoothness_grad_kernel(Buffers<T> buf, const T* stats, StridedVec<T> grad_smooth,
+                                       StridedVec<T> grad_dsc, T* grad_disp) {
   const int b = blockIdx.y;
   const auto im = image_with_stats(buf, stats, b);
   const T* row = stats + static_cast<int64_t>(b) * kNumSmoothnessStats;
-  const T gs = im.image ? grad_smooth[b] : T(0), gd = im.prior ? grad_dsc[b] : T(0);
+  const T gs = grad_smooth.at(b), gd = grad_dsc.at(b);  // absent: 0
   const auto k = smoothness_coefs(row, gs, gd);
   const T weighted_loss = smoothness_weighted_loss(row, gs, gd), n = row[kStatFinite];
   const int64_t plane = static_cast<int64_t>(buf.H) * buf.W;
@@ -306,7 +307,7 @@ at::Tensor smoothness_backward_cuda(const at::Tensor& grad_smoothness, const at:
     auto buf = buffers_of<T>(in);
     const dim3 grid(buf.nblk, static_cast<unsigned>(in.N));
     smoothness_grad_kernel<T><<<grid, cuda::kThreads, 0, stream>>>(
-        buf, in.stats.data_ptr<T>(), in.grad_smoothness.data_ptr<T>(), in.grad_dsc.data_ptr<T>(),
+        buf, in.stats.data_ptr<T>(), strided_vec<T>(in.grad_smoothness), strided_vec<T>(in.grad_dsc),
         grad_disp.data_ptr<T>());
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   });

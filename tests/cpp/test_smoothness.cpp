@@ -28,7 +28,7 @@ TEST_P(FusedTerms, SmoothnessOfARampWithoutEdges) {
   const double want = 3.0 / (2.5 + 1e-7);
   EXPECT_TRUE(all_close(s, at::full({1}, want, at::kDouble), 0, 1e-14));
   EXPECT_TRUE(all_close(d, at::full({1}, want, at::kDouble), 0, 1e-14));
-  EXPECT_EQ(stats.size(1), 8);
+  EXPECT_EQ(stats.size(1), 10);  // the stats row carries both losses for the backward
 }
 
 TEST_P(FusedTerms, SmoothnessGradientMatchesCentralDifferences) {

@@ -8,6 +8,8 @@
 
 namespace articu {
 
+class RowPartials;
+
 // Target-view normal consistency 1 - |a . b| (normals_prior given) and camera height
 // loss |h - h_gt| on the ground (depth, K_inv, ground, h_gt given), per pixel in one pass:
 // (nc, nc_valid, ch, ch_valid), each (N,1,H,W) or (0,) when its term is off. See
@@ -43,8 +45,10 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> empty_normal_terms_ou
 // (grad_normals_est, grad_normals_prior, grad_depth) of `in`, the unused ones (0,);
 // grad_normals_prior only with `prior`.
 std::tuple<at::Tensor, at::Tensor, at::Tensor> empty_normal_terms_grads(const NormalTermsInputs& in, bool prior);
-// (B, 10) row-summed parameter totals -> (grad_K_inv (B,3,3), grad_h_gt (B,)).
-std::tuple<at::Tensor, at::Tensor> split_normal_terms_param_grads(const at::Tensor& totals, bool ch);
+// The row partials of dL/dK^-1 and dL/dh_gt summed per image -> (grad_K_inv (B,3,3),
+// grad_h_gt (B,)); (0,) each without the camera height term.
+std::tuple<at::Tensor, at::Tensor> normal_terms_param_grads(const RowPartials& partials, bool ch,
+                                                            const at::TensorOptions& options);
 }  // namespace detail
 
 }  // namespace articu

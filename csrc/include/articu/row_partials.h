@@ -19,6 +19,11 @@ class RowPartials {
   void* data() { return buffer_.defined() ? buffer_.data_ptr() : nullptr; }
   // Row sums (B, N); zeros when disabled.
   at::Tensor totals() const { return buffer_.defined() ? buffer_.sum(1) : at::zeros({B_, n_}, options_); }
+  // Row sums (B, count) of values first..first+count: a tensor of its own, so that
+  // several op outputs can come from one buffer without copies.
+  at::Tensor totals(int64_t first, int64_t count) const {
+    return buffer_.defined() ? buffer_.narrow(2, first, count).sum(1) : at::zeros({B_, count}, options_);
+  }
 
  private:
   int64_t B_, n_;
