@@ -34,5 +34,5 @@ export TORCHINDUCTOR_CACHE_DIR="$(mktemp -d)"
       --budget-minutes "$((abl_budget / 10)).$((abl_budget % 10))" --set data.num_workers=${ABL_WORKERS:-4} --jobs ${ABL_JOBS:-3} ${ABL_SET:-}
   cat $RES/ablations/ablations.md 2>/dev/null | head -n 24
 } 2>&1 | tee "$RES/summary.txt"
-cp "$RES/summary.txt" "$OUT/"
-tar czf "$OUT/results.tgz" --exclude="*.pt" -C build gpu_train
+cp "$RES/summary.txt" "$OUT/train-summary.txt"   # names of their own: may follow gpu_validate.sh in one call
+tar czf "$OUT/train-results.tgz" --exclude="*.pt" -C build gpu_train

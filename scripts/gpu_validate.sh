@@ -17,14 +17,16 @@ export TORCHINDUCTOR_CACHE_DIR="$(mktemp -d)"
   step 200 $RES/build.log $PY setup.py build_ext --inplace
   step 240 $RES/pytest.log $PY -m pytest -q -p no:cacheprovider ${PYTEST_FILES:-tests} -k "${PYTEST_K:-cuda}"
   tail -n 6 $RES/pytest.log
-  SAN="tests/test_geometric_consistency.py tests/test_smoothness.py tests/test_normal_terms.py"
-  # gradcheck under memcheck is slow and adds no coverage of new code paths: left out.
-  step ${MEMCHECK_TIMEOUT:-150} $RES/memcheck.log compute-sanitizer --tool memcheck $PY -m pytest -q -p no:cacheprovider $SAN \
-      -k "cuda and not gradcheck"
-  grep -E "passed|failed|ERROR SUMMARY" $RES/memcheck.log | tail -n 3
-  step 60 $RES/racecheck.log compute-sanitizer --tool racecheck $PY -m pytest -q -p no:cacheprovider \
-      tests/test_smoothness.py tests/test_normal_terms.py -k "cuda and (matches_cpu or deterministic)"
-  grep -E "passed|failed|ERROR SUMMARY|hazard" $RES/racecheck.log | tail -n 3
+  if [ -n "${SANITIZE-1}" ]; then   # empty: no sanitizers
+    SAN="tests/test_geometric_consistency.py tests/test_smoothness.py tests/test_normal_terms.py"
+    # gradcheck under memcheck is slow and adds no coverage of new code paths: left out.
+    step ${MEMCHECK_TIMEOUT:-150} $RES/memcheck.log compute-sanitizer --tool memcheck $PY -m pytest -q -p no:cacheprovider $SAN \
+        -k "cuda and not gradcheck"
+    grep -E "passed|failed|ERROR SUMMARY" $RES/memcheck.log | tail -n 3
+    step 60 $RES/racecheck.log compute-sanitizer --tool racecheck $PY -m pytest -q -p no:cacheprovider \
+        tests/test_smoothness.py tests/test_normal_terms.py -k "cuda and (matches_cpu or deterministic)"
+    grep -E "passed|failed|ERROR SUMMARY|hazard" $RES/racecheck.log | tail -n 3
+  fi
   if [ -n "${PROFILE_OPS:-}" ]; then   # kernel time vs wall time per case
     step 120 $RES/profile.log $PY -m benchmarks.profile_cases --ops "$PROFILE_OPS"
     cat $RES/profile.log
