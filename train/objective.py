@@ -303,6 +303,27 @@ class Objective:
             aux["prior_normals"] = prior_normals_t
 
 
+        per_camera = torch.arange(nT, device=D0.device)
+        if "ch" in w:
+            if self.cfg.ch_mask == "prior":
+                ground = self._ground(prior_normals_t, pseudo_t, K_inv)
+            else:
+                ground = self._ground(normals.detach(), D0.detach(), K_inv)
+            if tmask is not None:
+                ground = ground & (tmask != 0)
+            h = batch["camera_height"].float().flatten(0, 1)
+        # NC and the paper-form CH both read the estimated normals: one call of the fused op
+        # (the terms keep their places in `terms`, so the total sums in the same order).
+        fused_nc_ch = "nc" in w and "ch" in w and self.cfg.ch_normals == "estimated" and \
+            self.ops["target_normal_consistency"] is pointwise.target_normal_consistency and \
+            self.ops["camera_height_loss"] is pointwise.camera_height_loss
+        if fused_nc_ch:
+            nc, nc_valid, ch, ch_valid = articu_ops.normal_terms(normals, prior_normals_t, tmask, D0, K_inv, ground, h)
+        elif "nc" in w:
+            nc, nc_valid = self.ops["target_normal_consistency"](normals, prior_normals_t, tmask)
+        if "nc" in w:
+            terms["nc"] = articu_ops.masked_mean(nc, nc_valid, per_camera, nT)
+
         spatial_map = S * n   # pool -> targets at t
         if "sdc" in w:
             rs = select_rows(rows, SPATIAL, False, spatial_map)
@@ -333,31 +354,12 @@ class Objective:
                 _groups(rs), tmask, smask)
             terms.update(_term_means(loss, valid, rs, PNC_KINDS, nT, pnc))
 
-        per_camera = torch.arange(nT, device=D0.device)
-        # NC and the paper-form CH both read the estimated normals: one call of the fused op.
-        fused_nc_ch = "nc" in w and "ch" in w and self.cfg.ch_normals == "estimated" and \
-            self.ops["target_normal_consistency"] is pointwise.target_normal_consistency and \
-            self.ops["camera_height_loss"] is pointwise.camera_height_loss
         if "ch" in w:
-            if self.cfg.ch_mask == "prior":
-                ground = self._ground(prior_normals_t, pseudo_t, K_inv)
-            else:
-                ground = self._ground(normals.detach(), D0.detach(), K_inv)
-            if tmask is not None:
-                ground = ground & (tmask != 0)
-            h = batch["camera_height"].float().flatten(0, 1)
-            if fused_nc_ch:
-                nc, nc_valid, loss, valid = articu_ops.normal_terms(normals, prior_normals_t, tmask, D0, K_inv,
-                                                                    ground, h)
-                terms["nc"] = articu_ops.masked_mean(nc, nc_valid, per_camera, nT)
-            else:
+            if not fused_nc_ch:
                 n_h = normals if self.cfg.ch_normals == "estimated" else prior_normals_t
-                loss, valid = self.ops["camera_height_loss"](D0, K_inv, n_h, ground, h)
-            terms["ch"] = articu_ops.masked_mean(loss, valid, per_camera, nT)
+                ch, ch_valid = self.ops["camera_height_loss"](D0, K_inv, n_h, ground, h)
+            terms["ch"] = articu_ops.masked_mean(ch, ch_valid, per_camera, nT)
             aux["ground"] = ground
-        if "nc" in w and not fused_nc_ch:
-            loss, valid = self.ops["target_normal_consistency"](normals, prior_normals_t, tmask)
-            terms["nc"] = articu_ops.masked_mean(loss, valid, per_camera, nT)
 
         if "vpc" in w:
             ref = batch["ref_T_body"].float()
