@@ -279,14 +279,15 @@ class Objective:
                 img = targets if d.shape[-2:] == (H, W) else F.interpolate(targets, size=d.shape[-2:], mode="area")
                 if s == 0 and fused_dsc:
                     smooth, dsc = articu_ops.smoothness(d, img, prior_at(d))
-                    terms["dsc"] = dsc.mean()
                 else:
                     smooth = self.ops["edge_aware_smoothness"](d, img)
                 acc = acc + smooth.mean() / (2 ** s) / len(scales)
             terms["smooth"] = acc
-        if "dsc" in w and not fused_dsc:
-            d0 = disp[0].float()
-            terms["dsc"] = self.ops["disparity_smoothness_consistency"](d0, prior_at(d0)).mean()
+        if "dsc" in w:   # after "smooth" on both paths: the total sums in one order
+            if not fused_dsc:
+                d0 = disp[0].float()
+                dsc = self.ops["disparity_smoothness_consistency"](d0, prior_at(d0))
+            terms["dsc"] = dsc.mean()
 
         # --- normals
         normals = articu_ops.depth_to_normals(D0, K_inv)
@@ -301,7 +302,6 @@ class Objective:
                 pseudo_t = pseudo.view(B, S, n, 1, H, W)[:, self.slot_t].flatten(0, 1)
                 prior_normals_t = prior_normals.view(B, S, n, 3, H, W)[:, self.slot_t].flatten(0, 1)
             aux["prior_normals"] = prior_normals_t
-
 
         per_camera = torch.arange(nT, device=D0.device)
         if "ch" in w:

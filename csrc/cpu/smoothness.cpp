@@ -120,9 +120,10 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> smoothness_cpu(const at::Tensor& 
       for (int u = 0; u < W; ++u)
         smoothness_pixel_forward(im, u, v, kPartSmooth | kPartDscCounts, terms.row(r), pairs.row(r));
     });
+    std::vector<std::array<int64_t, 2>> finite(B);   // finite disparities, prior values
     for (int64_t b = 0; b < B; ++b) {
       const auto s = sums.total(b);
-      const auto n = counts.total(b);
+      const auto& n = finite[b] = counts.total(b);
       ims[b].scale = disparity_scale(s[0], n[0]);
       ims[b].prior_mean = counted_mean(s[1], n[1]);
       ims[b].prior_spread = T(1);
@@ -135,7 +136,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> smoothness_cpu(const at::Tensor& 
         for (int64_t i = int64_t(v) * W; i < int64_t(v + 1) * W; ++i)
           if (is_finite_value(im.prior[i])) s[0] += std::abs(im.prior[i] - im.prior_mean);
       });
-      for (int64_t b = 0; b < B; ++b) ims[b].prior_spread = prior_spread(dev.total(b)[0], counts.total(b)[1]);
+      for (int64_t b = 0; b < B; ++b) ims[b].prior_spread = prior_spread(dev.total(b)[0], finite[b][1]);
       for_rows(ims, H, W, [&](int64_t r, int v, const SmoothnessImage<T>& im) {
         int64_t unused[kSmoothnessSums];
         for (int u = 0; u < W; ++u) smoothness_pixel_forward(im, u, v, kPartDscSums, terms.row(r), unused);
@@ -148,7 +149,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> smoothness_cpu(const at::Tensor& 
       const T scale = ims[b].scale;
       T* row = st + b * kNumSmoothnessStats;
       row[kStatScale] = scale;
-      row[kStatFinite] = static_cast<T>(counts.total(b)[0]);
+      row[kStatFinite] = static_cast<T>(finite[b][0]);
       row[kStatPriorMean] = ims[b].prior_mean;
       row[kStatPriorSpread] = ims[b].prior_spread;
       for (int k = 0; k < kSmoothnessSums; ++k) row[kStatPairsSmoothX + k] = static_cast<T>(n[k]);
@@ -176,16 +177,15 @@ at::Tensor smoothness_backward_cpu(const at::Tensor& grad_smoothness, const at::
     const auto gs = strided_vec<T>(in.grad_smoothness), gd = strided_vec<T>(in.grad_dsc);  // absent: 0
     std::vector<SmoothnessImage<T>> ims;
     std::vector<SmoothnessCoefs<T>> coefs;
+    std::vector<T> weighted_loss;
     for (int64_t b = 0; b < B; ++b) {
       auto im = image_view<T>(in, b);
       const T* row = st + b * kNumSmoothnessStats;
       im.scale = row[kStatScale], im.prior_mean = row[kStatPriorMean], im.prior_spread = row[kStatPriorSpread];
       ims.push_back(im);
       coefs.push_back(smoothness_coefs(row, gs.at(b), gd.at(b)));
+      weighted_loss.push_back(smoothness_weighted_loss(row, gs.at(b), gd.at(b)));
     }
-    std::vector<T> weighted_loss(B);
-    for (int64_t b = 0; b < B; ++b)
-      weighted_loss[b] = smoothness_weighted_loss(st + b * kNumSmoothnessStats, gs.at(b), gd.at(b));
     T* g = grad_disp.data_ptr<T>();
     // G = dL/dd per pixel, gathered from its pairs, then the mean normalisation's term.
     // A task walks consecutive rows and keeps the pair weights of the rows it has seen:

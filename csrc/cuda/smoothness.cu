@@ -126,8 +126,8 @@ __device__ void for_block_pixels(int64_t plane, const Body& body) {
 // The last block of an image: the losses and the stats row.
 template <typename T>
 __device__ void finish_image(const Buffers<T>& buf, int b, T prior_mean, T prior_spread) {
-  const T scale = disparity_scale(total_of(buf, kSlotDisp, b), count_of(buf, kSlotFinite, b));
   const int n_finite = count_of(buf, kSlotFinite, b);
+  const T scale = disparity_scale(total_of(buf, kSlotDisp, b), n_finite);
   T terms[kSmoothnessSums];
   int pairs[kSmoothnessSums];
 #pragma unroll
@@ -193,8 +193,9 @@ template <typename T>
 __global__ void smoothness_dsc_kernel(Buffers<T> buf) {
   const int b = blockIdx.y;
   auto im = image_of(buf, b);
-  im.prior_mean = prior_mean_of(buf, b);
-  im.prior_spread = prior_spread(total_of(buf, kSlotPriorDev, b), count_of(buf, kSlotPriorFinite, b));
+  const int n_prior = count_of(buf, kSlotPriorFinite, b);
+  im.prior_mean = counted_mean(total_of(buf, kSlotPrior, b), n_prior);
+  im.prior_spread = prior_spread(total_of(buf, kSlotPriorDev, b), n_prior);
   T sums[kSmoothnessSums] = {};
   int unused[kSmoothnessSums];
   const int W = buf.W;

@@ -18,7 +18,7 @@ class RowPartials {
   // nullptr when disabled: kernels then skip the parameter gradients.
   void* data() { return buffer_.defined() ? buffer_.data_ptr() : nullptr; }
   // Row sums (B, N); zeros when disabled.
-  at::Tensor totals() const { return buffer_.defined() ? buffer_.sum(1) : at::zeros({B_, n_}, options_); }
+  at::Tensor totals() const { return totals(0, n_); }
   // Row sums (B, count) of values first..first+count: a tensor of its own, so that
   // several op outputs can come from one buffer without copies.
   at::Tensor totals(int64_t first, int64_t count) const {
