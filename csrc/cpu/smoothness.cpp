@@ -13,7 +13,9 @@
 #include <ATen/ops/zeros.h>
 #include <torch/library.h>
 
+#include <algorithm>
 #include <array>
+#include <cstring>
 #include <utility>
 #include <vector>
 
@@ -50,44 +52,204 @@ SmoothnessImage<scalar_t> image_view(const SmoothnessInputs& in, int64_t b) {
   return im;
 }
 
-// Runs body(b, v, im) over every row v of every image b in parallel.
-template <typename scalar_t, typename Body>
-void for_rows(const std::vector<SmoothnessImage<scalar_t>>& ims, int64_t H, int64_t W, const Body& body) {
+
+// The row loops below are branch-free over u so that they vectorise; values go
+// through row buffers and float sums through ordered_sum (no reassociation).
+
+// Sum of x[0, n) in a fixed order: L interleaved partial sums, then added in
+// lane order. Vectorises without -ffast-math; independent of the thread count.
+template <typename T>
+T ordered_sum(const T* x, long n) {
+  constexpr int L = 32 / sizeof(T);
+  T acc[L] = {};
+  long u = 0;
+  for (; u + L <= n; u += L)
+    for (int j = 0; j < L; ++j) acc[j] += x[u + j];
+  for (int j = 0; u + j < n; ++j) acc[j] += x[u + j];
+  T s = 0;
+  for (int j = 0; j < L; ++j) s += acc[j];
+  return s;
+}
+
+// ok ? x : 0 through a bit mask: with a select the compiler computes x only
+// where ok (it may raise FP flags), a branch that stops vectorisation.
+template <typename T>
+inline T keep_if(bool ok, T x) {
+  using Bits = typename WeightExpTraits<T>::Bits;
+  Bits b;
+  std::memcpy(&b, &x, sizeof(T));
+  b &= Bits(0) - Bits(ok);
+  std::memcpy(&x, &b, sizeof(T));
+  return x;
+}
+
+// A run of n pairs (i0 + u, i0 + u + step): the x pairs of a row (step 1) or the
+// y pairs between it and the next (step W).
+struct PairRun {
+  long i0, step, n;
+};
+
+// image_edge_weight over a run, into w.
+template <typename T>
+void image_weights(const SmoothnessImage<T>& im, PairRun run, T* __restrict w) {
+  const long plane = static_cast<long>(im.H) * im.W;
+  for (long u = 0; u < run.n; ++u) w[u] = 0;
+  for (int c = 0; c < im.C; ++c) {
+    const T* p = im.image + c * plane + run.i0;
+    for (long u = 0; u < run.n; ++u) w[u] += std::abs(p[u] - p[u + run.step]);
+  }
+  const T C = static_cast<T>(im.C);
+  for (long u = 0; u < run.n; ++u) {
+    const T e = weight_exp(-(w[u] / C));
+    w[u] = is_finite_value(e) ? e : T(0);
+  }
+}
+
+// standard_prior of row v's pixels, into sp.
+template <typename T>
+void standard_prior_row(const SmoothnessImage<T>& im, int v, T* __restrict sp) {
+  const T* p = im.prior + static_cast<long>(v) * im.W;
+  for (long u = 0; u < im.W; ++u) {
+    sp[u] = keep_if(is_finite_value(p[u]), (p[u] - im.prior_mean) / im.prior_spread);
+  }
+}
+
+// prior_edge_weight over a run of n pairs (a[u], b[u]) of standardised priors, into w.
+template <typename T>
+void prior_weights(const SmoothnessImage<T>& im, const T* a, const T* b, long n, T* __restrict w) {
+  for (long u = 0; u < n; ++u) {
+    const T e = weight_exp(-im.edge_scale * std::abs(a[u] - b[u]));
+    w[u] = is_finite_value(e) ? e : T(0);
+  }
+}
+
+// Row buffers of one task.
+template <typename T>
+struct Scratch {
+  std::vector<T> w, c, sp0, sp1;
+  explicit Scratch(int64_t W) : w(W), c(W), sp0(W), sp1(W) {}
+};
+
+// Runs body(r, v, im, scratch) over every row r (row v of image r / H) in parallel.
+template <typename T, typename Body>
+void for_rows(const std::vector<SmoothnessImage<T>>& ims, int64_t H, int64_t W, const Body& body) {
   const int64_t B = static_cast<int64_t>(ims.size());
   at::parallel_for(0, B * H, row_grain(W), [&](int64_t begin, int64_t end) {
-    for (int64_t r = begin; r < end; ++r) body(r, static_cast<int>(r % H), ims[r / H]);
+    Scratch<T> sc(W);
+    for (int64_t r = begin; r < end; ++r) body(r, static_cast<int>(r % H), ims[r / H], sc);
   });
 }
 
-// The pair weights around the current row of a task: right neighbours (x),
-// lower (down) and upper (up) neighbours; the lower row of one row is the upper
-// row of the next.
+// Forward, no reduction needed first: the finite sums and counts of row v
+// (s[0..1], n[0..1]), its smoothness pair sums and every pair count.
 template <typename T>
-struct RowWeights {
-  std::vector<T> x, down, up;
-  explicit RowWeights(int64_t W) : x(W, T(0)), down(W, T(0)), up(W, T(0)) {}
-  template <typename Weight>
-  void advance(const SmoothnessImage<T>& im, int v, bool fresh, Weight weight) {
-    const long W = im.W, row = static_cast<long>(v) * W;
-    if (fresh) {
-      if (v > 0)
-        for (long u = 0; u < W; ++u) up[u] = weight(im, row + u, row - W + u);
-    } else {
-      std::swap(up, down);
+void forward_row(const SmoothnessImage<T>& im, int v, Scratch<T>& sc, T* s, int64_t* n, T* terms, int64_t* pairs) {
+  const long W = im.W, i0 = static_cast<long>(v) * W;
+  T* c = sc.c.data();
+  const T* d = im.disp + i0;
+  int fin = 0;
+  for (long u = 0; u < W; ++u) {
+    const bool f = is_finite_value(d[u]);
+    c[u] = f ? d[u] : T(0);
+    fin += f;
+  }
+  s[0] += ordered_sum(c, W), n[0] += fin;
+  if (im.prior) {
+    const T* p = im.prior + i0;
+    fin = 0;
+    for (long u = 0; u < W; ++u) {
+      const bool f = is_finite_value(p[u]);
+      c[u] = f ? p[u] : T(0);
+      fin += f;
     }
-    for (long u = 0; u + 1 < W; ++u) x[u] = weight(im, row + u, row + u + 1);
-    if (v + 1 < im.H)
-      for (long u = 0; u < W; ++u) down[u] = weight(im, row + u, row + W + u);
+    s[1] += ordered_sum(c, W), n[1] += fin;
   }
-  // Weights of pixel u's pairs in the order of smoothness_grad_from_weights (unused slots
-  // hold stale values; the neighbour list masks them).
-  void pixel(int u, T (&w)[4]) const {
-    w[0] = x[u];
-    w[1] = u > 0 ? x[u - 1] : T(0);
-    w[2] = down[u];
-    w[3] = up[u];
+  const PairRun runs[2] = {{i0, 1, W - 1}, {i0, W, v + 1 < im.H ? W : 0}};
+  for (int dir = 0; dir < 2; ++dir) {
+    const PairRun run = runs[dir];
+    const T* da = im.disp + run.i0;
+    const T* db = da + run.step;
+    if (im.image) {
+      T* w = sc.w.data();
+      image_weights(im, run, w);
+      int cnt = 0;
+      for (long u = 0; u < run.n; ++u) {
+        const bool ok = is_finite_value(da[u]) & is_finite_value(db[u]);
+        c[u] = keep_if(ok, std::abs(da[u] - db[u]) * w[u]);
+        cnt += ok;
+      }
+      terms[dir] += ordered_sum(c, run.n), pairs[dir] += cnt;
+    }
+    if (im.prior) {
+      const T* pa = im.prior + run.i0;
+      const T* pb = pa + run.step;
+      int cnt = 0;
+      for (long u = 0; u < run.n; ++u)
+        cnt += is_finite_value(da[u]) & is_finite_value(db[u]) & is_finite_value(pa[u]) & is_finite_value(pb[u]);
+      pairs[2 + dir] += cnt;
+    }
   }
-};
+}
+
+// Forward, after the prior's spread: DSC's pair sums of row v.
+template <typename T>
+void dsc_row(const SmoothnessImage<T>& im, int v, Scratch<T>& sc, T* terms) {
+  const long W = im.W, i0 = static_cast<long>(v) * W;
+  T *c = sc.c.data(), *w = sc.w.data(), *sp0 = sc.sp0.data(), *sp1 = sc.sp1.data();
+  standard_prior_row(im, v, sp0);
+  const bool down = v + 1 < im.H;
+  if (down) standard_prior_row(im, v + 1, sp1);
+  const PairRun runs[2] = {{i0, 1, W - 1}, {i0, W, down ? W : 0}};
+  const T* sb[2] = {sp0 + 1, sp1};
+  for (int dir = 0; dir < 2; ++dir) {
+    const PairRun run = runs[dir];
+    prior_weights(im, sp0, sb[dir], run.n, w);
+    const T *da = im.disp + run.i0, *db = da + run.step, *pa = im.prior + run.i0, *pb = pa + run.step;
+    for (long u = 0; u < run.n; ++u) {
+      const bool ok = is_finite_value(da[u]) & is_finite_value(db[u]) & is_finite_value(pa[u]) & is_finite_value(pb[u]);
+      c[u] = keep_if(ok, std::abs(da[u] - db[u]) * w[u]);
+    }
+    terms[2 + dir] += ordered_sum(c, run.n);
+  }
+}
+
+// Backward: what pair u of a run adds to G of its pixels a (ga) and b (gb), as
+// smoothness_grad_from_weights: +-t by the sign of d_a / s - d_b / s seen from
+// that pixel (-t for both where it is NaN), 0 at a tie or where not valid; t is
+// the pair's weight summed over the terms. Template flags: which terms are on.
+template <bool kImage, bool kPrior, typename T>
+void pair_grads(const SmoothnessImage<T>& im, const SmoothnessCoefs<T>& k, int dir, PairRun run, const T* ws,
+                const T* wd, T* __restrict ga, T* __restrict gb) {
+  const T *da = im.disp + run.i0, *db = da + run.step;
+  const T *pa = kPrior ? im.prior + run.i0 : nullptr, *pb = kPrior ? pa + run.step : nullptr;
+  const T ks = k.c[dir], kd = k.c[2 + dir], s = im.scale;
+  for (long u = 0; u < run.n; ++u) {
+    const bool ok = is_finite_value(da[u]) & is_finite_value(db[u]);
+    const T diff = da[u] / s - db[u] / s;
+    T t = kImage ? ks * ws[u] : T(0);
+    if (kPrior) t = t + keep_if(is_finite_value(pa[u]) & is_finite_value(pb[u]), kd * wd[u]);
+    const T nt = -t;
+    const bool on = ok & (diff != T(0));
+    ga[u] = keep_if(on, diff > T(0) ? t : nt);
+    gb[u] = keep_if(on, diff < T(0) ? t : nt);
+  }
+}
+
+// The pair weights of a run and then pair_grads; spa / spb: the standardised
+// priors of the run's a and b pixels.
+template <typename T>
+void run_grads(const SmoothnessImage<T>& im, const SmoothnessCoefs<T>& k, int dir, PairRun run, const T* spa,
+               const T* spb, Scratch<T>& sc, T* ga, T* gb) {
+  T *ws = sc.w.data(), *wd = sc.c.data();
+  if (im.image) image_weights(im, run, ws);
+  if (im.prior) prior_weights(im, spa, spb, run.n, wd);
+  if (im.image && im.prior)
+    pair_grads<true, true>(im, k, dir, run, ws, wd, ga, gb);
+  else if (im.image)
+    pair_grads<true, false>(im, k, dir, run, ws, wd, ga, gb);
+  else
+    pair_grads<false, true>(im, k, dir, run, ws, wd, ga, gb);
+}
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> smoothness_cpu(const at::Tensor& disp_in,
                                                               const std::optional<at::Tensor>& image_in,
@@ -110,15 +272,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> smoothness_cpu(const at::Tensor& 
     RowSums<int64_t, 2> counts(B, H);
     RowSums<T, kSmoothnessSums> terms(B, H);
     RowSums<int64_t, kSmoothnessSums> pairs(B, H);
-    for_rows(ims, H, W, [&](int64_t r, int v, const SmoothnessImage<T>& im) {
-      T* s = sums.row(r);
-      int64_t* n = counts.row(r);
-      for (int64_t i = int64_t(v) * W; i < int64_t(v + 1) * W; ++i) {
-        if (is_finite_value(im.disp[i])) s[0] += im.disp[i], n[0] += 1;
-        if (im.prior && is_finite_value(im.prior[i])) s[1] += im.prior[i], n[1] += 1;
-      }
-      for (int u = 0; u < W; ++u)
-        smoothness_pixel_forward(im, u, v, kPartSmooth | kPartDscCounts, terms.row(r), pairs.row(r));
+    for_rows(ims, H, W, [&](int64_t r, int v, const SmoothnessImage<T>& im, Scratch<T>& sc) {
+      forward_row(im, v, sc, sums.row(r), counts.row(r), terms.row(r), pairs.row(r));
     });
     std::vector<std::array<int64_t, 2>> finite(B);   // finite disparities, prior values
     for (int64_t b = 0; b < B; ++b) {
@@ -131,15 +286,17 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> smoothness_cpu(const at::Tensor& 
     // 2. The prior's mean absolute deviation (needs its mean), then DSC's pair sums (need it).
     if (has_prior) {
       RowSums<T, 1> dev(B, H);
-      for_rows(ims, H, W, [&](int64_t r, int v, const SmoothnessImage<T>& im) {
-        T* s = dev.row(r);
-        for (int64_t i = int64_t(v) * W; i < int64_t(v + 1) * W; ++i)
-          if (is_finite_value(im.prior[i])) s[0] += std::abs(im.prior[i] - im.prior_mean);
+      for_rows(ims, H, W, [&](int64_t r, int v, const SmoothnessImage<T>& im, Scratch<T>& sc) {
+        T* c = sc.c.data();
+        const T* p = im.prior + int64_t(v) * W;
+        for (int64_t u = 0; u < W; ++u) {
+          c[u] = keep_if(is_finite_value(p[u]), std::abs(p[u] - im.prior_mean));
+        }
+        dev.row(r)[0] = ordered_sum(c, W);
       });
       for (int64_t b = 0; b < B; ++b) ims[b].prior_spread = prior_spread(dev.total(b)[0], finite[b][1]);
-      for_rows(ims, H, W, [&](int64_t r, int v, const SmoothnessImage<T>& im) {
-        int64_t unused[kSmoothnessSums];
-        for (int u = 0; u < W; ++u) smoothness_pixel_forward(im, u, v, kPartDscSums, terms.row(r), unused);
+      for_rows(ims, H, W, [&](int64_t r, int v, const SmoothnessImage<T>& im, Scratch<T>& sc) {
+        dsc_row(im, v, sc, terms.row(r));
       });
     }
     T *st = stats.data_ptr<T>(), *out_s = smooth.data_ptr<T>(), *out_d = dsc.data_ptr<T>();
@@ -188,30 +345,48 @@ at::Tensor smoothness_backward_cpu(const at::Tensor& grad_smoothness, const at::
     }
     T* g = grad_disp.data_ptr<T>();
     // G = dL/dd per pixel, gathered from its pairs, then the mean normalisation's term.
-    // A task walks consecutive rows and keeps the pair weights of the rows it has seen:
-    // every weight is computed about once (the same value the per-pixel form computes, as
-    // the weights are symmetric), not once per pixel of the pair.
+    // A task walks consecutive rows; the y pairs below one row are those above the next,
+    // so every pair's weights are computed about once.
     at::parallel_for(0, B * H, row_grain(W), [&](int64_t begin, int64_t end) {
-      RowWeights<T> w_smooth(W), w_dsc(W);
+      Scratch<T> sc(W);
+      // x pairs: xa[u] to pixel u, xb[u] to pixel u + 1 (xb[-1] = 0); y pairs below
+      // (down_a to row v) and above (up_b to row v).
+      std::vector<T> xa(W, T(0)), xb(W + 1, T(0)), down_a(W), down_b(W, T(0)), up_b(W);
+      T* xb1 = xb.data() + 1;
       for (int64_t r = begin; r < end; ++r) {
         const int64_t b = r / H;
         const auto& im = ims[b];
         const auto& k = coefs[b];
         const T n = st[b * kNumSmoothnessStats + kStatFinite];
         const int v = static_cast<int>(r % H);
-        const bool fresh = r == begin || v == 0;
-        if (im.image) w_smooth.advance(im, v, fresh, image_edge_weight<T>);
-        if (im.prior) w_dsc.advance(im, v, fresh, prior_edge_weight<T>);
+        const long i0 = static_cast<long>(v) * W;
+        T *sp0 = sc.sp0.data(), *sp1 = sc.sp1.data();
+        if (r == begin || v == 0) {
+          std::fill(up_b.begin(), up_b.end(), T(0));
+          if (v > 0) {
+            if (im.prior) standard_prior_row(im, v - 1, sp0), standard_prior_row(im, v, sp1);
+            run_grads(im, k, 1, PairRun{i0 - W, W, W}, sp0, sp1, sc, down_a.data(), up_b.data());
+          }
+        } else {
+          std::swap(up_b, down_b);
+        }
+        const bool down = v + 1 < H;
+        if (im.prior) {
+          standard_prior_row(im, v, sp0);
+          if (down) standard_prior_row(im, v + 1, sp1);
+        }
+        run_grads(im, k, 0, PairRun{i0, 1, W - 1}, sp0, sp0 + 1, sc, xa.data(), xb1);
+        if (down)
+          run_grads(im, k, 1, PairRun{i0, W, W}, sp0, sp1, sc, down_a.data(), down_b.data());
+        else
+          std::fill(down_a.begin(), down_a.end(), T(0)), std::fill(down_b.begin(), down_b.end(), T(0));
         T* gr = g + r * W;
-        const T* dr = im.disp + int64_t(v) * W;
-        for (int u = 0; u < W; ++u) {
-          long nb[4];
-          smoothness_neighbours(im, u, v, nb);
-          T ws[4], wd[4];
-          w_smooth.pixel(u, ws);
-          w_dsc.pixel(u, wd);
-          const T G = smoothness_grad_from_weights(im, k, static_cast<long>(v) * W + u, nb, ws, wd);
-          gr[u] = smoothness_disp_grad(G, dr[u], weighted_loss[b], n, im.scale);
+        const T* dr = im.disp + i0;
+        const T wl = weighted_loss[b], s = im.scale;
+        // xa[W - 1] stays 0 (a row has W - 1 x pairs); xb[-1] is the 0 in front.
+        for (long u = 0; u < W; ++u) {
+          const T G = ((xa[u] + xb1[u - 1]) + down_a[u]) + up_b[u];
+          gr[u] = keep_if(is_finite_value(dr[u]), (G - wl / n) / s);
         }
       }
     });

@@ -17,6 +17,8 @@
 #include "articu/geometry.h"
 
 #include <cmath>
+#include <cstdint>
+#include <cstring>
 #include <limits>
 
 namespace articu {
@@ -69,6 +71,66 @@ struct SmoothnessImage {
   T scale;         // s
   T prior_mean, prior_spread, edge_scale;
 };
+
+// exp(x) for x <= 0 (the weights' arguments) on the CPU: straight-line code
+// without tables or calls, so that the row loops over it vectorise. Cody-Waite
+// reduction x = n ln2 + r, |r| <= ln2 / 2, Taylor polynomial of exp(r), 2^n from
+// exponent bits in two factors (subnormal results round once). Within 1 ulp of
+// the exact value for float and double; NaN stays NaN. (CUDA keeps std::exp.)
+template <typename T>
+struct WeightExpTraits;
+template <>
+struct WeightExpTraits<float> {
+  using Bits = uint32_t;
+  static constexpr float lo = -110.f;                  // exp(lo) rounds to 0
+  static constexpr float round = 12582912.f;           // 1.5 * 2^23: adding it rounds to an integer
+  static constexpr float ln2_hi = 0.693145751953125f;  // 15 bits: n * ln2_hi is exact
+  static constexpr float ln2_lo = 1.4286068203094173e-06f;
+  static constexpr int mant = 23, bias = 127, degree = 7;
+  static constexpr float taylor[degree + 1] = {1.f, 1.f, 1.f / 2, 1.f / 6, 1.f / 24, 1.f / 120, 1.f / 720, 1.f / 5040};
+};
+template <>
+struct WeightExpTraits<double> {
+  using Bits = uint64_t;
+  static constexpr double lo = -760.;
+  static constexpr double round = 6755399441055744.;    // 1.5 * 2^52
+  static constexpr double ln2_hi = 0.6931471803691238;  // 32 bits
+  static constexpr double ln2_lo = 1.9082149292705877e-10;
+  static constexpr int mant = 52, bias = 1023, degree = 13;
+  static constexpr double taylor[degree + 1] = {1.,          1.,           1. / 2,         1. / 6,         1. / 24,
+                                                1. / 120,    1. / 720,     1. / 5040,      1. / 40320,     1. / 362880,
+                                                1. / 3628800, 1. / 39916800, 1. / 479001600, 1. / 6227020800};
+};
+
+template <typename T>
+inline T weight_exp(T x) {
+  using E = WeightExpTraits<T>;
+  using Bits = typename E::Bits;
+  Bits xb, lb;
+  const T lo = E::lo, rnd = E::round;
+  std::memcpy(&xb, &x, sizeof(T));
+  std::memcpy(&lb, &lo, sizeof(T));
+  // x = max(x, lo) on the bits (reversed order for x <= 0): a float select is
+  // turned into a branch around the folded exp(lo), which stops vectorisation.
+  xb = xb < lb ? xb : lb;
+  std::memcpy(&x, &xb, sizeof(T));
+  const T t = x * T(1.4426950408889634) + rnd;
+  const T n = t - rnd;  // round(x / ln2)
+  const T r = (x - n * E::ln2_hi) - n * E::ln2_lo;
+  T p = E::taylor[E::degree];
+  for (int k = E::degree - 1; k >= 0; --k) p = p * r + E::taylor[k];
+  Bits tb, rb;
+  std::memcpy(&tb, &t, sizeof(T));
+  std::memcpy(&rb, &rnd, sizeof(T));
+  const Bits ni = tb - rb;  // n in two's complement, in [-1100, 0]
+  const Bits off = Bits(2048);
+  const Bits n1 = ((ni + off) >> 1) - (off >> 1), n2 = ni - n1;  // floor(n / 2), the rest
+  const Bits b1 = (n1 + Bits(E::bias)) << E::mant, b2 = (n2 + Bits(E::bias)) << E::mant;
+  T f1, f2;
+  std::memcpy(&f1, &b1, sizeof(T));
+  std::memcpy(&f2, &b2, sizeof(T));
+  return p * f1 * f2;
+}
 
 // exp(-mean_c |I_a - I_b|); 0 where not finite.
 template <typename T>
