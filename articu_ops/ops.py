@@ -160,8 +160,8 @@ def depth_consistency(
             :func:`photometric_loss`; ``groups[:, 1]`` (auto-mask) must be 0, padding is unused.
         deterministic: CUDA only: accumulate the scattered source gradient in int64 fixed
             point (bitwise reproducible; also taken under ``torch.use_deterministic_algorithms``)
-            instead of float atomics. Off by default: it costs 31-47% more fwd+bwd time on an
-            H100 (benchmarks/results). The CPU is always deterministic. The depth and pose
+            instead of float atomics. Off by default: it costs 31-60% more fwd+bwd time on an
+            H100 (two runs, benchmarks/results). The CPU is always deterministic. The depth and pose
             gradients are deterministic either way (gather form, fixed-order sums).
         mvrc: optional ``(R, 3)`` rows ``(context_a, context_b, group)``.
 
