@@ -332,6 +332,8 @@ def train(cfg: Config, dataset, resume: bool = False, stop_after: Optional[int] 
     history = []
     done_here = 0
     t_start = time.time()
+    step_seconds = []   # wall time of each step, data loading included (vals.tolist() syncs every step)
+    t_step = t_start
     while step < total:
         epoch, k0 = divmod(step, steps_per_epoch)
         batches = epoch_batches(len(dataset), t.batch_size, d.world, d.rank, t.seed, epoch)[k0:]
@@ -363,6 +365,9 @@ def train(cfg: Config, dataset, resume: bool = False, stop_after: Optional[int] 
                 if "gt_body_motion" in batch:
                     logged["pose_t_gt"] = float(d.mean(batch["gt_body_motion"][..., :3, 3].norm(dim=-1).mean()))
                 rec.update({k: logged[k] for k in ("pose_t", "pose_t_gt") if k in logged})
+            now = time.time()
+            step_seconds.append(now - t_step)
+            t_step = now
             logger.step(step, epoch, vals[0], logged, lr, step % t.log_every == 0 or step == 1 or step == total)
             if d.main and log and t.image_every and (step % t.image_every == 0 or step == 1):
                 logger.images(step, batch, depth[0].detach(), aux,
@@ -388,7 +393,19 @@ def train(cfg: Config, dataset, resume: bool = False, stop_after: Optional[int] 
         if stop_after is not None and done_here >= stop_after:
             break
     logger.close()
+    if d.main and log:
+        write_timing(out, d, t.batch_size, step_seconds)
     return history
+
+
+def write_timing(out: Path, d: Dist, batch_size: int, step_seconds: List[float]) -> None:
+    """<out>/timing.json: per-step wall times of this call (train.scaling reads throughput from it)."""
+    rec = {"world": d.world, "batch_size": batch_size, "device": str(d.device),
+           "device_name": torch.cuda.get_device_name(d.device) if d.device.type == "cuda" else "cpu",
+           "step_seconds": step_seconds}
+    tmp = out / "timing.json.tmp"
+    tmp.write_text(json.dumps(rec))
+    os.replace(tmp, out / "timing.json")
 
 
 # ---------------------------------------------------------------- CLI
