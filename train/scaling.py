@@ -11,7 +11,9 @@ time, read from each run's ``timing.json`` (data loading included, the first ``-
 left out); efficiency = throughput(N) / (N x throughput(1)). The agreement check trains the
 largest N with per-process batch b and one process with batch N x b for ``--agree-steps`` steps,
 both with GroupNorm (BatchNorm statistics are per process by design), and reports the largest
-relative difference of the per-step losses. NVLink multicast stays off (NCCL_NVLS_ENABLE=0 and
+relative difference of the per-step losses. The per-camera masked mean pools the valid pixels of
+a process's batch, so the two runs differ by the spread of valid pixels between samples (about
+1e-3 relative on the synthetic data), not only by rounding. NVLink multicast stays off (NCCL_NVLS_ENABLE=0 and
 the like are set for every run). Writes ``scaling.json`` and ``scaling.md``.
 """
 import argparse
