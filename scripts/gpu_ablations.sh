@@ -3,12 +3,8 @@
 # schedule (64x112, 150 steps, the CPU table's settings; fp32 so the numbers compare with the
 # CPU table), ABL_JOBS rows at a time, each capped at its share of BUDGET (seconds, whole call).
 set -uo pipefail
-OUT="${OUT:-build/gpu}"
-RES=build/gpu_abl
-rm -rf "$RES"; mkdir -p "$RES" "$OUT"
-PY="${PY:-python3}"
-export PYTHONUNBUFFERED=1 MAX_JOBS="$(nproc)" CPATH="$PWD/build/device_include${CPATH:+:$CPATH}"
 . scripts/gpu_lib.sh
+gpu_begin build/gpu_abl
 {
   nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
   git log --oneline -1

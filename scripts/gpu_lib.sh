@@ -10,3 +10,10 @@ step() {   # step MAX_SECONDS LOG COMMAND...: runs COMMAND > LOG within the budg
   timeout "$max" "$@" > "$log" 2>&1
   echo "   [$((SECONDS - s)) s, exit $?] $(basename "$log")"
 }
+# The common start of a GPU-call script: where results go ($RES, emptied; $OUT comes back),
+# the interpreter and the build/run environment (nanoflann from the carried include folder).
+gpu_begin() {   # gpu_begin RESULTS_DIR
+  OUT="${OUT:-build/gpu}" RES="$1" PY="${PY:-python3}"
+  rm -rf "$RES"; mkdir -p "$RES" "$OUT"
+  export PYTHONUNBUFFERED=1 MAX_JOBS="$(nproc)" CPATH="$PWD/build/device_include${CPATH:+:$CPATH}"
+}

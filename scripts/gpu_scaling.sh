@@ -3,13 +3,9 @@
 # batch 1 per GPU, 1/2/4/8 GPUs as the machine has them, NCCL, NVLink multicast off) and the
 # loss agreement of the largest count with one GPU on the same global batch. One tarball in $OUT.
 set -uo pipefail
-OUT="${OUT:-build/gpu}"
-RES=build/gpu_scaling
-rm -rf "$RES"; mkdir -p "$RES" "$OUT"
-PY="${PY:-python3}"
-export PYTHONUNBUFFERED=1 MAX_JOBS="$(nproc)" CPATH="$PWD/build/device_include${CPATH:+:$CPATH}"
-export NCCL_NVLS_ENABLE=0 TORCH_SYMM_MEM_DISABLE_MULTICAST=1 NVSHMEM_DISABLE_NVLS=1
 . scripts/gpu_lib.sh
+gpu_begin build/gpu_scaling
+export NCCL_NVLS_ENABLE=0 TORCH_SYMM_MEM_DISABLE_MULTICAST=1 NVSHMEM_DISABLE_NVLS=1
 {
   nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
   step 150 $RES/build.log $PY setup.py build_ext --inplace
