@@ -5,13 +5,9 @@
 #   3. the ablation table (train.ablations) on a generated synthetic dataset.
 # The GPU image has its own torch; nothing is installed. Results: one tarball under $OUT.
 set -uo pipefail
-OUT="${OUT:-build/gpu}"
-RES=build/gpu_train
-rm -rf "$RES"; mkdir -p "$RES" "$OUT"
-PY="${PY:-python3}"
-export PYTHONUNBUFFERED=1 CPATH="$PWD/build/device_include${CPATH:+:$CPATH}"
-export TORCHINDUCTOR_CACHE_DIR="$(mktemp -d)"
 . scripts/gpu_lib.sh
+gpu_begin build/gpu_train
+export TORCHINDUCTOR_CACHE_DIR="$(mktemp -d)"
 {
   nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
   git log --oneline -1

@@ -3,12 +3,8 @@
 # smoothness / normal-terms / pointwise benchmarks and the training step at paper scale.
 # Everything lands in one tarball under $OUT (the device tool returns few files).
 set -uo pipefail
-OUT="${OUT:-build/gpu}"
-RES=build/gpu_res
-rm -rf "$RES"; mkdir -p "$RES" "$OUT"
-PY="${PY:-python3}"
 . scripts/gpu_lib.sh
-export PYTHONUNBUFFERED=1 MAX_JOBS="$(nproc)" CPATH="$PWD/build/device_include${CPATH:+:$CPATH}"
+gpu_begin build/gpu_res
 # Custom-op schemas are not part of inductor's cache key: a fresh cache per run.
 export TORCHINDUCTOR_CACHE_DIR="$(mktemp -d)"
 {

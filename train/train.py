@@ -400,12 +400,11 @@ def train(cfg: Config, dataset, resume: bool = False, stop_after: Optional[int] 
 
 def write_timing(out: Path, d: Dist, batch_size: int, step_seconds: List[float]) -> None:
     """<out>/timing.json: per-step wall times of this call (train.scaling reads throughput from it)."""
-    rec = {"world": d.world, "batch_size": batch_size, "device": str(d.device),
-           "device_name": torch.cuda.get_device_name(d.device) if d.device.type == "cuda" else "cpu",
-           "step_seconds": step_seconds}
-    tmp = out / "timing.json.tmp"
-    tmp.write_text(json.dumps(rec))
-    os.replace(tmp, out / "timing.json")
+    from train.data.format import write_json_atomic   # here: that module needs Pillow, training does not
+    write_json_atomic(out / "timing.json", {
+        "world": d.world, "batch_size": batch_size, "device": str(d.device),
+        "device_name": torch.cuda.get_device_name(d.device) if d.device.type == "cuda" else "cpu",
+        "step_seconds": step_seconds})
 
 
 # ---------------------------------------------------------------- CLI
