@@ -178,6 +178,7 @@ class ContextGraph:
     mvrc: List[Tuple[int, int, int]]        # (edge a, edge b, mvrc group) within one instance
     slots: Tuple[int, ...]                  # sorted time offsets of the pool's slots
     _index: Dict[str, Tensor] = field(default_factory=dict, repr=False)
+    _plans: Dict[tuple, "ContextPlan"] = field(default_factory=dict, repr=False)
 
     @property
     def n_slots(self) -> int:
@@ -207,6 +208,32 @@ class ContextGraph:
                 (e.g. ``rig.intrinsics(384, 640)``); default: the rig file's.
         """
         return compose_contexts(self, body_motion, cam_motion, ref_T_body, K)
+
+    def plan(self, terms: Dict[str, Sequence[int]], batch_size: int, device=None, *, with_mvrc: bool = False,
+             source_at_t: bool = False, reduce_min: bool = True, automask: bool = False,
+             temporal_border: bool = False) -> "ContextPlan":
+        """The :class:`ContextPlan` of one fused call over ``batch_size`` rigs (built once, cached).
+
+        Args:
+            terms: term name -> the group kinds (:class:`Kind`, or ``MVRC_KIND``) it reduces.
+                Rows of every listed kind are in the call.
+            batch_size: rig instances ``B`` of the rows :meth:`compose` returns.
+            device: where the index tensors live (default CPU).
+            with_mvrc: add the MVRC rows (and the spatial / spatial-temporal rows they compare).
+            source_at_t: sources index the ``(B * n_cams)`` targets at t (depth or normal maps of
+                the target cameras) instead of the ``(B * n_slots * n_cams)`` image pool.
+            reduce_min / automask / temporal_border: the ``groups`` columns (min or mean over a
+                group's candidates; the auto-mask and border padding on temporal groups).
+        """
+        device = torch.device("cpu") if device is None else torch.device(device)
+        if not isinstance(batch_size, int) or batch_size < 1:
+            raise ValueError(f"ContextGraph.plan: argument 'batch_size' must be an int >= 1, got {batch_size!r}")
+        key = (tuple((k, tuple(int(x) for x in v)) for k, v in terms.items()), batch_size, str(device), with_mvrc,
+               source_at_t, reduce_min, automask, temporal_border)
+        if key not in self._plans:
+            self._plans[key] = _make_plan(self, terms, batch_size, device, with_mvrc, source_at_t, reduce_min,
+                                          automask, temporal_border)
+        return self._plans[key]
 
 
 def build_context_graph(rig: Rig, config: ContextConfig = ContextConfig()) -> ContextGraph:
@@ -407,3 +434,142 @@ def compose_contexts(graph: ContextGraph, body_motion: Optional[Tensor] = None, 
         n_targets=B * n_cams,
         n_sources=B * graph.n_slots * n_cams,
     )
+
+
+# ------------------------------------------------------------------ plans: ready op arguments
+
+MVRC_KIND = 5
+"""``group_kind`` of MVRC groups in a :class:`ContextPlan` (after the five :class:`Kind` values)."""
+
+
+@dataclass
+class ContextPlan:
+    """The arguments of one fused context-op call for a batch of ``B`` rigs, built once.
+
+    The rows a call needs, their index rows ``contexts (C, 3)``, ``mvrc (R, 3)`` and
+    ``groups (G, 3)``, and how each loss term reduces the returned ``(G, 1, H, W)`` maps
+    depend only on the rig, the context switches and ``B``: :meth:`ContextGraph.plan`
+    builds them once on the device (cached), and every step only gathers the step's poses
+    (:meth:`select`) and reduces (:meth:`reduce`): no host synchronisation.
+
+    Example:
+        >>> import torch, articu_ops
+        >>> from articu_ops.rig import load_rig
+        >>> from articu_ops.contexts import ContextConfig, Kind, build_context_graph
+        >>> rig = load_rig("articulated_10cam")
+        >>> graph = build_context_graph(rig, ContextConfig(temporal=False, wv_spatial_temporal=False,
+        ...                                                  cv_spatial_temporal=(), mvrc=False))
+        >>> plan = graph.plan({"wv": (Kind.WV_SPATIAL,), "cv": (Kind.CV_SPATIAL,)}, batch_size=1,
+        ...                   source_at_t=True)
+        >>> from articu_ops.poses import body_poses
+        >>> rows = graph.compose(ref_T_body=body_poses(rig, torch.tensor([[0.2]])), K=rig.intrinsics(48, 80).float()[None])
+        >>> src_T_tgt, K_src, K_tgt_inv = plan.select(rows)
+        >>> depth = torch.full((10, 1, 48, 80), 8.0)
+        >>> loss, valid, _ = articu_ops.depth_consistency(depth, depth, plan.contexts, src_T_tgt, K_src, K_tgt_inv,
+        ...                                               plan.groups)
+        >>> sorted(plan.reduce(loss, valid))
+        ['cv', 'wv']
+    """
+    row_index: Tensor       # (C,) rows of the composed ContextRows this call uses
+    contexts: Tensor        # (C, 3) (target, source, group)
+    mvrc: Tensor            # (R, 3) (context_a, context_b, group)
+    groups: Tensor          # (G, 3) (reduce 0=min 1=mean, automask, padding 0=zeros 1=border)
+    group_kind: Tensor      # (G,) Kind, or MVRC_KIND
+    group_target: Tensor    # (G,) target index (camera of a rig) of each group
+    term_groups: Dict[str, Tuple[Tensor, Tensor]]   # term -> (group indices, their targets); terms with groups
+    empty_terms: Tuple[str, ...]                    # terms asked for that have no group (their value is 0)
+    n_targets: int
+    n_sources: int
+    n_rows: int             # rows of the composed ContextRows the plan indexes (B * rows of one rig)
+    op_plan: Optional[Tensor] = None   # the ops' own pre-built index plan, where the extension offers one
+
+    @property
+    def n_groups(self) -> int:
+        return self.groups.shape[0]
+
+    def select(self, rows: ContextRows) -> Tuple[Tensor, Tensor, Tensor]:
+        """``(src_T_tgt, K_src, K_tgt_inv)`` of this call's rows from one step's composed rows."""
+        if rows.n_rows != self.n_rows:
+            raise ValueError(f"ContextPlan.select: the plan indexes {self.n_rows} composed rows, got {rows.n_rows}: "
+                             "compose the graph the plan was built from, at the plan's batch size")
+        i = self.row_index
+        return rows.src_T_tgt.index_select(0, i), rows.K_src.index_select(0, i), rows.K_tgt_inv.index_select(0, i)
+
+    def reduce(self, loss: Tensor, valid: Tensor) -> Dict[str, Tensor]:
+        """Each term's masked mean of its groups' maps: per target camera, then over cameras."""
+        from articu_ops.losses import masked_mean
+        out = {name: masked_mean(loss.index_select(0, g), valid.index_select(0, g), cam, self.n_targets)
+               for name, (g, cam) in self.term_groups.items()}
+        for name in self.empty_terms:
+            out[name] = loss.new_zeros(())
+        return out
+
+
+def _make_plan(graph: "ContextGraph", terms: Dict[str, Sequence[int]], batch_size: int, device, with_mvrc: bool,
+               source_at_t: bool, reduce_min: bool, automask: bool, temporal_border: bool) -> ContextPlan:
+    """Host-side construction of a :class:`ContextPlan` (plain Python lists; one upload)."""
+    edges, n_cams, B = graph.edges, graph.rig.n_cams, batch_size
+    R, G_all = len(edges), max((e.group for e in edges), default=-1) + 1
+    kinds = {int(k) for ks in terms.values() for k in ks if int(k) != MVRC_KIND}
+    keep = [int(e.kind) in kinds for e in edges]
+    use_mvrc = with_mvrc and bool(graph.mvrc)
+    if use_mvrc:
+        for a, b, _ in graph.mvrc:
+            keep[a] = keep[b] = True
+    local = [r for r in range(R) if keep[r]]
+    new_local = {r: k for k, r in enumerate(local)}
+    local_groups = sorted({edges[r].group for r in local})
+    group_pos = {g: k for k, g in enumerate(local_groups)}
+    first = {}
+    for e in edges:
+        first.setdefault(e.group, e)
+    Gc, C1 = len(local_groups), len(local)
+    n_mvrc_groups = max((m[2] for m in graph.mvrc), default=-1) + 1 if use_mvrc else 0
+    n_slots = graph.n_slots
+
+    def source_index(b: int, e: Edge) -> int:
+        if source_at_t:
+            return b * n_cams + e.source
+        return (b * n_slots + graph.slot(e.tau)) * n_cams + e.source
+
+    row_index, contexts = [], []
+    ctx_kind, ctx_target = [], []
+    for b in range(B):
+        for r in local:
+            e = edges[r]
+            row_index.append(b * R + r)
+            contexts.append((b * n_cams + e.target, source_index(b, e), b * Gc + group_pos[e.group]))
+    group_kind = [int(first[g].kind) for b in range(B) for g in local_groups]
+    group_target = [b * n_cams + first[g].target for b in range(B) for g in local_groups]
+    mvrc_rows = []
+    if use_mvrc:
+        m_target = [0] * (B * n_mvrc_groups)
+        for b in range(B):
+            for a, bb, mg in graph.mvrc:
+                mvrc_rows.append((b * C1 + new_local[a], b * C1 + new_local[bb], B * Gc + b * n_mvrc_groups + mg))
+                m_target[b * n_mvrc_groups + mg] = b * n_cams + edges[a].target
+        group_kind += [MVRC_KIND] * (B * n_mvrc_groups)
+        group_target += m_target
+    groups = []
+    for k in group_kind:
+        temporal = k == int(Kind.TEMPORAL)
+        groups.append((0 if reduce_min else 1, int(automask and temporal), int(temporal_border and temporal)))
+
+    long = dict(dtype=torch.int64, device=device)
+    term_groups, empty = {}, []
+    for name, ks in terms.items():
+        want = {int(k) for k in ks}
+        idx = [g for g, k in enumerate(group_kind) if k in want]
+        if idx:
+            term_groups[name] = (torch.tensor(idx, **long), torch.tensor([group_target[g] for g in idx], **long))
+        else:
+            empty.append(name)
+    return ContextPlan(
+        row_index=torch.tensor(row_index, **long),
+        contexts=torch.tensor(contexts, **long).reshape(-1, 3),
+        mvrc=torch.tensor(mvrc_rows, **long).reshape(-1, 3),
+        groups=torch.tensor(groups, **long).reshape(-1, 3),
+        group_kind=torch.tensor(group_kind, **long),
+        group_target=torch.tensor(group_target, **long),
+        term_groups=term_groups, empty_terms=tuple(empty),
+        n_targets=B * n_cams, n_sources=B * (n_cams if source_at_t else n_slots * n_cams), n_rows=B * R)
