@@ -10,7 +10,7 @@ import torch
 from articu_ops.reference import photometric_error, warp_image
 from train.config import ObjectiveConfig, within_vehicle_only
 from train.nets import SurroundModel, axis_angle_to_matrix, disp_to_depth
-from train.objective import Objective, resolve_ops
+from train.objective import Objective
 from train.train import collate
 from train_fixtures import cached_dataset, small_config
 
@@ -26,7 +26,7 @@ def batch():
 def objective(rig, **kw):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return Objective(rig, dataclasses.replace(ObjectiveConfig(allow_missing=True), **kw))
+        return Objective(rig, dataclasses.replace(ObjectiveConfig(), **kw))
 
 
 def exact_outputs(b, seed=0):
@@ -83,7 +83,7 @@ def test_context_switches_remove_their_rows(batch):
     disp, depth, T = exact_outputs(b)
     full = objective(ds.rig)
     _, terms, _ = full(b, disp, depth, T)
-    wv = objective(ds.rig, **dataclasses.asdict(within_vehicle_only(ObjectiveConfig(allow_missing=True))))
+    wv = objective(ds.rig, **dataclasses.asdict(within_vehicle_only(ObjectiveConfig())))
     _, terms_wv, _ = wv(b, disp, depth, T)
     assert "photo_cv_s" not in terms_wv and "photo_cv_st" not in terms_wv and "vpc" not in terms_wv
     for k in ("photo_t", "photo_wv_s", "photo_wv_st"):
@@ -170,20 +170,6 @@ def test_exact_geometry_beats_wrong_geometry(batch):
         assert float(good[k]) < float(still[k])
     for k in ("photo_t", "photo_wv_s", "photo_cv_s"):
         assert float(good[k]) < float(scaled[k])
-
-
-def test_missing_op_is_a_clear_error_unless_allowed(batch):
-    ds, _ = batch
-    ops = resolve_ops()
-    ops["depth_consistency"] = None
-    from train.objective import TERM_OPS
-    only_sdc = ObjectiveConfig(**{f"w_{k}": 0.0 for k in TERM_OPS if k != "sdc"})
-    with pytest.raises(RuntimeError, match="'sdc' needs depth_consistency"):
-        Objective(ds.rig, only_sdc, ops=ops)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        obj = Objective(ds.rig, dataclasses.replace(only_sdc, allow_missing=True), ops=ops)
-    assert "sdc" in obj.dropped and "sdc" not in obj.weights
 
 
 def test_depth_parameterisation_and_rotation():

@@ -159,6 +159,5 @@ def small_config(out, **overrides):
     cfg.train.log_every = 1000
     cfg.train.image_every = 0
     cfg.train.threads = 2
-    cfg.objective.allow_missing = True
     apply_overrides(cfg, [f"{k.replace('__', '.')}={v}" for k, v in overrides.items()])
     return cfg

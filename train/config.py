@@ -79,7 +79,6 @@ class ObjectiveConfig:
     vpc_lambda_r: float = 1.0     # paper lambda_R, lambda_t: no values; 1
     vpc_lambda_t: float = 1.0
     use_masks: bool = True        # self-occlusion masks on targets and sources
-    allow_missing: bool = False   # drop (with a warning) enabled terms whose op is not installed, instead of failing
 
     def term_weights(self) -> Dict[str, float]:
         return {f.name[2:]: getattr(self, f.name) for f in dataclasses.fields(self) if f.name.startswith("w_")}

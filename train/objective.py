@@ -1,37 +1,25 @@
-"""The full ArticuSurDepth objective: every term is one call of an articu_ops API.
+"""The full ArticuSurDepth objective as a table of terms, each one call of an articu_ops API.
 
-Terms (names as in :class:`train.config.ObjectiveConfig`, ``w_<name>`` is the weight):
-
-==============  ==============================================================================
-photo_t         temporal photometric, min over tau, auto-mask (one fused photometric call for
-photo_wv_s      WV spatial                                       all six photometric terms;
-photo_cv_s      CV spatial (types of ``cv_spatial``)             each term is the masked mean
-photo_wv_st     WV spatial-temporal, min over tau                of its groups, per camera then
-photo_cv_st     CV spatial-temporal                              over cameras)
-photo_mvrc      MVRC (spatial warp vs spatial-temporal warp), min over tau
-smooth          edge-aware smoothness of the mean-normalised disparity, / 2^scale
-sdc             spatial depth consistency (CVCDepth), WV + CV spatial contexts
-nc              target-view NC between estimated normals and the prior's normals
-dsc             disparity smoothness consistency with the prior (GeoSurDepth)
-snc             cross-view SNC on spatial contexts (estimated normals, direct interpolation);
-                ``snc_mode="depth"``: GeoSurDepth's depth-interpolation ~L_NC instead
-                (``pointwise.depth_interpolation_normal_consistency``)
-pnc_t/s/st/mvrc pseudo (prior) normal consistency in every context, min over tau
-ch              camera height on the ground mask (prior normals; or estimated: ablation)
-vpc             cross-vehicle pose consistency of the predicted body motions
-==============  ==============================================================================
+:data:`TERMS` declares every term once: its name (``w_<name>`` in
+:class:`train.config.ObjectiveConfig` is its weight), the fused call that computes it, the
+context kinds it reduces and its reduction. :class:`Objective` runs the calls in
+:data:`CALLS` order, each for the enabled terms it owns, and sums ``w * term`` in table order.
+The context rows of every call come from :meth:`articu_ops.contexts.ContextGraph.plan`: built
+once per batch size, reused every step.
 
 Pixel masks: the self-occlusion masks of the sample on targets and sources, the ops'
 reprojection validity, and each op's own invalid pixels. Reductions: per (rig, camera)
-masked mean, then the mean over cameras (:func:`articu_ops.masked_mean`) - normalising
-per rig keeps a data-parallel run equal to one process on the same global batch.
-Photometric terms and smoothness are averaged over ``model.scales`` (depth upsampled to
-full resolution, monodepth2); the geometric terms use scale 0.
+masked mean, then the mean over cameras (:func:`articu_ops.masked_mean`): normalising per
+rig keeps a data-parallel run equal to one process on the same global batch. Photometric
+terms and smoothness are averaged over ``model.scales`` (depth upsampled to full resolution,
+monodepth2); the geometric terms use scale 0.
+
+A term that the rig cannot have (VPC on a one-body rig) is left out and listed in
+``Objective.dropped``; every op is part of articu_ops, so there is nothing else to drop.
 """
 from __future__ import annotations
 
 import dataclasses
-import warnings
 from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import torch
@@ -40,140 +28,78 @@ from torch import Tensor
 
 import articu_ops
 from articu_ops import pointwise
-from articu_ops.contexts import ContextConfig, ContextRows, Kind, build_context_graph
+from articu_ops.contexts import MVRC_KIND, ContextConfig, ContextPlan, Kind, build_context_graph
 from articu_ops.poses import rig_vpc_loss
 from articu_ops.rig import Rig
 
 from train.config import ObjectiveConfig
 
-MVRC_KIND = 5  # group kind of MVRC groups (after the five context kinds)
-
-PHOTO_KINDS = {"photo_t": (Kind.TEMPORAL,), "photo_wv_s": (Kind.WV_SPATIAL,), "photo_cv_s": (Kind.CV_SPATIAL,),
-               "photo_wv_st": (Kind.WV_SPATIAL_TEMPORAL,), "photo_cv_st": (Kind.CV_SPATIAL_TEMPORAL,),
-               "photo_mvrc": (MVRC_KIND,)}
-PNC_KINDS = {"pnc_t": (Kind.TEMPORAL,), "pnc_s": (Kind.WV_SPATIAL, Kind.CV_SPATIAL),
-             "pnc_st": (Kind.WV_SPATIAL_TEMPORAL, Kind.CV_SPATIAL_TEMPORAL), "pnc_mvrc": (MVRC_KIND,)}
 SPATIAL = (Kind.WV_SPATIAL, Kind.CV_SPATIAL)
+SPATIAL_TEMPORAL = (Kind.WV_SPATIAL_TEMPORAL, Kind.CV_SPATIAL_TEMPORAL)
 
 
-def _lookup(*paths: str) -> Optional[Callable]:
-    """First attribute path (``module.name``) under articu_ops that exists."""
-    for p in paths:
-        obj = articu_ops
-        try:
-            for part in p.split("."):
-                if not hasattr(obj, part):
-                    import importlib
-                    obj = importlib.import_module(f"{obj.__name__}.{part}")
-                else:
-                    obj = getattr(obj, part)
-            return obj
-        except (ImportError, AttributeError):
-            continue
-    return None
+@dataclasses.dataclass(frozen=True)
+class Term:
+    name: str                  # weight key: ObjectiveConfig.w_<name>
+    call: str                  # the fused call that computes it (CALLS)
+    kinds: Tuple[int, ...]     # context group kinds it reduces (empty: not a context term)
+    reduction: str
+    prior: bool = False        # reads the prior's pseudo depth / normals
 
 
-def resolve_ops() -> Dict[str, Optional[Callable]]:
-    """The loss ops this objective calls; None where not installed yet (issue 4)."""
-    return {
-        "depth_consistency": _lookup("depth_consistency", "reference.depth_consistency"),
-        "normal_consistency": _lookup("normal_consistency", "reference.normal_consistency"),
-        "pseudo_depth_from_prior": _lookup("pointwise.pseudo_depth_from_prior"),
-        "target_normal_consistency": _lookup("pointwise.target_normal_consistency"),
-        "edge_aware_smoothness": _lookup("pointwise.edge_aware_smoothness"),
-        "disparity_smoothness_consistency": _lookup("pointwise.disparity_smoothness_consistency"),
-        "ground_mask": _lookup("pointwise.ground_mask"),
-        "camera_height_loss": _lookup("pointwise.camera_height_loss"),
-        "depth_interpolation_normal_consistency": _lookup("pointwise.depth_interpolation_normal_consistency"),
-    }
-
-
-# Ops each term needs (besides the always-present photometric / depth_to_normals / poses).
-TERM_OPS = {
-    "smooth": ("edge_aware_smoothness",),
-    "sdc": ("depth_consistency",),
-    "nc": ("pseudo_depth_from_prior", "target_normal_consistency"),
-    "dsc": ("disparity_smoothness_consistency",),
-    "snc": ("normal_consistency",),
-    "pnc_t": ("pseudo_depth_from_prior", "normal_consistency"),
-    "pnc_s": ("pseudo_depth_from_prior", "normal_consistency"),
-    "pnc_st": ("pseudo_depth_from_prior", "normal_consistency"),
-    "pnc_mvrc": ("pseudo_depth_from_prior", "normal_consistency"),
-    "ch": ("pseudo_depth_from_prior", "ground_mask", "camera_height_loss"),
-}
+_CAM = "masked mean per camera, then over cameras"
+TERMS: Tuple[Term, ...] = (
+    Term("photo_t", "photometric", (Kind.TEMPORAL,), f"min over tau with auto-mask; {_CAM}; mean over scales"),
+    Term("photo_wv_s", "photometric", (Kind.WV_SPATIAL,), f"{_CAM}; mean over scales"),
+    Term("photo_cv_s", "photometric", (Kind.CV_SPATIAL,), f"{_CAM}; mean over scales"),
+    Term("photo_wv_st", "photometric", (Kind.WV_SPATIAL_TEMPORAL,), f"min over tau; {_CAM}; mean over scales"),
+    Term("photo_cv_st", "photometric", (Kind.CV_SPATIAL_TEMPORAL,), f"min over tau; {_CAM}; mean over scales"),
+    Term("photo_mvrc", "photometric", (MVRC_KIND,), f"spatial vs spatial-temporal warp, min over tau; {_CAM}"),
+    Term("smooth", "smoothness", (), "edge-aware, mean-normalised disparity; mean over images, / 2^s over scales"),
+    Term("dsc", "smoothness", (), "disparity smoothness consistency with the prior; mean over images", prior=True),
+    Term("nc", "normal_terms", (), f"1 - |N . N_prior| at the target; {_CAM}", prior=True),
+    Term("sdc", "depth_consistency", SPATIAL, f"|z moved - z sampled| in metres, WV + CV spatial; {_CAM}"),
+    Term("snc", "normal_consistency", SPATIAL, f"estimated normals across spatial contexts; {_CAM}"),
+    Term("pnc_t", "prior_normal_consistency", (Kind.TEMPORAL,), f"prior normals, min over tau; {_CAM}", prior=True),
+    Term("pnc_s", "prior_normal_consistency", SPATIAL, f"prior normals; {_CAM}", prior=True),
+    Term("pnc_st", "prior_normal_consistency", SPATIAL_TEMPORAL, f"prior normals, min over tau; {_CAM}", prior=True),
+    Term("pnc_mvrc", "prior_normal_consistency", (MVRC_KIND,), f"prior normals; {_CAM}", prior=True),
+    Term("ch", "camera_height", (), f"|h - h_GT| on the ground mask, metres; {_CAM}", prior=True),
+    Term("vpc", "vpc", (), "cross-vehicle pose consistency of the body motions"),
+)
+TERM = {t.name: t for t in TERMS}
 
 
 @dataclasses.dataclass
-class RowSet:
-    """A subset of the context rows, renumbered for one fused call."""
-    contexts: Tensor       # (C, 3) (target, source, group)
-    src_T_tgt: Tensor
-    K_src: Tensor
-    K_tgt_inv: Tensor
-    mvrc: Tensor           # (R, 3) (context_a, context_b, group)
-    group_kind: Tensor     # (G,)
-    group_target: Tensor   # (G,)
+class Step:
+    """What the calls of one objective evaluation share."""
+    batch: Dict[str, Tensor]
+    disp: Dict[int, Tensor]
+    depth: Dict[int, Tensor]
+    body_motion: Optional[Tensor]
+    targets: Tensor            # (B*n, C, H, W) images at t
+    pool: Tensor               # (B*S*n, C, H, W) every image of the sample
+    K: Tensor                  # (B, n, 3, 3)
+    K_inv: Tensor              # (B*n, 3, 3)
+    tmask: Optional[Tensor]
+    smask: Optional[Tensor]
+    rows: object               # articu_ops.contexts.ContextRows of this step
+    B: int
+    S: int
+    n: int
+    H: int
+    W: int
+    normals: Optional[Tensor] = None
+    prior_t: Optional[Tensor] = None           # prior disparity at t (B*n, 1, H, W)
+    pseudo: Optional[Tensor] = None            # pseudo depth of every prior in the pool
+    prior_normals: Optional[Tensor] = None     # their normals (B*S*n, 3, H, W)
+    pseudo_t: Optional[Tensor] = None
+    prior_normals_t: Optional[Tensor] = None
+    ground: Optional[Tensor] = None
 
     @property
-    def n_groups(self) -> int:
-        return self.group_kind.shape[0]
-
-
-def select_rows(rows: ContextRows, kinds: Sequence[int], with_mvrc: bool, source_to_target: int = 0) -> RowSet:
-    """Rows of the given kinds (+ the MVRC rows if asked, whose rows are then included).
-
-    ``source_to_target``: n_slots * n_cams per rig > 0 remaps pool indices to the target
-    index of the same camera at t (SDC / SNC read the depths or normals at t)."""
-    dev = rows.target.device
-    kinds_t = torch.tensor([int(k) for k in kinds if k != MVRC_KIND], dtype=torch.int64, device=dev)
-    keep = torch.isin(rows.kind, kinds_t)
-    use_mvrc = with_mvrc and rows.mvrc_a.numel() > 0
-    if use_mvrc:
-        keep[rows.mvrc_a] = True
-        keep[rows.mvrc_b] = True
-    idx = keep.nonzero().flatten()
-    new_index = torch.cumsum(keep.long(), 0) - 1
-    # Context groups in order; only groups of the wanted kinds are reported (others are still
-    # reduced by the op but carry no term: MVRC needs their rows).
-    groups, ginv = torch.unique(rows.group[idx], return_inverse=True)
-    group_kind = rows.group_kind[groups]
-    group_target = rows.group_target[groups]
-    source = rows.source[idx]
-    if source_to_target:
-        n_cams = rows.n_targets // (rows.n_sources // source_to_target)
-        source = (source // source_to_target) * n_cams + source % n_cams
-    contexts = torch.stack([rows.target[idx], source, ginv], 1)
-    mvrc = torch.zeros(0, 3, dtype=torch.int64, device=dev)
-    if use_mvrc:
-        mgroups, minv = torch.unique(rows.mvrc_group, return_inverse=True)
-        mvrc = torch.stack([new_index[rows.mvrc_a], new_index[rows.mvrc_b], minv + groups.numel()], 1)
-        group_kind = torch.cat([group_kind, torch.full((mgroups.numel(),), MVRC_KIND, dtype=torch.int64, device=dev)])
-        mtarget = torch.zeros(mgroups.numel(), dtype=torch.int64, device=dev).scatter_(0, minv, rows.target[rows.mvrc_a])
-        group_target = torch.cat([group_target, mtarget])
-    return RowSet(contexts, rows.src_T_tgt[idx], rows.K_src[idx], rows.K_tgt_inv[idx], mvrc, group_kind, group_target)
-
-
-def _groups(rs: RowSet, reduce_min: bool = True, automask: bool = False, temporal_border: bool = False) -> Tensor:
-    g = torch.zeros(rs.n_groups, 3, dtype=torch.int64, device=rs.contexts.device)
-    g[:, 0] = 0 if reduce_min else 1
-    temporal = rs.group_kind == int(Kind.TEMPORAL)
-    if automask:
-        g[temporal, 1] = 1
-    if temporal_border:
-        g[temporal, 2] = 1
-    return g
-
-
-def _term_means(loss: Tensor, valid: Tensor, rs: RowSet, kinds_of: Dict[str, Sequence[int]], n_cams: int,
-                wanted: Sequence[str]) -> Dict[str, Tensor]:
-    out = {}
-    for name in wanted:
-        sel = torch.isin(rs.group_kind, torch.tensor([int(k) for k in kinds_of[name]], device=loss.device))
-        if bool(sel.any()):
-            out[name] = articu_ops.masked_mean(loss[sel], valid[sel], rs.group_target[sel], n_cams)
-        else:
-            out[name] = loss.new_zeros(())
-    return out
+    def n_targets(self) -> int:
+        return self.B * self.n
 
 
 class Objective:
@@ -181,11 +107,11 @@ class Objective:
 
     ``batch``: a collated SAMPLE_SPEC dict; ``disp`` / ``depth``: {scale: (B*n_cams, 1, ., .)}
     from :class:`train.nets.SurroundModel` (depth at full resolution); ``body_motion``
-    ``(B, n_taus, n_bodies, 4, 4)``. ``terms`` holds every enabled term unweighted,
-    ``total = sum(w * term)``.
+    ``(B, n_taus, n_bodies, 4, 4)``. ``terms`` holds every enabled term unweighted, in
+    :data:`TERMS` order; ``total = sum(w * term)``.
     """
 
-    def __init__(self, rig: Rig, cfg: ObjectiveConfig, ops: Optional[Dict[str, Optional[Callable]]] = None):
+    def __init__(self, rig: Rig, cfg: ObjectiveConfig):
         self.rig, self.cfg = rig, cfg
         self.context_config = ContextConfig(
             temporal=cfg.temporal, wv_spatial=cfg.wv_spatial, cv_spatial=tuple(cfg.cv_spatial),
@@ -194,32 +120,40 @@ class Objective:
         self.graph = build_context_graph(rig, self.context_config)
         self.slots = self.graph.slots
         self.slot_t = self.graph.slot(0)
-        self.ops = resolve_ops() if ops is None else ops
-        if cfg.snc_mode not in ("direct", "depth"):
-            raise ValueError(f"objective.snc_mode must be 'direct' or 'depth', got {cfg.snc_mode!r}")
-        if cfg.ch_mask not in ("prior", "estimated"):
-            raise ValueError(f"objective.ch_mask must be 'prior' or 'estimated', got {cfg.ch_mask!r}")
-        if cfg.ch_normals not in ("prior", "estimated"):
-            raise ValueError(f"objective.ch_normals must be 'prior' or 'estimated', got {cfg.ch_normals!r}")
-        self.weights = {k: float(v) for k, v in cfg.term_weights().items() if v != 0}
+        for key, allowed in (("snc_mode", ("direct", "depth")), ("ch_mask", ("prior", "estimated")),
+                             ("ch_normals", ("prior", "estimated"))):
+            if getattr(cfg, key) not in allowed:
+                raise ValueError(f"objective.{key} must be one of {allowed}, got {getattr(cfg, key)!r}")
+        weights = cfg.term_weights()
+        unknown = set(weights) - set(TERM)
+        if unknown:
+            raise ValueError(f"ObjectiveConfig has weights of unknown terms {sorted(unknown)}")
         self.dropped: Dict[str, str] = {}
-        for name in list(self.weights):
-            need = TERM_OPS.get(name, ())
-            if name == "snc" and cfg.snc_mode == "depth":
-                need = ("pseudo_depth_from_prior", "depth_interpolation_normal_consistency")
-            missing = [op for op in need if self.ops.get(op) is None]
-            if name == "vpc" and not rig.joints:
-                missing = ["a joint (one-body rig)"]
-            if missing:
-                msg = f"objective term '{name}' needs {', '.join(missing)}, which is not available"
-                if not cfg.allow_missing:
-                    raise RuntimeError(msg + " (set objective.allow_missing=true to drop it, or its weight to 0)")
-                warnings.warn(msg + ": term dropped")
-                self.dropped[name] = msg
-                del self.weights[name]
+        if not rig.joints and weights.get("vpc", 0) != 0:
+            self.dropped["vpc"] = "objective term 'vpc' needs a joint; the rig has one body"
+        self.weights = {t.name: float(weights[t.name]) for t in TERMS
+                        if weights[t.name] != 0 and t.name not in self.dropped}
+        self._has_motion = any(e.kind not in SPATIAL for e in self.graph.edges)
+        self._has_cv = any(e.kind in (Kind.CV_SPATIAL, Kind.CV_SPATIAL_TEMPORAL) for e in self.graph.edges)
+        # NC and the paper-form CH both read the estimated normals: one call of normal_terms.
+        self._nc_ch_fused = self.enabled("nc") and self.enabled("ch") and cfg.ch_normals == "estimated"
 
     def enabled(self, name: str) -> bool:
         return name in self.weights
+
+    def _enabled(self, call: str) -> List[str]:
+        return [t.name for t in TERMS if t.call == call and t.name in self.weights]
+
+    # ------------------------------------------------------------------ plans (built once per batch size)
+    def _plan(self, call: str, B: int, device) -> ContextPlan:
+        names = self._enabled(call)
+        if call == "photometric":
+            return self.graph.plan({t: TERM[t].kinds for t in names}, B, device, with_mvrc="photo_mvrc" in names,
+                                   automask=self.cfg.automask, temporal_border=self.cfg.temporal_border)
+        if call == "prior_normal_consistency":
+            return self.graph.plan({t: TERM[t].kinds for t in names}, B, device, with_mvrc="pnc_mvrc" in names)
+        # SDC and SNC share one plan: the spatial rows, sources read at t.
+        return self.graph.plan({"spatial": SPATIAL}, B, device, source_at_t=True)
 
     # ------------------------------------------------------------------ main entry
     def __call__(self, batch: Dict[str, Tensor], disp: Dict[int, Tensor], depth: Dict[int, Tensor],
@@ -228,159 +162,181 @@ class Objective:
         B, S, n, _, H, W = images.shape
         if S != len(self.slots):
             raise ValueError(f"batch['images'] has {S} time slots, the objective's taus {self.cfg.taus} need {len(self.slots)}")
-        nT = B * n
         K = batch["K"].float()
-        K_inv = torch.linalg.inv(K).flatten(0, 1)                                     # (B*n, 3, 3)
-        pool = images.flatten(0, 2)
-        targets = images[:, self.slot_t].flatten(0, 1)
         tmask = smask = None
         if self.cfg.use_masks and "mask" in batch:
             m = batch["mask"].float()
             tmask, smask = m[:, self.slot_t].flatten(0, 1), m.flatten(0, 2)
-        ref_t = batch["ref_T_body"][:, self.slot_t].float()
-        rows = self.graph.compose(body_motion=body_motion.float() if body_motion is not None and self._has_motion() else None,
-                                  ref_T_body=ref_t if self._has_cv() else None, K=K)
-        terms: Dict[str, Tensor] = {}
+        motion = body_motion.float() if body_motion is not None and self._has_motion else None
+        ref_t = batch["ref_T_body"][:, self.slot_t].float() if self._has_cv else None
+        rows = self.graph.compose(body_motion=motion, ref_T_body=ref_t, K=K)
+        st = Step(batch, disp, depth, body_motion, images[:, self.slot_t].flatten(0, 1), images.flatten(0, 2), K,
+                  torch.linalg.inv(K).flatten(0, 1), tmask, smask, rows, B, S, n, H, W)
+        values: Dict[str, Tensor] = {}
         aux: Dict[str, Tensor] = {}
-        D0 = depth[0]
-        w = self.weights
-        scales = sorted(depth)
-
-        # --- photometric: one fused call per scale with every enabled photometric term's rows
-        photo = [t for t in PHOTO_KINDS if t in w]
-        if photo:
-            kinds = sorted({k for t in photo for k in PHOTO_KINDS[t]})
-            rs = select_rows(rows, kinds, "photo_mvrc" in w)
-            groups = _groups(rs, True, self.cfg.automask, self.cfg.temporal_border)
-            acc = {t: 0.0 for t in photo}
-            for s in scales:
-                loss, valid, _ = articu_ops.photometric_loss(
-                    targets, depth[s], pool, rs.contexts, rs.src_T_tgt, rs.K_src, rs.K_tgt_inv, rs.mvrc, groups, tmask, smask)
-                for t, v in _term_means(loss, valid, rs, PHOTO_KINDS, nT, photo).items():
-                    acc[t] = acc[t] + v / len(scales)
-                if s == 0:
-                    aux["photo_loss"], aux["photo_valid"], aux["photo_group_kind"] = loss.detach(), valid, rs.group_kind
-            terms.update(acc)
-
-        # --- smoothness (per scale, image at that scale), DSC
-        prior_t = batch["prior"][:, self.slot_t].flatten(0, 1).float() if "prior" in batch else None
-
-        def prior_at(d):
-            return prior_t if d.shape[-2:] == (H, W) else F.interpolate(prior_t, size=d.shape[-2:], mode="area")
-
-        # Both terms of the scale-0 disparity in one call of the fused op (one read of it).
-        fused_dsc = "smooth" in w and "dsc" in w and 0 in scales and \
-            self.ops["edge_aware_smoothness"] is pointwise.edge_aware_smoothness and \
-            self.ops["disparity_smoothness_consistency"] is pointwise.disparity_smoothness_consistency
-        if "smooth" in w:
-            acc = 0.0
-            for s in scales:
-                d = disp[s].float()
-                img = targets if d.shape[-2:] == (H, W) else F.interpolate(targets, size=d.shape[-2:], mode="area")
-                if s == 0 and fused_dsc:
-                    smooth, dsc = articu_ops.smoothness(d, img, prior_at(d))
-                else:
-                    smooth = self.ops["edge_aware_smoothness"](d, img)
-                acc = acc + smooth.mean() / (2 ** s) / len(scales)
-            terms["smooth"] = acc
-        if "dsc" in w:   # after "smooth" on both paths: the total sums in one order
-            if not fused_dsc:
-                d0 = disp[0].float()
-                dsc = self.ops["disparity_smoothness_consistency"](d0, prior_at(d0))
-            terms["dsc"] = dsc.mean()
-
-        # --- normals
-        normals = articu_ops.depth_to_normals(D0, K_inv)
-        aux["normals"] = normals.detach()
-        prior_needed = any(t in w for t in ("nc", "pnc_t", "pnc_s", "pnc_st", "pnc_mvrc", "ch")) or \
-            ("snc" in w and self.cfg.snc_mode == "depth")
-        if prior_needed:
-            with torch.no_grad():
-                K_pool_inv = torch.linalg.inv(K)[:, None].expand(B, S, n, 3, 3).flatten(0, 2)
-                pseudo = self.ops["pseudo_depth_from_prior"](batch["prior"].flatten(0, 2).float())
-                prior_normals = articu_ops.depth_to_normals(pseudo, K_pool_inv)
-                pseudo_t = pseudo.view(B, S, n, 1, H, W)[:, self.slot_t].flatten(0, 1)
-                prior_normals_t = prior_normals.view(B, S, n, 3, H, W)[:, self.slot_t].flatten(0, 1)
-            aux["prior_normals"] = prior_normals_t
-
-        per_camera = torch.arange(nT, device=D0.device)
-        if "ch" in w:
-            if self.cfg.ch_mask == "prior":
-                ground = self._ground(prior_normals_t, pseudo_t, K_inv)
-            else:
-                ground = self._ground(normals.detach(), D0.detach(), K_inv)
-            if tmask is not None:
-                ground = ground & (tmask != 0)
-            h = batch["camera_height"].float().flatten(0, 1)
-        # NC and the paper-form CH both read the estimated normals: one call of the fused op
-        # (the terms keep their places in `terms`, so the total sums in the same order).
-        fused_nc_ch = "nc" in w and "ch" in w and self.cfg.ch_normals == "estimated" and \
-            self.ops["target_normal_consistency"] is pointwise.target_normal_consistency and \
-            self.ops["camera_height_loss"] is pointwise.camera_height_loss
-        if fused_nc_ch:
-            nc, nc_valid, ch, ch_valid = articu_ops.normal_terms(normals, prior_normals_t, tmask, D0, K_inv, ground, h)
-        elif "nc" in w:
-            nc, nc_valid = self.ops["target_normal_consistency"](normals, prior_normals_t, tmask)
-        if "nc" in w:
-            terms["nc"] = articu_ops.masked_mean(nc, nc_valid, per_camera, nT)
-
-        spatial_map = S * n   # pool -> targets at t
-        if "sdc" in w:
-            rs = select_rows(rows, SPATIAL, False, spatial_map)
-            loss, valid, _ = self.ops["depth_consistency"](
-                D0, D0, rs.contexts, rs.src_T_tgt, rs.K_src, rs.K_tgt_inv, _groups(rs), tmask, tmask)
-            terms["sdc"] = articu_ops.masked_mean(loss, valid, rs.group_target, nT)
-
-        if "snc" in w:
-            rs = select_rows(rows, SPATIAL, False, spatial_map)
-            if self.cfg.snc_mode == "direct":
-                loss, valid, _ = self.ops["normal_consistency"](
-                    normals, D0, normals, rs.contexts, rs.src_T_tgt, rs.K_src, rs.K_tgt_inv, rs.mvrc, _groups(rs),
-                    tmask, tmask)
-                terms["snc"] = articu_ops.masked_mean(loss, valid, rs.group_target, nT)
-            else:   # GeoSurDepth's ~L_NC: one row per spatial group, reduced per target camera
-                loss, valid = self.ops["depth_interpolation_normal_consistency"](
-                    D0, D0, pseudo_t, pseudo_t, rs.contexts, rs.src_T_tgt, rs.K_src, rs.K_tgt_inv)
-                if tmask is not None:
-                    valid = valid & (tmask[rs.contexts[:, 0]] != 0)
-                terms["snc"] = articu_ops.masked_mean(loss, valid, rs.contexts[:, 0], nT)
-
-        pnc = [t for t in PNC_KINDS if t in w]
-        if pnc:
-            kinds = sorted({k for t in pnc for k in PNC_KINDS[t]})
-            rs = select_rows(rows, kinds, "pnc_mvrc" in w)
-            loss, valid, _ = self.ops["normal_consistency"](
-                prior_normals_t, D0, prior_normals, rs.contexts, rs.src_T_tgt, rs.K_src, rs.K_tgt_inv, rs.mvrc,
-                _groups(rs), tmask, smask)
-            terms.update(_term_means(loss, valid, rs, PNC_KINDS, nT, pnc))
-
-        if "ch" in w:
-            if not fused_nc_ch:
-                n_h = normals if self.cfg.ch_normals == "estimated" else prior_normals_t
-                ch, ch_valid = self.ops["camera_height_loss"](D0, K_inv, n_h, ground, h)
-            terms["ch"] = articu_ops.masked_mean(ch, ch_valid, per_camera, nT)
-            aux["ground"] = ground
-
-        if "vpc" in w:
-            ref = batch["ref_T_body"].float()
-            tau_slots = [self.slots.index(t) for t in self.cfg.taus]
-            terms["vpc"] = rig_vpc_loss(self.rig, body_motion.float(), ref[:, self.slot_t], ref[:, tau_slots],
-                                        self.cfg.vpc_lambda_r, self.cfg.vpc_lambda_t)
-
-        total = sum(w[k] * v for k, v in terms.items())
+        for call in CALLS:
+            CALLS[call](self, st, values, aux)
+        terms = {t.name: values[t.name] for t in TERMS if t.name in self.weights}
+        total = sum(self.weights[k] * v for k, v in terms.items())
         if not torch.is_tensor(total):
-            total = D0.sum() * 0
+            total = depth[0].sum() * 0
         return total, terms, aux
 
-    # ------------------------------------------------------------------ helpers
-    def _has_motion(self) -> bool:
-        return any(e.kind not in SPATIAL for e in self.graph.edges)
+    # ------------------------------------------------------------------ the calls, in CALLS order
+    def _photometric(self, st: Step, values, aux) -> None:
+        names = self._enabled("photometric")
+        if not names:
+            return
+        plan = self._plan("photometric", st.B, st.targets.device)
+        src_T_tgt, K_src, K_tgt_inv = plan.select(st.rows)
+        scales = sorted(st.depth)
+        acc = {t: 0.0 for t in names}
+        for s in scales:
+            loss, valid, _ = articu_ops.photometric_loss(
+                st.targets, st.depth[s], st.pool, plan.contexts, src_T_tgt, K_src, K_tgt_inv, plan.mvrc, plan.groups,
+                st.tmask, st.smask)
+            for t, v in plan.reduce(loss, valid).items():
+                acc[t] = acc[t] + v / len(scales)
+            if s == 0:
+                aux["photo_loss"], aux["photo_valid"], aux["photo_group_kind"] = loss.detach(), valid, plan.group_kind
+        values.update(acc)
 
-    def _has_cv(self) -> bool:
-        return any(e.kind in (Kind.CV_SPATIAL, Kind.CV_SPATIAL_TEMPORAL) for e in self.graph.edges)
+    def _smoothness(self, st: Step, values, aux) -> None:
+        names = self._enabled("smoothness")
+        if "prior" in st.batch:
+            st.prior_t = st.batch["prior"][:, self.slot_t].flatten(0, 1).float()
+        if not names:
+            return
+
+        def at(x: Tensor, like: Tensor) -> Tensor:
+            return x if like.shape[-2:] == (st.H, st.W) else F.interpolate(x, size=like.shape[-2:], mode="area")
+
+        scales = sorted(st.depth)
+        dsc = None
+        if "smooth" in names:
+            acc = 0.0
+            for s in scales:
+                d = st.disp[s].float()
+                # The scale-0 call also gives DSC (one read of the disparity).
+                prior = at(st.prior_t, d) if s == 0 and "dsc" in names else None
+                smooth, dsc_s = articu_ops.smoothness(d, at(st.targets, d), prior)
+                if prior is not None:
+                    dsc = dsc_s
+                acc = acc + smooth.mean() / (2 ** s) / len(scales)
+            values["smooth"] = acc
+        if "dsc" in names:
+            if dsc is None:
+                d0 = st.disp[0].float()
+                dsc = articu_ops.smoothness(d0, None, at(st.prior_t, d0))[1]
+            values["dsc"] = dsc.mean()
+
+    def _normal_terms(self, st: Step, values, aux) -> None:
+        D0 = st.depth[0]
+        st.normals = articu_ops.depth_to_normals(D0, st.K_inv)
+        aux["normals"] = st.normals.detach()
+        if any(TERM[t].prior for t in self.weights if t != "dsc") or (self.enabled("snc") and self.cfg.snc_mode == "depth"):
+            B, S, n, H, W = st.B, st.S, st.n, st.H, st.W
+            with torch.no_grad():
+                K_pool_inv = torch.linalg.inv(st.K)[:, None].expand(B, S, n, 3, 3).flatten(0, 2)
+                st.pseudo = pointwise.pseudo_depth_from_prior(st.batch["prior"].flatten(0, 2).float())
+                st.prior_normals = articu_ops.depth_to_normals(st.pseudo, K_pool_inv)
+                st.pseudo_t = st.pseudo.view(B, S, n, 1, H, W)[:, self.slot_t].flatten(0, 1)
+                st.prior_normals_t = st.prior_normals.view(B, S, n, 3, H, W)[:, self.slot_t].flatten(0, 1)
+            aux["prior_normals"] = st.prior_normals_t
+        if self.enabled("ch"):
+            if self.cfg.ch_mask == "prior":
+                st.ground = self._ground(st.prior_normals_t, st.pseudo_t, st.K_inv)
+            else:
+                st.ground = self._ground(st.normals.detach(), D0.detach(), st.K_inv)
+            if st.tmask is not None:
+                st.ground = st.ground & (st.tmask != 0)
+        if not self.enabled("nc"):
+            return
+        cams = torch.arange(st.n_targets, device=D0.device)
+        if self._nc_ch_fused:
+            nc, nc_valid, ch, ch_valid = articu_ops.normal_terms(st.normals, st.prior_normals_t, st.tmask, D0,
+                                                                 st.K_inv, st.ground, self._heights(st))
+            values["ch"] = articu_ops.masked_mean(ch, ch_valid, cams, st.n_targets)
+        else:
+            nc, nc_valid = pointwise.target_normal_consistency(st.normals, st.prior_normals_t, st.tmask)
+        values["nc"] = articu_ops.masked_mean(nc, nc_valid, cams, st.n_targets)
+
+    def _depth_consistency(self, st: Step, values, aux) -> None:
+        if not self.enabled("sdc"):
+            return
+        D0 = st.depth[0]
+        plan = self._plan("depth_consistency", st.B, D0.device)
+        src_T_tgt, K_src, K_tgt_inv = plan.select(st.rows)
+        loss, valid, _ = articu_ops.depth_consistency(D0, D0, plan.contexts, src_T_tgt, K_src, K_tgt_inv, plan.groups,
+                                                      st.tmask, st.tmask)
+        values["sdc"] = plan.reduce(loss, valid)["spatial"]
+
+    def _normal_consistency(self, st: Step, values, aux) -> None:
+        if not self.enabled("snc"):
+            return
+        D0 = st.depth[0]
+        plan = self._plan("normal_consistency", st.B, D0.device)
+        src_T_tgt, K_src, K_tgt_inv = plan.select(st.rows)
+        if self.cfg.snc_mode == "direct":
+            loss, valid, _ = articu_ops.normal_consistency(
+                st.normals, D0, st.normals, plan.contexts, src_T_tgt, K_src, K_tgt_inv, plan.mvrc, plan.groups,
+                st.tmask, st.tmask)
+            values["snc"] = plan.reduce(loss, valid)["spatial"]
+        else:   # GeoSurDepth's ~L_NC: one row per spatial group, reduced per target camera
+            loss, valid = pointwise.depth_interpolation_normal_consistency(
+                D0, D0, st.pseudo_t, st.pseudo_t, plan.contexts, src_T_tgt, K_src, K_tgt_inv)
+            if st.tmask is not None:
+                valid = valid & (st.tmask[plan.contexts[:, 0]] != 0)
+            values["snc"] = articu_ops.masked_mean(loss, valid, plan.contexts[:, 0], st.n_targets)
+
+    def _prior_normal_consistency(self, st: Step, values, aux) -> None:
+        if not self._enabled("prior_normal_consistency"):
+            return
+        D0 = st.depth[0]
+        plan = self._plan("prior_normal_consistency", st.B, D0.device)
+        src_T_tgt, K_src, K_tgt_inv = plan.select(st.rows)
+        loss, valid, _ = articu_ops.normal_consistency(
+            st.prior_normals_t, D0, st.prior_normals, plan.contexts, src_T_tgt, K_src, K_tgt_inv, plan.mvrc,
+            plan.groups, st.tmask, st.smask)
+        values.update(plan.reduce(loss, valid))
+
+    def _camera_height(self, st: Step, values, aux) -> None:
+        if not self.enabled("ch"):
+            return
+        if not self._nc_ch_fused:
+            n_h = st.normals if self.cfg.ch_normals == "estimated" else st.prior_normals_t
+            ch, ch_valid = pointwise.camera_height_loss(st.depth[0], st.K_inv, n_h, st.ground, self._heights(st))
+            cams = torch.arange(st.n_targets, device=ch.device)
+            values["ch"] = articu_ops.masked_mean(ch, ch_valid, cams, st.n_targets)
+        aux["ground"] = st.ground
+
+    def _vpc(self, st: Step, values, aux) -> None:
+        if not self.enabled("vpc"):
+            return
+        ref = st.batch["ref_T_body"].float()
+        tau_slots = [self.slots.index(t) for t in self.cfg.taus]
+        values["vpc"] = rig_vpc_loss(self.rig, st.body_motion.float(), ref[:, self.slot_t], ref[:, tau_slots],
+                                     self.cfg.vpc_lambda_r, self.cfg.vpc_lambda_t)
+
+    # ------------------------------------------------------------------ helpers
+    @staticmethod
+    def _heights(st: Step) -> Tensor:
+        return st.batch["camera_height"].float().flatten(0, 1)
 
     def _ground(self, normals: Tensor, depth: Tensor, K_inv: Tensor) -> Tensor:
         if self.cfg.ground_thr_deg is None:
-            return self.ops["ground_mask"](normals, depth, K_inv)
-        return self.ops["ground_mask"](normals, depth, K_inv, self.cfg.ground_thr_deg)
+            return pointwise.ground_mask(normals, depth, K_inv)
+        return pointwise.ground_mask(normals, depth, K_inv, self.cfg.ground_thr_deg)
 
+
+# The calls in the order they run (and so the order of their ops on the autograd tape).
+CALLS: Dict[str, Callable[[Objective, Step, Dict[str, Tensor], Dict[str, Tensor]], None]] = {
+    "photometric": Objective._photometric,
+    "smoothness": Objective._smoothness,
+    "normal_terms": Objective._normal_terms,
+    "depth_consistency": Objective._depth_consistency,
+    "normal_consistency": Objective._normal_consistency,
+    "prior_normal_consistency": Objective._prior_normal_consistency,
+    "camera_height": Objective._camera_height,
+    "vpc": Objective._vpc,
+}
