@@ -12,7 +12,7 @@ gpu_begin build/gpu_abl
   step 30 $RES/autograd-floor.md $PY -m benchmarks.autograd_floor --device cuda
   cat $RES/autograd-floor.md
   abl_budget=$(( (BUDGET - SECONDS - 25) / 6 ))   # tenths of a minute; 25 s for the dataset and the table
-  step 600 $RES/ablations.log $PY -m train.ablations --out $RES/ablations --data build/data_main \
+  step 600 $RES/ablations.log $PY -m train.experiments.ablations --out $RES/ablations --data build/data_main \
       --height 64 --width 112 --sequences 3 --frames 36 --steps 150 --batch-size 1 --max-minutes 4 \
       --budget-minutes "$((abl_budget / 10)).$((abl_budget % 10))" --jobs ${ABL_JOBS:-4} \
       --set objective.ch_normals=prior --set objective.w_ch=0.03 --set train.lr=3e-4 --set model.pose_scale=0.5 \

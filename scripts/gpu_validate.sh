@@ -34,7 +34,7 @@ export TORCHINDUCTOR_CACHE_DIR="$(mktemp -d)"
   fi
   for mode in ${TRAIN_MODES-fp32 amp}; do
     amp=""; [ "$mode" = amp ] && amp="--amp"
-    step 150 $RES/train-$mode.log $PY -m train.benchmark --height 384 --width 640 --batches ${TRAIN_BATCHES:-1,2,4,8,12,16} \
+    step 150 $RES/train-$mode.log $PY -m train.experiments.benchmark --height 384 --width 640 --batches ${TRAIN_BATCHES:-1,2,4,8,12,16} \
         --steps 5 --warmup 2 $amp --out $RES/train-$mode
     tail -n 7 $RES/train-$mode.log
   done

@@ -10,7 +10,8 @@ import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
 
-from train.train import Dist, train
+from train.distributed import Dist
+from train.train import train
 from train_fixtures import cached_dataset, small_config
 
 STEPS = 2

@@ -43,7 +43,7 @@ def _cli(out, extra, env_extra=None):
     env = dict(os.environ, PYTHONPATH=f"{ROOT}:{ROOT / 'tests'}", ARTICU_FAKE_SAMPLES="3", OMP_NUM_THREADS="1")
     cmd = [sys.executable, "-W", "ignore", "-m", "train.train", "--out", str(out), "--dataset-factory",
            "train_fixtures:make_dataset", "--set", "data.height=24", "--set", "data.width=40",
-           "--set", "train.threads=1", "--set", "objective.allow_missing=true", "--set", "train.image_every=3",
+           "--set", "train.threads=1", "--set", "train.image_every=3",
            "--set", "train.log_every=1", "--set", "train.max_steps=5", "--set", "train.ckpt_every=2"] + extra
     return subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
 

@@ -1,4 +1,4 @@
-"""train.scaling end to end on CPU (gloo): 1 and 2 processes, throughput from timing.json,
+"""train.experiments.scaling end to end on CPU (gloo): 1 and 2 processes, throughput from timing.json,
 efficiency against the 1-process run, and the 2-process losses against one process on the
 same global batch."""
 import json
@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from train.scaling import max_rel_diff, throughput
+from train.experiments.scaling import max_rel_diff, throughput
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -27,10 +27,9 @@ def test_throughput_reads_timing_after_the_warmup(tmp_path):
 
 def test_two_gloo_processes_scale_and_agree(tmp_path):
     env = dict(os.environ, PYTHONPATH=f"{ROOT}:{ROOT / 'tests'}", ARTICU_FAKE_SAMPLES="2")
-    cmd = [sys.executable, "-W", "ignore", "-m", "train.scaling", "--out", str(tmp_path), "--procs", "1,2",
+    cmd = [sys.executable, "-W", "ignore", "-m", "train.experiments.scaling", "--out", str(tmp_path), "--procs", "1,2",
            "--height", "24", "--width", "40", "--steps", "3", "--warmup", "1", "--agree-steps", "2", "--threads", "1",
-           "--dataset-factory", "train_fixtures:make_dataset", "--set", "train.device=cpu",
-           "--set", "objective.allow_missing=true"]
+           "--dataset-factory", "train_fixtures:make_dataset", "--set", "train.device=cpu"]
     res = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
     assert res.returncode == 0, res.stderr[-3000:]
     out = json.loads((tmp_path / "scaling.json").read_text())

@@ -21,7 +21,9 @@ import torch
 from torch import Tensor
 
 import articu_ops
+from train.checkpoint import load_model
 from train.config import EvalConfig
+from train.datasets import load_dataset
 
 METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
 HEADERS = ("Abs Rel", "Sq Rel", "RMSE", "RMSE log", "d<1.25", "d<1.25^2", "d<1.25^3")
@@ -168,7 +170,6 @@ def write_visualisations(vis, folder: str, key: str, m_slot=None) -> None:
 
 
 def evaluate_checkpoint(path: str, dataset, cfg: EvalConfig, out_dir: Optional[str] = None, device="cpu", label=""):
-    from train.train import load_model
     model, _ = load_model(path, dataset.rig, device)
     return evaluate(model, dataset, cfg, device, out_dir, label)
 
@@ -183,7 +184,6 @@ def main(argv=None):
     p.add_argument("--device", default="cpu")
     args = p.parse_args(argv)
     from train.config import apply_overrides
-    from train.train import load_dataset, load_model
     model, cfg = load_model(args.checkpoint, device=args.device)
     apply_overrides(cfg, args.set)
     ds = load_dataset(cfg, args.split or cfg.data.split_val, args.dataset_factory)

@@ -28,7 +28,10 @@ import torch
 
 from train.config import Config, apply_overrides, within_vehicle_only
 from train.evaluate import comparison_table, evaluate, markdown
-from train.train import load_dataset, load_model, setup_distributed, train
+from train.checkpoint import load_model
+from train.datasets import load_dataset
+from train.distributed import setup_distributed
+from train.train import train
 
 DEFAULT_DATA = dict(sequences=3, frames=36, val_sequences=1)
 
@@ -66,7 +69,6 @@ def main_config(args) -> Config:
     cfg.train.max_minutes = args.max_minutes
     cfg.model.pose_scale = 0.5                 # CPU schedule: pose encoder at half resolution
     cfg.train.lr = 3e-4                        # short schedule: 3x the paper's 1e-4 (decayed x0.1 at 80%)
-    cfg.objective.allow_missing = True         # report and drop any term whose op is not installed
     # Short schedule: the metric scale must be found in ~2 epochs. CH with the prior's normals
     # (h = N_prior . P) pulls the ground to its metric depth from the first step. Measured: the
     # paper form (the net's own normals) lets the depth scale follow the pose drift upward at

@@ -17,7 +17,6 @@
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 import math
 import os
@@ -32,42 +31,12 @@ import torch
 import torch.distributed as dist
 from torch import Tensor
 
+from train.checkpoint import save_checkpoint, set_rng_state
 from train.config import Config, apply_overrides
+from train.datasets import load_dataset
+from train.distributed import Dist, setup_distributed
 from train.nets import SurroundModel
 from train.objective import Objective
-
-
-# ---------------------------------------------------------------- distributed set-up
-
-class Dist:
-    def __init__(self, rank=0, world=1, local_rank=0, device=torch.device("cpu")):
-        self.rank, self.world, self.local_rank, self.device = rank, world, local_rank, device
-
-    @property
-    def main(self) -> bool:
-        return self.rank == 0
-
-    def mean(self, x: Tensor) -> Tensor:
-        if self.world == 1:
-            return x
-        x = x.detach().clone()
-        dist.all_reduce(x)
-        return x / self.world
-
-
-def setup_distributed(device: str = "auto") -> Dist:
-    """Reads torchrun's environment (RANK, WORLD_SIZE, LOCAL_RANK); initialises the group once."""
-    want_cuda = torch.cuda.is_available() if device == "auto" else device == "cuda"
-    if device == "cuda" and not torch.cuda.is_available():
-        raise RuntimeError("train.device=cuda but no CUDA device is visible")
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    rank, local = int(os.environ.get("RANK", "0")), int(os.environ.get("LOCAL_RANK", "0"))
-    dev = torch.device("cuda", local) if want_cuda else torch.device("cpu")
-    if want_cuda:
-        torch.cuda.set_device(dev)
-    if world > 1 and not dist.is_initialized():
-        dist.init_process_group("nccl" if want_cuda else "gloo")
-    return Dist(rank, world, local, dev)
 
 
 # ---------------------------------------------------------------- data order
@@ -89,44 +58,7 @@ def to_device(batch: Dict[str, Tensor], device) -> Dict[str, Tensor]:
     return {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
 
 
-# ---------------------------------------------------------------- datasets
-
-def load_dataset(cfg: Config, split: str, factory: Optional[str] = None):
-    """The rig dataset of ``split``: ``factory`` ``module:function(cfg, split)`` if given (tests,
-    custom data), else the on-disk dataset of train.data."""
-    if factory:
-        mod, fn = factory.split(":")
-        return getattr(importlib.import_module(mod), fn)(cfg, split)
-    try:
-        data = importlib.import_module("train.data")
-    except ImportError as e:
-        raise RuntimeError("train.data (the rig dataset loader, issue 6) is not installed; pass --dataset-factory "
-                           "module:function") from e
-    return rig_dataset(cfg, split)
-
-
-def rig_dataset(cfg: Config, split: str):
-    """train.data's RigDataset of ``data.root``: the last ``data.val_sequences`` sequences are
-    the evaluation split (``data.split_val``), the others the training split."""
-    from train.data.loader import ColourAugment, RigDataset
-    root = Path(cfg.data.root)
-    meta = json.loads((root / "dataset.json").read_text())
-    seqs = list(meta["sequences"])
-    n_val = cfg.data.val_sequences
-    if not 0 < n_val < len(seqs):
-        raise ValueError(f"data.val_sequences={n_val}: the dataset {root} has {len(seqs)} sequences; "
-                         "need at least one for each split")
-    if split not in (cfg.data.split_train, cfg.data.split_val):
-        raise ValueError(f"unknown split {split!r} (data.split_train={cfg.data.split_train!r}, "
-                         f"data.split_val={cfg.data.split_val!r})")
-    is_train = split == cfg.data.split_train
-    return RigDataset(root, cfg.data.height, cfg.data.width, taus=cfg.objective.taus,
-                      pose_source=cfg.data.ref_pose_source, mask_source=cfg.data.mask_source,
-                      augment=ColourAugment() if is_train and cfg.data.augment else None,
-                      sequences=seqs[:-n_val] if is_train else seqs[-n_val:], seed=cfg.train.seed)
-
-
-# ---------------------------------------------------------------- model / optimiser / checkpoints
+# ---------------------------------------------------------------- model / optimiser
 
 def build(cfg: Config, rig, d: Dist, steps_per_epoch: int):
     model = SurroundModel(rig, cfg.model, cfg.objective.taus).to(d.device)
@@ -143,58 +75,6 @@ def build(cfg: Config, rig, d: Dist, steps_per_epoch: int):
 
     sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
     return model, opt, sched
-
-
-def rng_state() -> Dict[str, Any]:
-    s = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
-    if torch.cuda.is_available():
-        s["cuda"] = torch.cuda.get_rng_state_all()
-    return s
-
-
-def set_rng_state(s: Dict[str, Any]) -> None:
-    torch.set_rng_state(s["torch"])
-    np.random.set_state(s["numpy"])
-    random.setstate(s["python"])
-    if "cuda" in s and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(s["cuda"])
-
-
-def atomic_save(obj: Any, path: Path) -> None:
-    """Write to a temporary file in the same folder, flush to disk, then rename over ``path``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    with open(tmp, "wb") as f:
-        torch.save(obj, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def unwrap(model):
-    return model.module if hasattr(model, "module") else model
-
-
-def save_checkpoint(out: Path, model, opt, sched, step: int, cfg: Config, keep_step_file: bool = True) -> Path:
-    state = {"model": unwrap(model).state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
-             "step": step, "rng": rng_state(), "config": cfg.to_dict()}
-    last = out / "checkpoints" / "last.pt"
-    atomic_save(state, last)
-    if keep_step_file:
-        atomic_save(state, out / "checkpoints" / f"step_{step:07d}.pt")
-    return last
-
-
-def load_model(path: str, rig=None, device="cpu"):
-    """A trained :class:`SurroundModel` and its :class:`Config` from a checkpoint."""
-    state = torch.load(path, map_location="cpu", weights_only=False)
-    cfg = Config.from_dict(state["config"])
-    if rig is None:
-        from articu_ops.rig import load_rig
-        rig = load_rig(cfg.data.rig)
-    model = SurroundModel(rig, cfg.model, cfg.objective.taus)
-    model.load_state_dict(state["model"])
-    return model.to(device), cfg
 
 
 # ---------------------------------------------------------------- logging
@@ -399,7 +279,7 @@ def train(cfg: Config, dataset, resume: bool = False, stop_after: Optional[int] 
 
 
 def write_timing(out: Path, d: Dist, batch_size: int, step_seconds: List[float]) -> None:
-    """<out>/timing.json: per-step wall times of this call (train.scaling reads throughput from it)."""
+    """<out>/timing.json: per-step wall times of this call (train.experiments.scaling reads throughput from it)."""
     from train.data.format import write_json_atomic   # here: that module needs Pillow, training does not
     write_json_atomic(out / "timing.json", {
         "world": d.world, "batch_size": batch_size, "device": str(d.device),

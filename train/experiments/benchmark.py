@@ -1,6 +1,6 @@
 """Seconds per training step and peak memory, split into networks and objective.
 
-    python -m train.benchmark --height 384 --width 640 --batches 1,2,4,8 [--amp] [--out DIR]
+    python -m train.experiments.benchmark --height 384 --width 640 --batches 1,2,4,8 [--amp] [--out DIR]
 
 Inputs are SAMPLE_SPEC batches of the default 10-camera rig with smooth random images and
 priors, all-visible masks and a turning articulation (``--data DIR`` uses real samples of a
@@ -117,7 +117,7 @@ def measure(cfg: Config, rig, B: int, device, steps: int, warmup: int, batch=Non
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(prog="python -m train.benchmark", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m train.experiments.benchmark", description=__doc__.split("\n\n")[0])
     p.add_argument("--height", type=int, default=384)
     p.add_argument("--width", type=int, default=640)
     p.add_argument("--batches", default="1,2,4,8")
@@ -132,7 +132,6 @@ def main(argv=None):
     torch.set_num_threads(args.threads)
     cfg = Config()
     cfg.data.height, cfg.data.width, cfg.train.amp = args.height, args.width, args.amp
-    cfg.objective.allow_missing = True
     apply_overrides(cfg, args.set)
     rig = load_rig(cfg.data.rig)
     device = torch.device(args.device)

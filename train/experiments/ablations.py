@@ -1,6 +1,6 @@
 """The paper's ablations and comparison rows replayed on the synthetic benchmark.
 
-    python -m train.ablations --out runs/ablations [--steps 400 --height 128 --width 224] [--rows a,b]
+    python -m train.experiments.ablations --out runs/ablations [--steps 400 --height 128 --width 224] [--rows a,b]
 
 Every row trains from the same seed with the same schedule, is evaluated on the held-out
 sequence (metric, the paper's protocol; median too) and is appended to
@@ -37,7 +37,10 @@ import torch
 
 from train.config import Config, apply_overrides, within_vehicle_only
 from train.evaluate import HEADERS, METRICS, evaluate
-from train.train import load_dataset, load_model, setup_distributed, train
+from train.checkpoint import load_model
+from train.datasets import load_dataset
+from train.distributed import setup_distributed
+from train.train import train
 
 ALL_PNC = ("w_pnc_t", "w_pnc_s", "w_pnc_st", "w_pnc_mvrc")
 
@@ -104,7 +107,7 @@ def table(done: Dict[str, Dict], header: str) -> str:
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(prog="python -m train.ablations", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m train.experiments.ablations", description=__doc__.split("\n\n")[0])
     p.add_argument("--out", default="runs/ablations")
     p.add_argument("--data", default="data/synthetic_ablation")
     p.add_argument("--height", type=int, default=128)
@@ -135,7 +138,6 @@ def main(argv=None):
     base.train.lr_step_unit, base.train.lr_step = "step", max(1, int(0.8 * args.steps))
     base.train.log_every, base.train.ckpt_every, base.train.image_every = max(1, args.steps // 10), args.steps, 0
     base.train.amp = torch.cuda.is_available()
-    base.objective.allow_missing = True
     apply_overrides(base, args.set)
     from train.main import ensure_dataset
     ensure_dataset(Path(args.data), args.height, args.width, args.sequences, args.frames, args.threads)
@@ -205,7 +207,7 @@ def run_parallel(args, argv: List[str], rows: List[str]) -> None:
     for k in range(args.jobs):
         part = rows[k::args.jobs]
         if part:
-            cmd = [sys.executable, "-m", "train.ablations", *base_argv, "--rows", ",".join(part),
+            cmd = [sys.executable, "-m", "train.experiments.ablations", *base_argv, "--rows", ",".join(part),
                    "--out", str(out / f"part{k}"), "--threads", str(threads)]
             procs.append(subprocess.Popen(cmd))
     failed = [p.args for p in procs if p.wait() != 0]

@@ -1,4 +1,4 @@
-"""Schedule check for the main job: ``python -m train.tune --variants base,spatial_x10 [main's options]``.
+"""Schedule check for the main job: ``python -m train.experiments.tune --variants base,spatial_x10 [main's options]``.
 
 Trains each variant of the main job's full-objective configuration (``train.main.main_config``
 plus the variant's overrides) and evaluates it on the held-out sequence; prints and writes
@@ -18,7 +18,8 @@ import torch
 from train.config import apply_overrides
 from train.evaluate import evaluate
 from train.main import ensure_dataset, main_config, parser, train_and_evaluate, untrained_model
-from train.train import load_dataset, setup_distributed
+from train.datasets import load_dataset
+from train.distributed import setup_distributed
 
 VARIANTS = {
     "base": [],
@@ -40,7 +41,7 @@ VARIANTS = {
 
 def main(argv=None):
     p = parser()
-    p.prog = "python -m train.tune"
+    p.prog = "python -m train.experiments.tune"
     p.add_argument("--variants", default="base,spatial_x10,ch_x10,spatial_x10_ch_x10",
                    help="comma-separated subset of: " + ", ".join(VARIANTS) + "; or name=key=value;key=value")
     p.set_defaults(out="runs/tune")

@@ -1,9 +1,9 @@
 """Data-parallel scaling of the training driver: throughput at 1, 2, 4, 8 processes and the
 agreement of a multi-process run's losses with one process on the same global batch.
 
-    python -m train.scaling --out runs/scaling --procs 1,2,4,8 --height 384 --width 640 \\
+    python -m train.experiments.scaling --out runs/scaling --procs 1,2,4,8 --height 384 --width 640 \\
         --steps 30 --warmup 5 --batch-size 1          # one GPU per process (torchrun, NCCL)
-    python -m train.scaling --out runs/scaling_cpu --procs 1,2 --set train.device=cpu ...  # gloo
+    python -m train.experiments.scaling --out runs/scaling_cpu --procs 1,2 --set train.device=cpu ...  # gloo
 
 Every run is ``torchrun --standalone --nproc_per_node=N -m train.train`` with the same per-process
 batch and the full objective; throughput = N x batch x (steps after the warm-up) / their wall
@@ -79,7 +79,7 @@ def table(res: dict) -> str:
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(prog="python -m train.scaling", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m train.experiments.scaling", description=__doc__.split("\n\n")[0])
     p.add_argument("--out", required=True)
     p.add_argument("--procs", default="1,2,4,8", help="process counts; on GPUs those above the GPU count are skipped")
     p.add_argument("--height", type=int, default=384)
