@@ -119,6 +119,9 @@ class TrainConfig:
     device: str = "auto"          # auto | cpu | cuda
     threads: Optional[int] = None
     deterministic: bool = True    # torch deterministic algorithms on CPU (exact resume)
+    eval_every: int = 0           # evaluate on the held-out split every N steps into eval_curve.jsonl (0: never)
+    eval_samples: int = 0         # held-out samples of each such evaluation, evenly spaced (0: all)
+    gt_motion: bool = False       # diagnostic: warp with the dataset's true body motions instead of the pose network's
 
 
 @dataclass

@@ -84,8 +84,9 @@ def predict_depth(model, batch: Dict[str, Tensor]) -> Tensor:
 
 
 def evaluate(model, dataset, cfg: EvalConfig = EvalConfig(), device="cpu", out_dir: Optional[str] = None,
-             label: str = "") -> Dict[str, Dict]:
-    """Both modes' per-camera and mean metrics on ``dataset``; writes files under ``out_dir``."""
+             label: str = "", indices: Optional[List[int]] = None) -> Dict[str, Dict]:
+    """Both modes' per-camera and mean metrics on ``dataset`` (or its samples ``indices``);
+    writes files under ``out_dir``."""
     if cfg.gt not in ("dense", "lidar"):
         raise ValueError(f"eval.gt must be 'dense' or 'lidar', got {cfg.gt!r}")
     key = "depth_gt" if cfg.gt == "dense" else "depth_lidar"
@@ -94,7 +95,8 @@ def evaluate(model, dataset, cfg: EvalConfig = EvalConfig(), device="cpu", out_d
     names = list(dataset.rig.camera_names)
     per = {mode: {c: [] for c in names} for mode in ("metric", "median")}
     vis = []
-    loader = torch.utils.data.DataLoader(dataset, batch_size=1, shuffle=False, collate_fn=torch.utils.data.default_collate)
+    source = dataset if indices is None else torch.utils.data.Subset(dataset, indices)
+    loader = torch.utils.data.DataLoader(source, batch_size=1, shuffle=False, collate_fn=torch.utils.data.default_collate)
     for i, batch in enumerate(loader):
         batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
         pred = predict_depth(model, batch)
@@ -112,7 +114,7 @@ def evaluate(model, dataset, cfg: EvalConfig = EvalConfig(), device="cpu", out_d
     model.train(was_training)
     results = {mode: aggregate(per[mode]) for mode in per}
     results["protocol"] = {"gt": cfg.gt, "min_depth": cfg.min_depth, "max_depth": cfg.max_depth,
-                           "mask_dynamic": cfg.mask_dynamic, "samples": len(dataset), "label": label}
+                           "mask_dynamic": cfg.mask_dynamic, "samples": len(source), "label": label}
     if out_dir:
         os.makedirs(out_dir, exist_ok=True)
         with open(os.path.join(out_dir, "metrics.json"), "w") as f:

@@ -159,11 +159,45 @@ def warped_sources(objective: Objective, batch, depth: Tensor, motion: Tensor) -
         return warped * valid
 
 
+class EvalCurve:
+    """Held-out metrics during training, one JSON line per evaluation (the learning curve)."""
+
+    def __init__(self, out: Path, cfg: Config, dataset, d: Dist, resume_step: Optional[int]):
+        self.cfg, self.dataset, self.d = cfg, dataset, d
+        self.path = out / "eval_curve.jsonl"
+        n, k = len(dataset), cfg.train.eval_samples
+        self.indices = None if not k or k >= n else [round(i * (n - 1) / max(k - 1, 1)) for i in range(k)]
+        if d.main and self.path.exists():
+            keep = [] if resume_step is None else [
+                l for l in self.path.read_text().splitlines() if l and json.loads(l)["step"] <= resume_step]
+            self.path.write_text("".join(l + "\n" for l in keep))
+
+    def record(self, step: int, model) -> None:
+        if not self.d.main:
+            return
+        from train.evaluate import evaluate
+        from train.checkpoint import unwrap
+        res = evaluate(unwrap(model), self.dataset, self.cfg.eval, self.d.device, indices=self.indices)
+        rec = {"step": step, "samples": res["protocol"]["samples"]}
+        for mode in ("metric", "median"):
+            m = res[mode]["mean"]
+            rec.update({f"{mode}_{k}": m[k] for k in ("abs_rel", "sq_rel", "rmse", "a1") if k in m})
+        rec["scale"] = res["metric"]["mean"].get("scale")
+        with open(self.path, "a") as f:
+            f.write(json.dumps(rec) + "\n")
+        print(f"eval @ {step}: metric Abs Rel {rec.get('metric_abs_rel', float('nan')):.3f} d1 "
+              f"{rec.get('metric_a1', float('nan')):.3f} | median Abs Rel {rec.get('median_abs_rel', float('nan')):.3f}",
+              flush=True)
+
+
 # ---------------------------------------------------------------- the loop
 
 def train(cfg: Config, dataset, resume: bool = False, stop_after: Optional[int] = None, die_after: Optional[int] = None,
-          d: Optional[Dist] = None, log: bool = True) -> List[Dict[str, float]]:
+          d: Optional[Dist] = None, log: bool = True, val_dataset=None) -> List[Dict[str, float]]:
     """Train on ``dataset`` (SAMPLE_SPEC items); returns this run's per-step records.
+
+    ``val_dataset`` with ``train.eval_every > 0``: the held-out metrics every that many steps
+    (and at the last step) into ``<out>/eval_curve.jsonl``, the learning curve.
 
     ``stop_after``: return after that many steps in this call (checkpointing first);
     ``die_after``: hard-exit the process after that step (tests of kill + resume)."""
@@ -204,6 +238,7 @@ def train(cfg: Config, dataset, resume: bool = False, stop_after: Optional[int] 
         kw = {"device_ids": [d.local_rank]} if d.device.type == "cuda" else {}
         model = torch.nn.parallel.DistributedDataParallel(model, **kw)
     logger = Logger(out, d.main and log, step if resume else None, total, taus=cfg.objective.taus)
+    curve = EvalCurve(out, cfg, val_dataset, d, step if resume else None) if val_dataset is not None and t.eval_every else None
     if d.main and log and objective.dropped:
         for k, v in objective.dropped.items():
             print(f"train: {v}: term dropped", flush=True)
@@ -225,6 +260,8 @@ def train(cfg: Config, dataset, resume: bool = False, stop_after: Optional[int] 
             batch = to_device(batch, d.device)
             with torch.autocast("cuda", dtype=torch.bfloat16, enabled=amp):
                 disp, depth, motion = model(batch["images_aug"], batch["K"])
+            if t.gt_motion:
+                motion = batch["gt_body_motion"]
             loss, terms, aux = objective(batch, disp, depth, motion)
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -266,6 +303,8 @@ def train(cfg: Config, dataset, resume: bool = False, stop_after: Optional[int] 
                 save_checkpoint(out, model, opt, sched, step, cfg, keep_step_file=True)
             if d.world > 1 and (step % t.ckpt_every == 0 or last):
                 dist.barrier()
+            if curve is not None and (step % t.eval_every == 0 or last):
+                curve.record(step, model)
             if die_after is not None and step >= die_after:
                 os._exit(17)  # a hard kill: no cleanup, nothing flushed beyond what is on disk
             if last:
@@ -315,10 +354,10 @@ def main(argv=None):
         torch.set_num_threads(max(1, (os.cpu_count() or 1) // int(os.environ.get("LOCAL_WORLD_SIZE", "1"))))
     d = setup_distributed(cfg.train.device)
     ds = load_dataset(cfg, cfg.data.split_train, args.dataset_factory)
-    train(cfg, ds, resume=args.resume, die_after=args.die_after_step, d=d)
+    val = load_dataset(cfg, cfg.data.split_val, args.dataset_factory) if args.eval or cfg.train.eval_every else None
+    train(cfg, ds, resume=args.resume, die_after=args.die_after_step, d=d, val_dataset=val)
     if args.eval and d.main:
         from train.evaluate import evaluate_checkpoint
-        val = load_dataset(cfg, cfg.data.split_val, args.dataset_factory)
         evaluate_checkpoint(str(Path(cfg.train.out) / "checkpoints" / "last.pt"), val, cfg.eval,
                             str(Path(cfg.train.out) / "eval"))
     if dist.is_initialized():
