@@ -293,11 +293,12 @@ def icp_point_to_plane(
     range noise; edges and corners several cm) puts it within 0.012 deg / 1.2 mm of the
     truth; with noise the relative threshold (2x the median) keeps the noisy flat faces and
     still drops the edges.
-    Accuracy on ray-cast 32-beam street sweeps (tests/test_icp.py, benchmarks/results/
-    icp-accuracy.md): from the identity with up to 15 deg / 1 m error, ~50% overlap and 10%
-    outliers, :func:`icp_multiscale` with yaw seeds (0, +-7.5 deg) and a 22.5 deg / 1.5 m
-    deviation bound recovers the transform in every one of 50 random draws, noise-free within
-    0.012 deg / 0.12 cm (max; median 0.004 deg / 0.04 cm) and with 2 cm range noise within
+    Accuracy on ray-cast 32-beam street sweeps (tests/test_icp.py,
+    benchmarks/results/ops/icp-cpu-intel-xeon-processor-2threads-accuracy.md): from the
+    identity with up to 15 deg / 1 m error, ~50% overlap and 10% outliers,
+    :func:`icp_multiscale` with yaw seeds (0, +-7.5 deg) and a 22.5 deg / 1.5 m deviation bound
+    recovers the transform in every one of 50 random draws, noise-free within 0.012 deg /
+    0.12 cm (max; median 0.004 deg / 0.04 cm) and with 2 cm range noise within
     0.31 deg / 2.9 cm (median 0.037 deg / 0.46 cm); a single start fails once, with noise.
 
     Returns:

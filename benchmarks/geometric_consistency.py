@@ -12,7 +12,6 @@ with its per-context block (sample_depth / sample_normals) torch.compile'd.
     python -m benchmarks.geometric_consistency --device cuda --out DIR   # deterministic vs float atomics
 """
 import argparse
-import os
 import time
 import types
 
@@ -151,9 +150,8 @@ def main(argv=None):
     text = (f"# geometric_consistency: deterministic scatter cost, {harness.device_name(args.device)}, "
             f"10 cams {H}x{W}\n\n" + determinism_cost(args.device, H, W) + "\n")
     print(text)
-    os.makedirs(args.out, exist_ok=True)
-    with open(os.path.join(args.out, f"geometric_consistency-determinism-{harness.device_slug(args.device)}.md"), "w") as f:
-        f.write(text)
+    harness.write_text_atomic(harness.result_stem(args.out, "geometric_consistency", args.device, "determinism") + ".md",
+                              text)
 
 
 if __name__ == "__main__":

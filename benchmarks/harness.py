@@ -52,6 +52,28 @@ def device_slug(device: str) -> str:
     return re.sub(r"[^a-z0-9]+", "-", name.lower()).strip("-")
 
 
+RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
+OPS_RESULTS = os.path.join(RESULTS, "ops")   # op benchmarks; benchmarks/results/README.md indexes every file
+
+
+def result_stem(out_dir: str, what: str, device: str, *variants: str, threads: Optional[int] = None) -> str:
+    """``out_dir/<what>-<device>[-<N>threads][-<variant>...]``, the naming scheme of benchmarks/results.
+
+    ``what``: the op(s) measured, in benchmarks.run's order and joined by ``-`` (``all``: every op),
+    or the study's name; ``device``: :func:`device_slug`. CPU results carry their thread count
+    (``threads``, default torch's), since their timings depend on it. Names keep to letters,
+    digits, ``_``, ``-`` and ``.``.
+    """
+    parts = [what, device_slug(device)]
+    if device != "cuda":
+        parts.append(f"{threads or torch.get_num_threads()}threads")
+    parts += [v for v in variants if v]
+    name = "-".join(parts)
+    if not re.fullmatch(r"[A-Za-z0-9_.-]+", name):
+        raise ValueError(f"result name {name!r}: only letters, digits, '_', '-' and '.' are allowed")
+    return os.path.join(out_dir, name)
+
+
 def _git_commit() -> Optional[str]:
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     try:
@@ -285,13 +307,19 @@ def small_motion(B: int, device: str, seed: int = 1) -> torch.Tensor:
     return T.to(device)
 
 
+def write_text_atomic(path: str, text: str) -> None:
+    """Writes ``path`` through a temporary file and a rename: never a half-written result."""
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
 def write_results(stem: str, payload: dict, markdown: str, wall_s: float) -> None:
     """Writes stem.json and stem.md and prints the table: the one place results are saved."""
-    os.makedirs(os.path.dirname(stem) or ".", exist_ok=True)
-    with open(stem + ".json", "w") as f:
-        json.dump(payload, f, indent=1)
-    with open(stem + ".md", "w") as f:
-        f.write(markdown)
+    write_text_atomic(stem + ".json", json.dumps(payload, indent=1))
+    write_text_atomic(stem + ".md", markdown)
     print(markdown)
     print(f"wrote {stem}.json, {stem}.md ({wall_s:.1f}s)")
 

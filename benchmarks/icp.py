@@ -10,7 +10,7 @@ between the two libraries so that load from other processes hits both alike.
 
 Run through the CLI (``python -m benchmarks.run --device cpu --ops icp``), or
 ``python -m benchmarks.icp --accuracy`` for the convergence study over random starts
-that tests/test_icp.py quotes (benchmarks/results/icp-accuracy.{json,md}).
+that tests/test_icp.py quotes (benchmarks/results/ops/icp-<cpu>-<N>threads-accuracy.{json,md}).
 """
 import inspect
 import json
@@ -27,6 +27,7 @@ import articu_ops
 from articu_ops.poses import body_poses, make_pose
 from articu_ops.rig import load_rig
 from articu_ops.synthetic import body_boxes_in_world, lidar_sweep, street_scene
+from benchmarks import harness
 
 OP = "icp"
 GATE = 1.0
@@ -227,18 +228,15 @@ def accuracy(draws=50, out_dir=None):
                              "start_trans_m": start[1], "rot_err_deg": rot, "trans_err_m": trans, "fitness": r.fitness,
                              "iterations": r.iterations, "seconds": time.perf_counter() - t})
                 print(rows[-1], flush=True)
-    out_dir = out_dir or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
-    os.makedirs(out_dir, exist_ok=True)
+    stem = harness.result_stem(out_dir or harness.OPS_RESULTS, "icp", "cpu", "accuracy")
     env = {"threads": torch.get_num_threads(), "schedule": SCHEDULE, "normal_knn": T_KNN, "yaw_seeds_deg": YAW_SEEDS,
            "max_deviation": MAX_DEVIATION, "draws": draws, "date": time.strftime("%Y-%m-%dT%H:%M:%S"), **plane,
            "loadavg_start": load0, "loadavg_end": os.getloadavg(), "command": "python -m benchmarks.icp --accuracy"}
     env["note"] = (f"Seconds: wall time on a shared {os.cpu_count()}-core box (load average {load0[0]:.1f} at the start, "
                    f"{env['loadavg_end'][0]:.1f} at the end), so only their ratios mean much. " + BEFORE)
-    with open(os.path.join(out_dir, "icp-accuracy.json"), "w") as f:
-        json.dump({"env": env, "rows": rows}, f, indent=1)
+    harness.write_text_atomic(stem + ".json", json.dumps({"env": env, "rows": rows}, indent=1))
     text = accuracy_markdown(env, rows)
-    with open(os.path.join(out_dir, "icp-accuracy.md"), "w") as f:
-        f.write(text)
+    harness.write_text_atomic(stem + ".md", text)
     print(text[text.index("noise 0.0 m, single"):])
 
 

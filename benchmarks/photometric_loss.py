@@ -8,6 +8,7 @@ spatial source at t-1, t+1; one min group per source) and MVRC (spatial warp vs
 spatial-temporal warp at each tau; one min group per source). Zeros padding everywhere.
 
     python -m benchmarks.photometric_loss --device cuda|cpu --out DIR   # scaling + bandwidth
+    # -> DIR/photometric_loss-<device>[-<N>threads]-scaling.{md,json} (default benchmarks/results/ops)
 """
 import argparse
 import math
@@ -336,13 +337,13 @@ def render(res: dict) -> str:
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--device", choices=("cpu", "cuda"), required=True)
-    p.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results"))
+    p.add_argument("--out", default=harness.OPS_RESULTS)
     p.add_argument("--threads", type=int, default=None)
     a = p.parse_args(argv)
     dev = a.device
     if dev == "cuda" and not torch.cuda.is_available():
         p.error("--device cuda but torch.cuda.is_available() is False")
-    harness.set_threads(a.threads)
+    threads = harness.set_threads(a.threads)
     env = harness.env_header(dev)
     cuda = dev == "cuda"
     fast = harness.Budget(warmup=5, min_repeats=10, max_repeats=100, seconds=0.5) if cuda else \
@@ -375,8 +376,7 @@ def main(argv=None):
         del w
     env["wall_s"], env["loadavg_end"] = time.perf_counter() - t0, os.getloadavg()
 
-    os.makedirs(a.out, exist_ok=True)
-    stem = os.path.join(a.out, f"{OP}-scaling-{harness.device_slug(dev)}")
+    stem = harness.result_stem(a.out, OP, dev, "scaling", threads=threads)
     harness.write_results(stem, res, render(res), env["wall_s"])
 
 

@@ -10,7 +10,7 @@ figure an idle machine would give.
 
     python -m benchmarks.render [--threads N] [--frames F] [--height H --width W]
 
-Results: benchmarks/results/<cpu>-render-<threads>threads.{json,md}.
+Results: benchmarks/results/ops/render-<cpu>-<threads>threads.{json,md}.
 """
 import argparse
 import os
@@ -39,7 +39,7 @@ def main(argv=None):
     p.add_argument("--frames", type=int, default=6, help="timed frames")
     p.add_argument("--height", type=int, default=384)
     p.add_argument("--width", type=int, default=640)
-    p.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results"))
+    p.add_argument("--out", default=harness.OPS_RESULTS)
     a = p.parse_args(argv)
     threads = harness.set_threads(a.threads or None)
     t_start = time.time()
@@ -103,7 +103,7 @@ def main(argv=None):
     for r in rows:
         md.append(f"| {r['frame']} | {r['articulation_deg']:.1f} | {r['render_wall_s']:.3f} | {r['render_cpu_s']:.3f} | "
                   f"{r['frame_wall_s']:.3f} | {r['frame_cpu_s']:.3f} |")
-    stem = os.path.join(a.out, f"{harness.device_slug('cpu')}-{OP}-{threads}threads")
+    stem = harness.result_stem(a.out, OP, "cpu", threads=threads)
     harness.write_results(stem, payload, "\n".join(md) + "\n", time.time() - t_start)
 
 

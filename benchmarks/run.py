@@ -1,4 +1,8 @@
-"""CLI: python -m benchmarks.run --device cpu|cuda [--ops a,b] [--quick] [--out DIR]."""
+"""CLI: python -m benchmarks.run --device cpu|cuda [--ops a,b] [--quick] [--threads N] [--out DIR].
+
+Writes ``<ops>-<device>[-<N>threads][-quick].{md,json}`` (``all`` for every op) into --out,
+by default benchmarks/results/ops (index: benchmarks/results/README.md).
+"""
 import argparse
 import importlib
 import os
@@ -62,7 +66,7 @@ def main(argv=None):
     p.add_argument("--quick", action="store_true", help="small shapes, few repeats, no torch.compile")
     p.add_argument("--no-compile", action="store_true", help="skip the torch.compile baseline")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: os.cpu_count())")
-    p.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results"))
+    p.add_argument("--out", default=harness.OPS_RESULTS)
     a = p.parse_args(argv)
     if a.device == "cuda" and not torch.cuda.is_available():
         p.error("--device cuda but torch.cuda.is_available() is False")
@@ -70,7 +74,7 @@ def main(argv=None):
     if unknown := set(ops) - set(ALL_OPS):
         p.error(f"unknown ops: {sorted(unknown)}")
 
-    harness.set_threads(a.threads)
+    threads = harness.set_threads(a.threads)
     torch.manual_seed(0)
     env = harness.env_header(a.device)
     # Compile is skipped under --quick: inductor's first CPU compile alone takes longer than the smoke budget.
@@ -101,11 +105,10 @@ def main(argv=None):
     env["loadavg_end"] = os.getloadavg()
     env["quick"] = a.quick
 
-    os.makedirs(a.out, exist_ok=True)
-    # A run of some ops only gets its own files, so it never overwrites the full set.
-    subset = "" if set(ops) == set(ALL_OPS) else "-" + "-".join(ops)
-    subset += f"-{a.threads}threads" if a.threads else ""
-    stem = os.path.join(a.out, harness.device_slug(a.device) + subset + ("-quick" if a.quick else ""))
+    # A run of some ops gets its own files, so it never overwrites the full set; the same set
+    # gets the same name whatever the order of --ops.
+    what = "all" if set(ops) == set(ALL_OPS) else "-".join(o for o in ALL_OPS if o in ops)
+    stem = harness.result_stem(a.out, what, a.device, "quick" if a.quick else "", threads=threads)
     harness.write_results(stem, {"env": env, "rows": rows}, render(rows, env) + "".join("\n" + n for n in notes),
                           env["wall_s"])
 

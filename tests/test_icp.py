@@ -5,7 +5,8 @@ Known transforms: random rotations up to 15 deg about random axes and translatio
 quarter turn apart), 10% uniform outliers, registered from the identity through the
 coarse-to-fine SCHEDULE with 30-neighbour normals and the multi-hypothesis start
 (YAW_SEEDS, MAX_DEVIATION). A single start falls into a wrong minimum on 1 of the 100
-draws of the 50-draw study (benchmarks/results/icp-accuracy.md: noisy draw 12 rotates away;
+draws of the 50-draw study
+(benchmarks/results/ops/icp-cpu-intel-xeon-processor-2threads-accuracy.md: noisy draw 12 rotates away;
 before the plane test also noise-free draw 12, and noisy draw 32 slid one pole spacing
 along the street with a *higher* fitness); with the seeds every draw converges. The normals' plane test (on by default in
 icp_multiscale) drops target normals of neighbourhoods that straddle edges, corners and
@@ -83,7 +84,7 @@ def partial_pair(scene, W_T_target, D, noise, seed, outliers=0.1):
 # The first 4 draws plus the hard ones: where a single start failed (12, 17, 32) and where the
 # edge bias was largest without the plane test (44, 45). Each registration runs 3 seeds x 5
 # gates, so all 50 take ~12 min on 2 loaded cores; ARTICU_ICP_DRAWS=50 runs them all. The
-# 50-draw study of both starts is benchmarks/icp.py (results/icp-accuracy.md).
+# 50-draw study of both starts is benchmarks/icp.py (results/ops/icp-*-accuracy.md).
 _N_DRAWS = int(os.environ.get("ARTICU_ICP_DRAWS", "4"))
 DRAWS = sorted(set(range(_N_DRAWS)) | {12, 17, 32, 44, 45})
 

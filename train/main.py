@@ -72,7 +72,7 @@ def main_config(args) -> Config:
     # Short schedule: the metric scale must be found in ~2 epochs. CH with the prior's normals
     # (h = N_prior . P) pulls the ground to its metric depth from the first step. Measured: the
     # paper form (the net's own normals) lets the depth scale follow the pose drift upward at
-    # w_ch 0.01 and drags it far too low at 0.1 (benchmarks/results/main-job-schedule-check-*.md).
+    # w_ch 0.01 and drags it far too low at 0.1 (benchmarks/results/training/tune-*.md).
     cfg.objective.ch_normals = "prior"
     cfg.objective.w_ch = 0.03
     cfg.eval.num_vis = 3

@@ -1,0 +1,98 @@
+"""scripts/gpu.sh without a GPU: its syntax, every step's dry run, the time budget and what comes back."""
+import os
+import shutil
+import subprocess
+import tarfile
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+SCRIPT = ROOT / "scripts" / "gpu.sh"
+pytestmark = pytest.mark.skipif(shutil.which("bash") is None, reason="no bash")
+
+
+def gpu_sh(*args, env=None, check=True):
+    full = {**os.environ, **(env or {})}
+    r = subprocess.run(["bash", str(SCRIPT), *args], cwd=ROOT, env=full, capture_output=True, text=True, timeout=60)
+    if check:
+        assert r.returncode == 0, r.stdout + r.stderr
+    return r
+
+
+def steps():
+    return [line.split()[0] for line in gpu_sh("list").stdout.splitlines() if line and not line[0].isspace()]
+
+
+def test_syntax():
+    r = subprocess.run(["bash", "-n", str(SCRIPT)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+
+
+def test_every_step_dry_runs_from_a_bare_machine(tmp_path):
+    names = steps()
+    assert {"setup", "build", "test", "sanitize", "bench", "train-bench", "ablations", "scaling", "train"} <= set(names)
+    # A python that does not exist: a dry run executes nothing.
+    env = {"GPU_DRY_RUN": "1", "PY": str(tmp_path / "no-python"), "OUT": str(tmp_path / "out"),
+           "GPU_RES": str(tmp_path / "res")}
+    for name in names:
+        out = gpu_sh(name, env=env).stdout
+        assert f"== {name} " in out and "every step passed" in out, out
+        if name != "setup":   # every other step builds first when the extension is stale
+            assert "setup.py build_ext --inplace" in out, out
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["gpu-logs.tgz", "summary.txt"]
+
+
+def test_unknown_step_runs_nothing(tmp_path):
+    r = gpu_sh("test", "no-such-step", env={"GPU_DRY_RUN": "1", "OUT": str(tmp_path / "out"),
+                                           "GPU_RES": str(tmp_path / "res")}, check=False)
+    assert r.returncode == 2
+    assert "unknown step 'no-such-step'" in r.stdout and "== test" not in r.stdout
+
+
+def test_knobs_reach_the_commands(tmp_path):
+    env = {"GPU_DRY_RUN": "1", "OUT": str(tmp_path / "out"), "GPU_RES": str(tmp_path / "res"),
+           "BENCH_OPS": "smoothness,normal_terms", "SANITIZE": "memcheck", "PYTEST_K": "",
+           "TRAIN_MODES": "amp", "ABL_JOBS": "5", "BUDGET": "215"}
+    out = gpu_sh("test", "sanitize", "bench", "train-bench", "ablations", env=env).stdout
+    assert "--ops smoothness,normal_terms" in out
+    assert "--tool memcheck" in out and "racecheck" not in out
+    assert "pytest -q -p no:cacheprovider tests\n" in out             # empty PYTEST_K: every test
+    assert "--amp" in out and "train_step-fp32" not in out
+    assert "--jobs 5" in out and "--budget-minutes 3.1" in out         # (215 - 25) s of the budget
+
+
+def _source(tmp_path, body):
+    """Runs bash lines with the script's functions loaded, outside a dry run."""
+    res, out = tmp_path / "res", tmp_path / "out"
+    script = f'source "{SCRIPT}"; DRY=; RES="{res}"; OUT="{out}"; mkdir -p "$RES" "$OUT"\n' + body
+    r = subprocess.run(["bash", "-c", script], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    return r, res, out
+
+
+def test_run_keeps_to_the_budget(tmp_path):
+    r, res, _ = _source(tmp_path, 'run 5 "$RES/ok.log" echo hello; echo "rc=$?"\n'
+                                  'run 1 "$RES/slow.log" sleep 5; echo "rc=$?"\n'
+                                  'BUDGET=$((SECONDS + 10)); run 5 "$RES/late.log" echo no; echo "rc=$?"\n')
+    lines = r.stdout.splitlines()
+    assert (res / "ok.log").read_text() == "hello\n"
+    assert lines[1] == "rc=0" and "timed out" in lines[2] and lines[3] == "rc=124"
+    assert "SKIPPED (budget" in lines[4] and lines[5] == "rc=124" and not (res / "late.log").exists()
+
+
+def test_what_comes_back(tmp_path):
+    r, res, out = _source(tmp_path, """
+        for f in a.md b.json c.md m.pt tb/events; do mkdir -p "$(dirname "$RES/$f")"; echo "$f" > "$RES/$f"; done
+        GPU_KEEP=2
+        keep "$RES/a.md" a-dev.md ops; keep "$RES/b.json" b-dev.json training; keep "$RES/c.md" c-dev.md ops
+        keep "$RES/gone.md" gone-dev.md ops
+        echo "the call's output" > "$RES/summary.txt"
+        finish
+    """)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert sorted(p.name for p in out.iterdir()) == ["a-dev.md", "b-dev.json", "gpu-logs.tgz", "summary.txt"]
+    summary = (out / "summary.txt").read_text()
+    assert "missing: " in r.stdout and "in gpu-logs.tgz only: " in summary and "c-dev.md" in summary
+    with tarfile.open(out / "gpu-logs.tgz") as t:
+        members = {m.name for m in t.getmembers() if m.isfile()}
+    assert members == {"res/a.md", "res/b.json", "res/c.md", "res/summary.txt"}   # no checkpoints, no TensorBoard
