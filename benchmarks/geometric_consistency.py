@@ -12,6 +12,7 @@ with its per-context block (sample_depth / sample_normals) torch.compile'd.
     python -m benchmarks.geometric_consistency --device cuda --out DIR   # deterministic vs float atomics
 """
 import argparse
+import os
 import time
 import types
 
@@ -150,8 +151,9 @@ def main(argv=None):
     text = (f"# geometric_consistency: deterministic scatter cost, {harness.device_name(args.device)}, "
             f"10 cams {H}x{W}\n\n" + determinism_cost(args.device, H, W) + "\n")
     print(text)
-    harness.write_text_atomic(harness.result_stem(args.out, "geometric_consistency", args.device, "determinism") + ".md",
-                              text)
+    os.makedirs(args.out, exist_ok=True)
+    with open(harness.result_stem(args.out, "geometric_consistency", args.device, "determinism") + ".md", "w") as f:
+        f.write(text)
 
 
 if __name__ == "__main__":

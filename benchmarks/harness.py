@@ -307,19 +307,13 @@ def small_motion(B: int, device: str, seed: int = 1) -> torch.Tensor:
     return T.to(device)
 
 
-def write_text_atomic(path: str, text: str) -> None:
-    """Writes ``path`` through a temporary file and a rename: never a half-written result."""
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
-
-
 def write_results(stem: str, payload: dict, markdown: str, wall_s: float) -> None:
     """Writes stem.json and stem.md and prints the table: the one place results are saved."""
-    write_text_atomic(stem + ".json", json.dumps(payload, indent=1))
-    write_text_atomic(stem + ".md", markdown)
+    os.makedirs(os.path.dirname(stem) or ".", exist_ok=True)
+    with open(stem + ".json", "w") as f:
+        json.dump(payload, f, indent=1)
+    with open(stem + ".md", "w") as f:
+        f.write(markdown)
     print(markdown)
     print(f"wrote {stem}.json, {stem}.md ({wall_s:.1f}s)")
 

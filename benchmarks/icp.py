@@ -228,15 +228,19 @@ def accuracy(draws=50, out_dir=None):
                              "start_trans_m": start[1], "rot_err_deg": rot, "trans_err_m": trans, "fitness": r.fitness,
                              "iterations": r.iterations, "seconds": time.perf_counter() - t})
                 print(rows[-1], flush=True)
-    stem = harness.result_stem(out_dir or harness.OPS_RESULTS, "icp", "cpu", "accuracy")
+    out_dir = out_dir or harness.OPS_RESULTS
+    os.makedirs(out_dir, exist_ok=True)
+    stem = harness.result_stem(out_dir, "icp", "cpu", "accuracy")
     env = {"threads": torch.get_num_threads(), "schedule": SCHEDULE, "normal_knn": T_KNN, "yaw_seeds_deg": YAW_SEEDS,
            "max_deviation": MAX_DEVIATION, "draws": draws, "date": time.strftime("%Y-%m-%dT%H:%M:%S"), **plane,
            "loadavg_start": load0, "loadavg_end": os.getloadavg(), "command": "python -m benchmarks.icp --accuracy"}
     env["note"] = (f"Seconds: wall time on a shared {os.cpu_count()}-core box (load average {load0[0]:.1f} at the start, "
                    f"{env['loadavg_end'][0]:.1f} at the end), so only their ratios mean much. " + BEFORE)
-    harness.write_text_atomic(stem + ".json", json.dumps({"env": env, "rows": rows}, indent=1))
+    with open(stem + ".json", "w") as f:
+        json.dump({"env": env, "rows": rows}, f, indent=1)
     text = accuracy_markdown(env, rows)
-    harness.write_text_atomic(stem + ".md", text)
+    with open(stem + ".md", "w") as f:
+        f.write(text)
     print(text[text.index("noise 0.0 m, single"):])
 
 
