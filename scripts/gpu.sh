@@ -47,8 +47,6 @@ export PYTHONUNBUFFERED=1 MAX_JOBS="${MAX_JOBS:-$(nproc)}" TORCH_CUDA_ARCH_LIST=
 export CPATH="$PWD/build/device_include${CPATH:+:$CPATH}"
 # NVLink multicast stays off: a program that uses it can put a host's shared GPUs out of service.
 export NCCL_NVLS_ENABLE=0 TORCH_SYMM_MEM_DISABLE_MULTICAST=1 NVSHMEM_DISABLE_NVLS=1
-# Custom-op schemas are not part of inductor's cache key: a fresh cache per call.
-export TORCHINDUCTOR_CACHE_DIR="${TORCHINDUCTOR_CACHE_DIR:-$(mktemp -d)}"
 
 # ------------------------------------------------------------------------------ helpers
 
@@ -130,6 +128,8 @@ ensure_built() {   # cheap when the extension in place matches the sources (buil
 step_setup() {
   SETUP_DONE=1
   if [ -n "$DRY" ]; then echo "   would check: nvidia-smi, $PY (torch, CUDA device), nvcc, Eigen and nanoflann headers"; return 0; fi
+  # Custom-op schemas are not part of inductor's cache key: a fresh cache per call.
+  [ -n "${TORCHINDUCTOR_CACHE_DIR:-}" ] || export TORCHINDUCTOR_CACHE_DIR="$RES/inductor-cache"
   echo "   $(hostname), $(nproc) CPUs; commit $(git log --oneline -1 2>/dev/null || echo '(no git history in this copy)')"
   nvidia-smi --query-gpu=index,name,driver_version,memory.total --format=csv,noheader | sed 's/^/   /' \
     || { echo "   no nvidia-smi: not a GPU machine"; SETUP_FAILED=1; return 1; }
@@ -389,7 +389,7 @@ finish() {   # the files that come back: kept results, summary.txt, gpu-logs.tgz
     done < "$RES/.keep" | tee -a "$RES/summary.txt"
   fi
   cp "$RES/summary.txt" "$OUT/summary.txt"
-  local ex=(--exclude='*.pt' --exclude=tb --exclude='*.png' --exclude=.keep)
+  local ex=(--exclude='*.pt' --exclude=tb --exclude='*.png' --exclude=.keep --exclude=inductor-cache)
   local top; top=$(dirname "$RES")
   tar czf "$OUT/gpu-logs.tgz" "${ex[@]}" -C "$top" "$(basename "$RES")"
   if [ "$(stat -c %s "$OUT/gpu-logs.tgz")" -gt $((15 * 1024 * 1024)) ]; then   # 16 MiB a file comes back

@@ -82,7 +82,7 @@ def test_run_keeps_to_the_budget(tmp_path):
 
 def test_what_comes_back(tmp_path):
     r, res, out = _source(tmp_path, """
-        for f in a.md b.json c.md m.pt tb/events; do mkdir -p "$(dirname "$RES/$f")"; echo "$f" > "$RES/$f"; done
+        for f in a.md b.json c.md m.pt tb/events inductor-cache/k.py; do mkdir -p "$(dirname "$RES/$f")"; echo "$f" > "$RES/$f"; done
         GPU_KEEP=2
         keep "$RES/a.md" a-dev.md ops; keep "$RES/b.json" b-dev.json training; keep "$RES/c.md" c-dev.md ops
         keep "$RES/gone.md" gone-dev.md ops
@@ -95,4 +95,4 @@ def test_what_comes_back(tmp_path):
     assert "missing: " in r.stdout and "in gpu-logs.tgz only: " in summary and "c-dev.md" in summary
     with tarfile.open(out / "gpu-logs.tgz") as t:
         members = {m.name for m in t.getmembers() if m.isfile()}
-    assert members == {"res/a.md", "res/b.json", "res/c.md", "res/summary.txt"}   # no checkpoints, no TensorBoard
+    assert members == {"res/a.md", "res/b.json", "res/c.md", "res/summary.txt"}   # no checkpoints, caches, TensorBoard
