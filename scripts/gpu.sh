@@ -79,7 +79,7 @@ show() {   # show FILE [LINES]: the end of a log (nothing in a dry run)
 
 keep() {   # keep FILE NAME TOPIC: FILE comes back as $OUT/NAME; its place: benchmarks/results/TOPIC/NAME
   if [ -n "$DRY" ]; then echo "   would keep $1 as $2 (benchmarks/results/$3/)"; return 0; fi
-  if [ -f "$1" ]; then printf '%s\t%s\t%s\n' "$1" "$2" "$3" >> "$RES/.keep"; else echo "   missing: $1"; fi
+  if [ -s "$1" ]; then printf '%s\t%s\t%s\n' "$1" "$2" "$3" >> "$RES/.keep"; else echo "   missing or empty: $1"; fi
 }
 
 keep_dir() {   # keep_dir DIR TOPIC: every .md/.json/.csv in DIR, under its own (harness-made) name
@@ -94,6 +94,7 @@ slug() { echo "${SLUG:-gpu}"; }   # the device part of result names, set by ensu
 set_slug() {   # benchmarks.harness.device_slug, once per call
   if [ -n "$DRY" ]; then SLUG=DEVICE; return; fi
   [ -n "${SLUG:-}" ] || SLUG=$("$PY" -c "from benchmarks.harness import device_slug; print(device_slug('cuda'))" 2>/dev/null)
+  [ -n "$SLUG" ] || { SLUG=gpu; echo "   no CUDA device name: results named '-gpu-'"; }
 }
 
 minutes_left() {   # minutes_left RESERVE_S DIVISOR: (time left - reserve) / divisor, as "M.T" minutes
@@ -131,8 +132,9 @@ step_setup() {
   # Custom-op schemas are not part of inductor's cache key: a fresh cache per call.
   [ -n "${TORCHINDUCTOR_CACHE_DIR:-}" ] || export TORCHINDUCTOR_CACHE_DIR="$RES/inductor-cache"
   echo "   $(hostname), $(nproc) CPUs; commit $(git log --oneline -1 2>/dev/null || echo '(no git history in this copy)')"
+  command -v nvidia-smi > /dev/null || { echo "   no nvidia-smi: not a GPU machine"; SETUP_FAILED=1; return 1; }
   nvidia-smi --query-gpu=index,name,driver_version,memory.total --format=csv,noheader | sed 's/^/   /' \
-    || { echo "   no nvidia-smi: not a GPU machine"; SETUP_FAILED=1; return 1; }
+    || { echo "   nvidia-smi failed: no usable GPU"; SETUP_FAILED=1; return 1; }
   "$PY" -c "import torch; print('   torch', torch.__version__, 'CUDA', torch.version.cuda, torch.cuda.device_count(), 'device(s)')" \
     || { echo "   $PY has no torch (PY= names the interpreter)"; SETUP_FAILED=1; return 1; }
   command -v nvcc > /dev/null || [ -x "${CUDA_HOME:-/usr/local/cuda}/bin/nvcc" ] || echo "   no nvcc: the build will lack CUDA kernels"
@@ -155,8 +157,9 @@ step_build() {
     show "$RES/build.log" 30; BUILD_FAILED=1; return 1
   fi
   [ -n "$DRY" ] && { BUILT=1; set_slug; return 0; }
-  "$PY" -c "import articu_ops as a; assert a.cuda_built(), 'the extension has no CUDA kernels'; print('   articu_ops', a.build_info())" \
-    || { BUILD_FAILED=1; return 1; }
+  # ARTICU_WITH_CUDA=0 (setup.py's switch) builds without kernels on purpose; otherwise they must be there.
+  "$PY" -c "import articu_ops as a; assert a.cuda_built() or '${ARTICU_WITH_CUDA:-}' == '0', 'the extension has no CUDA kernels'
+print('   articu_ops', a.build_info())" || { BUILD_FAILED=1; return 1; }
   build_key > "$STAMP"
   BUILT=1; set_slug
 }
