@@ -85,14 +85,15 @@ def test_what_comes_back(tmp_path):
         for f in a.md b.json c.md m.pt tb/events inductor-cache/k.py; do mkdir -p "$(dirname "$RES/$f")"; echo "$f" > "$RES/$f"; done
         GPU_KEEP=2
         keep "$RES/a.md" a-dev.md ops; keep "$RES/b.json" b-dev.json training; keep "$RES/c.md" c-dev.md ops
-        keep "$RES/gone.md" gone-dev.md ops
+        keep "$RES/gone.md" gone-dev.md ops; : > "$RES/empty.md"; keep "$RES/empty.md" empty-dev.md ops
         echo "the call's output" > "$RES/summary.txt"
         finish
     """)
     assert r.returncode == 0, r.stdout + r.stderr
     assert sorted(p.name for p in out.iterdir()) == ["a-dev.md", "b-dev.json", "gpu-logs.tgz", "summary.txt"]
     summary = (out / "summary.txt").read_text()
-    assert "missing: " in r.stdout and "in gpu-logs.tgz only: " in summary and "c-dev.md" in summary
+    assert "missing or empty: " in r.stdout and "empty.md" in r.stdout
+    assert "in gpu-logs.tgz only: " in summary and "c-dev.md" in summary
     with tarfile.open(out / "gpu-logs.tgz") as t:
         members = {m.name for m in t.getmembers() if m.isfile()}
-    assert members == {"res/a.md", "res/b.json", "res/c.md", "res/summary.txt"}   # no checkpoints, caches, TensorBoard
+    assert members == {"res/a.md", "res/b.json", "res/c.md", "res/empty.md", "res/summary.txt"}   # no checkpoints, caches, TensorBoard
