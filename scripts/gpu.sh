@@ -130,8 +130,9 @@ step_setup() {
   SETUP_DONE=1
   if [ -n "$DRY" ]; then echo "   would check: nvidia-smi, $PY (torch, CUDA device), nvcc, Eigen and nanoflann headers"; return 0; fi
   # Custom-op schemas are not part of inductor's cache key: a fresh cache per call.
-  [ -n "${TORCHINDUCTOR_CACHE_DIR:-}" ] || export TORCHINDUCTOR_CACHE_DIR="$RES/inductor-cache"
-  echo "   $(hostname), $(nproc) CPUs; commit $(git log --oneline -1 2>/dev/null || echo '(no git history in this copy)')"
+  TORCHINDUCTOR_CACHE_DIR="${TORCHINDUCTOR_CACHE_DIR:-$(realpath -m "$RES")/inductor-cache}"
+  export TORCHINDUCTOR_CACHE_DIR
+  echo "   $(hostname), $(nproc) CPUs; commit $(git log -1 --format='%h %s' 2>/dev/null | cut -c1-90 || echo '(no git history in this copy)')"
   command -v nvidia-smi > /dev/null || { echo "   no nvidia-smi: not a GPU machine"; SETUP_FAILED=1; return 1; }
   nvidia-smi --query-gpu=index,name,driver_version,memory.total --format=csv,noheader | sed 's/^/   /' \
     || { echo "   nvidia-smi failed: no usable GPU"; SETUP_FAILED=1; return 1; }
