@@ -256,13 +256,13 @@ step_autograd_floor() {
   keep "$md" "$(basename "$md")" ops; return $rc
 }
 
-#: train-bench     the training step at 384x640 (python -m train.benchmark) for TRAIN_MODES ("fp32 amp") at TRAIN_BATCHES (1,2,4,8,12,16)
+#: train-bench     the training step at 384x640 (python -m train.experiments.benchmark) for TRAIN_MODES ("fp32 amp") at TRAIN_BATCHES (1,2,4,8,12,16)
 step_train_bench() {
   ensure_built || return 1
   local mode amp rc=0
   for mode in ${TRAIN_MODES-fp32 amp}; do
     amp=(); [ "$mode" = amp ] && amp=(--amp)
-    run 150 "$RES/train_step-$mode.log" "$PY" -m train.benchmark --height 384 --width 640 \
+    run 150 "$RES/train_step-$mode.log" "$PY" -m train.experiments.benchmark --height 384 --width 640 \
       --batches "${TRAIN_BATCHES:-1,2,4,8,12,16}" --steps 5 --warmup 2 ${amp[@]+"${amp[@]}"} --out "$RES/train_step-$mode" || rc=1
     show "$RES/train_step-$mode.log" 7
     keep "$RES/train_step-$mode/benchmark.md" "train_step-$(slug)-$mode.md" training
@@ -271,10 +271,10 @@ step_train_bench() {
   return $rc
 }
 
-#: tune            the main job's schedule check (python -m train.tune) on variants TUNE; TUNE_TIMEOUT=200
+#: tune            the main job's schedule check (python -m train.experiments.tune) on variants TUNE; TUNE_TIMEOUT=200
 step_tune() {
   ensure_built || return 1
-  run "${TUNE_TIMEOUT:-200}" "$RES/tune.log" "$PY" -m train.tune --out "$RES/tune" --data build/data_main --max-minutes 0.5 \
+  run "${TUNE_TIMEOUT:-200}" "$RES/tune.log" "$PY" -m train.experiments.tune --out "$RES/tune" --data build/data_main --max-minutes 0.5 \
     --variants "${TUNE:-base,chp,chp_x3,chp_x10,chp_x3_spatial_x3,ch_x10}"
   local rc=$?; show "$RES/tune.log" 9
   keep "$RES/tune/tune.md" "tune-$(slug).md" training; keep "$RES/tune/tune.json" "tune-$(slug).json" training
@@ -288,7 +288,7 @@ MAIN_JOB_SET=(--set objective.ch_normals=prior --set objective.w_ch=0.03 --set t
 step_ablations() {
   ensure_built || return 1
   # shellcheck disable=SC2086  # ABL_SET: more --set arguments
-  run "${ABL_TIMEOUT:-600}" "$RES/ablations.log" "$PY" -m train.ablations --out "$RES/ablations" --data build/data_main \
+  run "${ABL_TIMEOUT:-600}" "$RES/ablations.log" "$PY" -m train.experiments.ablations --out "$RES/ablations" --data build/data_main \
     --height 64 --width 112 --sequences 3 --frames 36 --steps 150 --batch-size 1 --max-minutes 4 \
     --budget-minutes "$(minutes_left 25 1)" --jobs "${ABL_JOBS:-4}" "${MAIN_JOB_SET[@]}" \
     --set train.amp=false --set data.num_workers="${ABL_WORKERS:-2}" ${ABL_SET:-}
@@ -303,7 +303,7 @@ step_ablations() {
 step_ablations_large() {
   ensure_built || return 1
   # shellcheck disable=SC2086
-  run "${ABL_TIMEOUT:-400}" "$RES/ablations_large.log" "$PY" -m train.ablations --out "$RES/ablations_large" \
+  run "${ABL_TIMEOUT:-400}" "$RES/ablations_large.log" "$PY" -m train.experiments.ablations --out "$RES/ablations_large" \
     --data build/data_ablation --height 128 --width 224 --sequences 5 --frames 60 --steps 300 --batch-size 2 \
     --budget-minutes "$(minutes_left 60 1)" --jobs "${ABL_JOBS:-3}" --set data.num_workers="${ABL_WORKERS:-4}" ${ABL_SET:-}
   local rc=$?; [ -z "$DRY" ] && head -n 24 "$RES/ablations_large/ablations.md" 2>/dev/null
@@ -312,12 +312,12 @@ step_ablations_large() {
   return $rc
 }
 
-#: scaling         data-parallel throughput at PROCS (1,2,4,8) GPUs, 384x640, NCCL (python -m train.scaling); SCALING_STEPS=30,
+#: scaling         data-parallel throughput at PROCS (1,2,4,8) GPUs, 384x640, NCCL (python -m train.experiments.scaling); SCALING_STEPS=30,
 #:                 SCALING_BATCH=1 per GPU, SCALING_WORKERS=4, SCALING_SET, SCALING_TIMEOUT=500
 step_scaling() {
   ensure_built || return 1
   # shellcheck disable=SC2086
-  run "${SCALING_TIMEOUT:-500}" "$RES/scaling.log" "$PY" -m train.scaling --out "$RES/scaling" --data build/data_scaling \
+  run "${SCALING_TIMEOUT:-500}" "$RES/scaling.log" "$PY" -m train.experiments.scaling --out "$RES/scaling" --data build/data_scaling \
     --procs "${PROCS:-1,2,4,8}" --height 384 --width 640 --steps "${SCALING_STEPS:-${STEPS:-30}}" --warmup 5 \
     --batch-size "${SCALING_BATCH:-${BATCH:-1}}" --set data.num_workers="${SCALING_WORKERS:-${WORKERS:-4}}" ${SCALING_SET:-}
   local rc=$?; [ -z "$DRY" ] && cat "$RES/scaling/scaling.md" 2>/dev/null
