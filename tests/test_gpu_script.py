@@ -12,7 +12,7 @@ SCRIPT = ROOT / "scripts" / "gpu.sh"
 pytestmark = pytest.mark.skipif(shutil.which("bash") is None, reason="no bash")
 
 
-def gpu_sh(*args, env=None, check=True):
+def script(*args, env=None, check=True):
     full = {**os.environ, **(env or {})}
     r = subprocess.run(["bash", str(SCRIPT), *args], cwd=ROOT, env=full, capture_output=True, text=True, timeout=60)
     if check:
@@ -21,7 +21,7 @@ def gpu_sh(*args, env=None, check=True):
 
 
 def steps():
-    return [line.split()[0] for line in gpu_sh("list").stdout.splitlines() if line and not line[0].isspace()]
+    return [line.split()[0] for line in script("list").stdout.splitlines() if line and not line[0].isspace()]
 
 
 def test_syntax():
@@ -36,7 +36,7 @@ def test_every_step_dry_runs_from_a_bare_machine(tmp_path):
     env = {"GPU_DRY_RUN": "1", "PY": str(tmp_path / "no-python"), "OUT": str(tmp_path / "out"),
            "GPU_RES": str(tmp_path / "res")}
     for name in names:
-        out = gpu_sh(name, env=env).stdout
+        out = script(name, env=env).stdout
         assert f"== {name} " in out and "every step passed" in out, out
         if name != "setup":   # every other step builds first when the extension is stale
             assert "setup.py build_ext --inplace" in out, out
@@ -44,7 +44,7 @@ def test_every_step_dry_runs_from_a_bare_machine(tmp_path):
 
 
 def test_unknown_step_runs_nothing(tmp_path):
-    r = gpu_sh("test", "no-such-step", env={"GPU_DRY_RUN": "1", "OUT": str(tmp_path / "out"),
+    r = script("test", "no-such-step", env={"GPU_DRY_RUN": "1", "OUT": str(tmp_path / "out"),
                                            "GPU_RES": str(tmp_path / "res")}, check=False)
     assert r.returncode == 2
     assert "unknown step 'no-such-step'" in r.stdout and "== test" not in r.stdout
@@ -54,7 +54,7 @@ def test_knobs_reach_the_commands(tmp_path):
     env = {"GPU_DRY_RUN": "1", "OUT": str(tmp_path / "out"), "GPU_RES": str(tmp_path / "res"),
            "BENCH_OPS": "smoothness,normal_terms", "SANITIZE": "memcheck", "PYTEST_K": "",
            "TRAIN_MODES": "amp", "ABL_JOBS": "5", "BUDGET": "215"}
-    out = gpu_sh("test", "sanitize", "bench", "train-bench", "ablations", env=env).stdout
+    out = script("test", "sanitize", "bench", "train-bench", "ablations", env=env).stdout
     assert "--ops smoothness,normal_terms" in out
     assert "--tool memcheck" in out and "racecheck" not in out
     assert "pytest -q -p no:cacheprovider tests\n" in out             # empty PYTEST_K: every test
