@@ -152,7 +152,7 @@ def main(argv=None):
             f"10 cams {H}x{W}\n\n" + determinism_cost(args.device, H, W) + "\n")
     print(text)
     os.makedirs(args.out, exist_ok=True)
-    with open(os.path.join(args.out, f"geometric_consistency-determinism-{harness.device_slug(args.device)}.md"), "w") as f:
+    with open(harness.result_stem(args.out, "geometric_consistency", args.device, "determinism") + ".md", "w") as f:
         f.write(text)
 
 
