@@ -357,6 +357,25 @@ step_train() {
   return $rc
 }
 
+#: sweep           variants x seeds trained at once (python -m train.experiments.sweep SWEEP_ARGS), resumable:
+#:                 the runs live in SWEEP_OUT (build/sweep, kept between calls on one machine), so the same call
+#:                 again continues them; trained within the time left; SWEEP_TIMEOUT=600
+step_sweep() {
+  ensure_built || return 1
+  local out="${SWEEP_OUT:-build/sweep}" rc
+  # shellcheck disable=SC2086  # SWEEP_ARGS: the sweep's own arguments (no spaces inside one)
+  run "${SWEEP_TIMEOUT:-600}" "$RES/sweep.log" "$PY" -m train.experiments.sweep --out "$out" \
+    --budget-minutes "$(minutes_left 40 1)" ${SWEEP_ARGS:-}
+  rc=$?; show "$RES/sweep.log" 30
+  keep "$out/sweep.json" "sweep-$(basename "$out")-$(slug).json" training
+  keep "$out/sweep.md" "sweep-$(basename "$out")-$(slug).md" training
+  if [ -z "$DRY" ] && [ -d "$out" ]; then   # configs, logs, curves, metrics and a few PNGs of every run
+    tar czf "$RES/sweep-runs.tgz" --exclude='*.pt' --exclude='tb' -C "$(dirname "$out")" "$(basename "$out")"
+    keep "$RES/sweep-runs.tgz" "sweep-runs-$(basename "$out")-$(slug).tgz" training
+  fi
+  return $rc
+}
+
 # ------------------------------------------------------------------------------ the call
 
 list_steps() { sed -n 's/^#: \{0,1\}//p' "${BASH_SOURCE[0]}"; }
@@ -393,7 +412,7 @@ finish() {   # the files that come back: kept results, summary.txt, gpu-logs.tgz
     done < "$RES/.keep" | tee -a "$RES/summary.txt"
   fi
   cp "$RES/summary.txt" "$OUT/summary.txt"
-  local ex=(--exclude='*.pt' --exclude=tb --exclude='*.png' --exclude=.keep --exclude=inductor-cache)
+  local ex=(--exclude='*.pt' --exclude=tb --exclude='*.png' --exclude=.keep --exclude=inductor-cache --exclude=sweep-runs.tgz)
   local top; top=$(dirname "$RES")
   tar czf "$OUT/gpu-logs.tgz" "${ex[@]}" -C "$top" "$(basename "$RES")"
   if [ "$(stat -c %s "$OUT/gpu-logs.tgz")" -gt $((15 * 1024 * 1024)) ]; then   # 16 MiB a file comes back
