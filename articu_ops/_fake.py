@@ -81,27 +81,43 @@ def _photometric_loss_backward_fake(grad_loss, selection, target_images, target_
     )
 
 
-@torch.library.register_fake("articu::geometric_consistency")
-def _geometric_consistency_fake(kind, target_depth, target_normals, source_field, contexts, src_T_tgt, K_src,
-                                K_tgt_inv, mvrc, groups, target_mask=None, source_mask=None, eps=1e-3,
-                                deterministic=False):
-    op = "articu::geometric_consistency"
+@torch.library.register_fake("articu::depth_consistency")
+def _depth_consistency_fake(target_depth, source_depth, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups,
+                            target_mask=None, source_mask=None, eps=1e-3, deterministic=False):
+    op = "articu::depth_consistency"
     torch._check(target_depth.dim() == 4 and target_depth.size(1) == 1, lambda: f"{op}: 'target_depth' must be (N, 1, H, W)")
     return _group_maps(op, target_depth, groups)
 
 
-@torch.library.register_fake("articu::_geometric_consistency_backward")
-def _geometric_consistency_backward_fake(kind, grad_loss, selection, target_depth, target_normals, source_field,
-                                         contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask,
-                                         eps, deterministic, normals_grad, source_grad):
-    normals = (torch.empty_like(target_normals, memory_format=torch.contiguous_format) if kind == 1 and normals_grad
-               else target_depth.new_empty((0,)))
-    source = (torch.empty_like(source_field, memory_format=torch.contiguous_format) if source_grad
-              else target_depth.new_empty((0,)))
+@torch.library.register_fake("articu::_depth_consistency_backward")
+def _depth_consistency_backward_fake(grad_loss, selection, target_depth, source_depth, contexts, src_T_tgt, K_src,
+                                     K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic,
+                                     source_grad):
     return (
         torch.empty_like(target_depth, memory_format=torch.contiguous_format),
-        normals,
-        source,
+        (torch.empty_like(source_depth, memory_format=torch.contiguous_format) if source_grad
+         else target_depth.new_empty((0,))),
+        torch.empty_like(src_T_tgt, memory_format=torch.contiguous_format),
+    )
+
+
+@torch.library.register_fake("articu::normal_consistency")
+def _normal_consistency_fake(target_normals, target_depth, source_normals, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc,
+                             groups, target_mask=None, source_mask=None, eps=1e-3, deterministic=False):
+    op = "articu::normal_consistency"
+    torch._check(target_depth.dim() == 4 and target_depth.size(1) == 1, lambda: f"{op}: 'target_depth' must be (N, 1, H, W)")
+    return _group_maps(op, target_depth, groups)
+
+
+@torch.library.register_fake("articu::_normal_consistency_backward")
+def _normal_consistency_backward_fake(grad_loss, selection, target_normals, target_depth, source_normals, contexts,
+                                      src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask, eps,
+                                      deterministic, normals_grad, source_grad):
+    empty = target_depth.new_empty((0,))
+    return (
+        torch.empty_like(target_normals, memory_format=torch.contiguous_format) if normals_grad else empty,
+        torch.empty_like(target_depth, memory_format=torch.contiguous_format),
+        torch.empty_like(source_normals, memory_format=torch.contiguous_format) if source_grad else empty,
         torch.empty_like(src_T_tgt, memory_format=torch.contiguous_format),
     )
 

@@ -171,9 +171,9 @@ def depth_consistency(
     """
     if mvrc is None:
         mvrc = contexts.new_zeros((0, 3))
-    return torch.ops.articu.geometric_consistency(
-        0, target_depth, None, source_depth, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask,
-        source_mask, eps, deterministic)
+    return torch.ops.articu.depth_consistency(
+        target_depth, source_depth, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask, eps,
+        deterministic)
 
 
 def normal_consistency(
@@ -220,9 +220,9 @@ def normal_consistency(
     Returns:
         ``loss (G, 1, H, W)``, ``valid`` bool, ``selection`` int32.
     """
-    return torch.ops.articu.geometric_consistency(
-        1, target_depth, target_normals, source_normals, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups,
-        target_mask, source_mask, eps, deterministic)
+    return torch.ops.articu.normal_consistency(
+        target_normals, target_depth, source_normals, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask,
+        source_mask, eps, deterministic)
 
 
 class IcpResult(NamedTuple):

@@ -1,5 +1,6 @@
 // articu::depth_to_normals: schema, argument checks, C++ autograd, C++ API.
 #include "articu/checks.h"
+#include "articu/depth_to_normals_host.h"
 #include "articu/ops.h"
 
 #include <ATen/OpMathType.h>

@@ -1,7 +1,8 @@
-// articu::geometric_consistency: schema, argument checks, C++ autograd, C++ API of
-// the fused depth (SDC) and normal (SNC / PNC) consistency of context rows.
+// articu::depth_consistency and articu::normal_consistency: schemas, argument checks,
+// C++ autograd and C++ API of the fused depth (SDC) and normal (SNC / PNC) consistency
+// of context rows, one implementation for both.
 #include "articu/checks.h"
-#include "articu/geometric_consistency.h"
+#include "articu/geometric_consistency_host.h"
 #include "articu/ops.h"
 
 #include <ATen/Context.h>
@@ -16,7 +17,6 @@
 namespace articu {
 namespace {
 
-constexpr const char* kOp = "articu::geometric_consistency";
 using Outputs = std::tuple<at::Tensor, at::Tensor, at::Tensor>;
 using Grads = std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor>;
 using OptTensor = std::optional<at::Tensor>;
@@ -26,33 +26,58 @@ Outputs call_forward(int64_t kind, const at::Tensor& target_depth, const OptTens
                      const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
                      const at::Tensor& groups, const OptTensor& target_mask, const OptTensor& source_mask, double eps,
                      bool deterministic) {
+  if (kind == consistency::kDepth) {
+    static auto op = c10::Dispatcher::singleton()
+                         .findSchemaOrThrow("articu::depth_consistency", "")
+                         .typed<Outputs(const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                                        const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                                        const OptTensor&, const OptTensor&, double, bool)>();
+    return op.call(target_depth, source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask,
+                   source_mask, eps, deterministic);
+  }
   static auto op = c10::Dispatcher::singleton()
-                       .findSchemaOrThrow("articu::geometric_consistency", "")
-                       .typed<Outputs(int64_t, const at::Tensor&, const OptTensor&, const at::Tensor&,
+                       .findSchemaOrThrow("articu::normal_consistency", "")
+                       .typed<Outputs(const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
                                       const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
-                                      const at::Tensor&, const at::Tensor&, const OptTensor&, const OptTensor&, double,
-                                      bool)>();
-  return op.call(kind, target_depth, target_normals, source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups,
+                                      const at::Tensor&, const OptTensor&, const OptTensor&, double, bool)>();
+  return op.call(*target_normals, target_depth, source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups,
                  target_mask, source_mask, eps, deterministic);
 }
 
+// (grad_target_depth, grad_target_normals, grad_source_field, grad_src_T_tgt) of either kind.
 Grads call_backward(int64_t kind, const at::Tensor& grad_loss, const at::Tensor& selection,
                     const at::Tensor& target_depth, const OptTensor& target_normals, const at::Tensor& source_field,
                     const at::Tensor& contexts, const at::Tensor& src_T_tgt, const at::Tensor& K_src,
                     const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups,
                     const OptTensor& target_mask, const OptTensor& source_mask, double eps, bool deterministic,
                     bool normals_grad, bool source_grad) {
+  if (kind == consistency::kDepth) {
+    static auto op =
+        c10::Dispatcher::singleton()
+            .findSchemaOrThrow("articu::_depth_consistency_backward", "")
+            .typed<std::tuple<at::Tensor, at::Tensor, at::Tensor>(
+                const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                const OptTensor&, const OptTensor&, double, bool, bool)>();
+    auto [grad_depth, grad_source, grad_pose] =
+        op.call(grad_loss, selection, target_depth, source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups,
+                target_mask, source_mask, eps, deterministic, source_grad);
+    return {grad_depth, at::Tensor(), grad_source, grad_pose};
+  }
   static auto op = c10::Dispatcher::singleton()
-                       .findSchemaOrThrow("articu::_geometric_consistency_backward", "")
-                       .typed<Grads(int64_t, const at::Tensor&, const at::Tensor&, const at::Tensor&,
-                                    const OptTensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                       .findSchemaOrThrow("articu::_normal_consistency_backward", "")
+                       .typed<Grads(const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
                                     const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
-                                    const OptTensor&, const OptTensor&, double, bool, bool, bool)>();
-  return op.call(kind, grad_loss, selection, target_depth, target_normals, source_field, contexts, src_T_tgt, K_src,
-                 K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic, normals_grad, source_grad);
+                                    const at::Tensor&, const at::Tensor&, const at::Tensor&, const OptTensor&,
+                                    const OptTensor&, double, bool, bool, bool)>();
+  auto [grad_normals, grad_depth, grad_source, grad_pose] =
+      op.call(grad_loss, selection, *target_normals, target_depth, source_field, contexts, src_T_tgt, K_src, K_tgt_inv,
+              mvrc, groups, target_mask, source_mask, eps, deterministic, normals_grad, source_grad);
+  return {grad_depth, grad_normals, grad_source, grad_pose};
 }
 
-class GeometricConsistencyFunction : public torch::autograd::Function<GeometricConsistencyFunction> {
+// One autograd function for both kinds; `kind` is not an op argument but picks the schema.
+class ConsistencyFunction : public torch::autograd::Function<ConsistencyFunction> {
  public:
   static torch::autograd::variable_list forward(
       torch::autograd::AutogradContext* ctx, int64_t kind, const at::Tensor& target_depth,
@@ -61,7 +86,7 @@ class GeometricConsistencyFunction : public torch::autograd::Function<GeometricC
       const at::Tensor& groups, const OptTensor& target_mask, const OptTensor& source_mask, double eps,
       bool deterministic) {
     for (const auto& [name, t] : {std::pair<const char*, const at::Tensor*>{"K_src", &K_src}, {"K_tgt_inv", &K_tgt_inv}})
-      TORCH_CHECK(!t->requires_grad(), kOp, ": argument '", name,
+      TORCH_CHECK(!t->requires_grad(), detail::consistency_op_name(kind), ": argument '", name,
                   "' requires grad, but intrinsics are data here; pass it detached");
     at::AutoDispatchBelowADInplaceOrView guard;
     auto [loss, valid, selection] = call_forward(kind, target_depth, target_normals, source_field, contexts,
@@ -101,15 +126,25 @@ class GeometricConsistencyFunction : public torch::autograd::Function<GeometricC
   }
 };
 
-Outputs geometric_consistency_autograd(int64_t kind, const at::Tensor& target_depth, const OptTensor& target_normals,
-                                       const at::Tensor& source_field, const at::Tensor& contexts,
-                                       const at::Tensor& src_T_tgt, const at::Tensor& K_src,
-                                       const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups,
-                                       const OptTensor& target_mask, const OptTensor& source_mask, double eps,
-                                       bool deterministic) {
-  auto out = GeometricConsistencyFunction::apply(kind, target_depth, target_normals, source_field, contexts,
-                                                 src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask,
-                                                 eps, deterministic);
+Outputs depth_consistency_autograd(const at::Tensor& target_depth, const at::Tensor& source_depth,
+                                   const at::Tensor& contexts, const at::Tensor& src_T_tgt, const at::Tensor& K_src,
+                                   const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups,
+                                   const OptTensor& target_mask, const OptTensor& source_mask, double eps,
+                                   bool deterministic) {
+  auto out = ConsistencyFunction::apply(int64_t(consistency::kDepth), target_depth, OptTensor(), source_depth,
+                                        contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask,
+                                        eps, deterministic);
+  return {out[0], out[1], out[2]};
+}
+
+Outputs normal_consistency_autograd(const at::Tensor& target_normals, const at::Tensor& target_depth,
+                                    const at::Tensor& source_normals, const at::Tensor& contexts,
+                                    const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv,
+                                    const at::Tensor& mvrc, const at::Tensor& groups, const OptTensor& target_mask,
+                                    const OptTensor& source_mask, double eps, bool deterministic) {
+  auto out = ConsistencyFunction::apply(int64_t(consistency::kNormal), target_depth, OptTensor(target_normals),
+                                        source_normals, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups,
+                                        target_mask, source_mask, eps, deterministic);
   return {out[0], out[1], out[2]};
 }
 
@@ -122,8 +157,9 @@ ConsistencyInputs consistency_inputs(int64_t kind, const at::Tensor& target_dept
                                      const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv,
                                      const at::Tensor& mvrc, const at::Tensor& groups, const OptTensor& target_mask,
                                      const OptTensor& source_mask, double eps) {
-  TORCH_CHECK(kind == consistency::kDepth || kind == consistency::kNormal, kOp,
-              ": argument 'kind' must be 0 (depth) or 1 (normal), got ", kind);
+  TORCH_CHECK(kind == consistency::kDepth || kind == consistency::kNormal,
+              "articu consistency ops: argument 'kind' must be 0 (depth) or 1 (normal), got ", kind);
+  const char* const kOp = consistency_op_name(kind);
   const bool normal = kind == consistency::kNormal;
   TORCH_CHECK(target_depth.defined() && target_depth.dim() == 4 && target_depth.size(1) == 1, kOp,
               ": argument 'target_depth' must have shape (N, 1, H, W), got ",
@@ -186,6 +222,7 @@ ConsistencyInputs consistency_backward_inputs(int64_t kind, const at::Tensor& gr
   auto in = consistency_inputs(kind, target_depth, target_normals, source_field, contexts, src_T_tgt, K_src, K_tgt_inv,
                                mvrc, groups, target_mask, source_mask, eps);
   const int64_t G = in.plan.G;
+  const char* const kOp = consistency_op_name(kind);
   TORCH_CHECK(grad_loss.sizes() == at::IntArrayRef({G, 1, in.H, in.W}), kOp,
               "_backward: 'grad_loss' must have shape (G, 1, H, W), got ", grad_loss.sizes());
   TORCH_CHECK(selection.sizes() == at::IntArrayRef({G, 1, in.H, in.W}) && selection.scalar_type() == at::kInt, kOp,
@@ -219,31 +256,50 @@ at::Tensor consistency_scatter_bound(const ConsistencyInputs& in) {
 
 }  // namespace detail
 
-Outputs geometric_consistency(int64_t kind, const at::Tensor& target_depth, const OptTensor& target_normals,
-                              const at::Tensor& source_field, const at::Tensor& contexts, const at::Tensor& src_T_tgt,
-                              const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
-                              const at::Tensor& groups, const OptTensor& target_mask, const OptTensor& source_mask,
-                              double eps, bool deterministic) {
-  return call_forward(kind, target_depth, target_normals, source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc,
-                      groups, target_mask, source_mask, eps, deterministic);
+Outputs depth_consistency(const at::Tensor& target_depth, const at::Tensor& source_depth, const at::Tensor& contexts,
+                          const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv,
+                          const at::Tensor& mvrc, const at::Tensor& groups, const OptTensor& target_mask,
+                          const OptTensor& source_mask, double eps, bool deterministic) {
+  return call_forward(consistency::kDepth, target_depth, std::nullopt, source_depth, contexts, src_T_tgt, K_src,
+                      K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic);
+}
+
+Outputs normal_consistency(const at::Tensor& target_normals, const at::Tensor& target_depth,
+                           const at::Tensor& source_normals, const at::Tensor& contexts, const at::Tensor& src_T_tgt,
+                           const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
+                           const at::Tensor& groups, const OptTensor& target_mask, const OptTensor& source_mask,
+                           double eps, bool deterministic) {
+  return call_forward(consistency::kNormal, target_depth, target_normals, source_normals, contexts, src_T_tgt, K_src,
+                      K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic);
 }
 
 }  // namespace articu
 
+// Two schemas over one implementation (the kind picks the compared field).
 TORCH_LIBRARY_FRAGMENT(articu, m) {
   m.def(
-      "geometric_consistency(int kind, Tensor target_depth, Tensor? target_normals, Tensor source_field, "
+      "depth_consistency(Tensor target_depth, Tensor source_depth, Tensor contexts, Tensor src_T_tgt, Tensor K_src, "
+      "Tensor K_tgt_inv, Tensor mvrc, Tensor groups, Tensor? target_mask=None, Tensor? source_mask=None, "
+      "float eps=1e-3, bool deterministic=False) -> (Tensor loss, Tensor valid, Tensor selection)");
+  m.def(
+      "_depth_consistency_backward(Tensor grad_loss, Tensor selection, Tensor target_depth, Tensor source_depth, "
       "Tensor contexts, Tensor src_T_tgt, Tensor K_src, Tensor K_tgt_inv, Tensor mvrc, Tensor groups, "
-      "Tensor? target_mask=None, Tensor? source_mask=None, float eps=1e-3, bool deterministic=False) "
+      "Tensor? target_mask, Tensor? source_mask, float eps, bool deterministic, bool source_grad) "
+      "-> (Tensor grad_target_depth, Tensor grad_source_depth, Tensor grad_src_T_tgt)");
+  m.def(
+      "normal_consistency(Tensor target_normals, Tensor target_depth, Tensor source_normals, Tensor contexts, "
+      "Tensor src_T_tgt, Tensor K_src, Tensor K_tgt_inv, Tensor mvrc, Tensor groups, Tensor? target_mask=None, "
+      "Tensor? source_mask=None, float eps=1e-3, bool deterministic=False) "
       "-> (Tensor loss, Tensor valid, Tensor selection)");
   m.def(
-      "_geometric_consistency_backward(int kind, Tensor grad_loss, Tensor selection, Tensor target_depth, "
-      "Tensor? target_normals, Tensor source_field, Tensor contexts, Tensor src_T_tgt, Tensor K_src, "
-      "Tensor K_tgt_inv, Tensor mvrc, Tensor groups, Tensor? target_mask, Tensor? source_mask, float eps, "
-      "bool deterministic, bool normals_grad, bool source_grad) "
-      "-> (Tensor grad_target_depth, Tensor grad_target_normals, Tensor grad_source_field, Tensor grad_src_T_tgt)");
+      "_normal_consistency_backward(Tensor grad_loss, Tensor selection, Tensor target_normals, Tensor target_depth, "
+      "Tensor source_normals, Tensor contexts, Tensor src_T_tgt, Tensor K_src, Tensor K_tgt_inv, Tensor mvrc, "
+      "Tensor groups, Tensor? target_mask, Tensor? source_mask, float eps, bool deterministic, bool normals_grad, "
+      "bool source_grad) "
+      "-> (Tensor grad_target_normals, Tensor grad_target_depth, Tensor grad_source_normals, Tensor grad_src_T_tgt)");
 }
 
 TORCH_LIBRARY_IMPL(articu, Autograd, m) {
-  m.impl("geometric_consistency", &articu::geometric_consistency_autograd);
+  m.impl("depth_consistency", &articu::depth_consistency_autograd);
+  m.impl("normal_consistency", &articu::normal_consistency_autograd);
 }

@@ -2,6 +2,7 @@
 // checks, C++ API. CPU kernels in csrc/cpu/icp.cpp; no autograd (registration
 // is a calibration step whose result is used as data).
 #include "articu/icp.h"
+#include "articu/icp_host.h"
 #include "articu/ops.h"
 
 #include <ATen/core/dispatch/Dispatcher.h>

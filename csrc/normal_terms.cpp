@@ -1,6 +1,7 @@
 // articu::normal_terms: schema, argument checks, C++ autograd, C++ API.
 #include "articu/checks.h"
 #include "articu/normal_terms_host.h"
+#include "articu/ops.h"
 #include "articu/row_partials.h"
 
 #include <ATen/core/dispatch/Dispatcher.h>

@@ -1,17 +1,11 @@
-// articu::photometric_loss: schema, group plan, argument checks, C++ autograd, C++ API.
+// articu::photometric_loss: schema, argument checks, C++ autograd, C++ API.
 #include "articu/checks.h"
 #include "articu/ops.h"
-#include "articu/photometric_loss.h"
+#include "articu/photometric_host.h"
 
 #include <ATen/core/dispatch/Dispatcher.h>
-#include <ATen/ops/empty.h>
-#include <ATen/ops/from_blob.h>
-#include <ATen/ops/zeros.h>
 #include <torch/autograd.h>
 #include <torch/library.h>
-
-#include <algorithm>
-#include <vector>
 
 namespace articu {
 namespace {
@@ -130,11 +124,8 @@ PhotometricInputs photometric_inputs(const at::Tensor& target_images, const at::
   check_arg(kOp, "source_images", source_images, {M, 3, H, W}, "(M, 3, H, W) with H, W of 'target_images'",
             target_images, "target_images");
   PhotometricInputs in;
-  const auto plan = build_context_plan(kOp, contexts, mvrc, groups, N, M, target_images.device(),
-                                       /*allow_automask=*/true);
-  in.plan = plan.plan;
-  std::copy(plan.offsets, plan.offsets + photometric::kPlanArrays, in.plan_offsets);
-  const int64_t C = plan.C, R = plan.R, G = plan.G;
+  in.plan = build_context_plan(kOp, contexts, mvrc, groups, N, M, target_images.device(), /*allow_automask=*/true);
+  const int64_t C = in.plan.C, R = in.plan.R, G = in.plan.G;
   check_arg(kOp, "src_T_tgt", src_T_tgt, {C, 4, 4}, "(C, 4, 4), one per row of 'contexts'", target_images,
             "target_images");
   check_arg(kOp, "K_src", K_src, {C, 3, 3}, "(C, 3, 3), one per row of 'contexts'", target_images, "target_images");
@@ -184,16 +175,6 @@ PhotometricInputs photometric_backward_inputs(
   in.grad_loss = grad_loss.to(target_images.scalar_type()).contiguous();
   in.selection = selection.contiguous();
   return in;
-}
-
-at::Tensor pose_grad_from_partials(const at::Tensor& partials, int64_t C) {
-  auto grad = at::zeros({C, 4, 4}, partials.options());
-  grad.narrow(1, 0, 3).copy_(partials.sum(1).view({C, 3, 4}));
-  return grad;
-}
-
-photometric::Plan plan_view(const PhotometricInputs& in) {
-  return photometric::plan_from_buffer(in.plan.data_ptr<int>(), in.plan_offsets);
 }
 
 }  // namespace detail

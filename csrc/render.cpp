@@ -2,6 +2,7 @@
 // CPU kernels in csrc/cpu/render.cpp; no autograd (the renderer makes ground truth).
 #include "articu/ops.h"
 #include "articu/render.h"
+#include "articu/render_host.h"
 
 #include <ATen/core/dispatch/Dispatcher.h>
 #include <ATen/ops/isfinite.h>

@@ -2,6 +2,7 @@
 #include "articu/checks.h"
 #include "articu/ops.h"
 #include "articu/reproject.h"
+#include "articu/reproject_host.h"
 
 #include <ATen/core/dispatch/Dispatcher.h>
 #include <ATen/ops/empty.h>

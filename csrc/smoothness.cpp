@@ -1,5 +1,6 @@
 // articu::smoothness: schema, argument checks, C++ autograd, C++ API.
 #include "articu/checks.h"
+#include "articu/ops.h"
 #include "articu/smoothness_host.h"
 #include "articu/smoothness.h"
 

@@ -234,10 +234,6 @@ def test_bad_input_errors(kind):
     if kind == "normal":
         with pytest.raises(RuntimeError, match="argument 'target_normals' must have shape \\(N, 3, H, W\\)"):
             run(kind, articu_ops, {**args, "target_normals": args["target_normals"][:2]})
-    with pytest.raises(RuntimeError, match="'kind' must be 0 \\(depth\\) or 1 \\(normal\\)"):
-        torch.ops.articu.geometric_consistency(2, args["target_depth"], None, args[field], args["contexts"],
-                                               args["src_T_tgt"], args["K_src"], args["K_tgt_inv"], args["mvrc"],
-                                               args["groups"])
 
 
 # ---- determinism, opcheck, compile ---------------------------------------------------
@@ -276,9 +272,12 @@ def test_cuda_float_atomics_path_agrees(kind):
 def test_opcheck(device, kind):
     args = consistency_scene(kind, n_cams=3, H=6, W=8, device=device, mvrc=True)
     field = "source_depth" if kind == "depth" else "source_normals"
-    op_args = (0 if kind == "depth" else 1, args["target_depth"], args.get("target_normals"), args[field],
-               args["contexts"], args["src_T_tgt"], args["K_src"], args["K_tgt_inv"], args["mvrc"], args["groups"])
-    torch.library.opcheck(torch.ops.articu.geometric_consistency.default, op_args)
+    rows = (args["contexts"], args["src_T_tgt"], args["K_src"], args["K_tgt_inv"], args["mvrc"], args["groups"])
+    if kind == "depth":
+        torch.library.opcheck(torch.ops.articu.depth_consistency.default, (args["target_depth"], args[field], *rows))
+    else:
+        torch.library.opcheck(torch.ops.articu.normal_consistency.default,
+                              (args["target_normals"], args["target_depth"], args[field], *rows))
 
 
 def test_compile_fullgraph():

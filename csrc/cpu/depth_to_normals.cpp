@@ -1,6 +1,6 @@
 // CPU kernels of articu::depth_to_normals: at::parallel_for over image rows.
 #include "articu/depth_to_normals.h"
-#include "articu/ops.h"
+#include "articu/depth_to_normals_host.h"
 #include "articu/row_partials.h"
 #include "cpu/parallel_rows.h"
 

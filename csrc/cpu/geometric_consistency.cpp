@@ -1,10 +1,8 @@
-// CPU kernels of articu::geometric_consistency: pixels of a group (forward) or of a
-// target tile (backward) spread with at::parallel_for. The source field's scattered
-// gradient always accumulates in fixed point (int64) in buffers private to each
-// worker, summed at the end: deterministic for any thread count.
-#include "articu/consistency_host.h"
-#include "articu/geometric_consistency.h"
-#include "articu/ops.h"
+// CPU kernels of articu::depth_consistency and articu::normal_consistency: pixels of a
+// group (forward) or of a target tile (backward) spread with at::parallel_for. The source
+// field's scattered gradient always accumulates in fixed point (int64) in buffers private
+// to each worker, summed at the end: deterministic for any thread count.
+#include "articu/geometric_consistency_host.h"
 
 #include <ATen/Dispatch.h>
 #include <ATen/Parallel.h>
@@ -51,7 +49,7 @@ struct CpuPoseReduce {
 // group by group (one source image and one row's constants at a time), which
 // measured 5-20% faster than sampling every row per pixel (forward_target).
 template <typename scalar_t>
-ARTICU_CPU_FLATTEN void forward_groups(const cs::Data<scalar_t>& data, const ph::Plan& plan, int64_t pixels,
+ARTICU_CPU_FLATTEN void forward_groups(const cs::Data<scalar_t>& data, const context::Plan& plan, int64_t pixels,
                                       int64_t begin, int64_t end, scalar_t* loss, bool* valid, int* selection) {
   for (int64_t task = begin; task < end; ++task)
     cs::forward_pixel<scalar_t, scalar_t>(data, plan, static_cast<int>(task / pixels), task % pixels, loss, valid,
@@ -62,7 +60,7 @@ ARTICU_CPU_FLATTEN void forward_groups(const cs::Data<scalar_t>& data, const ph:
 struct TargetRows {
   std::vector<int> offsets, rows, slot;
   int most = 0;  // rows of the busiest target
-  TargetRows(const ph::Plan& plan, int64_t N, int64_t C) : offsets(N + 1, 0), slot(C) {
+  TargetRows(const context::Plan& plan, int64_t N, int64_t C) : offsets(N + 1, 0), slot(C) {
     for (int64_t k = 0; k < C; ++k) ++offsets[plan.ctx_target[k] + 1];
     for (int64_t n = 0; n < N; ++n) {
       most = std::max(most, offsets[n + 1]);
@@ -84,7 +82,7 @@ struct TargetRows {
 // instead of 152 in the paper's PNC set, ~2x the time), then each group reduces its
 // candidates exactly as cs::forward_pixel does.
 template <typename scalar_t>
-ARTICU_CPU_FLATTEN void forward_target(const cs::Data<scalar_t>& d, const ph::Plan& plan, const TargetRows& tr, int n,
+ARTICU_CPU_FLATTEN void forward_target(const cs::Data<scalar_t>& d, const context::Plan& plan, const TargetRows& tr, int n,
                                        int64_t begin, int64_t end, cs::Value<scalar_t>* values, scalar_t* loss,
                                        bool* valid, int* selection) {
   const int first_row = tr.offsets[n], rows = tr.offsets[n + 1] - first_row;
@@ -135,7 +133,7 @@ struct FixedPointScatter {
 // Without MVRC rows: the shared backward tile (cs::backward_tile), member by member
 // over the tile's pixels.
 template <typename scalar_t, typename Scatter>
-ARTICU_CPU_FLATTEN void backward_members(const Scatter& scatter, const cs::Data<scalar_t>& data, const ph::Plan& plan,
+ARTICU_CPU_FLATTEN void backward_members(const Scatter& scatter, const cs::Data<scalar_t>& data, const context::Plan& plan,
                                          int n, int64_t p0, int64_t count, int tile, int num_tiles,
                                          const scalar_t* grad_loss, const int* selection, scalar_t* depth_tile,
                                          scalar_t* field_tile, scalar_t* grad_depth, scalar_t* grad_normals,
@@ -164,7 +162,7 @@ struct BackwardScratch {
 // pose_partials[(k * num_tiles + tile) * 12] (fixed order: deterministic, and the
 // same for every thread count); the source field receives scatter(index, value).
 template <typename scalar_t, typename Scatter>
-ARTICU_CPU_FLATTEN void backward_pixels(const Scatter& scatter, const cs::Data<scalar_t>& d, const ph::Plan& plan,
+ARTICU_CPU_FLATTEN void backward_pixels(const Scatter& scatter, const cs::Data<scalar_t>& d, const context::Plan& plan,
                                       const TargetRows& tr, int n, int64_t p0, int64_t count, int tile, int num_tiles,
                                       const scalar_t* grad_loss, const int* selection, BackwardScratch<scalar_t>& sc,
                                       scalar_t* grad_depth, scalar_t* grad_normals, scalar_t* pose_partials) {
@@ -240,7 +238,7 @@ ARTICU_CPU_FLATTEN void backward_pixels(const Scatter& scatter, const cs::Data<s
   }
 }
 
-std::tuple<at::Tensor, at::Tensor, at::Tensor> geometric_consistency_cpu(
+std::tuple<at::Tensor, at::Tensor, at::Tensor> consistency_cpu(
     int64_t kind, const at::Tensor& target_depth, const std::optional<at::Tensor>& target_normals,
     const at::Tensor& source_field, const at::Tensor& contexts, const at::Tensor& src_T_tgt, const at::Tensor& K_src,
     const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups,
@@ -278,7 +276,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> geometric_consistency_cpu(
   return {loss, valid, selection};
 }
 
-std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> geometric_consistency_backward_cpu(
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> consistency_backward_cpu(
     int64_t kind, const at::Tensor& grad_loss, const at::Tensor& selection, const at::Tensor& target_depth,
     const std::optional<at::Tensor>& target_normals, const at::Tensor& source_field, const at::Tensor& contexts,
     const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
@@ -340,6 +338,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> geometric_consistency
 }  // namespace articu
 
 TORCH_LIBRARY_IMPL(articu, CPU, m) {
-  m.impl("geometric_consistency", &articu::geometric_consistency_cpu);
-  m.impl("_geometric_consistency_backward", &articu::geometric_consistency_backward_cpu);
+  using Schemas = articu::detail::ConsistencySchemas<&articu::consistency_cpu, &articu::consistency_backward_cpu>;
+  m.impl("depth_consistency", &Schemas::depth);
+  m.impl("_depth_consistency_backward", &Schemas::depth_backward);
+  m.impl("normal_consistency", &Schemas::normal);
+  m.impl("_normal_consistency_backward", &Schemas::normal_backward);
 }

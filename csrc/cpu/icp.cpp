@@ -3,6 +3,7 @@
 // of points. Block partial sums are merged in block order, so the result does
 // not depend on the thread count.
 #include "articu/icp.h"
+#include "articu/icp_host.h"
 #include "articu/ops.h"
 
 #include <ATen/Parallel.h>

@@ -1,8 +1,6 @@
 // CPU kernels of articu::photometric_loss: the shared tile engine run by one
 // thread per tile, tiles spread with at::parallel_for.
-#include "articu/ops.h"
 #include "articu/photometric_host.h"
-#include "articu/photometric_loss.h"
 
 #include <ATen/Dispatch.h>
 #include <ATen/Parallel.h>
@@ -56,7 +54,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> photometric_loss_cpu(
   auto valid = at::empty({in.G, 1, in.H, in.W}, in.target_images.options().dtype(at::kBool));
   auto selection = at::empty({in.G, 1, in.H, in.W}, in.target_images.options().dtype(at::kInt));
   if (loss.numel() == 0) return {loss, valid, selection};
-  const auto plan = detail::plan_view(in);
+  const auto plan = detail::plan_view(in.plan);
   const int64_t tiles = num_tiles(in.H, in.W);
   AT_DISPATCH_FLOATING_TYPES(in.target_images.scalar_type(), "photometric_loss_cpu", [&] {
     const auto data = detail::photometric_data<scalar_t>(in);
@@ -86,7 +84,7 @@ std::tuple<at::Tensor, at::Tensor> photometric_loss_backward_cpu(
   const int64_t tiles = num_tiles(in.H, in.W);
   auto partials = at::zeros({in.C, tiles, ph::kPoseGrads}, in.target_images.options());
   if (in.N * in.H * in.W > 0 && in.C > 0) {
-    const auto plan = detail::plan_view(in);
+    const auto plan = detail::plan_view(in.plan);
     AT_DISPATCH_FLOATING_TYPES(in.target_images.scalar_type(), "photometric_loss_backward_cpu", [&] {
       const auto data = detail::photometric_data<scalar_t>(in);
       const scalar_t* g = in.grad_loss.data_ptr<scalar_t>();

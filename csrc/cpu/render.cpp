@@ -3,6 +3,7 @@
 // is independent, so the result does not depend on the thread count.
 #include "articu/ops.h"
 #include "articu/render.h"
+#include "articu/render_host.h"
 
 #include <ATen/Parallel.h>
 #include <ATen/ops/empty.h>

@@ -1,6 +1,6 @@
 // CPU kernels of articu::reproject: at::parallel_for over image rows.
-#include "articu/ops.h"
 #include "articu/reproject.h"
+#include "articu/reproject_host.h"
 #include "articu/row_partials.h"
 #include "cpu/parallel_rows.h"
 

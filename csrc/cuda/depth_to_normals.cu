@@ -1,6 +1,6 @@
 // CUDA kernels of articu::depth_to_normals.
 #include "articu/depth_to_normals.h"
-#include "articu/ops.h"
+#include "articu/depth_to_normals_host.h"
 #include "articu/row_partials.h"
 #include "cuda/launch.cuh"
 

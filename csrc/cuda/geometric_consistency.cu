@@ -1,13 +1,11 @@
-// CUDA kernels of articu::geometric_consistency. Forward: one thread per (group,
-// pixel). Backward: one block per (target, tile of kThreads pixels), one thread per
-// pixel; pose gradients summed per block in a fixed order. The source field's
-// scattered gradient goes through float atomics (the default: the fixed-point path
-// measured 31-47% slower on an H100, over the 20% the issue allows for a default) or,
-// with deterministic=True or torch.use_deterministic_algorithms(True), int64
-// fixed-point atomics (bitwise reproducible).
-#include "articu/consistency_host.h"
-#include "articu/geometric_consistency.h"
-#include "articu/ops.h"
+// CUDA kernels of articu::depth_consistency and articu::normal_consistency. Forward:
+// one thread per (group, pixel). Backward: one block per (target, tile of kThreads
+// pixels), one thread per pixel; pose gradients summed per block in a fixed order. The
+// source field's scattered gradient goes through float atomics (the default: the
+// fixed-point path measured 31-47% slower on an H100) or, with deterministic=True or
+// torch.use_deterministic_algorithms(True), int64 fixed-point atomics (bitwise
+// reproducible).
+#include "articu/geometric_consistency_host.h"
 #include "cuda/launch.cuh"
 
 #include <ATen/Context.h>
@@ -56,7 +54,7 @@ struct FloatScatter {
 };
 
 template <typename scalar_t>
-__global__ void __launch_bounds__(cuda::kThreads) consistency_forward_kernel(cs::Data<scalar_t> d, ph::Plan plan,
+__global__ void __launch_bounds__(cuda::kThreads) consistency_forward_kernel(cs::Data<scalar_t> d, context::Plan plan,
                                                                              scalar_t* loss, bool* valid,
                                                                              int* selection) {
   const long pixels = static_cast<long>(d.H) * d.W;
@@ -67,7 +65,7 @@ __global__ void __launch_bounds__(cuda::kThreads) consistency_forward_kernel(cs:
 
 template <typename scalar_t, typename Scatter>
 __global__ void __launch_bounds__(cuda::kThreads) consistency_backward_kernel(
-    cs::Data<scalar_t> d, ph::Plan plan, int num_tiles, const scalar_t* grad_loss, const int* selection,
+    cs::Data<scalar_t> d, context::Plan plan, int num_tiles, const scalar_t* grad_loss, const int* selection,
     Scatter scatter, scalar_t* grad_depth, scalar_t* grad_normals, scalar_t* pose_partials) {
   __shared__ scalar_t depth_tile[cuda::kThreads], field_tile[3 * cuda::kThreads];
   const long pixels = static_cast<long>(d.H) * d.W, p0 = static_cast<long>(blockIdx.x) * cuda::kThreads;
@@ -77,7 +75,7 @@ __global__ void __launch_bounds__(cuda::kThreads) consistency_backward_kernel(
                                         grad_depth, grad_normals, pose_partials);
 }
 
-std::tuple<at::Tensor, at::Tensor, at::Tensor> geometric_consistency_cuda(
+std::tuple<at::Tensor, at::Tensor, at::Tensor> consistency_cuda(
     int64_t kind, const at::Tensor& target_depth, const std::optional<at::Tensor>& target_normals,
     const at::Tensor& source_field, const at::Tensor& contexts, const at::Tensor& src_T_tgt, const at::Tensor& K_src,
     const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups,
@@ -88,7 +86,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> geometric_consistency_cuda(
                                              K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask, eps);
   auto [loss, valid, selection] = detail::empty_consistency_outputs(in);
   if (loss.numel() == 0) return {loss, valid, selection};
-  TORCH_CHECK(in.plan.G <= 65535, "articu::geometric_consistency: at most 65535 groups per call on CUDA, got ",
+  TORCH_CHECK(in.plan.G <= 65535, detail::consistency_op_name(kind), ": at most 65535 groups per call on CUDA, got ",
               in.plan.G);
   const auto plan = detail::plan_view(in.plan);
   const unsigned int blocks = std::min<int64_t>((in.H * in.W + cuda::kThreads - 1) / cuda::kThreads, 65535);
@@ -102,7 +100,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> geometric_consistency_cuda(
   return {loss, valid, selection};
 }
 
-std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> geometric_consistency_backward_cuda(
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> consistency_backward_cuda(
     int64_t kind, const at::Tensor& grad_loss, const at::Tensor& selection, const at::Tensor& target_depth,
     const std::optional<at::Tensor>& target_normals, const at::Tensor& source_field, const at::Tensor& contexts,
     const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
@@ -114,14 +112,14 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> geometric_consistency
                                                       groups, target_mask, source_mask, eps);
   const bool fixed_point = deterministic || at::globalContext().deterministicAlgorithms();
   if (source_grad && !fixed_point)
-    at::globalContext().alertNotDeterministic("articu::geometric_consistency backward with deterministic=False");
+    at::globalContext().alertNotDeterministic(kind == cs::kNormal ? "articu::normal_consistency backward with deterministic=False" : "articu::depth_consistency backward with deterministic=False");
   const int64_t pixels = in.H * in.W;
   const int tiles = static_cast<int>((pixels + cuda::kThreads - 1) / cuda::kThreads);
   detail::ConsistencyGrads grads(in, tiles, normals_grad, source_grad, fixed_point);
   const auto scale = fixed_point ? detail::fixed_point_scale(detail::consistency_scatter_bound(in))
                                  : at::ones({}, in.target_depth.options().dtype(at::kDouble));
   if (in.N * pixels > 0 && in.plan.C > 0) {
-    TORCH_CHECK(in.N <= 65535, "articu::geometric_consistency: at most 65535 targets per call on CUDA, got ", in.N);
+    TORCH_CHECK(in.N <= 65535, detail::consistency_op_name(kind), ": at most 65535 targets per call on CUDA, got ", in.N);
     const auto plan = detail::plan_view(in.plan);
     auto stream = at::cuda::getCurrentCUDAStream();
     AT_DISPATCH_FLOATING_TYPES(in.target_depth.scalar_type(), "geometric_consistency_backward_cuda", [&] {
@@ -151,6 +149,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> geometric_consistency
 }  // namespace articu
 
 TORCH_LIBRARY_IMPL(articu, CUDA, m) {
-  m.impl("geometric_consistency", &articu::geometric_consistency_cuda);
-  m.impl("_geometric_consistency_backward", &articu::geometric_consistency_backward_cuda);
+  using Schemas = articu::detail::ConsistencySchemas<&articu::consistency_cuda, &articu::consistency_backward_cuda>;
+  m.impl("depth_consistency", &Schemas::depth);
+  m.impl("_depth_consistency_backward", &Schemas::depth_backward);
+  m.impl("normal_consistency", &Schemas::normal);
+  m.impl("_normal_consistency_backward", &Schemas::normal_backward);
 }

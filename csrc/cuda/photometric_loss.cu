@@ -1,9 +1,7 @@
 // CUDA kernels of articu::photometric_loss: the shared tile engine run by the
 // threads of a block, one block per (group or target, tile), stage buffers in
 // shared memory.
-#include "articu/ops.h"
 #include "articu/photometric_host.h"
-#include "articu/photometric_loss.h"
 #include "cuda/launch.cuh"
 
 #include <ATen/Dispatch.h>
@@ -43,7 +41,7 @@ __device__ ph::Tile tile_of(int tile_id, int tiles_x, int H, int W) {
 }
 
 template <typename scalar_t>
-__global__ void __launch_bounds__(cuda::kThreads) photometric_forward_kernel(ph::Data<scalar_t> d, ph::Plan plan,
+__global__ void __launch_bounds__(cuda::kThreads) photometric_forward_kernel(ph::Data<scalar_t> d, context::Plan plan,
                                                                              int tiles_x, scalar_t* loss, bool* valid,
                                                                              int* selection) {
   extern __shared__ __align__(16) unsigned char smem[];
@@ -53,7 +51,7 @@ __global__ void __launch_bounds__(cuda::kThreads) photometric_forward_kernel(ph:
 
 template <typename scalar_t>
 __global__ void __launch_bounds__(cuda::kThreads) photometric_backward_kernel(
-    ph::Data<scalar_t> d, ph::Plan plan, int tiles_x, int num_tiles, const scalar_t* grad_loss, const int* selection,
+    ph::Data<scalar_t> d, context::Plan plan, int tiles_x, int num_tiles, const scalar_t* grad_loss, const int* selection,
     scalar_t* grad_depth, scalar_t* pose_partials) {
   extern __shared__ __align__(16) unsigned char smem[];
   auto* tile_grad = reinterpret_cast<scalar_t*>(smem + ph::backward_scratch_bytes<scalar_t>(kTileH, kTileW));
@@ -84,7 +82,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> photometric_loss_cuda(
   TORCH_CHECK(in.G <= 65535, "articu::photometric_loss: at most 65535 groups per call on CUDA, got ", in.G);
   const int tiles_x = static_cast<int>((in.W + kTileW - 1) / kTileW);
   const int tiles = tiles_x * static_cast<int>((in.H + kTileH - 1) / kTileH);
-  const auto plan = detail::plan_view(in);
+  const auto plan = detail::plan_view(in.plan);
   auto stream = at::cuda::getCurrentCUDAStream();
   AT_DISPATCH_FLOATING_TYPES(in.target_images.scalar_type(), "photometric_loss_cuda", [&] {
     const size_t bytes = ph::forward_scratch_bytes<scalar_t>(kTileH, kTileW);
@@ -113,7 +111,7 @@ std::tuple<at::Tensor, at::Tensor> photometric_loss_backward_cuda(
   auto partials = at::zeros({in.C, tiles, ph::kPoseGrads}, in.target_images.options());
   if (in.N * in.H * in.W > 0 && in.C > 0) {
     TORCH_CHECK(in.N <= 65535, "articu::photometric_loss: at most 65535 targets per call on CUDA, got ", in.N);
-    const auto plan = detail::plan_view(in);
+    const auto plan = detail::plan_view(in.plan);
     auto stream = at::cuda::getCurrentCUDAStream();
     AT_DISPATCH_FLOATING_TYPES(in.target_images.scalar_type(), "photometric_loss_backward_cuda", [&] {
       const size_t bytes = ph::backward_scratch_bytes<scalar_t>(kTileH, kTileW) + kTileH * kTileW * sizeof(scalar_t);

@@ -1,6 +1,6 @@
 // CUDA kernels of articu::reproject.
-#include "articu/ops.h"
 #include "articu/reproject.h"
+#include "articu/reproject_host.h"
 #include "articu/row_partials.h"
 #include "cuda/launch.cuh"
 

@@ -1,14 +1,17 @@
-// articu::geometric_consistency from C++ (dispatcher API and C++ autograd): SDC of a
+// articu::depth_consistency and articu::normal_consistency from C++ (dispatcher API and
+// C++ autograd): SDC of a
 // plane fronto-parallel to the target is zero with the true depths and pose and its
 // gradients match central differences of the op itself; SNC of an oblique plane is
 // zero with the true rotation and positive with a wrong one.
 #include "test_util.h"
 
+#include <articu/geometric_consistency_host.h>
 #include <articu/ops.h>
 
 #include <torch/autograd.h>
 
 #include <cmath>
+#include <string>
 
 namespace {
 
@@ -62,15 +65,16 @@ TEST_P(GeometricConsistency, DepthConsistencyOfAPlaneIsZeroAndItsGradientsMatchD
   auto d_tgt = s.d_tgt.to(o).requires_grad_(), d_src = s.d_src.to(o), T = s.T.to(o).requires_grad_();
   const auto K = s.K.to(o), K_inv = at::linalg_inv(s.K).to(o), ctx = s.contexts.to(dev()), grp = s.groups.to(dev());
   auto [loss, valid, sel] =
-      articu::geometric_consistency(0, d_tgt, std::nullopt, d_src, ctx, T, K, K_inv, s.mvrc.to(dev()), grp);
+      articu::depth_consistency(d_tgt, d_src, ctx, T, K, K_inv, s.mvrc.to(dev()), grp);
   ASSERT_GT(valid.sum().item<int64_t>(), H * W / 4);
   EXPECT_LT(loss.abs().max().item<double>(), 1e-9);
   // Away from the optimum (|.| is not differentiable at 0): a scaled target depth.
   const auto weights = at::rand({1, 1, H, W}, o);
   auto scaled = (s.d_tgt * 1.1).to(o).contiguous().requires_grad_();
   auto total = [&](const at::Tensor& depth, const at::Tensor& pose) {
-    return (std::get<0>(articu::geometric_consistency(0, depth, std::nullopt, d_src, ctx, pose, K, K_inv,
-                                                      s.mvrc.to(dev()), grp)) * weights).sum();
+    return (std::get<0>(articu::depth_consistency(depth, d_src, ctx, pose, K, K_inv, s.mvrc.to(dev()), grp)) *
+            weights)
+        .sum();
   };
   const auto grads = torch::autograd::grad({total(scaled, T)}, {scaled, T});
   auto depth_probe = scaled.detach().clone(), pose_probe = T.detach().clone();
@@ -91,8 +95,8 @@ TEST_P(GeometricConsistency, NormalConsistencyOfAPlaneIsZeroWithTheTrueRotationO
   const auto K = s.K.to(o), K_inv = at::linalg_inv(s.K).to(o);
   const auto n_tgt = articu::depth_to_normals(s.d_tgt.to(o), K_inv), n_src = articu::depth_to_normals(s.d_src.to(o), K_inv);
   auto run = [&](const at::Tensor& T) {
-    return articu::geometric_consistency(1, s.d_tgt.to(o), n_tgt, n_src, s.contexts.to(dev()), T, K, K_inv,
-                                         s.mvrc.to(dev()), s.groups.to(dev()));
+    return articu::normal_consistency(n_tgt, s.d_tgt.to(o), n_src, s.contexts.to(dev()), T, K, K_inv,
+                                      s.mvrc.to(dev()), s.groups.to(dev()));
   };
   auto [loss, valid, sel] = run(s.T.to(o));
   ASSERT_GT(valid.sum().item<int64_t>(), H * W / 4);
@@ -101,6 +105,20 @@ TEST_P(GeometricConsistency, NormalConsistencyOfAPlaneIsZeroWithTheTrueRotationO
   const auto wrong = articu_test::pose(w, zero).matmul(s.T).to(o);
   auto [loss2, valid2, sel2] = run(wrong);
   EXPECT_GT((loss2.sum() / valid2.sum().clamp_min(1)).item<double>(), 1e-3);
+}
+
+// Both schemas share one implementation, which checks the kind it is given.
+TEST(ConsistencyKind, TheSharedImplementationRejectsAnUnknownKind) {
+  const double n[3] = {0, 0, 1};
+  const auto s = two_views(n, 6.0);
+  const auto K_inv = at::linalg_inv(s.K);
+  try {
+    articu::detail::consistency_inputs(2, s.d_tgt, std::nullopt, s.d_src, s.contexts, s.T, s.K, K_inv, s.mvrc,
+                                       s.groups, std::nullopt, std::nullopt, 1e-3);
+    FAIL() << "kind 2 was accepted";
+  } catch (const c10::Error& e) {
+    EXPECT_NE(std::string(e.what()).find("'kind' must be 0 (depth) or 1 (normal)"), std::string::npos) << e.what();
+  }
 }
 
 INSTANTIATE_TEST_SUITE_P(Devices, GeometricConsistency, testing::ValuesIn(articu_test::devices()),

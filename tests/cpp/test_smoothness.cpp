@@ -2,8 +2,7 @@
 // the C++ API and the gradients of the C++ autograd against central differences.
 #include "test_util.h"
 
-#include <articu/normal_terms_host.h>
-#include <articu/smoothness_host.h>
+#include <articu/ops.h>
 
 #include <cmath>
 

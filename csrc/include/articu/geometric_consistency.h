@@ -1,6 +1,6 @@
 // articu::geometric_consistency: per-pixel maths of the depth (SDC) and normal
 // (SNC / PNC) consistency of context rows, shared by the CPU and CUDA backends.
-// The rows, groups and MVRC pairs are the photometric op's (photometric::Plan).
+// The rows, groups and MVRC pairs are those of every context op (context::Plan).
 //
 // Each candidate compares a value sampled from the source at p' with the target's
 // value at p (or, for an MVRC row, two sampled values):
@@ -16,6 +16,7 @@
 #pragma once
 
 #include "articu/context.h"
+#include "articu/context_plan.h"
 #include "articu/geometry.h"
 #include "articu/photometric_loss.h"
 #include "articu/reproject.h"
@@ -23,7 +24,6 @@
 namespace articu {
 namespace consistency {
 
-using photometric::Plan;
 using photometric::kMin;
 using photometric::kPoseGrads;
 
@@ -110,7 +110,7 @@ struct Sample {
 
 // Samples context k's source value at target pixel (x, y).
 template <typename scalar_t, typename acc_t>
-ARTICU_HD void sample_context(const Data<scalar_t>& d, const Plan& plan, int k, int x, int y, Sample<acc_t>& s) {
+ARTICU_HD void sample_context(const Data<scalar_t>& d, const context::Plan& plan, int k, int x, int y, Sample<acc_t>& s) {
   const int src = plan.ctx_source[k];
   context::project<acc_t>(d, k, plan.ctx_target[k], src, x, y, s.p);
   s.value.valid = s.p.valid;
@@ -188,7 +188,7 @@ ARTICU_HD void pair_error_vjp(int kind, const Vec3<acc_t>& a, const Vec3<acc_t>&
 // dL/dD_t (returned, through p'), dL/dT_k (pose_grad, top 3x4) and the source
 // field (scatter(index, value)).
 template <typename scalar_t, typename acc_t, typename Scatter>
-ARTICU_HD acc_t sample_backward(const Data<scalar_t>& d, const Plan& plan, int k, int x, int y, const Sample<acc_t>& s,
+ARTICU_HD acc_t sample_backward(const Data<scalar_t>& d, const context::Plan& plan, int k, int x, int y, const Sample<acc_t>& s,
                                 Vec3<acc_t> g, acc_t pose_grad[kPoseGrads], const Scatter& scatter) {
   if (g.x == acc_t(0) && g.y == acc_t(0) && g.z == acc_t(0)) return acc_t(0);
   if (!s.value.valid) return acc_t(0);
@@ -258,7 +258,7 @@ ARTICU_HD acc_t sample_backward(const Data<scalar_t>& d, const Plan& plan, int k
 
 // Candidate `member` of a group at (x, y): its error and validity.
 template <typename scalar_t, typename acc_t>
-ARTICU_HD bool candidate_error(const Data<scalar_t>& d, const Plan& plan, int member, int n, int x, int y,
+ARTICU_HD bool candidate_error(const Data<scalar_t>& d, const context::Plan& plan, int member, int n, int x, int y,
                                acc_t& error) {
   Sample<acc_t> a;
   Value<acc_t> b;
@@ -310,7 +310,7 @@ struct GroupReduction {
 
 // Forward of group g at pixel index i (y * W + x).
 template <typename scalar_t, typename acc_t>
-ARTICU_HD void forward_pixel(const Data<scalar_t>& d, const Plan& plan, int g, long i, scalar_t* loss, bool* valid,
+ARTICU_HD void forward_pixel(const Data<scalar_t>& d, const context::Plan& plan, int g, long i, scalar_t* loss, bool* valid,
                              int* selection) {
   const int x = static_cast<int>(i % d.W), y = static_cast<int>(i / d.W);
   const int n = plan.group_target[g], first = plan.group_offsets[g], last = plan.group_offsets[g + 1];
@@ -330,7 +330,7 @@ ARTICU_HD void forward_pixel(const Data<scalar_t>& d, const Plan& plan, int g, l
 ARTICU_EXEC_TEMPLATE
 template <typename scalar_t, typename acc_t, typename Exec, typename ReducePose, typename Scatter>
 ARTICU_HD void backward_tile(const Exec& ex, const ReducePose& reduce_pose, const Scatter& scatter,
-                             const Data<scalar_t>& d, const Plan& plan, int n, long p0, int count, int tile,
+                             const Data<scalar_t>& d, const context::Plan& plan, int n, long p0, int count, int tile,
                              int num_tiles, const scalar_t* grad_loss, const int* selection, acc_t* grad_depth_tile,
                              acc_t* grad_field_tile, scalar_t* grad_depth, scalar_t* grad_field,
                              acc_t* pose_partials) {

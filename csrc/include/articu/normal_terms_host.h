@@ -1,4 +1,4 @@
-// Host side of articu::normal_terms: its C++ API and the checked inputs shared by both backends.
+// Host side of articu::normal_terms: the checked inputs shared by both backends.
 #pragma once
 
 #include <ATen/core/Tensor.h>
@@ -9,16 +9,6 @@
 namespace articu {
 
 class RowPartials;
-
-// Target-view normal consistency 1 - |a . b| (normals_prior given) and camera height
-// loss |h - h_gt| on the ground (depth, K_inv, ground, h_gt given), per pixel in one pass:
-// (nc, nc_valid, ch, ch_valid), each (N,1,H,W) or (0,) when its term is off. See
-// articu_ops.normal_terms.
-std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> normal_terms(
-    const at::Tensor& normals_est, const std::optional<at::Tensor>& normals_prior = std::nullopt,
-    const std::optional<at::Tensor>& nc_mask = std::nullopt, const std::optional<at::Tensor>& depth = std::nullopt,
-    const std::optional<at::Tensor>& K_inv = std::nullopt, const std::optional<at::Tensor>& ground = std::nullopt,
-    const std::optional<at::Tensor>& h_gt = std::nullopt);
 
 // dL/dK^-1 (9) and dL/dh_gt (1) per image row.
 constexpr int kNormalTermsParamGrads = 10;

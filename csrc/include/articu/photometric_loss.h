@@ -14,6 +14,7 @@
 #pragma once
 
 #include "articu/context.h"
+#include "articu/context_plan.h"
 #include "articu/geometry.h"
 #include "articu/reproject.h"
 
@@ -36,23 +37,6 @@ constexpr double kAutomaskOffset = 1e-5;
 
 enum Reduce : int { kMin = 0, kMean = 1 };
 enum Padding : int { kZeros = 0, kBorder = 1 };
-
-// The group plan: CSR lists built on the host (see csrc/photometric_loss.cpp).
-// A member m >= 0 is context m; m < 0 is MVRC row -(m + 1).
-struct Plan {
-  const int* group_offsets;   // (G + 1)
-  const int* group_members;   // rows of each group, in order
-  const int* group_target;    // (G)
-  const int* group_reduce;    // (G) Reduce
-  const int* group_automask;  // (G) 0/1, min groups only
-  const int* group_padding;   // (G) Padding
-  const int* target_offsets;  // (N + 1) groups of each target
-  const int* target_groups;
-  const int* ctx_target;      // (C)
-  const int* ctx_source;      // (C)
-  const int* mvrc_a;          // (R)
-  const int* mvrc_b;          // (R)
-};
 
 // Image tensors and per-context geometry, all contiguous.
 template <typename scalar_t>
@@ -218,7 +202,7 @@ struct PixelSample {
 // Warp of context k evaluated at target pixel (x, y): colour (if `a`), validity
 // and the projection.
 template <typename scalar_t, typename acc_t>
-ARTICU_HD void warp_context(const Data<scalar_t>& d, const Plan& plan, int k, int padding, int x, int y, acc_t a[3],
+ARTICU_HD void warp_context(const Data<scalar_t>& d, const context::Plan& plan, int k, int padding, int x, int y, acc_t a[3],
                             bool& valid, context::Projection<acc_t>* projection = nullptr) {
   context::Projection<acc_t> p;
   context::project<acc_t>(d, k, plan.ctx_target[k], plan.ctx_source[k], x, y, p);
@@ -237,7 +221,7 @@ ARTICU_HD void target_colour(const Data<scalar_t>& d, int n, int x, int y, acc_t
 // The candidate of group member m at image pixel (x, y). With `identity`, the
 // unwarped source of context m instead (the auto-mask's competitor).
 template <typename scalar_t, typename acc_t>
-ARTICU_HD PixelSample<acc_t> sample_member(const Data<scalar_t>& d, const Plan& plan, int member, int padding,
+ARTICU_HD PixelSample<acc_t> sample_member(const Data<scalar_t>& d, const context::Plan& plan, int member, int padding,
                                            bool identity, int x, int y) {
   PixelSample<acc_t> s;
   if (member >= 0) {
@@ -264,7 +248,7 @@ ARTICU_HD PixelSample<acc_t> sample_member(const Data<scalar_t>& d, const Plan& 
 // entry holds the value at the reflected image pixel (see Tile).
 ARTICU_EXEC_TEMPLATE
 template <typename scalar_t, typename acc_t, typename Exec>
-ARTICU_HD void fill_region(const Exec& ex, const Data<scalar_t>& d, const Plan& plan, const Tile& tile, int halo,
+ARTICU_HD void fill_region(const Exec& ex, const Data<scalar_t>& d, const context::Plan& plan, const Tile& tile, int halo,
                            int member, int padding, bool identity, PixelSample<acc_t>* region) {
   ex.for_each(tile.size(halo), [&](int i) {
     int y, x;
@@ -324,7 +308,7 @@ ARTICU_HD long forward_scratch_bytes(int TH, int TW) {
 // (-1 where invalid), for mean groups the number of valid candidates.
 ARTICU_EXEC_TEMPLATE
 template <typename scalar_t, typename acc_t, typename Exec>
-ARTICU_HD void forward_tile(const Exec& ex, const Data<scalar_t>& d, const Plan& plan, int g, Tile tile,
+ARTICU_HD void forward_tile(const Exec& ex, const Data<scalar_t>& d, const context::Plan& plan, int g, Tile tile,
                             void* scratch, scalar_t* loss, bool* valid_out, int* selection) {
   PixelSample<acc_t>* region = static_cast<PixelSample<acc_t>*>(scratch);
   Reduction<acc_t>* state = reinterpret_cast<Reduction<acc_t>*>(region + tile.size(1));
@@ -403,7 +387,7 @@ constexpr int kPoseGrads = 12;
 
 // Chains dL/d(warped colour of context k at (x, y)) into dL/dD and dL/dT_k.
 template <typename scalar_t, typename acc_t>
-ARTICU_HD acc_t warp_backward(const Data<scalar_t>& d, const Plan& plan, int k, int padding, int x, int y,
+ARTICU_HD acc_t warp_backward(const Data<scalar_t>& d, const context::Plan& plan, int k, int padding, int x, int y,
                               const acc_t grad_colour[3], acc_t pose_grad[kPoseGrads]) {
   if (grad_colour[0] == acc_t(0) && grad_colour[1] == acc_t(0) && grad_colour[2] == acc_t(0)) return acc_t(0);
   bool valid;
@@ -426,7 +410,7 @@ ARTICU_HD acc_t warp_backward(const Data<scalar_t>& d, const Plan& plan, int k, 
 // `reduce_pose(acc, out)` adds a per-thread accumulator into out over the executor.
 ARTICU_EXEC_TEMPLATE
 template <typename scalar_t, typename acc_t, typename Exec, typename ReducePose>
-ARTICU_HD void backward_tile(const Exec& ex, const ReducePose& reduce_pose, const Data<scalar_t>& d, const Plan& plan,
+ARTICU_HD void backward_tile(const Exec& ex, const ReducePose& reduce_pose, const Data<scalar_t>& d, const context::Plan& plan,
                              int n, Tile tile, int tile_id, int num_tiles, void* scratch, const scalar_t* grad_loss,
                              const int* selection, acc_t* grad_depth_tile, scalar_t* grad_depth,
                              acc_t* pose_partials) {
@@ -528,22 +512,6 @@ ARTICU_HD void backward_tile(const Exec& ex, const ReducePose& reduce_pose, cons
     if (y < H && x < W) grad_depth[static_cast<long>(n) * H * W + static_cast<long>(y) * W + x] =
         static_cast<scalar_t>(grad_depth_tile[i]);
   });
-}
-
-}  // namespace photometric
-}  // namespace articu
-
-namespace articu {
-namespace photometric {
-
-// Layout of the int32 plan buffer built by the host: offsets of the arrays of
-// Plan, in its field order.
-constexpr int kPlanArrays = 12;
-
-ARTICU_HD Plan plan_from_buffer(const int* base, const long (&offsets)[kPlanArrays]) {
-  return Plan{base + offsets[0], base + offsets[1], base + offsets[2],  base + offsets[3],
-              base + offsets[4], base + offsets[5], base + offsets[6],  base + offsets[7],
-              base + offsets[8], base + offsets[9], base + offsets[10], base + offsets[11]};
 }
 
 }  // namespace photometric

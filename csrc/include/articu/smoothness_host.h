@@ -1,5 +1,4 @@
-// Host side of articu::smoothness: its C++ API and the checked inputs shared by
-// both backends. (Kept out of ops.h so that adding the op rebuilds only its files.)
+// Host side of articu::smoothness: the checked inputs shared by both backends.
 #pragma once
 
 #include <ATen/core/Tensor.h>
@@ -8,17 +7,8 @@
 #include <tuple>
 
 namespace articu {
-
-// Per-image edge-aware smoothness (monodepth2, `image` given) and disparity
-// smoothness consistency (`prior_disp` given) of the mean-normalised disparity
-// in one pass: (smoothness (N,) or (0,), dsc (N,) or (0,), stats (N, 10) for the
-// backward). Gradients reach `disp` only. See articu_ops.smoothness.
-std::tuple<at::Tensor, at::Tensor, at::Tensor> smoothness(const at::Tensor& disp,
-                                                          const std::optional<at::Tensor>& image,
-                                                          const std::optional<at::Tensor>& prior_disp = std::nullopt,
-                                                          double edge_scale = 1.0);
-
 namespace detail {
+
 struct SmoothnessInputs {
   at::Tensor disp, image, prior;                // image / prior undefined when off
   at::Tensor grad_smoothness, grad_dsc, stats;  // backward only

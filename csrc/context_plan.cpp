@@ -1,17 +1,15 @@
-// Host side of the context rows shared by every context op (photometric, geometric
-// consistency): reading and checking the (contexts, mvrc, groups) index rows and
-// flattening them into the group plan (photometric::Plan) on the inputs' device.
-#include "articu/ops.h"
-#include "articu/photometric_loss.h"
+// Host side of the context rows shared by every context op (photometric, depth and
+// normal consistency): reading and checking the (contexts, mvrc, groups) index rows and
+// flattening them into the group plan (context::Plan) on the inputs' device.
+#include "articu/context_plan_host.h"
 
 #include <ATen/ops/from_blob.h>
+#include <ATen/ops/zeros.h>
 
 #include <vector>
 
 namespace articu {
 namespace detail {
-
-static_assert(sizeof(ContextPlan::offsets) / sizeof(long) == photometric::kPlanArrays, "plan layout out of sync");
 
 namespace {
 
@@ -86,7 +84,7 @@ ContextPlan build_context_plan(const char* op, const at::Tensor& contexts, const
     TORCH_CHECK(!members[g].empty(), op, ": group ", g, " has no context or mvrc row");
     target_groups[group_target[g]].push_back(static_cast<int>(g));
   }
-  // One int32 buffer in Plan field order.
+  // One int32 buffer in context::Plan field order.
   ContextPlan out;
   std::vector<int> buffer;
   auto append = [&](int field, const std::vector<int>& values) {
@@ -102,12 +100,12 @@ ContextPlan build_context_plan(const char* op, const at::Tensor& contexts, const
     target_list.insert(target_list.end(), t.begin(), t.end());
     target_offsets.push_back(static_cast<int>(target_list.size()));
   }
-  const std::vector<int>* fields[photometric::kPlanArrays] = {&group_offsets, &group_members, &group_target, &reduce,
+  const std::vector<int>* fields[context::kPlanArrays] = {&group_offsets, &group_members, &group_target, &reduce,
                                                              &automask, &padding, &target_offsets, &target_list,
                                                              &ctx_target, &ctx_source, &mvrc_a, &mvrc_b};
-  for (int f = 0; f < photometric::kPlanArrays; ++f) append(f, *fields[f]);
+  for (int f = 0; f < context::kPlanArrays; ++f) append(f, *fields[f]);
   if (buffer.empty()) buffer.push_back(0);
-  out.plan = at::from_blob(buffer.data(), {static_cast<int64_t>(buffer.size())}, at::kInt)
+  out.buffer = at::from_blob(buffer.data(), {static_cast<int64_t>(buffer.size())}, at::kInt)
                  .to(device, /*non_blocking=*/false, /*copy=*/true);
   out.C = C;
   out.R = R;
@@ -129,8 +127,14 @@ void check_context_mask(const char* op, const char* name, const at::Tensor& mask
               mask.scalar_type());
 }
 
-photometric::Plan plan_view(const ContextPlan& plan) {
-  return photometric::plan_from_buffer(plan.plan.data_ptr<int>(), plan.offsets);
+context::Plan plan_view(const ContextPlan& plan) {
+  return context::plan_from_buffer(plan.buffer.data_ptr<int>(), plan.offsets);
+}
+
+at::Tensor pose_grad_from_partials(const at::Tensor& partials, int64_t C) {
+  auto grad = at::zeros({C, 4, 4}, partials.options());
+  grad.narrow(1, 0, 3).copy_(partials.sum(1).view({C, 3, 4}));
+  return grad;
 }
 
 }  // namespace detail

@@ -1,0 +1,161 @@
+// Host side of the depth and normal consistency ops: the checked inputs, their device
+// views and the output / gradient buffers, shared by both backends.
+#pragma once
+
+#include "articu/context_plan_host.h"
+#include "articu/geometric_consistency.h"
+
+#include <ATen/TensorOperators.h>
+#include <ATen/core/Tensor.h>
+#include <ATen/ops/empty.h>
+#include <ATen/ops/exp2.h>
+#include <ATen/ops/ones_like.h>
+#include <ATen/ops/where.h>
+#include <ATen/ops/zeros.h>
+#include <ATen/ops/zeros_like.h>
+
+#include <optional>
+#include <tuple>
+
+namespace articu {
+namespace detail {
+
+// The op whose errors name the kind: articu::depth_consistency or articu::normal_consistency.
+inline const char* consistency_op_name(int64_t kind) {
+  return kind == consistency::kNormal ? "articu::normal_consistency" : "articu::depth_consistency";
+}
+
+struct ConsistencyInputs {
+  int kind;
+  at::Tensor target_depth, target_normals, source_field, src_T_tgt, K_src, K_tgt_inv;
+  at::Tensor target_mask, source_mask;  // uint8 (N|M, 1, H, W) or undefined
+  ContextPlan plan;
+  at::Tensor grad_loss, selection;      // backward only
+  int64_t N, M, H, W;
+  double eps;
+};
+ConsistencyInputs consistency_inputs(int64_t kind, const at::Tensor& target_depth,
+                                     const std::optional<at::Tensor>& target_normals, const at::Tensor& source_field,
+                                     const at::Tensor& contexts, const at::Tensor& src_T_tgt, const at::Tensor& K_src,
+                                     const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups,
+                                     const std::optional<at::Tensor>& target_mask,
+                                     const std::optional<at::Tensor>& source_mask, double eps);
+ConsistencyInputs consistency_backward_inputs(int64_t kind, const at::Tensor& grad_loss, const at::Tensor& selection,
+                                              const at::Tensor& target_depth,
+                                              const std::optional<at::Tensor>& target_normals,
+                                              const at::Tensor& source_field, const at::Tensor& contexts,
+                                              const at::Tensor& src_T_tgt, const at::Tensor& K_src,
+                                              const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
+                                              const at::Tensor& groups, const std::optional<at::Tensor>& target_mask,
+                                              const std::optional<at::Tensor>& source_mask, double eps);
+// Upper bound of sum |dL/d source_field| over all contributions (0-dim, on the device):
+// the scale of the fixed-point accumulation of the deterministic scatter.
+at::Tensor consistency_scatter_bound(const ConsistencyInputs& in);
+
+template <typename scalar_t>
+consistency::Data<scalar_t> consistency_data(const ConsistencyInputs& in) {
+  return {in.target_depth.data_ptr<scalar_t>(),
+          in.target_normals.defined() ? in.target_normals.data_ptr<scalar_t>() : nullptr,
+          in.source_field.data_ptr<scalar_t>(),
+          in.src_T_tgt.data_ptr<scalar_t>(),
+          in.K_src.data_ptr<scalar_t>(),
+          in.K_tgt_inv.data_ptr<scalar_t>(),
+          in.target_mask.defined() ? in.target_mask.data_ptr<unsigned char>() : nullptr,
+          in.source_mask.defined() ? in.source_mask.data_ptr<unsigned char>() : nullptr,
+          static_cast<int>(in.H),
+          static_cast<int>(in.W),
+          in.kind,
+          static_cast<scalar_t>(in.eps)};
+}
+
+// The forward's outputs, allocated.
+inline std::tuple<at::Tensor, at::Tensor, at::Tensor> empty_consistency_outputs(const ConsistencyInputs& in) {
+  const auto opts = in.target_depth.options();
+  return {at::empty({in.plan.G, 1, in.H, in.W}, opts), at::empty({in.plan.G, 1, in.H, in.W}, opts.dtype(at::kBool)),
+          at::empty({in.plan.G, 1, in.H, in.W}, opts.dtype(at::kInt))};
+}
+
+// 2^k with k the largest integer such that bound * 2^k <= 2^61: every partial sum of
+// the fixed-point scatter fits in int64 (0-dim double on the bound's device).
+inline at::Tensor fixed_point_scale(const at::Tensor& bound) {
+  const auto k = (61 - bound.log2()).floor().clamp(-1000, 1000);
+  return at::where(bound.gt(0) & bound.isfinite(), at::exp2(k), at::ones_like(bound));
+}
+
+// Gradient buffers of the backward; a gradient nobody needs is an empty (0,) tensor.
+// The source field accumulates in fixed point (int64, see consistency_scatter_bound)
+// on the deterministic path, in the output dtype with float atomics otherwise.
+struct ConsistencyGrads {
+  at::Tensor depth, normals, source, source_fixed, partials;
+  ConsistencyGrads(const ConsistencyInputs& in, int64_t tiles, bool normals_grad, bool source_grad, bool fixed_point) {
+    const auto opts = in.target_depth.options();
+    depth = at::zeros_like(in.target_depth);
+    normals = normals_grad && in.kind == consistency::kNormal ? at::zeros_like(in.target_normals) : at::empty({0}, opts);
+    source = source_grad && !fixed_point ? at::zeros_like(in.source_field) : at::empty({0}, opts);
+    if (source_grad && fixed_point) source_fixed = at::zeros(in.source_field.sizes(), opts.dtype(at::kLong));
+    partials = at::zeros({in.plan.C, tiles, photometric::kPoseGrads}, opts);
+  }
+  // grad = fixed / scale (scale is a power of two: the multiply is exact), pose partials summed in tile order.
+  std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> finish(const at::Tensor& scale) {
+    if (source_fixed.defined()) source = source_fixed.to(depth.scalar_type()).mul_(scale.reciprocal());
+    return {depth, normals, source, pose_grad_from_partials(partials, partials.size(0))};
+  }
+};
+
+// The dispatcher entry points of one backend (depth_consistency, normal_consistency
+// and their backwards) over its kernels of either kind:
+//   Forward(kind, target_depth, target_normals, source_field, contexts, src_T_tgt, K_src,
+//           K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic)
+//   Backward(kind, grad_loss, selection, <the forward's arguments>, normals_grad, source_grad)
+//     -> (grad_target_depth, grad_target_normals, grad_source_field, grad_src_T_tgt)
+template <auto Forward, auto Backward>
+struct ConsistencySchemas {
+  using Outputs = std::tuple<at::Tensor, at::Tensor, at::Tensor>;
+  using OptTensor = std::optional<at::Tensor>;
+
+  static Outputs depth(const at::Tensor& target_depth, const at::Tensor& source_depth, const at::Tensor& contexts,
+                       const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv,
+                       const at::Tensor& mvrc, const at::Tensor& groups, const OptTensor& target_mask,
+                       const OptTensor& source_mask, double eps, bool deterministic) {
+    return Forward(consistency::kDepth, target_depth, std::nullopt, source_depth, contexts, src_T_tgt, K_src,
+                   K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic);
+  }
+
+  static Outputs normal(const at::Tensor& target_normals, const at::Tensor& target_depth,
+                        const at::Tensor& source_normals, const at::Tensor& contexts, const at::Tensor& src_T_tgt,
+                        const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
+                        const at::Tensor& groups, const OptTensor& target_mask, const OptTensor& source_mask,
+                        double eps, bool deterministic) {
+    return Forward(consistency::kNormal, target_depth, target_normals, source_normals, contexts, src_T_tgt, K_src,
+                   K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic);
+  }
+
+  static Outputs depth_backward(const at::Tensor& grad_loss, const at::Tensor& selection,
+                                const at::Tensor& target_depth, const at::Tensor& source_depth,
+                                const at::Tensor& contexts, const at::Tensor& src_T_tgt, const at::Tensor& K_src,
+                                const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups,
+                                const OptTensor& target_mask, const OptTensor& source_mask, double eps,
+                                bool deterministic, bool source_grad) {
+    auto [grad_depth, grad_normals, grad_source, grad_pose] =
+        Backward(consistency::kDepth, grad_loss, selection, target_depth, std::nullopt, source_depth, contexts,
+                 src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic,
+                 /*normals_grad=*/false, source_grad);
+    return {grad_depth, grad_source, grad_pose};
+  }
+
+  static std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> normal_backward(
+      const at::Tensor& grad_loss, const at::Tensor& selection, const at::Tensor& target_normals,
+      const at::Tensor& target_depth, const at::Tensor& source_normals, const at::Tensor& contexts,
+      const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
+      const at::Tensor& groups, const OptTensor& target_mask, const OptTensor& source_mask, double eps,
+      bool deterministic, bool normals_grad, bool source_grad) {
+    auto [grad_depth, grad_normals, grad_source, grad_pose] =
+        Backward(consistency::kNormal, grad_loss, selection, target_depth, target_normals, source_normals, contexts,
+                 src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic,
+                 normals_grad, source_grad);
+    return {grad_normals, grad_depth, grad_source, grad_pose};
+  }
+};
+
+}  // namespace detail
+}  // namespace articu
