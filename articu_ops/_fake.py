@@ -63,9 +63,22 @@ def _group_maps(op, like, groups):
             like.new_empty((G, 1, H, W), dtype=torch.int32))
 
 
+# The plan's length follows from the row counts (see csrc/include/articu/context_plan.h).
+_PLAN_HEADER = 8
+
+
+@torch.library.register_fake("articu::context_plan")
+def _context_plan_fake(contexts, mvrc, groups, n_targets, n_sources, allow_automask=True):
+    op = "articu::context_plan"
+    for name, t in (("contexts", contexts), ("mvrc", mvrc), ("groups", groups)):
+        torch._check(t.dim() == 2 and t.size(1) == 3, lambda: f"{op}: '{name}' must be (rows, 3)")
+    C, R, G = contexts.size(0), mvrc.size(0), groups.size(0)
+    return contexts.new_empty((_PLAN_HEADER + 6 * G + 3 * C + 3 * R + n_targets + 2,), dtype=torch.int32)
+
+
 @torch.library.register_fake("articu::photometric_loss")
 def _photometric_loss_fake(target_images, target_depth, source_images, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc,
-                           groups, target_mask=None, source_mask=None, eps=1e-3):
+                           groups, target_mask=None, source_mask=None, eps=1e-3, plan=None):
     op = "articu::photometric_loss"
     torch._check(target_images.dim() == 4 and target_images.size(1) == 3, lambda: f"{op}: 'target_images' must be (N, 3, H, W)")
     return _group_maps(op, target_images, groups)
@@ -74,7 +87,7 @@ def _photometric_loss_fake(target_images, target_depth, source_images, contexts,
 @torch.library.register_fake("articu::_photometric_loss_backward")
 def _photometric_loss_backward_fake(grad_loss, selection, target_images, target_depth, source_images, contexts,
                                     src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask=None, source_mask=None,
-                                    eps=1e-3):
+                                    eps=1e-3, plan=None):
     return (
         torch.empty_like(target_depth, memory_format=torch.contiguous_format),
         torch.empty_like(src_T_tgt, memory_format=torch.contiguous_format),
@@ -83,7 +96,7 @@ def _photometric_loss_backward_fake(grad_loss, selection, target_images, target_
 
 @torch.library.register_fake("articu::depth_consistency")
 def _depth_consistency_fake(target_depth, source_depth, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups,
-                            target_mask=None, source_mask=None, eps=1e-3, deterministic=False):
+                            target_mask=None, source_mask=None, eps=1e-3, deterministic=False, plan=None):
     op = "articu::depth_consistency"
     torch._check(target_depth.dim() == 4 and target_depth.size(1) == 1, lambda: f"{op}: 'target_depth' must be (N, 1, H, W)")
     return _group_maps(op, target_depth, groups)
@@ -92,7 +105,7 @@ def _depth_consistency_fake(target_depth, source_depth, contexts, src_T_tgt, K_s
 @torch.library.register_fake("articu::_depth_consistency_backward")
 def _depth_consistency_backward_fake(grad_loss, selection, target_depth, source_depth, contexts, src_T_tgt, K_src,
                                      K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic,
-                                     source_grad):
+                                     source_grad, plan=None):
     return (
         torch.empty_like(target_depth, memory_format=torch.contiguous_format),
         (torch.empty_like(source_depth, memory_format=torch.contiguous_format) if source_grad
@@ -103,7 +116,7 @@ def _depth_consistency_backward_fake(grad_loss, selection, target_depth, source_
 
 @torch.library.register_fake("articu::normal_consistency")
 def _normal_consistency_fake(target_normals, target_depth, source_normals, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc,
-                             groups, target_mask=None, source_mask=None, eps=1e-3, deterministic=False):
+                             groups, target_mask=None, source_mask=None, eps=1e-3, deterministic=False, plan=None):
     op = "articu::normal_consistency"
     torch._check(target_depth.dim() == 4 and target_depth.size(1) == 1, lambda: f"{op}: 'target_depth' must be (N, 1, H, W)")
     return _group_maps(op, target_depth, groups)
@@ -112,7 +125,7 @@ def _normal_consistency_fake(target_normals, target_depth, source_normals, conte
 @torch.library.register_fake("articu::_normal_consistency_backward")
 def _normal_consistency_backward_fake(grad_loss, selection, target_normals, target_depth, source_normals, contexts,
                                       src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask, eps,
-                                      deterministic, normals_grad, source_grad):
+                                      deterministic, normals_grad, source_grad, plan=None):
     empty = target_depth.new_empty((0,))
     return (
         torch.empty_like(target_normals, memory_format=torch.contiguous_format) if normals_grad else empty,

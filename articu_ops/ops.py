@@ -78,6 +78,7 @@ def photometric_loss(
     target_mask: Optional[Tensor] = None,
     source_mask: Optional[Tensor] = None,
     eps: float = 1e-3,
+    plan: Optional[Tensor] = None,
 ) -> Tuple[Tensor, Tensor, Tensor]:
     """Every photometric context of a batch of rigs in one fused call.
 
@@ -109,6 +110,9 @@ def photometric_loss(
         target_mask: optional ``(N, 1, H, W)``, nonzero = visible (self-occlusion).
         source_mask: optional ``(M, 1, H, W)``, nonzero = visible.
         eps: smallest source z-depth in front of the camera.
+        plan: optional :func:`context_plan` of ``contexts``, ``mvrc`` and ``groups``: the op then
+            never reads the rows (no device-to-host copy, no synchronisation). Without it the
+            plan is built in every call, forward and backward.
 
     Returns:
         loss: ``(G, 1, H, W)`` per-pixel loss of each group (0 where invalid).
@@ -123,8 +127,60 @@ def photometric_loss(
     """
     return torch.ops.articu.photometric_loss(
         target_images, target_depth, source_images, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups,
-        target_mask, source_mask, eps,
+        target_mask, source_mask, eps, plan,
     )
+
+
+def context_plan(
+    contexts: Tensor,
+    mvrc: Tensor,
+    groups: Tensor,
+    n_targets: int,
+    n_sources: int,
+    allow_automask: bool = True,
+) -> Tensor:
+    """The group plan of a set of context rows, to build once and pass as ``plan=`` to every call.
+
+    The context ops flatten their ``(contexts, mvrc, groups)`` index rows into a plan of CSR
+    lists on the inputs' device. Built per call, that reads the rows on the host: a
+    device-to-host copy and synchronisation in every forward and backward on a GPU. The rows
+    depend only on the rig, the objective's switches and the batch size, so the plan can be
+    built once here (with every check the ops make) and reused: an op given ``plan=`` checks it
+    against its arguments' sizes without reading it and never reads the rows.
+
+    Args:
+        contexts: ``(C, 3)`` int rows ``(target, source, group)``, as for :func:`photometric_loss`.
+        mvrc: ``(R, 3)`` int rows ``(context_a, context_b, group)``; R may be 0.
+        groups: ``(G, 3)`` int rows ``(reduce, automask, padding)``.
+        n_targets: N, the number of target images (targets index ``[0, N)``).
+        n_sources: M, the number of source images of the pool (sources index ``[0, M)``).
+        allow_automask: True for :func:`photometric_loss`; False for :func:`depth_consistency`
+            and :func:`normal_consistency`, which refuse auto-mask groups.
+
+    Returns:
+        A 1-D int32 tensor on ``contexts``' device: a header (layout version, C, R, G, N, M,
+        ``allow_automask``, length) followed by the lists. Its length follows from C, R, G and
+        N; an op refuses a plan whose length does not match its rows (an error naming
+        ``plan``). On a GPU the header is not read (that would synchronise), so a plan of the
+        same row counts but other rows or another M is the caller's to avoid; on the CPU the
+        header is compared too.
+
+    Example:
+        >>> import torch, articu_ops
+        >>> contexts = torch.tensor([[0, 1, 0], [0, 2, 0]])  # target 0 from sources 1 and 2
+        >>> groups = torch.tensor([[0, 1, 0]])                 # one min group with the auto-mask
+        >>> mvrc = torch.zeros((0, 3), dtype=torch.long)
+        >>> plan = articu_ops.context_plan(contexts, mvrc, groups, n_targets=1, n_sources=3)
+        >>> plan.dtype, plan.shape
+        (torch.int32, torch.Size([23]))
+        >>> images, depth = torch.rand(3, 3, 8, 8), torch.full((1, 1, 8, 8), 5.0)
+        >>> T, K = torch.eye(4).expand(2, 4, 4), torch.eye(3).expand(2, 3, 3)
+        >>> loss, valid, _ = articu_ops.photometric_loss(images[:1], depth, images, contexts, T, K, K, mvrc, groups,
+        ...                                             plan=plan)
+        >>> loss.shape
+        torch.Size([1, 1, 8, 8])
+    """
+    return torch.ops.articu.context_plan(contexts, mvrc, groups, n_targets, n_sources, allow_automask)
 
 
 def depth_consistency(
@@ -140,6 +196,7 @@ def depth_consistency(
     eps: float = 1e-3,
     deterministic: bool = False,
     mvrc: Optional[Tensor] = None,
+    plan: Optional[Tensor] = None,
 ) -> Tuple[Tensor, Tensor, Tensor]:
     """Spatial depth consistency (SDC, CVCDepth's "pre" form) of every context row in one call.
 
@@ -164,6 +221,8 @@ def depth_consistency(
             H100 (two runs, benchmarks/results). The CPU is always deterministic. The depth and pose
             gradients are deterministic either way (gather form, fixed-order sums).
         mvrc: optional ``(R, 3)`` rows ``(context_a, context_b, group)``.
+        plan: optional :func:`context_plan` of the rows (``allow_automask=False``), as for
+            :func:`photometric_loss`.
 
     Returns:
         ``loss (G, 1, H, W)``, ``valid`` bool, ``selection`` int32 (as :func:`photometric_loss`).
@@ -173,7 +232,7 @@ def depth_consistency(
         mvrc = contexts.new_zeros((0, 3))
     return torch.ops.articu.depth_consistency(
         target_depth, source_depth, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask, eps,
-        deterministic)
+        deterministic, plan)
 
 
 def normal_consistency(
@@ -190,6 +249,7 @@ def normal_consistency(
     source_mask: Optional[Tensor] = None,
     eps: float = 1e-3,
     deterministic: bool = False,
+    plan: Optional[Tensor] = None,
 ) -> Tuple[Tensor, Tensor, Tensor]:
     """Rotation-compensated normal consistency of every context row in one call (SNC, PNC).
 
@@ -215,14 +275,14 @@ def normal_consistency(
         target_depth: ``(N, 1, H, W)`` depth that projects the target pixels.
         source_normals: ``(M, 3, H, W)`` pool indexed by ``contexts[:, 1]``.
         Others: as for :func:`photometric_loss` (auto-mask must be 0, padding unused);
-        ``deterministic`` as for :func:`depth_consistency`.
+        ``deterministic`` and ``plan`` as for :func:`depth_consistency`.
 
     Returns:
         ``loss (G, 1, H, W)``, ``valid`` bool, ``selection`` int32.
     """
     return torch.ops.articu.normal_consistency(
         target_normals, target_depth, source_normals, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask,
-        source_mask, eps, deterministic)
+        source_mask, eps, deterministic, plan)
 
 
 class IcpResult(NamedTuple):

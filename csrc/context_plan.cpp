@@ -1,10 +1,14 @@
 // Host side of the context rows shared by every context op (photometric, depth and
 // normal consistency): reading and checking the (contexts, mvrc, groups) index rows and
-// flattening them into the group plan (context::Plan) on the inputs' device.
+// flattening them into the group plan (context::Plan) on the inputs' device, checking a
+// prebuilt plan, and the articu::context_plan op that builds one.
 #include "articu/context_plan_host.h"
+#include "articu/ops.h"
 
+#include <ATen/core/dispatch/Dispatcher.h>
 #include <ATen/ops/from_blob.h>
 #include <ATen/ops/zeros.h>
+#include <torch/library.h>
 
 #include <vector>
 
@@ -13,13 +17,22 @@ namespace detail {
 
 namespace {
 
-// Index tensor (rows, 3) of integers, read on the host.
-std::vector<int64_t> read_index_rows(const char* op, const char* name, const char* rows, const at::Tensor& t,
-                                     const char* columns) {
+constexpr const char* kContextsColumns = "(target, source, group)";
+constexpr const char* kMvrcColumns = "(context_a, context_b, group)";
+constexpr const char* kGroupsColumns = "(reduce 0=min 1=mean, automask 0/1, padding 0=zeros 1=border)";
+
+// Index tensor (rows, 3) of integers.
+void check_index_rows(const char* op, const char* name, const char* rows, const at::Tensor& t, const char* columns) {
   TORCH_CHECK(t.defined() && t.dim() == 2 && t.size(1) == 3, op, ": argument '", name, "' must have shape (", rows,
               ", 3) with columns ", columns, ", got ", t.defined() ? c10::str(t.sizes()) : "undefined");
   TORCH_CHECK(t.scalar_type() == at::kLong || t.scalar_type() == at::kInt, op, ": argument '", name,
               "' must be int64 or int32, got ", t.scalar_type());
+}
+
+// The same, read on the host.
+std::vector<int64_t> read_index_rows(const char* op, const char* name, const char* rows, const at::Tensor& t,
+                                     const char* columns) {
+  check_index_rows(op, name, rows, t, columns);
   const auto host = t.to(at::kCPU, at::kLong).contiguous();
   const int64_t* p = host.data_ptr<int64_t>();
   return std::vector<int64_t>(p, p + host.numel());
@@ -30,10 +43,9 @@ std::vector<int64_t> read_index_rows(const char* op, const char* name, const cha
 ContextPlan build_context_plan(const char* op, const at::Tensor& contexts, const at::Tensor& mvrc,
                                const at::Tensor& groups, int64_t N, int64_t M, at::Device device,
                                bool allow_automask) {
-  const auto ctx_rows = read_index_rows(op, "contexts", "C", contexts, "(target, source, group)");
-  const auto mvrc_rows = read_index_rows(op, "mvrc", "R", mvrc, "(context_a, context_b, group)");
-  const auto group_rows =
-      read_index_rows(op, "groups", "G", groups, "(reduce 0=min 1=mean, automask 0/1, padding 0=zeros 1=border)");
+  const auto ctx_rows = read_index_rows(op, "contexts", "C", contexts, kContextsColumns);
+  const auto mvrc_rows = read_index_rows(op, "mvrc", "R", mvrc, kMvrcColumns);
+  const auto group_rows = read_index_rows(op, "groups", "G", groups, kGroupsColumns);
   const int64_t C = contexts.size(0), R = mvrc.size(0), G = groups.size(0);
   std::vector<std::vector<int>> members(G);
   std::vector<int> group_target(G, -1), reduce(G), automask(G), padding(G);
@@ -84,11 +96,20 @@ ContextPlan build_context_plan(const char* op, const at::Tensor& contexts, const
     TORCH_CHECK(!members[g].empty(), op, ": group ", g, " has no context or mvrc row");
     target_groups[group_target[g]].push_back(static_cast<int>(g));
   }
-  // One int32 buffer in context::Plan field order.
+  // One int32 buffer: the header, then the arrays in context::Plan field order.
   ContextPlan out;
-  std::vector<int> buffer;
+  const long length = context::plan_layout(C, R, G, N, out.offsets);
+  std::vector<int> buffer(context::kPlanHeader);
+  buffer[context::kPlanLayout] = context::kPlanLayoutVersion;
+  buffer[context::kPlanContexts] = static_cast<int>(C);
+  buffer[context::kPlanMvrc] = static_cast<int>(R);
+  buffer[context::kPlanGroups] = static_cast<int>(G);
+  buffer[context::kPlanTargets] = static_cast<int>(N);
+  buffer[context::kPlanSources] = static_cast<int>(M);
+  buffer[context::kPlanAutomask] = allow_automask ? 1 : 0;
+  buffer[context::kPlanLength] = static_cast<int>(length);
   auto append = [&](int field, const std::vector<int>& values) {
-    out.offsets[field] = static_cast<long>(buffer.size());
+    TORCH_INTERNAL_ASSERT(out.offsets[field] == static_cast<long>(buffer.size()), "plan layout out of sync");
     buffer.insert(buffer.end(), values.begin(), values.end());
   };
   std::vector<int> group_offsets{0}, group_members, target_offsets{0}, target_list;
@@ -104,7 +125,7 @@ ContextPlan build_context_plan(const char* op, const at::Tensor& contexts, const
                                                              &automask, &padding, &target_offsets, &target_list,
                                                              &ctx_target, &ctx_source, &mvrc_a, &mvrc_b};
   for (int f = 0; f < context::kPlanArrays; ++f) append(f, *fields[f]);
-  if (buffer.empty()) buffer.push_back(0);
+  TORCH_INTERNAL_ASSERT(static_cast<long>(buffer.size()) == length, "plan layout out of sync");
   out.buffer = at::from_blob(buffer.data(), {static_cast<int64_t>(buffer.size())}, at::kInt)
                  .to(device, /*non_blocking=*/false, /*copy=*/true);
   out.C = C;
@@ -127,6 +148,53 @@ void check_context_mask(const char* op, const char* name, const at::Tensor& mask
               mask.scalar_type());
 }
 
+ContextPlan context_plan_of(const char* op, const std::optional<at::Tensor>& plan, const at::Tensor& contexts,
+                            const at::Tensor& mvrc, const at::Tensor& groups, int64_t N, int64_t M, at::Device device,
+                            bool allow_automask) {
+  if (!plan.has_value() || !plan->defined())
+    return build_context_plan(op, contexts, mvrc, groups, N, M, device, allow_automask);
+  check_index_rows(op, "contexts", "C", contexts, kContextsColumns);
+  check_index_rows(op, "mvrc", "R", mvrc, kMvrcColumns);
+  check_index_rows(op, "groups", "G", groups, kGroupsColumns);
+  const auto& p = *plan;
+  TORCH_CHECK(p.dim() == 1 && p.scalar_type() == at::kInt, op,
+              ": argument 'plan' must be a 1-D int32 tensor from articu_ops.context_plan, got ", p.scalar_type(),
+              " of shape ", p.sizes());
+  TORCH_CHECK(p.device() == device, op, ": argument 'plan' must be on device ", device, " like the inputs, got ",
+              p.device());
+  ContextPlan out;
+  out.C = contexts.size(0);
+  out.R = mvrc.size(0);
+  out.G = groups.size(0);
+  const long length = context::plan_layout(out.C, out.R, out.G, N, out.offsets);
+  TORCH_CHECK(p.numel() == length, op, ": argument 'plan' has ", p.numel(), " entries, but the plan of ", out.C,
+              " contexts, ", out.R, " mvrc rows and ", out.G, " groups for ", N, " targets has ", length,
+              ": it was built for other rows or sizes (build it with articu_ops.context_plan from this call's "
+              "contexts, mvrc and groups)");
+  if (p.device().is_cpu()) {
+    // Reading host memory costs nothing: compare the header too.
+    const auto c = p.contiguous();
+    const int* h = c.data_ptr<int>();
+    TORCH_CHECK(h[context::kPlanLayout] == context::kPlanLayoutVersion, op,
+                ": argument 'plan' has layout version ", h[context::kPlanLayout], ", this build reads ",
+                context::kPlanLayoutVersion, ": build it again with articu_ops.context_plan");
+    TORCH_CHECK(h[context::kPlanContexts] == out.C && h[context::kPlanMvrc] == out.R &&
+                    h[context::kPlanGroups] == out.G && h[context::kPlanTargets] == N,
+                op, ": argument 'plan' was built for ", h[context::kPlanContexts], " contexts, ",
+                h[context::kPlanMvrc], " mvrc rows, ", h[context::kPlanGroups], " groups and ",
+                h[context::kPlanTargets], " targets, not ", out.C, ", ", out.R, ", ", out.G, " and ", N,
+                ": it was built for other rows or sizes");
+    TORCH_CHECK(h[context::kPlanSources] == M, op, ": argument 'plan' was built for ", h[context::kPlanSources],
+                " sources, this call has ", M);
+    TORCH_CHECK(allow_automask || h[context::kPlanAutomask] == 0, op,
+                ": argument 'plan' was built with allow_automask=True, but the auto-mask is photometric only");
+    out.buffer = c;
+  } else {
+    out.buffer = p.contiguous();
+  }
+  return out;
+}
+
 context::Plan plan_view(const ContextPlan& plan) {
   return context::plan_from_buffer(plan.buffer.data_ptr<int>(), plan.offsets);
 }
@@ -138,4 +206,46 @@ at::Tensor pose_grad_from_partials(const at::Tensor& partials, int64_t C) {
 }
 
 }  // namespace detail
+
+at::Tensor context_plan(const at::Tensor& contexts, const at::Tensor& mvrc, const at::Tensor& groups,
+                        int64_t n_targets, int64_t n_sources, bool allow_automask) {
+  static auto op = c10::Dispatcher::singleton()
+                       .findSchemaOrThrow("articu::context_plan", "")
+                       .typed<at::Tensor(const at::Tensor&, const at::Tensor&, const at::Tensor&, int64_t, int64_t,
+                                         bool)>();
+  return op.call(contexts, mvrc, groups, n_targets, n_sources, allow_automask);
+}
+
+namespace {
+
+at::Tensor context_plan_kernel(const at::Tensor& contexts, const at::Tensor& mvrc, const at::Tensor& groups,
+                               int64_t n_targets, int64_t n_sources, bool allow_automask) {
+  constexpr const char* kOp = "articu::context_plan";
+  TORCH_CHECK(n_targets >= 0, kOp, ": argument 'n_targets' must be >= 0, got ", n_targets);
+  TORCH_CHECK(n_sources >= 0, kOp, ": argument 'n_sources' must be >= 0, got ", n_sources);
+  TORCH_CHECK(contexts.defined(), kOp, ": argument 'contexts' is undefined");
+  return detail::build_context_plan(kOp, contexts, mvrc, groups, n_targets, n_sources, contexts.device(),
+                                    allow_automask)
+      .buffer;
+}
+
+}  // namespace
 }  // namespace articu
+
+TORCH_LIBRARY_FRAGMENT(articu, m) {
+  m.def(
+      "context_plan(Tensor contexts, Tensor mvrc, Tensor groups, int n_targets, int n_sources, "
+      "bool allow_automask=True) -> Tensor");
+}
+
+// One host implementation for both devices: the rows are read on the host, the plan is
+// copied to the contexts' device.
+TORCH_LIBRARY_IMPL(articu, CPU, m) {
+  m.impl("context_plan", &articu::context_plan_kernel);
+}
+
+#ifdef ARTICU_WITH_CUDA
+TORCH_LIBRARY_IMPL(articu, CUDA, m) {
+  m.impl("context_plan", &articu::context_plan_kernel);
+}
+#endif

@@ -9,8 +9,10 @@
 #include <ATen/TensorOperators.h>
 #include <ATen/core/dispatch/Dispatcher.h>
 #include <ATen/ops/linalg_inv_ex.h>
+#include <ATen/ops/arange.h>
 #include <ATen/ops/linalg_vector_norm.h>
-#include <ATen/ops/tensor.h>
+#include <ATen/ops/ones.h>
+#include <ATen/ops/stack.h>
 #include <torch/autograd.h>
 #include <torch/library.h>
 
@@ -25,23 +27,24 @@ Outputs call_forward(int64_t kind, const at::Tensor& target_depth, const OptTens
                      const at::Tensor& source_field, const at::Tensor& contexts, const at::Tensor& src_T_tgt,
                      const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
                      const at::Tensor& groups, const OptTensor& target_mask, const OptTensor& source_mask, double eps,
-                     bool deterministic) {
+                     bool deterministic, const OptTensor& plan) {
   if (kind == consistency::kDepth) {
     static auto op = c10::Dispatcher::singleton()
                          .findSchemaOrThrow("articu::depth_consistency", "")
                          .typed<Outputs(const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
                                         const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
-                                        const OptTensor&, const OptTensor&, double, bool)>();
+                                        const OptTensor&, const OptTensor&, double, bool, const OptTensor&)>();
     return op.call(target_depth, source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask,
-                   source_mask, eps, deterministic);
+                   source_mask, eps, deterministic, plan);
   }
   static auto op = c10::Dispatcher::singleton()
                        .findSchemaOrThrow("articu::normal_consistency", "")
                        .typed<Outputs(const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
                                       const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
-                                      const at::Tensor&, const OptTensor&, const OptTensor&, double, bool)>();
+                                      const at::Tensor&, const OptTensor&, const OptTensor&, double, bool,
+                                      const OptTensor&)>();
   return op.call(*target_normals, target_depth, source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups,
-                 target_mask, source_mask, eps, deterministic);
+                 target_mask, source_mask, eps, deterministic, plan);
 }
 
 // (grad_target_depth, grad_target_normals, grad_source_field, grad_src_T_tgt) of either kind.
@@ -50,7 +53,7 @@ Grads call_backward(int64_t kind, const at::Tensor& grad_loss, const at::Tensor&
                     const at::Tensor& contexts, const at::Tensor& src_T_tgt, const at::Tensor& K_src,
                     const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups,
                     const OptTensor& target_mask, const OptTensor& source_mask, double eps, bool deterministic,
-                    bool normals_grad, bool source_grad) {
+                    bool normals_grad, bool source_grad, const OptTensor& plan) {
   if (kind == consistency::kDepth) {
     static auto op =
         c10::Dispatcher::singleton()
@@ -58,10 +61,10 @@ Grads call_backward(int64_t kind, const at::Tensor& grad_loss, const at::Tensor&
             .typed<std::tuple<at::Tensor, at::Tensor, at::Tensor>(
                 const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
                 const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
-                const OptTensor&, const OptTensor&, double, bool, bool)>();
+                const OptTensor&, const OptTensor&, double, bool, bool, const OptTensor&)>();
     auto [grad_depth, grad_source, grad_pose] =
         op.call(grad_loss, selection, target_depth, source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups,
-                target_mask, source_mask, eps, deterministic, source_grad);
+                target_mask, source_mask, eps, deterministic, source_grad, plan);
     return {grad_depth, at::Tensor(), grad_source, grad_pose};
   }
   static auto op = c10::Dispatcher::singleton()
@@ -69,10 +72,10 @@ Grads call_backward(int64_t kind, const at::Tensor& grad_loss, const at::Tensor&
                        .typed<Grads(const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
                                     const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
                                     const at::Tensor&, const at::Tensor&, const at::Tensor&, const OptTensor&,
-                                    const OptTensor&, double, bool, bool, bool)>();
+                                    const OptTensor&, double, bool, bool, bool, const OptTensor&)>();
   auto [grad_normals, grad_depth, grad_source, grad_pose] =
       op.call(grad_loss, selection, *target_normals, target_depth, source_field, contexts, src_T_tgt, K_src, K_tgt_inv,
-              mvrc, groups, target_mask, source_mask, eps, deterministic, normals_grad, source_grad);
+              mvrc, groups, target_mask, source_mask, eps, deterministic, normals_grad, source_grad, plan);
   return {grad_depth, grad_normals, grad_source, grad_pose};
 }
 
@@ -84,14 +87,14 @@ class ConsistencyFunction : public torch::autograd::Function<ConsistencyFunction
       const OptTensor& target_normals, const at::Tensor& source_field, const at::Tensor& contexts,
       const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
       const at::Tensor& groups, const OptTensor& target_mask, const OptTensor& source_mask, double eps,
-      bool deterministic) {
+      bool deterministic, const OptTensor& plan) {
     for (const auto& [name, t] : {std::pair<const char*, const at::Tensor*>{"K_src", &K_src}, {"K_tgt_inv", &K_tgt_inv}})
       TORCH_CHECK(!t->requires_grad(), detail::consistency_op_name(kind), ": argument '", name,
                   "' requires grad, but intrinsics are data here; pass it detached");
     at::AutoDispatchBelowADInplaceOrView guard;
     auto [loss, valid, selection] = call_forward(kind, target_depth, target_normals, source_field, contexts,
                                                  src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask,
-                                                 eps, deterministic);
+                                                 eps, deterministic, plan);
     ctx->save_for_backward({target_depth, source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups,
                             selection});
     ctx->saved_data["target_normals"] = target_normals;
@@ -100,13 +103,15 @@ class ConsistencyFunction : public torch::autograd::Function<ConsistencyFunction
     ctx->saved_data["kind"] = kind;
     ctx->saved_data["eps"] = eps;
     ctx->saved_data["deterministic"] = deterministic;
+    // The backward takes the same plan: it never reads the rows either.
+    ctx->saved_data["plan"] = plan;
     ctx->mark_non_differentiable({valid, selection});
     return {loss, valid, selection};
   }
 
   static torch::autograd::variable_list backward(torch::autograd::AutogradContext* ctx,
                                                  torch::autograd::variable_list grads) {
-    torch::autograd::variable_list out(14);  // one per argument of forward
+    torch::autograd::variable_list out(15);  // one per argument of forward
     if (!grads[0].defined()) return out;
     const auto s = ctx->get_saved_variables();
     const auto normals = ctx->saved_data["target_normals"].toOptional<at::Tensor>();
@@ -117,7 +122,8 @@ class ConsistencyFunction : public torch::autograd::Function<ConsistencyFunction
     auto [grad_depth, grad_normals, grad_source, grad_pose] = call_backward(
         ctx->saved_data["kind"].toInt(), grads[0], s[8], s[0], normals, s[1], s[2], s[3], s[4], s[5], s[6], s[7],
         ctx->saved_data["target_mask"].toOptional<at::Tensor>(), ctx->saved_data["source_mask"].toOptional<at::Tensor>(),
-        ctx->saved_data["eps"].toDouble(), ctx->saved_data["deterministic"].toBool(), need_normals, need_source);
+        ctx->saved_data["eps"].toDouble(), ctx->saved_data["deterministic"].toBool(), need_normals, need_source,
+        ctx->saved_data["plan"].toOptional<at::Tensor>());
     if (ctx->needs_input_grad(0)) out[1] = grad_depth;
     if (need_normals) out[2] = grad_normals;
     if (need_source) out[3] = grad_source;
@@ -130,10 +136,10 @@ Outputs depth_consistency_autograd(const at::Tensor& target_depth, const at::Ten
                                    const at::Tensor& contexts, const at::Tensor& src_T_tgt, const at::Tensor& K_src,
                                    const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups,
                                    const OptTensor& target_mask, const OptTensor& source_mask, double eps,
-                                   bool deterministic) {
+                                   bool deterministic, const OptTensor& plan) {
   auto out = ConsistencyFunction::apply(int64_t(consistency::kDepth), target_depth, OptTensor(), source_depth,
                                         contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask,
-                                        eps, deterministic);
+                                        eps, deterministic, plan);
   return {out[0], out[1], out[2]};
 }
 
@@ -141,10 +147,11 @@ Outputs normal_consistency_autograd(const at::Tensor& target_normals, const at::
                                     const at::Tensor& source_normals, const at::Tensor& contexts,
                                     const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv,
                                     const at::Tensor& mvrc, const at::Tensor& groups, const OptTensor& target_mask,
-                                    const OptTensor& source_mask, double eps, bool deterministic) {
+                                    const OptTensor& source_mask, double eps, bool deterministic,
+                                    const OptTensor& plan) {
   auto out = ConsistencyFunction::apply(int64_t(consistency::kNormal), target_depth, OptTensor(target_normals),
                                         source_normals, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups,
-                                        target_mask, source_mask, eps, deterministic);
+                                        target_mask, source_mask, eps, deterministic, plan);
   return {out[0], out[1], out[2]};
 }
 
@@ -156,7 +163,7 @@ ConsistencyInputs consistency_inputs(int64_t kind, const at::Tensor& target_dept
                                      const at::Tensor& source_field, const at::Tensor& contexts,
                                      const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv,
                                      const at::Tensor& mvrc, const at::Tensor& groups, const OptTensor& target_mask,
-                                     const OptTensor& source_mask, double eps) {
+                                     const OptTensor& source_mask, double eps, const OptTensor& plan) {
   TORCH_CHECK(kind == consistency::kDepth || kind == consistency::kNormal,
               "articu consistency ops: argument 'kind' must be 0 (depth) or 1 (normal), got ", kind);
   const char* const kOp = consistency_op_name(kind);
@@ -181,7 +188,8 @@ ConsistencyInputs consistency_inputs(int64_t kind, const at::Tensor& target_dept
               "target_depth");
     in.target_normals = target_normals->contiguous();
   }
-  in.plan = build_context_plan(kOp, contexts, mvrc, groups, N, M, target_depth.device(), /*allow_automask=*/false);
+  in.plan =
+      context_plan_of(kOp, plan, contexts, mvrc, groups, N, M, target_depth.device(), /*allow_automask=*/false);
   const int64_t C = in.plan.C;
   check_arg(kOp, "src_T_tgt", src_T_tgt, {C, 4, 4}, "(C, 4, 4), one per row of 'contexts'", target_depth,
             "target_depth");
@@ -218,9 +226,9 @@ ConsistencyInputs consistency_backward_inputs(int64_t kind, const at::Tensor& gr
                                               const at::Tensor& src_T_tgt, const at::Tensor& K_src,
                                               const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
                                               const at::Tensor& groups, const OptTensor& target_mask,
-                                              const OptTensor& source_mask, double eps) {
+                                              const OptTensor& source_mask, double eps, const OptTensor& plan) {
   auto in = consistency_inputs(kind, target_depth, target_normals, source_field, contexts, src_T_tgt, K_src, K_tgt_inv,
-                               mvrc, groups, target_mask, source_mask, eps);
+                               mvrc, groups, target_mask, source_mask, eps, plan);
   const int64_t G = in.plan.G;
   const char* const kOp = consistency_op_name(kind);
   TORCH_CHECK(grad_loss.sizes() == at::IntArrayRef({G, 1, in.H, in.W}), kOp,
@@ -241,7 +249,10 @@ at::Tensor consistency_scatter_bound(const ConsistencyInputs& in) {
   at::Tensor bound;
   if (in.kind == consistency::kDepth) {
     const double w = static_cast<double>(in.W - 1), h = static_cast<double>(in.H - 1);
-    const auto corners = at::tensor({0.0, w, 0.0, w, 0.0, 0.0, h, h, 1.0, 1.0, 1.0, 1.0}, opts).view({3, 4});
+    // Columns (u, v, 1) of the corners {0, w} x {0, h}, made on the device: a host tensor
+    // copied there would synchronise.
+    const auto index = at::arange(4, opts);
+    const auto corners = at::stack({index.remainder(2).mul(w), index.div(2, "floor").mul(h), at::ones({4}, opts)});
     // linalg_inv_ex: no error check, so no host sync (a singular K fails the op's checks elsewhere anyway).
     const auto K_inv = std::get<0>(at::linalg_inv_ex(in.K_src.to(at::kDouble)));
     bound = at::linalg_vector_norm(K_inv.matmul(corners), 2, at::IntArrayRef{1}, false, at::kDouble).max();
@@ -259,18 +270,18 @@ at::Tensor consistency_scatter_bound(const ConsistencyInputs& in) {
 Outputs depth_consistency(const at::Tensor& target_depth, const at::Tensor& source_depth, const at::Tensor& contexts,
                           const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv,
                           const at::Tensor& mvrc, const at::Tensor& groups, const OptTensor& target_mask,
-                          const OptTensor& source_mask, double eps, bool deterministic) {
+                          const OptTensor& source_mask, double eps, bool deterministic, const OptTensor& plan) {
   return call_forward(consistency::kDepth, target_depth, std::nullopt, source_depth, contexts, src_T_tgt, K_src,
-                      K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic);
+                      K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic, plan);
 }
 
 Outputs normal_consistency(const at::Tensor& target_normals, const at::Tensor& target_depth,
                            const at::Tensor& source_normals, const at::Tensor& contexts, const at::Tensor& src_T_tgt,
                            const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
                            const at::Tensor& groups, const OptTensor& target_mask, const OptTensor& source_mask,
-                           double eps, bool deterministic) {
+                           double eps, bool deterministic, const OptTensor& plan) {
   return call_forward(consistency::kNormal, target_depth, target_normals, source_normals, contexts, src_T_tgt, K_src,
-                      K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic);
+                      K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic, plan);
 }
 
 }  // namespace articu
@@ -280,22 +291,22 @@ TORCH_LIBRARY_FRAGMENT(articu, m) {
   m.def(
       "depth_consistency(Tensor target_depth, Tensor source_depth, Tensor contexts, Tensor src_T_tgt, Tensor K_src, "
       "Tensor K_tgt_inv, Tensor mvrc, Tensor groups, Tensor? target_mask=None, Tensor? source_mask=None, "
-      "float eps=1e-3, bool deterministic=False) -> (Tensor loss, Tensor valid, Tensor selection)");
+      "float eps=1e-3, bool deterministic=False, Tensor? plan=None) -> (Tensor loss, Tensor valid, Tensor selection)");
   m.def(
       "_depth_consistency_backward(Tensor grad_loss, Tensor selection, Tensor target_depth, Tensor source_depth, "
       "Tensor contexts, Tensor src_T_tgt, Tensor K_src, Tensor K_tgt_inv, Tensor mvrc, Tensor groups, "
-      "Tensor? target_mask, Tensor? source_mask, float eps, bool deterministic, bool source_grad) "
+      "Tensor? target_mask, Tensor? source_mask, float eps, bool deterministic, bool source_grad, Tensor? plan=None) "
       "-> (Tensor grad_target_depth, Tensor grad_source_depth, Tensor grad_src_T_tgt)");
   m.def(
       "normal_consistency(Tensor target_normals, Tensor target_depth, Tensor source_normals, Tensor contexts, "
       "Tensor src_T_tgt, Tensor K_src, Tensor K_tgt_inv, Tensor mvrc, Tensor groups, Tensor? target_mask=None, "
-      "Tensor? source_mask=None, float eps=1e-3, bool deterministic=False) "
+      "Tensor? source_mask=None, float eps=1e-3, bool deterministic=False, Tensor? plan=None) "
       "-> (Tensor loss, Tensor valid, Tensor selection)");
   m.def(
       "_normal_consistency_backward(Tensor grad_loss, Tensor selection, Tensor target_normals, Tensor target_depth, "
       "Tensor source_normals, Tensor contexts, Tensor src_T_tgt, Tensor K_src, Tensor K_tgt_inv, Tensor mvrc, "
       "Tensor groups, Tensor? target_mask, Tensor? source_mask, float eps, bool deterministic, bool normals_grad, "
-      "bool source_grad) "
+      "bool source_grad, Tensor? plan=None) "
       "-> (Tensor grad_target_normals, Tensor grad_target_depth, Tensor grad_source_normals, Tensor grad_src_T_tgt)");
 }
 

@@ -18,30 +18,31 @@ Outputs call_forward(const at::Tensor& target_images, const at::Tensor& target_d
                      const at::Tensor& contexts, const at::Tensor& src_T_tgt, const at::Tensor& K_src,
                      const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups,
                      const std::optional<at::Tensor>& target_mask, const std::optional<at::Tensor>& source_mask,
-                     double eps) {
+                     double eps, const std::optional<at::Tensor>& plan) {
   static auto op = c10::Dispatcher::singleton()
                        .findSchemaOrThrow("articu::photometric_loss", "")
                        .typed<Outputs(const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
                                       const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
                                       const at::Tensor&, const std::optional<at::Tensor>&,
-                                      const std::optional<at::Tensor>&, double)>();
+                                      const std::optional<at::Tensor>&, double, const std::optional<at::Tensor>&)>();
   return op.call(target_images, target_depth, source_images, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups,
-                 target_mask, source_mask, eps);
+                 target_mask, source_mask, eps, plan);
 }
 
 Grads call_backward(const at::Tensor& grad_loss, const at::Tensor& selection, const at::Tensor& target_images,
                     const at::Tensor& target_depth, const at::Tensor& source_images, const at::Tensor& contexts,
                     const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv,
                     const at::Tensor& mvrc, const at::Tensor& groups, const std::optional<at::Tensor>& target_mask,
-                    const std::optional<at::Tensor>& source_mask, double eps) {
+                    const std::optional<at::Tensor>& source_mask, double eps, const std::optional<at::Tensor>& plan) {
   static auto op = c10::Dispatcher::singleton()
                        .findSchemaOrThrow("articu::_photometric_loss_backward", "")
                        .typed<Grads(const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
                                     const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
                                     const at::Tensor&, const at::Tensor&, const at::Tensor&,
-                                    const std::optional<at::Tensor>&, const std::optional<at::Tensor>&, double)>();
+                                    const std::optional<at::Tensor>&, const std::optional<at::Tensor>&, double,
+                                    const std::optional<at::Tensor>&)>();
   return op.call(grad_loss, selection, target_images, target_depth, source_images, contexts, src_T_tgt, K_src,
-                 K_tgt_inv, mvrc, groups, target_mask, source_mask, eps);
+                 K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, plan);
 }
 
 class PhotometricLossFunction : public torch::autograd::Function<PhotometricLossFunction> {
@@ -50,7 +51,7 @@ class PhotometricLossFunction : public torch::autograd::Function<PhotometricLoss
       torch::autograd::AutogradContext* ctx, const at::Tensor& target_images, const at::Tensor& target_depth,
       const at::Tensor& source_images, const at::Tensor& contexts, const at::Tensor& src_T_tgt,
       const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups,
-      const std::optional<at::Tensor>& target_mask, const std::optional<at::Tensor>& source_mask, double eps) {
+      const std::optional<at::Tensor>& target_mask, const std::optional<at::Tensor>& source_mask, double eps, const std::optional<at::Tensor>& plan) {
     const std::pair<const char*, const at::Tensor*> data_args[] = {
         {"target_images", &target_images}, {"source_images", &source_images}, {"K_src", &K_src},
         {"K_tgt_inv", &K_tgt_inv}};
@@ -61,7 +62,7 @@ class PhotometricLossFunction : public torch::autograd::Function<PhotometricLoss
     at::AutoDispatchBelowADInplaceOrView guard;
     auto [loss, valid, selection] =
         call_forward(target_images, target_depth, source_images, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups,
-                     target_mask, source_mask, eps);
+                     target_mask, source_mask, eps, plan);
     // The selection (argmin / valid count) replaces every warped image in backward.
     ctx->save_for_backward({target_images, target_depth, source_images, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc,
                             groups, selection});
@@ -69,19 +70,22 @@ class PhotometricLossFunction : public torch::autograd::Function<PhotometricLoss
     ctx->saved_data["target_mask"] = target_mask;
     ctx->saved_data["source_mask"] = source_mask;
     ctx->saved_data["eps"] = eps;
+    // The backward takes the same plan: it never reads the rows either.
+    ctx->saved_data["plan"] = plan;
     ctx->mark_non_differentiable({valid, selection});
     return {loss, valid, selection};
   }
 
   static torch::autograd::variable_list backward(torch::autograd::AutogradContext* ctx,
                                                  torch::autograd::variable_list grads) {
-    torch::autograd::variable_list out(12);
+    torch::autograd::variable_list out(13);
     if (!grads[0].defined()) return out;
     const auto s = ctx->get_saved_variables();
     auto [grad_depth, grad_pose] =
         call_backward(grads[0], s[9], s[0], s[1], s[2], s[3], s[4], s[5], s[6], s[7], s[8],
                       ctx->saved_data["target_mask"].toOptional<at::Tensor>(),
-                      ctx->saved_data["source_mask"].toOptional<at::Tensor>(), ctx->saved_data["eps"].toDouble());
+                      ctx->saved_data["source_mask"].toOptional<at::Tensor>(), ctx->saved_data["eps"].toDouble(),
+                      ctx->saved_data["plan"].toOptional<at::Tensor>());
     if (ctx->needs_input_grad(1)) out[1] = grad_depth;
     if (ctx->needs_input_grad(4)) out[4] = grad_pose;
     return out;
@@ -93,9 +97,9 @@ Outputs photometric_loss_autograd(const at::Tensor& target_images, const at::Ten
                                   const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv,
                                   const at::Tensor& mvrc, const at::Tensor& groups,
                                   const std::optional<at::Tensor>& target_mask,
-                                  const std::optional<at::Tensor>& source_mask, double eps) {
+                                  const std::optional<at::Tensor>& source_mask, double eps, const std::optional<at::Tensor>& plan) {
   auto out = PhotometricLossFunction::apply(target_images, target_depth, source_images, contexts, src_T_tgt, K_src,
-                                            K_tgt_inv, mvrc, groups, target_mask, source_mask, eps);
+                                            K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, plan);
   return {out[0], out[1], out[2]};
 }
 
@@ -108,7 +112,7 @@ PhotometricInputs photometric_inputs(const at::Tensor& target_images, const at::
                                      const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv,
                                      const at::Tensor& mvrc, const at::Tensor& groups,
                                      const std::optional<at::Tensor>& target_mask_opt,
-                                     const std::optional<at::Tensor>& source_mask_opt, double eps) {
+                                     const std::optional<at::Tensor>& source_mask_opt, double eps, const std::optional<at::Tensor>& plan) {
   TORCH_CHECK(target_images.defined() && target_images.dim() == 4 && target_images.size(1) == 3, kOp,
               ": argument 'target_images' must have shape (N, 3, H, W), got ",
               target_images.defined() ? c10::str(target_images.sizes()) : "undefined");
@@ -124,7 +128,7 @@ PhotometricInputs photometric_inputs(const at::Tensor& target_images, const at::
   check_arg(kOp, "source_images", source_images, {M, 3, H, W}, "(M, 3, H, W) with H, W of 'target_images'",
             target_images, "target_images");
   PhotometricInputs in;
-  in.plan = build_context_plan(kOp, contexts, mvrc, groups, N, M, target_images.device(), /*allow_automask=*/true);
+  in.plan = context_plan_of(kOp, plan, contexts, mvrc, groups, N, M, target_images.device(), /*allow_automask=*/true);
   const int64_t C = in.plan.C, R = in.plan.R, G = in.plan.G;
   check_arg(kOp, "src_T_tgt", src_T_tgt, {C, 4, 4}, "(C, 4, 4), one per row of 'contexts'", target_images,
             "target_images");
@@ -165,9 +169,9 @@ PhotometricInputs photometric_backward_inputs(
     const at::Tensor& target_depth, const at::Tensor& source_images, const at::Tensor& contexts,
     const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
     const at::Tensor& groups, const std::optional<at::Tensor>& target_mask,
-    const std::optional<at::Tensor>& source_mask, double eps) {
+    const std::optional<at::Tensor>& source_mask, double eps, const std::optional<at::Tensor>& plan) {
   auto in = photometric_inputs(target_images, target_depth, source_images, contexts, src_T_tgt, K_src, K_tgt_inv,
-                               mvrc, groups, target_mask, source_mask, eps);
+                               mvrc, groups, target_mask, source_mask, eps, plan);
   TORCH_CHECK(grad_loss.sizes() == at::IntArrayRef({in.G, 1, in.H, in.W}), kOp,
               "_backward: 'grad_loss' must have shape (G, 1, H, W), got ", grad_loss.sizes());
   TORCH_CHECK(selection.sizes() == at::IntArrayRef({in.G, 1, in.H, in.W}) && selection.scalar_type() == at::kInt,
@@ -183,9 +187,9 @@ Outputs photometric_loss(const at::Tensor& target_images, const at::Tensor& targ
                          const at::Tensor& source_images, const at::Tensor& contexts, const at::Tensor& src_T_tgt,
                          const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
                          const at::Tensor& groups, const std::optional<at::Tensor>& target_mask,
-                         const std::optional<at::Tensor>& source_mask, double eps) {
+                         const std::optional<at::Tensor>& source_mask, double eps, const std::optional<at::Tensor>& plan) {
   return call_forward(target_images, target_depth, source_images, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups,
-                      target_mask, source_mask, eps);
+                      target_mask, source_mask, eps, plan);
 }
 
 }  // namespace articu
@@ -194,11 +198,11 @@ TORCH_LIBRARY_FRAGMENT(articu, m) {
   m.def(
       "photometric_loss(Tensor target_images, Tensor target_depth, Tensor source_images, Tensor contexts, "
       "Tensor src_T_tgt, Tensor K_src, Tensor K_tgt_inv, Tensor mvrc, Tensor groups, Tensor? target_mask=None, "
-      "Tensor? source_mask=None, float eps=1e-3) -> (Tensor loss, Tensor valid, Tensor selection)");
+      "Tensor? source_mask=None, float eps=1e-3, Tensor? plan=None) -> (Tensor loss, Tensor valid, Tensor selection)");
   m.def(
       "_photometric_loss_backward(Tensor grad_loss, Tensor selection, Tensor target_images, Tensor target_depth, "
       "Tensor source_images, Tensor contexts, Tensor src_T_tgt, Tensor K_src, Tensor K_tgt_inv, Tensor mvrc, "
-      "Tensor groups, Tensor? target_mask=None, Tensor? source_mask=None, float eps=1e-3) "
+      "Tensor groups, Tensor? target_mask=None, Tensor? source_mask=None, float eps=1e-3, Tensor? plan=None) "
       "-> (Tensor grad_target_depth, Tensor grad_src_T_tgt)");
 }
 

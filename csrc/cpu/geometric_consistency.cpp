@@ -243,9 +243,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> consistency_cpu(
     const at::Tensor& source_field, const at::Tensor& contexts, const at::Tensor& src_T_tgt, const at::Tensor& K_src,
     const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups,
     const std::optional<at::Tensor>& target_mask, const std::optional<at::Tensor>& source_mask, double eps,
-    bool /*deterministic: always on the CPU*/) {
+    bool /*deterministic: always on the CPU*/, const std::optional<at::Tensor>& prebuilt_plan) {
   const auto in = detail::consistency_inputs(kind, target_depth, target_normals, source_field, contexts, src_T_tgt,
-                                             K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask, eps);
+                                             K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, prebuilt_plan);
   auto [loss, valid, selection] = detail::empty_consistency_outputs(in);
   if (loss.numel() == 0) return {loss, valid, selection};
   const auto plan = detail::plan_view(in.plan);
@@ -281,10 +281,11 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> consistency_backward_
     const std::optional<at::Tensor>& target_normals, const at::Tensor& source_field, const at::Tensor& contexts,
     const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
     const at::Tensor& groups, const std::optional<at::Tensor>& target_mask,
-    const std::optional<at::Tensor>& source_mask, double eps, bool /*deterministic*/, bool normals_grad, bool source_grad) {
+    const std::optional<at::Tensor>& source_mask, double eps, bool /*deterministic*/, bool normals_grad, bool source_grad,
+    const std::optional<at::Tensor>& prebuilt_plan) {
   const auto in = detail::consistency_backward_inputs(kind, grad_loss, selection, target_depth, target_normals,
                                                       source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc,
-                                                      groups, target_mask, source_mask, eps);
+                                                      groups, target_mask, source_mask, eps, prebuilt_plan);
   const int64_t pixels = in.H * in.W, tiles = (pixels + kTile - 1) / kTile;
   detail::ConsistencyGrads grads(in, tiles, normals_grad, source_grad, /*fixed_point=*/true);
   const auto scale = detail::fixed_point_scale(detail::consistency_scatter_bound(in));

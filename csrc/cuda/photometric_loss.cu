@@ -71,10 +71,10 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> photometric_loss_cuda(
     const at::Tensor& target_images, const at::Tensor& target_depth, const at::Tensor& source_images,
     const at::Tensor& contexts, const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv,
     const at::Tensor& mvrc, const at::Tensor& groups, const std::optional<at::Tensor>& target_mask,
-    const std::optional<at::Tensor>& source_mask, double eps) {
+    const std::optional<at::Tensor>& source_mask, double eps, const std::optional<at::Tensor>& prebuilt_plan) {
   const c10::cuda::CUDAGuard guard(target_images.device());
   const auto in = detail::photometric_inputs(target_images, target_depth, source_images, contexts, src_T_tgt, K_src,
-                                             K_tgt_inv, mvrc, groups, target_mask, source_mask, eps);
+                                             K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, prebuilt_plan);
   auto loss = at::empty({in.G, 1, in.H, in.W}, in.target_images.options());
   auto valid = at::empty({in.G, 1, in.H, in.W}, in.target_images.options().dtype(at::kBool));
   auto selection = at::empty({in.G, 1, in.H, in.W}, in.target_images.options().dtype(at::kInt));
@@ -100,11 +100,11 @@ std::tuple<at::Tensor, at::Tensor> photometric_loss_backward_cuda(
     const at::Tensor& target_depth, const at::Tensor& source_images, const at::Tensor& contexts,
     const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
     const at::Tensor& groups, const std::optional<at::Tensor>& target_mask,
-    const std::optional<at::Tensor>& source_mask, double eps) {
+    const std::optional<at::Tensor>& source_mask, double eps, const std::optional<at::Tensor>& prebuilt_plan) {
   const c10::cuda::CUDAGuard guard(target_images.device());
   const auto in = detail::photometric_backward_inputs(grad_loss, selection, target_images, target_depth, source_images,
                                                       contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask,
-                                                      source_mask, eps);
+                                                      source_mask, eps, prebuilt_plan);
   auto grad_depth = at::zeros_like(in.target_depth);
   const int tiles_x = static_cast<int>((in.W + kTileW - 1) / kTileW);
   const int tiles = tiles_x * static_cast<int>((in.H + kTileH - 1) / kTileH);

@@ -107,6 +107,24 @@ TEST_P(GeometricConsistency, NormalConsistencyOfAPlaneIsZeroWithTheTrueRotationO
   EXPECT_GT((loss2.sum() / valid2.sum().clamp_min(1)).item<double>(), 1e-3);
 }
 
+TEST_P(GeometricConsistency, APrebuiltPlanGivesTheResultsOfThePlanBuiltPerCall) {
+  const double n[3] = {0, 0, 1};
+  const auto s = two_views(n, 6.0);
+  const auto o = f64(dev());
+  const auto K = s.K.to(o), K_inv = at::linalg_inv(s.K).to(o), d_tgt = s.d_tgt.to(o), d_src = s.d_src.to(o);
+  const auto ctx = s.contexts.to(dev()), mvrc = s.mvrc.to(dev()), grp = s.groups.to(dev());
+  const auto plan = articu::context_plan(ctx, mvrc, grp, 1, 1, /*allow_automask=*/false);
+  EXPECT_EQ(plan.scalar_type(), at::kInt);
+  EXPECT_EQ(plan.device(), ctx.device());
+  const auto per_call = articu::depth_consistency(d_tgt, d_src, ctx, s.T.to(o), K, K_inv, mvrc, grp);
+  const auto prebuilt = articu::depth_consistency(d_tgt, d_src, ctx, s.T.to(o), K, K_inv, mvrc, grp, std::nullopt,
+                                                  std::nullopt, 1e-3, false, plan);
+  ASSERT_GT(std::get<1>(per_call).sum().item<int64_t>(), 0);
+  EXPECT_TRUE(at::equal(std::get<0>(per_call), std::get<0>(prebuilt)));
+  EXPECT_TRUE(at::equal(std::get<1>(per_call), std::get<1>(prebuilt)));
+  EXPECT_TRUE(at::equal(std::get<2>(per_call), std::get<2>(prebuilt)));
+}
+
 // Both schemas share one implementation, which checks the kind it is given.
 TEST(ConsistencyKind, TheSharedImplementationRejectsAnUnknownKind) {
   const double n[3] = {0, 0, 1};

@@ -1,7 +1,14 @@
 // The group plan of a batch of context rows, shared by every context op (photometric,
 // depth and normal consistency) and both backends: the (contexts, mvrc, groups) index
 // rows flattened into CSR lists of one int32 buffer on the inputs' device. Built and
-// checked on the host (articu/context_plan_host.h, csrc/context_plan.cpp).
+// checked on the host (articu/context_plan_host.h, csrc/context_plan.cpp), once per call
+// or once for good by the articu::context_plan op.
+//
+// Buffer: a header of kPlanHeader words, then the kPlanArrays arrays in Plan's field
+// order. Every context and MVRC row is a member of exactly one group and every group
+// belongs to one target, so the array lengths, and with them the offsets and the total
+// length, follow from C, R, G and N alone: the host forms the views of a prebuilt plan
+// without reading it.
 #pragma once
 
 #include "articu/geometry.h"
@@ -27,6 +34,32 @@ struct Plan {
 
 // Number of arrays in the buffer, in Plan's field order.
 constexpr int kPlanArrays = 12;
+
+// The header words.
+enum PlanHeader : int {
+  kPlanLayout = 0,  // kPlanLayoutVersion
+  kPlanContexts,    // C
+  kPlanMvrc,        // R
+  kPlanGroups,      // G
+  kPlanTargets,     // N
+  kPlanSources,     // M
+  kPlanAutomask,    // 1: built allowing auto-mask groups (photometric only)
+  kPlanLength,      // total words, header included
+  kPlanHeader
+};
+constexpr int kPlanLayoutVersion = 1;
+
+// Offsets of the arrays for C context rows, R MVRC rows, G groups and N targets; returns
+// the buffer's length.
+inline long plan_layout(long C, long R, long G, long N, long (&offsets)[kPlanArrays]) {
+  const long lengths[kPlanArrays] = {G + 1, C + R, G, G, G, G, N + 1, G, C, C, R, R};
+  long at = kPlanHeader;
+  for (int f = 0; f < kPlanArrays; ++f) {
+    offsets[f] = at;
+    at += lengths[f];
+  }
+  return at;
+}
 
 ARTICU_HD Plan plan_from_buffer(const int* base, const long (&offsets)[kPlanArrays]) {
   return Plan{base + offsets[0], base + offsets[1], base + offsets[2],  base + offsets[3],

@@ -7,6 +7,8 @@
 
 #include <ATen/core/Tensor.h>
 
+#include <optional>
+
 namespace articu {
 namespace detail {
 
@@ -18,9 +20,16 @@ struct ContextPlan {
   int64_t C, R, G;
 };
 // Checks the (C,3) contexts, (R,3) mvrc and (G,3) groups rows against N targets and
-// M sources and builds the plan; errors name `op` and the row.
+// M sources and builds the plan; errors name `op` and the row. Reads the rows on the
+// host: a device-to-host copy (and sync) when they are on a GPU.
 ContextPlan build_context_plan(const char* op, const at::Tensor& contexts, const at::Tensor& mvrc,
                                const at::Tensor& groups, int64_t N, int64_t M, at::Device device, bool allow_automask);
+// The plan of an op's rows: `plan` (built by articu::context_plan) when given, checked
+// against the rows' shapes, N, M and `device` without reading device memory (its length
+// on the device; on the CPU its header too); else built from the rows as above.
+ContextPlan context_plan_of(const char* op, const std::optional<at::Tensor>& plan, const at::Tensor& contexts,
+                            const at::Tensor& mvrc, const at::Tensor& groups, int64_t N, int64_t M, at::Device device,
+                            bool allow_automask);
 // Device pointers into plan.buffer.
 context::Plan plan_view(const ContextPlan& plan);
 // A visibility mask (count, 1, H, W) with the H, W and device of `like`.

@@ -39,7 +39,8 @@ ConsistencyInputs consistency_inputs(int64_t kind, const at::Tensor& target_dept
                                      const at::Tensor& contexts, const at::Tensor& src_T_tgt, const at::Tensor& K_src,
                                      const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups,
                                      const std::optional<at::Tensor>& target_mask,
-                                     const std::optional<at::Tensor>& source_mask, double eps);
+                                     const std::optional<at::Tensor>& source_mask, double eps,
+    const std::optional<at::Tensor>& plan);
 ConsistencyInputs consistency_backward_inputs(int64_t kind, const at::Tensor& grad_loss, const at::Tensor& selection,
                                               const at::Tensor& target_depth,
                                               const std::optional<at::Tensor>& target_normals,
@@ -47,7 +48,8 @@ ConsistencyInputs consistency_backward_inputs(int64_t kind, const at::Tensor& gr
                                               const at::Tensor& src_T_tgt, const at::Tensor& K_src,
                                               const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
                                               const at::Tensor& groups, const std::optional<at::Tensor>& target_mask,
-                                              const std::optional<at::Tensor>& source_mask, double eps);
+                                              const std::optional<at::Tensor>& source_mask, double eps,
+    const std::optional<at::Tensor>& plan);
 // Upper bound of sum |dL/d source_field| over all contributions (0-dim, on the device):
 // the scale of the fixed-point accumulation of the deterministic scatter.
 at::Tensor consistency_scatter_bound(const ConsistencyInputs& in);
@@ -105,8 +107,9 @@ struct ConsistencyGrads {
 // The dispatcher entry points of one backend (depth_consistency, normal_consistency
 // and their backwards) over its kernels of either kind:
 //   Forward(kind, target_depth, target_normals, source_field, contexts, src_T_tgt, K_src,
-//           K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic)
-//   Backward(kind, grad_loss, selection, <the forward's arguments>, normals_grad, source_grad)
+//           K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic, plan)
+//   Backward(kind, grad_loss, selection, <the forward's arguments but plan>, normals_grad,
+//            source_grad, plan)
 //     -> (grad_target_depth, grad_target_normals, grad_source_field, grad_src_T_tgt)
 template <auto Forward, auto Backward>
 struct ConsistencySchemas {
@@ -116,18 +119,18 @@ struct ConsistencySchemas {
   static Outputs depth(const at::Tensor& target_depth, const at::Tensor& source_depth, const at::Tensor& contexts,
                        const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv,
                        const at::Tensor& mvrc, const at::Tensor& groups, const OptTensor& target_mask,
-                       const OptTensor& source_mask, double eps, bool deterministic) {
+                       const OptTensor& source_mask, double eps, bool deterministic, const OptTensor& plan) {
     return Forward(consistency::kDepth, target_depth, std::nullopt, source_depth, contexts, src_T_tgt, K_src,
-                   K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic);
+                   K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic, plan);
   }
 
   static Outputs normal(const at::Tensor& target_normals, const at::Tensor& target_depth,
                         const at::Tensor& source_normals, const at::Tensor& contexts, const at::Tensor& src_T_tgt,
                         const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
                         const at::Tensor& groups, const OptTensor& target_mask, const OptTensor& source_mask,
-                        double eps, bool deterministic) {
+                        double eps, bool deterministic, const OptTensor& plan) {
     return Forward(consistency::kNormal, target_depth, target_normals, source_normals, contexts, src_T_tgt, K_src,
-                   K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic);
+                   K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic, plan);
   }
 
   static Outputs depth_backward(const at::Tensor& grad_loss, const at::Tensor& selection,
@@ -135,11 +138,11 @@ struct ConsistencySchemas {
                                 const at::Tensor& contexts, const at::Tensor& src_T_tgt, const at::Tensor& K_src,
                                 const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups,
                                 const OptTensor& target_mask, const OptTensor& source_mask, double eps,
-                                bool deterministic, bool source_grad) {
+                                bool deterministic, bool source_grad, const OptTensor& plan) {
     auto [grad_depth, grad_normals, grad_source, grad_pose] =
         Backward(consistency::kDepth, grad_loss, selection, target_depth, std::nullopt, source_depth, contexts,
                  src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic,
-                 /*normals_grad=*/false, source_grad);
+                 /*normals_grad=*/false, source_grad, plan);
     return {grad_depth, grad_source, grad_pose};
   }
 
@@ -148,11 +151,11 @@ struct ConsistencySchemas {
       const at::Tensor& target_depth, const at::Tensor& source_normals, const at::Tensor& contexts,
       const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
       const at::Tensor& groups, const OptTensor& target_mask, const OptTensor& source_mask, double eps,
-      bool deterministic, bool normals_grad, bool source_grad) {
+      bool deterministic, bool normals_grad, bool source_grad, const OptTensor& plan) {
     auto [grad_depth, grad_normals, grad_source, grad_pose] =
         Backward(consistency::kNormal, grad_loss, selection, target_depth, target_normals, source_normals, contexts,
                  src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic,
-                 normals_grad, source_grad);
+                 normals_grad, source_grad, plan);
     return {grad_normals, grad_depth, grad_source, grad_pose};
   }
 };

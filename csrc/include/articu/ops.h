@@ -25,14 +25,24 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> reproject(const at::Tensor& depth
                                                          const at::Tensor& K_src,
                                                          double eps = 1e-3);
 
+// The group plan of context rows (contexts (C,3), mvrc (R,3), groups (G,3)) for
+// n_targets targets and n_sources sources: one int32 tensor on the contexts' device,
+// built once (it reads the rows on the host) and passed as `plan` to every context op
+// call with those rows, which then never reads the rows. allow_automask=false for the
+// consistency ops. See articu_ops.context_plan.
+at::Tensor context_plan(const at::Tensor& contexts, const at::Tensor& mvrc, const at::Tensor& groups,
+                        int64_t n_targets, int64_t n_sources, bool allow_automask = true);
+
 // Fused multi-context photometric loss: per group, the loss map (G,1,H,W), its
 // validity (bool) and the selection (int32: winning candidate of min groups,
-// valid count of mean groups). See articu_ops.photometric_loss.
+// valid count of mean groups). `plan`: from context_plan, or built here from the
+// rows. See articu_ops.photometric_loss.
 std::tuple<at::Tensor, at::Tensor, at::Tensor> photometric_loss(
     const at::Tensor& target_images, const at::Tensor& target_depth, const at::Tensor& source_images,
     const at::Tensor& contexts, const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv,
     const at::Tensor& mvrc, const at::Tensor& groups, const std::optional<at::Tensor>& target_mask = std::nullopt,
-    const std::optional<at::Tensor>& source_mask = std::nullopt, double eps = 1e-3);
+    const std::optional<at::Tensor>& source_mask = std::nullopt, double eps = 1e-3,
+    const std::optional<at::Tensor>& plan = std::nullopt);
 // Fused depth consistency (SDC) of context rows: per group the loss map (G,1,H,W),
 // its validity (bool) and the selection (int32), as photometric_loss. Gradients
 // reach both depths and src_T_tgt. See articu_ops.depth_consistency.
@@ -40,7 +50,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> depth_consistency(
     const at::Tensor& target_depth, const at::Tensor& source_depth, const at::Tensor& contexts,
     const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
     const at::Tensor& groups, const std::optional<at::Tensor>& target_mask = std::nullopt,
-    const std::optional<at::Tensor>& source_mask = std::nullopt, double eps = 1e-3, bool deterministic = false);
+    const std::optional<at::Tensor>& source_mask = std::nullopt, double eps = 1e-3, bool deterministic = false,
+    const std::optional<at::Tensor>& plan = std::nullopt);
 // Fused normal consistency (SNC / PNC) of context rows: target normals (N,3,H,W)
 // against the source normals (M,3,H,W) sampled through target_depth; outputs as
 // depth_consistency. See articu_ops.normal_consistency.
@@ -48,7 +59,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> normal_consistency(
     const at::Tensor& target_normals, const at::Tensor& target_depth, const at::Tensor& source_normals,
     const at::Tensor& contexts, const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv,
     const at::Tensor& mvrc, const at::Tensor& groups, const std::optional<at::Tensor>& target_mask = std::nullopt,
-    const std::optional<at::Tensor>& source_mask = std::nullopt, double eps = 1e-3, bool deterministic = false);
+    const std::optional<at::Tensor>& source_mask = std::nullopt, double eps = 1e-3, bool deterministic = false,
+    const std::optional<at::Tensor>& plan = std::nullopt);
 
 // Per-image edge-aware smoothness (monodepth2, `image` given) and disparity
 // smoothness consistency (`prior_disp` given) of the mean-normalised disparity

@@ -25,13 +25,15 @@ PhotometricInputs photometric_inputs(const at::Tensor& target_images, const at::
                                      const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv,
                                      const at::Tensor& mvrc, const at::Tensor& groups,
                                      const std::optional<at::Tensor>& target_mask,
-                                     const std::optional<at::Tensor>& source_mask, double eps);
+                                     const std::optional<at::Tensor>& source_mask, double eps,
+    const std::optional<at::Tensor>& plan);
 PhotometricInputs photometric_backward_inputs(
     const at::Tensor& grad_loss, const at::Tensor& selection, const at::Tensor& target_images,
     const at::Tensor& target_depth, const at::Tensor& source_images, const at::Tensor& contexts,
     const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
     const at::Tensor& groups, const std::optional<at::Tensor>& target_mask,
-    const std::optional<at::Tensor>& source_mask, double eps);
+    const std::optional<at::Tensor>& source_mask, double eps,
+    const std::optional<at::Tensor>& plan);
 
 template <typename scalar_t>
 photometric::Data<scalar_t> photometric_data(const PhotometricInputs& in) {
