@@ -12,11 +12,10 @@
 namespace articu {
 
 std::string build_info() {
-  std::string info = "torch=" + std::to_string(TORCH_VERSION_MAJOR) + "." +
-                     std::to_string(TORCH_VERSION_MINOR) + "." + std::to_string(TORCH_VERSION_PATCH);
+  std::string info = "torch=" + std::to_string(TORCH_VERSION_MAJOR) + "." + std::to_string(TORCH_VERSION_MINOR) + "." +
+                     std::to_string(TORCH_VERSION_PATCH);
 #ifdef ARTICU_WITH_CUDA
-  info += ";cuda=" + std::to_string(CUDART_VERSION / 1000) + "." +
-          std::to_string((CUDART_VERSION % 1000) / 10);
+  info += ";cuda=" + std::to_string(CUDART_VERSION / 1000) + "." + std::to_string((CUDART_VERSION % 1000) / 10);
 #else
   info += ";cuda=none";
 #endif

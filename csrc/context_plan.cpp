@@ -41,8 +41,7 @@ std::vector<int64_t> read_index_rows(const char* op, const char* name, const cha
 }  // namespace
 
 ContextPlan build_context_plan(const char* op, const at::Tensor& contexts, const at::Tensor& mvrc,
-                               const at::Tensor& groups, int64_t N, int64_t M, at::Device device,
-                               bool allow_automask) {
+                               const at::Tensor& groups, int64_t N, int64_t M, at::Device device, bool allow_automask) {
   const auto ctx_rows = read_index_rows(op, "contexts", "C", contexts, kContextsColumns);
   const auto mvrc_rows = read_index_rows(op, "mvrc", "R", mvrc, kMvrcColumns);
   const auto group_rows = read_index_rows(op, "groups", "G", groups, kGroupsColumns);
@@ -66,8 +65,8 @@ ContextPlan build_context_plan(const char* op, const at::Tensor& contexts, const
   }
   auto join_group = [&](int64_t g, int member, int64_t target, const char* what, int64_t row) {
     TORCH_CHECK(g >= 0 && g < G, op, ": ", what, "[", row, ", 2] (group) must be in [0, ", G, "), got ", g);
-    TORCH_CHECK(group_target[g] < 0 || group_target[g] == target, op, ": group ", g, " mixes targets ",
-                group_target[g], " and ", target, " (", what, " row ", row,
+    TORCH_CHECK(group_target[g] < 0 || group_target[g] == target, op, ": group ", g, " mixes targets ", group_target[g],
+                " and ", target, " (", what, " row ", row,
                 "); all candidates of a group must reconstruct the same target");
     group_target[g] = static_cast<int>(target);
     members[g].push_back(member);
@@ -121,31 +120,30 @@ ContextPlan build_context_plan(const char* op, const at::Tensor& contexts, const
     target_list.insert(target_list.end(), t.begin(), t.end());
     target_offsets.push_back(static_cast<int>(target_list.size()));
   }
-  const std::vector<int>* fields[context::kPlanArrays] = {&group_offsets, &group_members, &group_target, &reduce,
-                                                             &automask, &padding, &target_offsets, &target_list,
-                                                             &ctx_target, &ctx_source, &mvrc_a, &mvrc_b};
+  const std::vector<int>* fields[context::kPlanArrays] = {&group_offsets, &group_members, &group_target,   &reduce,
+                                                          &automask,      &padding,       &target_offsets, &target_list,
+                                                          &ctx_target,    &ctx_source,    &mvrc_a,         &mvrc_b};
   for (int f = 0; f < context::kPlanArrays; ++f) append(f, *fields[f]);
   TORCH_INTERNAL_ASSERT(static_cast<long>(buffer.size()) == length, "plan layout out of sync");
   out.buffer = at::from_blob(buffer.data(), {static_cast<int64_t>(buffer.size())}, at::kInt)
-                 .to(device, /*non_blocking=*/false, /*copy=*/true);
+                   .to(device, /*non_blocking=*/false, /*copy=*/true);
   out.C = C;
   out.R = R;
   out.G = G;
   return out;
 }
 
-void check_context_mask(const char* op, const char* name, const at::Tensor& mask, int64_t count,
-                        const char* count_name, const char* like_name, const at::Tensor& like) {
+void check_context_mask(const char* op, const char* name, const at::Tensor& mask, int64_t count, const char* count_name,
+                        const char* like_name, const at::Tensor& like) {
   TORCH_CHECK(mask.dim() == 4 && mask.size(0) == count && mask.size(1) == 1 && mask.size(2) == like.size(2) &&
                   mask.size(3) == like.size(3),
               op, ": argument '", name, "' must have shape (", count_name, ", 1, H, W) like '", like_name, "', got ",
               mask.sizes());
-  TORCH_CHECK(mask.device() == like.device(), op, ": argument '", name, "' must be on device ", like.device(),
-              ", got ", mask.device());
-  TORCH_CHECK(mask.scalar_type() == at::kBool || at::isFloatingType(mask.scalar_type()) ||
-                  mask.scalar_type() == at::kByte,
-              op, ": argument '", name, "' must be bool, uint8 or floating (nonzero = visible), got ",
-              mask.scalar_type());
+  TORCH_CHECK(mask.device() == like.device(), op, ": argument '", name, "' must be on device ", like.device(), ", got ",
+              mask.device());
+  TORCH_CHECK(
+      mask.scalar_type() == at::kBool || at::isFloatingType(mask.scalar_type()) || mask.scalar_type() == at::kByte, op,
+      ": argument '", name, "' must be bool, uint8 or floating (nonzero = visible), got ", mask.scalar_type());
 }
 
 ContextPlan context_plan_of(const char* op, const std::optional<at::Tensor>& plan, const at::Tensor& contexts,
@@ -175,15 +173,14 @@ ContextPlan context_plan_of(const char* op, const std::optional<at::Tensor>& pla
     // Reading host memory costs nothing: compare the header too.
     const auto c = p.contiguous();
     const int* h = c.data_ptr<int>();
-    TORCH_CHECK(h[context::kPlanLayout] == context::kPlanLayoutVersion, op,
-                ": argument 'plan' has layout version ", h[context::kPlanLayout], ", this build reads ",
-                context::kPlanLayoutVersion, ": build it again with articu_ops.context_plan");
+    TORCH_CHECK(h[context::kPlanLayout] == context::kPlanLayoutVersion, op, ": argument 'plan' has layout version ",
+                h[context::kPlanLayout], ", this build reads ", context::kPlanLayoutVersion,
+                ": build it again with articu_ops.context_plan");
     TORCH_CHECK(h[context::kPlanContexts] == out.C && h[context::kPlanMvrc] == out.R &&
                     h[context::kPlanGroups] == out.G && h[context::kPlanTargets] == N,
-                op, ": argument 'plan' was built for ", h[context::kPlanContexts], " contexts, ",
-                h[context::kPlanMvrc], " mvrc rows, ", h[context::kPlanGroups], " groups and ",
-                h[context::kPlanTargets], " targets, not ", out.C, ", ", out.R, ", ", out.G, " and ", N,
-                ": it was built for other rows or sizes");
+                op, ": argument 'plan' was built for ", h[context::kPlanContexts], " contexts, ", h[context::kPlanMvrc],
+                " mvrc rows, ", h[context::kPlanGroups], " groups and ", h[context::kPlanTargets], " targets, not ",
+                out.C, ", ", out.R, ", ", out.G, " and ", N, ": it was built for other rows or sizes");
     TORCH_CHECK(h[context::kPlanSources] == M, op, ": argument 'plan' was built for ", h[context::kPlanSources],
                 " sources, this call has ", M);
     TORCH_CHECK(allow_automask || h[context::kPlanAutomask] == 0, op,
@@ -207,12 +204,12 @@ at::Tensor pose_grad_from_partials(const at::Tensor& partials, int64_t C) {
 
 }  // namespace detail
 
-at::Tensor context_plan(const at::Tensor& contexts, const at::Tensor& mvrc, const at::Tensor& groups,
-                        int64_t n_targets, int64_t n_sources, bool allow_automask) {
-  static auto op = c10::Dispatcher::singleton()
-                       .findSchemaOrThrow("articu::context_plan", "")
-                       .typed<at::Tensor(const at::Tensor&, const at::Tensor&, const at::Tensor&, int64_t, int64_t,
-                                         bool)>();
+at::Tensor context_plan(const at::Tensor& contexts, const at::Tensor& mvrc, const at::Tensor& groups, int64_t n_targets,
+                        int64_t n_sources, bool allow_automask) {
+  static auto op =
+      c10::Dispatcher::singleton()
+          .findSchemaOrThrow("articu::context_plan", "")
+          .typed<at::Tensor(const at::Tensor&, const at::Tensor&, const at::Tensor&, int64_t, int64_t, bool)>();
   return op.call(contexts, mvrc, groups, n_targets, n_sources, allow_automask);
 }
 
@@ -240,12 +237,8 @@ TORCH_LIBRARY_FRAGMENT(articu, m) {
 
 // One host implementation for both devices: the rows are read on the host, the plan is
 // copied to the contexts' device.
-TORCH_LIBRARY_IMPL(articu, CPU, m) {
-  m.impl("context_plan", &articu::context_plan_kernel);
-}
+TORCH_LIBRARY_IMPL(articu, CPU, m) { m.impl("context_plan", &articu::context_plan_kernel); }
 
 #ifdef ARTICU_WITH_CUDA
-TORCH_LIBRARY_IMPL(articu, CUDA, m) {
-  m.impl("context_plan", &articu::context_plan_kernel);
-}
+TORCH_LIBRARY_IMPL(articu, CUDA, m) { m.impl("context_plan", &articu::context_plan_kernel); }
 #endif

@@ -22,17 +22,16 @@ at::Tensor call_forward(const at::Tensor& depth, const at::Tensor& K_inv) {
 
 std::tuple<at::Tensor, at::Tensor> call_backward(const at::Tensor& grad, const at::Tensor& depth,
                                                  const at::Tensor& K_inv, bool need_K_inv_grad) {
-  static auto op = c10::Dispatcher::singleton()
-                       .findSchemaOrThrow("articu::_depth_to_normals_backward", "")
-                       .typed<std::tuple<at::Tensor, at::Tensor>(const at::Tensor&, const at::Tensor&,
-                                                                 const at::Tensor&, bool)>();
+  static auto op =
+      c10::Dispatcher::singleton()
+          .findSchemaOrThrow("articu::_depth_to_normals_backward", "")
+          .typed<std::tuple<at::Tensor, at::Tensor>(const at::Tensor&, const at::Tensor&, const at::Tensor&, bool)>();
   return op.call(grad, depth, K_inv, need_K_inv_grad);
 }
 
 class DepthToNormalsFunction : public torch::autograd::Function<DepthToNormalsFunction> {
  public:
-  static at::Tensor forward(torch::autograd::AutogradContext* ctx, const at::Tensor& depth,
-                            const at::Tensor& K_inv) {
+  static at::Tensor forward(torch::autograd::AutogradContext* ctx, const at::Tensor& depth, const at::Tensor& K_inv) {
     at::AutoDispatchBelowADInplaceOrView guard;
     // Recompute from depth in backward rather than keep the normals alive.
     ctx->save_for_backward({depth, K_inv});
@@ -45,8 +44,7 @@ class DepthToNormalsFunction : public torch::autograd::Function<DepthToNormalsFu
     const bool need_K = ctx->needs_input_grad(1);
     if (!grads[0].defined()) return {at::Tensor(), at::Tensor()};
     auto [grad_depth, grad_K_inv] = call_backward(grads[0], saved[0], saved[1], need_K);
-    return {ctx->needs_input_grad(0) ? grad_depth : at::Tensor(),
-            need_K ? grad_K_inv : at::Tensor()};
+    return {ctx->needs_input_grad(0) ? grad_depth : at::Tensor(), need_K ? grad_K_inv : at::Tensor()};
   }
 };
 
@@ -64,8 +62,9 @@ NormalsInputs depth_to_normals_inputs(const at::Tensor& depth, const at::Tensor&
   check_floating(kOp, "depth", depth, /*allow_reduced_precision=*/true);
   check_arg(kOp, "K_inv", K_inv, {depth.size(0), 3, 3}, "(B, 3, 3) with B of 'depth'", depth, "depth");
   check_index_range(kOp, depth);
-  return {depth.contiguous(), K_inv.to(at::toOpMathType(depth.scalar_type())).contiguous(), at::Tensor(),
-          depth.size(0), depth.size(2), depth.size(3)};
+  return {depth.contiguous(), K_inv.to(at::toOpMathType(depth.scalar_type())).contiguous(),
+          at::Tensor(),       depth.size(0),
+          depth.size(2),      depth.size(3)};
 }
 
 NormalsInputs depth_to_normals_backward_inputs(const at::Tensor& grad_normals, const at::Tensor& depth,
@@ -79,9 +78,7 @@ NormalsInputs depth_to_normals_backward_inputs(const at::Tensor& grad_normals, c
 }
 }  // namespace detail
 
-at::Tensor depth_to_normals(const at::Tensor& depth, const at::Tensor& K_inv) {
-  return call_forward(depth, K_inv);
-}
+at::Tensor depth_to_normals(const at::Tensor& depth, const at::Tensor& K_inv) { return call_forward(depth, K_inv); }
 
 }  // namespace articu
 
@@ -92,6 +89,4 @@ TORCH_LIBRARY_FRAGMENT(articu, m) {
       "bool need_K_inv_grad) -> (Tensor grad_depth, Tensor grad_K_inv)");
 }
 
-TORCH_LIBRARY_IMPL(articu, Autograd, m) {
-  m.impl("depth_to_normals", &articu::depth_to_normals_autograd);
-}
+TORCH_LIBRARY_IMPL(articu, Autograd, m) { m.impl("depth_to_normals", &articu::depth_to_normals_autograd); }

@@ -8,8 +8,8 @@
 #include <ATen/Context.h>
 #include <ATen/TensorOperators.h>
 #include <ATen/core/dispatch/Dispatcher.h>
-#include <ATen/ops/linalg_inv_ex.h>
 #include <ATen/ops/arange.h>
+#include <ATen/ops/linalg_inv_ex.h>
 #include <ATen/ops/linalg_vector_norm.h>
 #include <ATen/ops/ones.h>
 #include <ATen/ops/stack.h>
@@ -37,12 +37,12 @@ Outputs call_forward(int64_t kind, const at::Tensor& target_depth, const OptTens
     return op.call(target_depth, source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask,
                    source_mask, eps, deterministic, plan);
   }
-  static auto op = c10::Dispatcher::singleton()
-                       .findSchemaOrThrow("articu::normal_consistency", "")
-                       .typed<Outputs(const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
-                                      const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
-                                      const at::Tensor&, const OptTensor&, const OptTensor&, double, bool,
-                                      const OptTensor&)>();
+  static auto op =
+      c10::Dispatcher::singleton()
+          .findSchemaOrThrow("articu::normal_consistency", "")
+          .typed<Outputs(const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                         const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&, const OptTensor&,
+                         const OptTensor&, double, bool, const OptTensor&)>();
   return op.call(*target_normals, target_depth, source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups,
                  target_mask, source_mask, eps, deterministic, plan);
 }
@@ -82,21 +82,24 @@ Grads call_backward(int64_t kind, const at::Tensor& grad_loss, const at::Tensor&
 // One autograd function for both kinds; `kind` is not an op argument but picks the schema.
 class ConsistencyFunction : public torch::autograd::Function<ConsistencyFunction> {
  public:
-  static torch::autograd::variable_list forward(
-      torch::autograd::AutogradContext* ctx, int64_t kind, const at::Tensor& target_depth,
-      const OptTensor& target_normals, const at::Tensor& source_field, const at::Tensor& contexts,
-      const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
-      const at::Tensor& groups, const OptTensor& target_mask, const OptTensor& source_mask, double eps,
-      bool deterministic, const OptTensor& plan) {
-    for (const auto& [name, t] : {std::pair<const char*, const at::Tensor*>{"K_src", &K_src}, {"K_tgt_inv", &K_tgt_inv}})
+  static torch::autograd::variable_list forward(torch::autograd::AutogradContext* ctx, int64_t kind,
+                                                const at::Tensor& target_depth, const OptTensor& target_normals,
+                                                const at::Tensor& source_field, const at::Tensor& contexts,
+                                                const at::Tensor& src_T_tgt, const at::Tensor& K_src,
+                                                const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
+                                                const at::Tensor& groups, const OptTensor& target_mask,
+                                                const OptTensor& source_mask, double eps, bool deterministic,
+                                                const OptTensor& plan) {
+    for (const auto& [name, t] :
+         {std::pair<const char*, const at::Tensor*>{"K_src", &K_src}, {"K_tgt_inv", &K_tgt_inv}})
       TORCH_CHECK(!t->requires_grad(), detail::consistency_op_name(kind), ": argument '", name,
                   "' requires grad, but intrinsics are data here; pass it detached");
     at::AutoDispatchBelowADInplaceOrView guard;
-    auto [loss, valid, selection] = call_forward(kind, target_depth, target_normals, source_field, contexts,
-                                                 src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask,
-                                                 eps, deterministic, plan);
-    ctx->save_for_backward({target_depth, source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups,
-                            selection});
+    auto [loss, valid, selection] =
+        call_forward(kind, target_depth, target_normals, source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc,
+                     groups, target_mask, source_mask, eps, deterministic, plan);
+    ctx->save_for_backward(
+        {target_depth, source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups, selection});
     ctx->saved_data["target_normals"] = target_normals;
     ctx->saved_data["target_mask"] = target_mask;
     ctx->saved_data["source_mask"] = source_mask;
@@ -119,11 +122,12 @@ class ConsistencyFunction : public torch::autograd::Function<ConsistencyFunction
     // are target_depth, [target_normals], source_field, contexts, src_T_tgt.
     const int shift = normals.has_value() && normals->defined() ? 1 : 0;
     const bool need_normals = shift && ctx->needs_input_grad(1), need_source = ctx->needs_input_grad(1 + shift);
-    auto [grad_depth, grad_normals, grad_source, grad_pose] = call_backward(
-        ctx->saved_data["kind"].toInt(), grads[0], s[8], s[0], normals, s[1], s[2], s[3], s[4], s[5], s[6], s[7],
-        ctx->saved_data["target_mask"].toOptional<at::Tensor>(), ctx->saved_data["source_mask"].toOptional<at::Tensor>(),
-        ctx->saved_data["eps"].toDouble(), ctx->saved_data["deterministic"].toBool(), need_normals, need_source,
-        ctx->saved_data["plan"].toOptional<at::Tensor>());
+    auto [grad_depth, grad_normals, grad_source, grad_pose] =
+        call_backward(ctx->saved_data["kind"].toInt(), grads[0], s[8], s[0], normals, s[1], s[2], s[3], s[4], s[5],
+                      s[6], s[7], ctx->saved_data["target_mask"].toOptional<at::Tensor>(),
+                      ctx->saved_data["source_mask"].toOptional<at::Tensor>(), ctx->saved_data["eps"].toDouble(),
+                      ctx->saved_data["deterministic"].toBool(), need_normals, need_source,
+                      ctx->saved_data["plan"].toOptional<at::Tensor>());
     if (ctx->needs_input_grad(0)) out[1] = grad_depth;
     if (need_normals) out[2] = grad_normals;
     if (need_source) out[3] = grad_source;
@@ -137,9 +141,9 @@ Outputs depth_consistency_autograd(const at::Tensor& target_depth, const at::Ten
                                    const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups,
                                    const OptTensor& target_mask, const OptTensor& source_mask, double eps,
                                    bool deterministic, const OptTensor& plan) {
-  auto out = ConsistencyFunction::apply(int64_t(consistency::kDepth), target_depth, OptTensor(), source_depth,
-                                        contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask,
-                                        eps, deterministic, plan);
+  auto out = ConsistencyFunction::apply(int64_t(consistency::kDepth), target_depth, OptTensor(), source_depth, contexts,
+                                        src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask, eps,
+                                        deterministic, plan);
   return {out[0], out[1], out[2]};
 }
 
@@ -174,8 +178,8 @@ ConsistencyInputs consistency_inputs(int64_t kind, const at::Tensor& target_dept
   check_floating(kOp, "target_depth", target_depth, /*allow_reduced_precision=*/false);
   const int64_t N = target_depth.size(0), H = target_depth.size(2), W = target_depth.size(3);
   const int64_t ch = normal ? 3 : 1;
-  TORCH_CHECK(source_field.defined() && source_field.dim() == 4, kOp, ": argument '", normal ? "source_normals" : "source_depth",
-              "' must have shape (M, ", ch, ", H, W)");
+  TORCH_CHECK(source_field.defined() && source_field.dim() == 4, kOp, ": argument '",
+              normal ? "source_normals" : "source_depth", "' must have shape (M, ", ch, ", H, W)");
   const int64_t M = source_field.size(0);
   check_arg(kOp, normal ? "source_normals" : "source_depth", source_field, {M, ch, H, W},
             normal ? "(M, 3, H, W) with H, W of 'target_depth'" : "(M, 1, H, W) with H, W of 'target_depth'",
@@ -188,8 +192,7 @@ ConsistencyInputs consistency_inputs(int64_t kind, const at::Tensor& target_dept
               "target_depth");
     in.target_normals = target_normals->contiguous();
   }
-  in.plan =
-      context_plan_of(kOp, plan, contexts, mvrc, groups, N, M, target_depth.device(), /*allow_automask=*/false);
+  in.plan = context_plan_of(kOp, plan, contexts, mvrc, groups, N, M, target_depth.device(), /*allow_automask=*/false);
   const int64_t C = in.plan.C;
   check_arg(kOp, "src_T_tgt", src_T_tgt, {C, 4, 4}, "(C, 4, 4), one per row of 'contexts'", target_depth,
             "target_depth");

@@ -18,14 +18,15 @@ constexpr const char* kNormals = "articu::estimate_normals";
 
 void check_plane_test(const char* op, double max_plane_rms, double plane_rms_factor) {
   TORCH_CHECK(std::isfinite(max_plane_rms) && max_plane_rms >= 0, op,
-              ": argument 'max_plane_rms' must be a distance >= 0 in metres (0: no absolute floor), got ", max_plane_rms);
+              ": argument 'max_plane_rms' must be a distance >= 0 in metres (0: no absolute floor), got ",
+              max_plane_rms);
   TORCH_CHECK(std::isfinite(plane_rms_factor) && plane_rms_factor >= 0, op,
               ": argument 'plane_rms_factor' must be >= 0 (0: no relative test), got ", plane_rms_factor);
 }
 
 void check_cloud(const char* op, const char* name, const at::Tensor& t) {
-  TORCH_CHECK(t.defined() && t.dim() == 2 && t.size(1) == 3, op, ": argument '", name,
-              "' must have shape (N, 3), got ", t.defined() ? c10::str(t.sizes()) : "undefined");
+  TORCH_CHECK(t.defined() && t.dim() == 2 && t.size(1) == 3, op, ": argument '", name, "' must have shape (N, 3), got ",
+              t.defined() ? c10::str(t.sizes()) : "undefined");
   TORCH_CHECK(t.scalar_type() == at::kFloat || t.scalar_type() == at::kDouble, op, ": argument '", name,
               "' must be float32 or float64, got ", t.scalar_type());
   TORCH_CHECK(t.device().is_cpu(), op, ": argument '", name, "' must be on the CPU (ICP runs on the CPU only), got ",
@@ -60,8 +61,10 @@ IcpInputs icp_inputs(const at::Tensor& source, const at::Tensor& target, const a
   const double ortho = (R.transpose() * R - Eigen::Matrix3d::Identity()).cwiseAbs().maxCoeff();
   TORCH_CHECK(M.allFinite() && ortho < 1e-4 && R.determinant() > 0 &&
                   (M.row(3) - Eigen::RowVector4d(0, 0, 0, 1)).cwiseAbs().maxCoeff() < 1e-9,
-              kIcp, ": argument 'init_target_T_source' must be a rigid transform (rotation block orthonormal to 1e-4, "
-              "last row [0, 0, 0, 1]), got max |R^T R - I| = ", ortho);
+              kIcp,
+              ": argument 'init_target_T_source' must be a rigid transform (rotation block orthonormal to 1e-4, "
+              "last row [0, 0, 0, 1]), got max |R^T R - I| = ",
+              ortho);
   TORCH_CHECK(std::isfinite(max_correspondence_distance) && max_correspondence_distance > 0, kIcp,
               ": argument 'max_correspondence_distance' must be a positive distance in metres, got ",
               max_correspondence_distance);
@@ -70,8 +73,10 @@ IcpInputs icp_inputs(const at::Tensor& source, const at::Tensor& target, const a
               ": arguments 'relative_fitness' and 'relative_rmse' must be >= 0, got ", relative_fitness, ", ",
               relative_rmse);
   icp::Kernel kernel;
-  TORCH_CHECK(icp::parse_kernel(std::string(robust_kernel), kernel), kIcp, ": argument 'robust_kernel' must be one of "
-              "'none', 'huber', 'tukey', 'cauchy', got '", std::string(robust_kernel), "'");
+  TORCH_CHECK(icp::parse_kernel(std::string(robust_kernel), kernel), kIcp,
+              ": argument 'robust_kernel' must be one of "
+              "'none', 'huber', 'tukey', 'cauchy', got '",
+              std::string(robust_kernel), "'");
   TORCH_CHECK(std::isfinite(kernel_scale) && kernel_scale >= 0, kIcp,
               ": argument 'kernel_scale' must be >= 0 (0: max_correspondence_distance), got ", kernel_scale);
   TORCH_CHECK(trim_fraction >= 0 && trim_fraction < 1, kIcp, ": argument 'trim_fraction' must be in [0, 1), got ",
@@ -93,8 +98,9 @@ IcpInputs icp_inputs(const at::Tensor& source, const at::Tensor& target, const a
   if (target_normals.has_value() && target_normals->defined()) {
     const auto& n = *target_normals;
     check_cloud(kIcp, "target_normals", n);
-    TORCH_CHECK(n.size(0) == target.size(0), kIcp, ": argument 'target_normals' must have shape (M, 3) with M = ",
-                target.size(0), " points of 'target', got ", n.sizes());
+    TORCH_CHECK(n.size(0) == target.size(0), kIcp,
+                ": argument 'target_normals' must have shape (M, 3) with M = ", target.size(0),
+                " points of 'target', got ", n.sizes());
     in.target_normals = as_double(n);
   } else {
     TORCH_CHECK(normal_knn >= 3 && normal_knn <= target.size(0), kIcp, ": argument 'normal_knn' must be in [3, ",
@@ -117,11 +123,11 @@ at::Tensor normals_inputs(const at::Tensor& points, int64_t knn, double min_eige
 
 }  // namespace detail
 
-IcpOutputs icp_point_to_plane(const at::Tensor& source, const at::Tensor& target, const at::Tensor& init_target_T_source,
-                              double max_correspondence_distance, int64_t max_iterations, double relative_fitness,
-                              double relative_rmse, c10::string_view robust_kernel, double kernel_scale,
-                              double trim_fraction, int64_t normal_knn,
-                              const std::optional<at::Tensor>& target_normals, double max_plane_rms,
+IcpOutputs icp_point_to_plane(const at::Tensor& source, const at::Tensor& target,
+                              const at::Tensor& init_target_T_source, double max_correspondence_distance,
+                              int64_t max_iterations, double relative_fitness, double relative_rmse,
+                              c10::string_view robust_kernel, double kernel_scale, double trim_fraction,
+                              int64_t normal_knn, const std::optional<at::Tensor>& target_normals, double max_plane_rms,
                               double plane_rms_factor) {
   static auto op = c10::Dispatcher::singleton()
                        .findSchemaOrThrow("articu::icp_point_to_plane", "")
@@ -145,11 +151,13 @@ at::Tensor estimate_normals(const at::Tensor& points, int64_t knn, double min_ei
 
 TORCH_LIBRARY_FRAGMENT(articu, m) {
   m.def(
-      "icp_point_to_plane(Tensor source, Tensor target, Tensor init_target_T_source, float max_correspondence_distance, "
+      "icp_point_to_plane(Tensor source, Tensor target, Tensor init_target_T_source, float "
+      "max_correspondence_distance, "
       "int max_iterations=30, float relative_fitness=1e-6, float relative_rmse=1e-6, str robust_kernel=\"tukey\", "
       "float kernel_scale=0.0, float trim_fraction=0.0, int normal_knn=30, Tensor? target_normals=None, "
       "float max_plane_rms=0.002, float plane_rms_factor=2.0) "
       "-> (Tensor target_T_source, float fitness, float inlier_rmse, int iterations)");
-  m.def("estimate_normals(Tensor points, int knn=30, float min_eigen_ratio=0.0, float max_plane_rms=0.0, "
-        "float plane_rms_factor=0.0) -> Tensor");
+  m.def(
+      "estimate_normals(Tensor points, int knn=30, float min_eigen_ratio=0.0, float max_plane_rms=0.0, "
+      "float plane_rms_factor=0.0) -> Tensor");
 }

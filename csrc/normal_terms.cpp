@@ -34,11 +34,11 @@ Outputs call_forward(const at::Tensor& est, const OptTensor& prior, const OptTen
 Grads call_backward(const at::Tensor& grad_nc, const at::Tensor& grad_ch, const at::Tensor& est, const OptTensor& prior,
                     const OptTensor& nc_mask, const OptTensor& depth, const OptTensor& K_inv, const OptTensor& ground,
                     const OptTensor& h_gt, bool need_prior_grad, bool need_param_grads) {
-  static auto op = c10::Dispatcher::singleton()
-                       .findSchemaOrThrow("articu::_normal_terms_backward", "")
-                       .typed<Grads(const at::Tensor&, const at::Tensor&, const at::Tensor&, const OptTensor&,
-                                    const OptTensor&, const OptTensor&, const OptTensor&, const OptTensor&,
-                                    const OptTensor&, bool, bool)>();
+  static auto op =
+      c10::Dispatcher::singleton()
+          .findSchemaOrThrow("articu::_normal_terms_backward", "")
+          .typed<Grads(const at::Tensor&, const at::Tensor&, const at::Tensor&, const OptTensor&, const OptTensor&,
+                       const OptTensor&, const OptTensor&, const OptTensor&, const OptTensor&, bool, bool)>();
   return op.call(grad_nc, grad_ch, est, prior, nc_mask, depth, K_inv, ground, h_gt, need_prior_grad, need_param_grads);
 }
 
@@ -46,8 +46,8 @@ class NormalTermsFunction : public torch::autograd::Function<NormalTermsFunction
  public:
   static torch::autograd::variable_list forward(torch::autograd::AutogradContext* ctx, const at::Tensor& est,
                                                 const OptTensor& prior, const OptTensor& nc_mask,
-                                                const OptTensor& depth, const OptTensor& K_inv,
-                                                const OptTensor& ground, const OptTensor& h_gt) {
+                                                const OptTensor& depth, const OptTensor& K_inv, const OptTensor& ground,
+                                                const OptTensor& h_gt) {
     at::AutoDispatchBelowADInplaceOrView guard;
     auto [nc, nc_valid, ch, ch_valid] = call_forward(est, prior, nc_mask, depth, K_inv, ground, h_gt);
     ctx->save_for_backward({est});
@@ -74,8 +74,9 @@ class NormalTermsFunction : public torch::autograd::Function<NormalTermsFunction
     const bool need_params = needs(4) || needs(6);
     if (!(needs(0) || needs(1) || needs(3) || need_params)) return out;
     auto upstream = [&](const at::Tensor& g) { return g.defined() ? g : at::empty({0}, est.options()); };
-    auto [g_est, g_prior, g_depth, g_K_inv, g_h_gt] = call_backward(
-        upstream(grads[0]), upstream(grads[2]), est, opt[0], opt[1], opt[2], opt[3], opt[4], opt[5], needs(1), need_params);
+    auto [g_est, g_prior, g_depth, g_K_inv, g_h_gt] =
+        call_backward(upstream(grads[0]), upstream(grads[2]), est, opt[0], opt[1], opt[2], opt[3], opt[4], opt[5],
+                      needs(1), need_params);
     if (needs(0)) out[0] = g_est;
     if (needs(1)) out[1] = g_prior;
     if (needs(3)) out[3] = g_depth;
@@ -145,9 +146,8 @@ NormalTermsInputs normal_terms_inputs(const at::Tensor& est, const OptTensor& pr
 }
 
 NormalTermsInputs normal_terms_backward_inputs(const at::Tensor& grad_nc, const at::Tensor& grad_ch,
-                                               const at::Tensor& est, const OptTensor& prior,
-                                               const OptTensor& nc_mask, const OptTensor& depth,
-                                               const OptTensor& K_inv, const OptTensor& ground,
+                                               const at::Tensor& est, const OptTensor& prior, const OptTensor& nc_mask,
+                                               const OptTensor& depth, const OptTensor& K_inv, const OptTensor& ground,
                                                const OptTensor& h_gt) {
   auto in = normal_terms_inputs(est, prior, nc_mask, depth, K_inv, ground, h_gt);
   auto check_grad = [&](const char* name, const at::Tensor& g, bool on) {
@@ -163,9 +163,7 @@ NormalTermsInputs normal_terms_backward_inputs(const at::Tensor& grad_nc, const 
 
 Outputs empty_normal_terms_outputs(const NormalTermsInputs& in) {
   const auto opt = in.est.options();
-  auto map = [&](bool on, at::TensorOptions o) {
-    return on ? at::empty({in.N, 1, in.H, in.W}, o) : at::empty({0}, o);
-  };
+  auto map = [&](bool on, at::TensorOptions o) { return on ? at::empty({in.N, 1, in.H, in.W}, o) : at::empty({0}, o); };
   return {map(in.nc, opt), map(in.nc, opt.dtype(at::kBool)), map(in.ch, opt), map(in.ch, opt.dtype(at::kBool))};
 }
 
@@ -205,6 +203,4 @@ TORCH_LIBRARY_FRAGMENT(articu, m) {
       "Tensor grad_h_gt)");
 }
 
-TORCH_LIBRARY_IMPL(articu, Autograd, m) {
-  m.impl("normal_terms", &articu::normal_terms_autograd);
-}
+TORCH_LIBRARY_IMPL(articu, Autograd, m) { m.impl("normal_terms", &articu::normal_terms_autograd); }

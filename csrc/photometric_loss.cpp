@@ -34,38 +34,41 @@ Grads call_backward(const at::Tensor& grad_loss, const at::Tensor& selection, co
                     const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv,
                     const at::Tensor& mvrc, const at::Tensor& groups, const std::optional<at::Tensor>& target_mask,
                     const std::optional<at::Tensor>& source_mask, double eps, const std::optional<at::Tensor>& plan) {
-  static auto op = c10::Dispatcher::singleton()
-                       .findSchemaOrThrow("articu::_photometric_loss_backward", "")
-                       .typed<Grads(const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
-                                    const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
-                                    const at::Tensor&, const at::Tensor&, const at::Tensor&,
-                                    const std::optional<at::Tensor>&, const std::optional<at::Tensor>&, double,
-                                    const std::optional<at::Tensor>&)>();
+  static auto op =
+      c10::Dispatcher::singleton()
+          .findSchemaOrThrow("articu::_photometric_loss_backward", "")
+          .typed<Grads(const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                       const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                       const at::Tensor&, const std::optional<at::Tensor>&, const std::optional<at::Tensor>&, double,
+                       const std::optional<at::Tensor>&)>();
   return op.call(grad_loss, selection, target_images, target_depth, source_images, contexts, src_T_tgt, K_src,
                  K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, plan);
 }
 
 class PhotometricLossFunction : public torch::autograd::Function<PhotometricLossFunction> {
  public:
-  static torch::autograd::variable_list forward(
-      torch::autograd::AutogradContext* ctx, const at::Tensor& target_images, const at::Tensor& target_depth,
-      const at::Tensor& source_images, const at::Tensor& contexts, const at::Tensor& src_T_tgt,
-      const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups,
-      const std::optional<at::Tensor>& target_mask, const std::optional<at::Tensor>& source_mask, double eps, const std::optional<at::Tensor>& plan) {
-    const std::pair<const char*, const at::Tensor*> data_args[] = {
-        {"target_images", &target_images}, {"source_images", &source_images}, {"K_src", &K_src},
-        {"K_tgt_inv", &K_tgt_inv}};
+  static torch::autograd::variable_list forward(torch::autograd::AutogradContext* ctx, const at::Tensor& target_images,
+                                                const at::Tensor& target_depth, const at::Tensor& source_images,
+                                                const at::Tensor& contexts, const at::Tensor& src_T_tgt,
+                                                const at::Tensor& K_src, const at::Tensor& K_tgt_inv,
+                                                const at::Tensor& mvrc, const at::Tensor& groups,
+                                                const std::optional<at::Tensor>& target_mask,
+                                                const std::optional<at::Tensor>& source_mask, double eps,
+                                                const std::optional<at::Tensor>& plan) {
+    const std::pair<const char*, const at::Tensor*> data_args[] = {{"target_images", &target_images},
+                                                                   {"source_images", &source_images},
+                                                                   {"K_src", &K_src},
+                                                                   {"K_tgt_inv", &K_tgt_inv}};
     for (const auto& [name, t] : data_args)
       TORCH_CHECK(!t->requires_grad(), kOp, ": argument '", name,
                   "' requires grad, but images and intrinsics are data here (gradients flow to 'target_depth' "
                   "and 'src_T_tgt' only); pass it detached");
     at::AutoDispatchBelowADInplaceOrView guard;
-    auto [loss, valid, selection] =
-        call_forward(target_images, target_depth, source_images, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups,
-                     target_mask, source_mask, eps, plan);
+    auto [loss, valid, selection] = call_forward(target_images, target_depth, source_images, contexts, src_T_tgt, K_src,
+                                                 K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, plan);
     // The selection (argmin / valid count) replaces every warped image in backward.
-    ctx->save_for_backward({target_images, target_depth, source_images, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc,
-                            groups, selection});
+    ctx->save_for_backward(
+        {target_images, target_depth, source_images, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups, selection});
     // Optional masks are no autograd inputs: kept as plain values.
     ctx->saved_data["target_mask"] = target_mask;
     ctx->saved_data["source_mask"] = source_mask;
@@ -97,7 +100,8 @@ Outputs photometric_loss_autograd(const at::Tensor& target_images, const at::Ten
                                   const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv,
                                   const at::Tensor& mvrc, const at::Tensor& groups,
                                   const std::optional<at::Tensor>& target_mask,
-                                  const std::optional<at::Tensor>& source_mask, double eps, const std::optional<at::Tensor>& plan) {
+                                  const std::optional<at::Tensor>& source_mask, double eps,
+                                  const std::optional<at::Tensor>& plan) {
   auto out = PhotometricLossFunction::apply(target_images, target_depth, source_images, contexts, src_T_tgt, K_src,
                                             K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, plan);
   return {out[0], out[1], out[2]};
@@ -112,14 +116,15 @@ PhotometricInputs photometric_inputs(const at::Tensor& target_images, const at::
                                      const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv,
                                      const at::Tensor& mvrc, const at::Tensor& groups,
                                      const std::optional<at::Tensor>& target_mask_opt,
-                                     const std::optional<at::Tensor>& source_mask_opt, double eps, const std::optional<at::Tensor>& plan) {
+                                     const std::optional<at::Tensor>& source_mask_opt, double eps,
+                                     const std::optional<at::Tensor>& plan) {
   TORCH_CHECK(target_images.defined() && target_images.dim() == 4 && target_images.size(1) == 3, kOp,
               ": argument 'target_images' must have shape (N, 3, H, W), got ",
               target_images.defined() ? c10::str(target_images.sizes()) : "undefined");
   check_floating(kOp, "target_images", target_images, /*allow_reduced_precision=*/false);
   const int64_t N = target_images.size(0), H = target_images.size(2), W = target_images.size(3);
-  TORCH_CHECK(H >= 2 && W >= 2, kOp, ": images must be at least 2x2 (the SSIM window is reflection-padded), got ",
-              H, "x", W);
+  TORCH_CHECK(H >= 2 && W >= 2, kOp, ": images must be at least 2x2 (the SSIM window is reflection-padded), got ", H,
+              "x", W);
   check_arg(kOp, "target_depth", target_depth, {N, 1, H, W}, "(N, 1, H, W) like 'target_images'", target_images,
             "target_images");
   TORCH_CHECK(source_images.defined() && source_images.dim() == 4, kOp,
@@ -164,18 +169,20 @@ PhotometricInputs photometric_inputs(const at::Tensor& target_images, const at::
   return in;
 }
 
-PhotometricInputs photometric_backward_inputs(
-    const at::Tensor& grad_loss, const at::Tensor& selection, const at::Tensor& target_images,
-    const at::Tensor& target_depth, const at::Tensor& source_images, const at::Tensor& contexts,
-    const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
-    const at::Tensor& groups, const std::optional<at::Tensor>& target_mask,
-    const std::optional<at::Tensor>& source_mask, double eps, const std::optional<at::Tensor>& plan) {
-  auto in = photometric_inputs(target_images, target_depth, source_images, contexts, src_T_tgt, K_src, K_tgt_inv,
-                               mvrc, groups, target_mask, source_mask, eps, plan);
+PhotometricInputs photometric_backward_inputs(const at::Tensor& grad_loss, const at::Tensor& selection,
+                                              const at::Tensor& target_images, const at::Tensor& target_depth,
+                                              const at::Tensor& source_images, const at::Tensor& contexts,
+                                              const at::Tensor& src_T_tgt, const at::Tensor& K_src,
+                                              const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
+                                              const at::Tensor& groups, const std::optional<at::Tensor>& target_mask,
+                                              const std::optional<at::Tensor>& source_mask, double eps,
+                                              const std::optional<at::Tensor>& plan) {
+  auto in = photometric_inputs(target_images, target_depth, source_images, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc,
+                               groups, target_mask, source_mask, eps, plan);
   TORCH_CHECK(grad_loss.sizes() == at::IntArrayRef({in.G, 1, in.H, in.W}), kOp,
               "_backward: 'grad_loss' must have shape (G, 1, H, W), got ", grad_loss.sizes());
-  TORCH_CHECK(selection.sizes() == at::IntArrayRef({in.G, 1, in.H, in.W}) && selection.scalar_type() == at::kInt,
-              kOp, "_backward: 'selection' must be int32 of shape (G, 1, H, W) (the forward's third output)");
+  TORCH_CHECK(selection.sizes() == at::IntArrayRef({in.G, 1, in.H, in.W}) && selection.scalar_type() == at::kInt, kOp,
+              "_backward: 'selection' must be int32 of shape (G, 1, H, W) (the forward's third output)");
   in.grad_loss = grad_loss.to(target_images.scalar_type()).contiguous();
   in.selection = selection.contiguous();
   return in;
@@ -187,7 +194,8 @@ Outputs photometric_loss(const at::Tensor& target_images, const at::Tensor& targ
                          const at::Tensor& source_images, const at::Tensor& contexts, const at::Tensor& src_T_tgt,
                          const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
                          const at::Tensor& groups, const std::optional<at::Tensor>& target_mask,
-                         const std::optional<at::Tensor>& source_mask, double eps, const std::optional<at::Tensor>& plan) {
+                         const std::optional<at::Tensor>& source_mask, double eps,
+                         const std::optional<at::Tensor>& plan) {
   return call_forward(target_images, target_depth, source_images, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups,
                       target_mask, source_mask, eps, plan);
 }
@@ -206,6 +214,4 @@ TORCH_LIBRARY_FRAGMENT(articu, m) {
       "-> (Tensor grad_target_depth, Tensor grad_src_T_tgt)");
 }
 
-TORCH_LIBRARY_IMPL(articu, Autograd, m) {
-  m.impl("photometric_loss", &articu::photometric_loss_autograd);
-}
+TORCH_LIBRARY_IMPL(articu, Autograd, m) { m.impl("photometric_loss", &articu::photometric_loss_autograd); }

@@ -64,8 +64,8 @@ RenderSceneInputs render_scene_inputs(const char* op, const at::Tensor& boxes, c
 }
 
 void render_view_inputs(const char* op, const char* name, const at::Tensor& poses, const at::Tensor& skip_tag) {
-  TORCH_CHECK(poses.defined() && poses.dim() == 3 && poses.size(1) == 4 && poses.size(2) == 4, op, ": argument '",
-              name, "' must have shape (N, 4, 4), got ", poses.defined() ? c10::str(poses.sizes()) : "undefined");
+  TORCH_CHECK(poses.defined() && poses.dim() == 3 && poses.size(1) == 4 && poses.size(2) == 4, op, ": argument '", name,
+              "' must have shape (N, 4, 4), got ", poses.defined() ? c10::str(poses.sizes()) : "undefined");
   TORCH_CHECK(poses.scalar_type() == at::kDouble, op, ": argument '", name, "' must be float64, got ",
               poses.scalar_type());
   TORCH_CHECK(poses.device().is_cpu(), op, ": argument '", name, "' must be on the CPU, got ", poses.device());
@@ -81,17 +81,19 @@ void render_view_inputs(const char* op, const char* name, const at::Tensor& pose
 
 }  // namespace detail
 
-std::tuple<at::Tensor, at::Tensor, at::Tensor> render_cameras(
-    const at::Tensor& world_T_cam, const at::Tensor& K, int64_t height, int64_t width, const at::Tensor& skip_tag,
-    const at::Tensor& boxes, const at::Tensor& cylinders, const at::Tensor& spheres, const at::Tensor& info,
-    const at::Tensor& road, double road_half_width, double sidewalk_width, int64_t texture_seed, int64_t supersample,
-    double max_depth) {
+std::tuple<at::Tensor, at::Tensor, at::Tensor> render_cameras(const at::Tensor& world_T_cam, const at::Tensor& K,
+                                                              int64_t height, int64_t width, const at::Tensor& skip_tag,
+                                                              const at::Tensor& boxes, const at::Tensor& cylinders,
+                                                              const at::Tensor& spheres, const at::Tensor& info,
+                                                              const at::Tensor& road, double road_half_width,
+                                                              double sidewalk_width, int64_t texture_seed,
+                                                              int64_t supersample, double max_depth) {
   static auto op = c10::Dispatcher::singleton()
                        .findSchemaOrThrow("articu::render_cameras", "")
                        .typed<std::tuple<at::Tensor, at::Tensor, at::Tensor>(
-                           const at::Tensor&, const at::Tensor&, int64_t, int64_t, const at::Tensor&,
-                           const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
-                           const at::Tensor&, double, double, int64_t, int64_t, double)>();
+                           const at::Tensor&, const at::Tensor&, int64_t, int64_t, const at::Tensor&, const at::Tensor&,
+                           const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&, double, double,
+                           int64_t, int64_t, double)>();
   return op.call(world_T_cam, K, height, width, skip_tag, boxes, cylinders, spheres, info, road, road_half_width,
                  sidewalk_width, texture_seed, supersample, max_depth);
 }
@@ -102,10 +104,9 @@ std::tuple<at::Tensor, at::Tensor> render_lidar(const at::Tensor& world_T_lidar,
                                                 const at::Tensor& spheres, const at::Tensor& info, double max_range) {
   static auto op = c10::Dispatcher::singleton()
                        .findSchemaOrThrow("articu::render_lidar", "")
-                       .typed<std::tuple<at::Tensor, at::Tensor>(const at::Tensor&, const at::Tensor&, int64_t,
-                                                                 const at::Tensor&, const at::Tensor&,
-                                                                 const at::Tensor&, const at::Tensor&,
-                                                                 const at::Tensor&, double)>();
+                       .typed<std::tuple<at::Tensor, at::Tensor>(
+                           const at::Tensor&, const at::Tensor&, int64_t, const at::Tensor&, const at::Tensor&,
+                           const at::Tensor&, const at::Tensor&, const at::Tensor&, double)>();
   return op.call(world_T_lidar, elevation, azimuth_steps, skip_tag, boxes, cylinders, spheres, info, max_range);
 }
 

@@ -19,32 +19,30 @@ using Outputs = std::tuple<at::Tensor, at::Tensor, at::Tensor>;
 
 Outputs call_forward(const at::Tensor& depth, const at::Tensor& K_tgt_inv, const at::Tensor& src_T_tgt,
                      const at::Tensor& K_src, double eps) {
-  static auto op = c10::Dispatcher::singleton()
-                       .findSchemaOrThrow("articu::reproject", "")
-                       .typed<Outputs(const at::Tensor&, const at::Tensor&, const at::Tensor&,
-                                      const at::Tensor&, double)>();
+  static auto op =
+      c10::Dispatcher::singleton()
+          .findSchemaOrThrow("articu::reproject", "")
+          .typed<Outputs(const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&, double)>();
   return op.call(depth, K_tgt_inv, src_T_tgt, K_src, eps);
 }
 
 using Grads = std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor>;
 
 Grads call_backward(const at::Tensor& grad_coords, const at::Tensor& grad_z, const at::Tensor& depth,
-                    const at::Tensor& K_tgt_inv, const at::Tensor& src_T_tgt, const at::Tensor& K_src,
-                    double eps, bool need_param_grads) {
+                    const at::Tensor& K_tgt_inv, const at::Tensor& src_T_tgt, const at::Tensor& K_src, double eps,
+                    bool need_param_grads) {
   static auto op = c10::Dispatcher::singleton()
                        .findSchemaOrThrow("articu::_reproject_backward", "")
-                       .typed<Grads(const at::Tensor&, const at::Tensor&, const at::Tensor&,
-                                    const at::Tensor&, const at::Tensor&, const at::Tensor&, double,
-                                    bool)>();
+                       .typed<Grads(const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                                    const at::Tensor&, const at::Tensor&, double, bool)>();
   return op.call(grad_coords, grad_z, depth, K_tgt_inv, src_T_tgt, K_src, eps, need_param_grads);
 }
 
 class ReprojectFunction : public torch::autograd::Function<ReprojectFunction> {
  public:
-  static torch::autograd::variable_list forward(torch::autograd::AutogradContext* ctx,
-                                                const at::Tensor& depth, const at::Tensor& K_tgt_inv,
-                                                const at::Tensor& src_T_tgt, const at::Tensor& K_src,
-                                                double eps) {
+  static torch::autograd::variable_list forward(torch::autograd::AutogradContext* ctx, const at::Tensor& depth,
+                                                const at::Tensor& K_tgt_inv, const at::Tensor& src_T_tgt,
+                                                const at::Tensor& K_src, double eps) {
     at::AutoDispatchBelowADInplaceOrView guard;
     auto [coords, z_src, valid] = call_forward(depth, K_tgt_inv, src_T_tgt, K_src, eps);
     ctx->save_for_backward({depth, K_tgt_inv, src_T_tgt, K_src});
@@ -57,14 +55,14 @@ class ReprojectFunction : public torch::autograd::Function<ReprojectFunction> {
                                                  torch::autograd::variable_list grads) {
     const auto s = ctx->get_saved_variables();
     const at::Tensor& depth = s[0];
-    if (!grads[0].defined() && !grads[1].defined()) return {at::Tensor(), at::Tensor(), at::Tensor(), at::Tensor(), at::Tensor()};
+    if (!grads[0].defined() && !grads[1].defined())
+      return {at::Tensor(), at::Tensor(), at::Tensor(), at::Tensor(), at::Tensor()};
     const auto B = depth.size(0), H = depth.size(2), W = depth.size(3);
     auto grad_coords = grads[0].defined() ? grads[0] : at::zeros({B, H, W, 2}, depth.options());
     auto grad_z = grads[1].defined() ? grads[1] : at::zeros({B, 1, H, W}, depth.options());
     const bool need_params = ctx->needs_input_grad(1) || ctx->needs_input_grad(2) || ctx->needs_input_grad(3);
     auto [g_depth, g_K_tgt_inv, g_pose, g_K_src] =
-        call_backward(grad_coords, grad_z, depth, s[1], s[2], s[3], ctx->saved_data["eps"].toDouble(),
-                      need_params);
+        call_backward(grad_coords, grad_z, depth, s[1], s[2], s[3], ctx->saved_data["eps"].toDouble(), need_params);
     auto keep = [&](int i, const at::Tensor& g) { return ctx->needs_input_grad(i) ? g : at::Tensor(); };
     return {keep(0, g_depth), keep(1, g_K_tgt_inv), keep(2, g_pose), keep(3, g_K_src), at::Tensor()};
   }
@@ -92,8 +90,15 @@ ReprojectInputs reproject_inputs(const at::Tensor& depth, const at::Tensor& K_tg
   check_arg(kOp, "K_src", K_src, {B, 3, 3}, "(B, 3, 3) with B of 'depth'", depth, "depth");
   TORCH_CHECK(eps >= 0, kOp, ": argument 'eps' must be >= 0, got ", eps);
   check_index_range(kOp, depth);
-  return {depth.contiguous(), K_tgt_inv.contiguous(), src_T_tgt.contiguous(), K_src.contiguous(),
-          at::Tensor(), at::Tensor(), B, depth.size(2), depth.size(3)};
+  return {depth.contiguous(),
+          K_tgt_inv.contiguous(),
+          src_T_tgt.contiguous(),
+          K_src.contiguous(),
+          at::Tensor(),
+          at::Tensor(),
+          B,
+          depth.size(2),
+          depth.size(3)};
 }
 
 ReprojectInputs reproject_backward_inputs(const at::Tensor& grad_coords, const at::Tensor& grad_z,
@@ -102,7 +107,8 @@ ReprojectInputs reproject_backward_inputs(const at::Tensor& grad_coords, const a
   auto in = reproject_inputs(depth, K_tgt_inv, src_T_tgt, K_src, eps);
   TORCH_CHECK(grad_coords.sizes() == at::IntArrayRef({in.B, in.H, in.W, 2}) && grad_z.sizes() == depth.sizes(),
               "articu::_reproject_backward: 'grad_coords' and 'grad_z_src' must have shapes (B, H, W, 2) and "
-              "(B, 1, H, W), got ", grad_coords.sizes(), " and ", grad_z.sizes());
+              "(B, 1, H, W), got ",
+              grad_coords.sizes(), " and ", grad_z.sizes());
   in.grad_coords = grad_coords.to(depth.scalar_type()).contiguous();
   in.grad_z = grad_z.to(depth.scalar_type()).contiguous();
   return in;
@@ -142,6 +148,4 @@ TORCH_LIBRARY_FRAGMENT(articu, m) {
       "-> (Tensor grad_depth, Tensor grad_K_tgt_inv, Tensor grad_src_T_tgt, Tensor grad_K_src)");
 }
 
-TORCH_LIBRARY_IMPL(articu, Autograd, m) {
-  m.impl("reproject", &articu::reproject_autograd);
-}
+TORCH_LIBRARY_IMPL(articu, Autograd, m) { m.impl("reproject", &articu::reproject_autograd); }

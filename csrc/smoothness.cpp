@@ -1,8 +1,8 @@
 // articu::smoothness: schema, argument checks, C++ autograd, C++ API.
 #include "articu/checks.h"
 #include "articu/ops.h"
-#include "articu/smoothness_host.h"
 #include "articu/smoothness.h"
+#include "articu/smoothness_host.h"
 
 #include <ATen/core/dispatch/Dispatcher.h>
 #include <ATen/ops/zeros.h>
@@ -44,7 +44,8 @@ class SmoothnessFunction : public torch::autograd::Function<SmoothnessFunction> 
                                                 const OptTensor& image, const OptTensor& prior_disp,
                                                 double edge_scale) {
     // The edge detectors are data: a gradient into them would be silently dropped.
-    for (const auto& [name, t] : {std::pair<const char*, const OptTensor*>{"image", &image}, {"prior_disp", &prior_disp}})
+    for (const auto& [name, t] :
+         {std::pair<const char*, const OptTensor*>{"image", &image}, {"prior_disp", &prior_disp}})
       TORCH_CHECK(!given(*t) || !(*t)->requires_grad(), kOp, ": argument '", name,
                   "' requires grad, but it only gates the smoothness here; pass it detached");
     at::AutoDispatchBelowADInplaceOrView guard;
@@ -116,8 +117,8 @@ SmoothnessInputs smoothness_inputs(const at::Tensor& disp, const OptTensor& imag
 }
 
 SmoothnessInputs smoothness_backward_inputs(const at::Tensor& grad_smoothness, const at::Tensor& grad_dsc,
-                                            const at::Tensor& disp, const OptTensor& image,
-                                            const OptTensor& prior_disp, const at::Tensor& stats, double edge_scale) {
+                                            const at::Tensor& disp, const OptTensor& image, const OptTensor& prior_disp,
+                                            const at::Tensor& stats, double edge_scale) {
   auto in = smoothness_inputs(disp, image, prior_disp, edge_scale);
   const char* op = "articu::_smoothness_backward";
   auto check_grad = [&](const char* name, const at::Tensor& g, bool on) {
@@ -158,6 +159,4 @@ TORCH_LIBRARY_FRAGMENT(articu, m) {
       "Tensor? prior_disp, Tensor stats, float edge_scale) -> Tensor grad_disp");
 }
 
-TORCH_LIBRARY_IMPL(articu, Autograd, m) {
-  m.impl("smoothness", &articu::smoothness_autograd);
-}
+TORCH_LIBRARY_IMPL(articu, Autograd, m) { m.impl("smoothness", &articu::smoothness_autograd); }

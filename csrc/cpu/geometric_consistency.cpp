@@ -22,8 +22,8 @@ namespace {
 namespace cs = consistency;
 namespace ph = photometric;
 
-constexpr int64_t kTile = 4096;          // pixels per backward task
-constexpr int64_t kForwardChunk = 512;   // pixels per forward task
+constexpr int64_t kTile = 4096;                         // pixels per backward task
+constexpr int64_t kForwardChunk = 512;                  // pixels per forward task
 constexpr int64_t kScatterBudget = int64_t(256) << 20;  // bytes of private fixed-point buffers
 
 struct CpuExec {
@@ -50,7 +50,7 @@ struct CpuPoseReduce {
 // measured 5-20% faster than sampling every row per pixel (forward_target).
 template <typename scalar_t>
 ARTICU_CPU_FLATTEN void forward_groups(const cs::Data<scalar_t>& data, const context::Plan& plan, int64_t pixels,
-                                      int64_t begin, int64_t end, scalar_t* loss, bool* valid, int* selection) {
+                                       int64_t begin, int64_t end, scalar_t* loss, bool* valid, int* selection) {
   for (int64_t task = begin; task < end; ++task)
     cs::forward_pixel<scalar_t, scalar_t>(data, plan, static_cast<int>(task / pixels), task % pixels, loss, valid,
                                           selection);
@@ -82,8 +82,8 @@ struct TargetRows {
 // instead of 152 in the paper's PNC set, ~2x the time), then each group reduces its
 // candidates exactly as cs::forward_pixel does.
 template <typename scalar_t>
-ARTICU_CPU_FLATTEN void forward_target(const cs::Data<scalar_t>& d, const context::Plan& plan, const TargetRows& tr, int n,
-                                       int64_t begin, int64_t end, cs::Value<scalar_t>* values, scalar_t* loss,
+ARTICU_CPU_FLATTEN void forward_target(const cs::Data<scalar_t>& d, const context::Plan& plan, const TargetRows& tr,
+                                       int n, int64_t begin, int64_t end, cs::Value<scalar_t>* values, scalar_t* loss,
                                        bool* valid, int* selection) {
   const int first_row = tr.offsets[n], rows = tr.offsets[n + 1] - first_row;
   for (int64_t i = begin; i < end; ++i) {
@@ -133,11 +133,11 @@ struct FixedPointScatter {
 // Without MVRC rows: the shared backward tile (cs::backward_tile), member by member
 // over the tile's pixels.
 template <typename scalar_t, typename Scatter>
-ARTICU_CPU_FLATTEN void backward_members(const Scatter& scatter, const cs::Data<scalar_t>& data, const context::Plan& plan,
-                                         int n, int64_t p0, int64_t count, int tile, int num_tiles,
-                                         const scalar_t* grad_loss, const int* selection, scalar_t* depth_tile,
-                                         scalar_t* field_tile, scalar_t* grad_depth, scalar_t* grad_normals,
-                                         scalar_t* pose_partials) {
+ARTICU_CPU_FLATTEN void backward_members(const Scatter& scatter, const cs::Data<scalar_t>& data,
+                                         const context::Plan& plan, int n, int64_t p0, int64_t count, int tile,
+                                         int num_tiles, const scalar_t* grad_loss, const int* selection,
+                                         scalar_t* depth_tile, scalar_t* field_tile, scalar_t* grad_depth,
+                                         scalar_t* grad_normals, scalar_t* pose_partials) {
   cs::backward_tile<scalar_t, scalar_t>(CpuExec{}, CpuPoseReduce{}, scatter, data, plan, n, p0, static_cast<int>(count),
                                         tile, num_tiles, grad_loss, selection, depth_tile, field_tile, grad_depth,
                                         grad_normals, pose_partials);
@@ -163,9 +163,9 @@ struct BackwardScratch {
 // same for every thread count); the source field receives scatter(index, value).
 template <typename scalar_t, typename Scatter>
 ARTICU_CPU_FLATTEN void backward_pixels(const Scatter& scatter, const cs::Data<scalar_t>& d, const context::Plan& plan,
-                                      const TargetRows& tr, int n, int64_t p0, int64_t count, int tile, int num_tiles,
-                                      const scalar_t* grad_loss, const int* selection, BackwardScratch<scalar_t>& sc,
-                                      scalar_t* grad_depth, scalar_t* grad_normals, scalar_t* pose_partials) {
+                                        const TargetRows& tr, int n, int64_t p0, int64_t count, int tile, int num_tiles,
+                                        const scalar_t* grad_loss, const int* selection, BackwardScratch<scalar_t>& sc,
+                                        scalar_t* grad_depth, scalar_t* grad_normals, scalar_t* pose_partials) {
   const int64_t plane = static_cast<int64_t>(d.H) * d.W;
   const int first_row = tr.offsets[n], rows = tr.offsets[n + 1] - first_row;
   std::fill(sc.pose.begin(), sc.pose.begin() + rows * ph::kPoseGrads, scalar_t(0));
@@ -210,10 +210,8 @@ ARTICU_CPU_FLATTEN void backward_pixels(const Scatter& scatter, const cs::Data<s
         Vec3<scalar_t> ga, gb;
         cs::pair_error_vjp(d.kind, a.value.v, b.v, G, ga, gb);
         sc.grads[tr.slot[ctx_a]] = sc.grads[tr.slot[ctx_a]] + ga;
-        if (ctx_b >= 0)
-          sc.grads[tr.slot[ctx_b]] = sc.grads[tr.slot[ctx_b]] + gb;
-        else
-          grad_target = grad_target + gb;
+        if (ctx_b >= 0) sc.grads[tr.slot[ctx_b]] = sc.grads[tr.slot[ctx_b]] + gb;
+        else grad_target = grad_target + gb;
       }
     }
     scalar_t gd = d.kind == cs::kDepth ? grad_target.x : scalar_t(0);  // the target depth compared directly
@@ -244,8 +242,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> consistency_cpu(
     const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups,
     const std::optional<at::Tensor>& target_mask, const std::optional<at::Tensor>& source_mask, double eps,
     bool /*deterministic: always on the CPU*/, const std::optional<at::Tensor>& prebuilt_plan) {
-  const auto in = detail::consistency_inputs(kind, target_depth, target_normals, source_field, contexts, src_T_tgt,
-                                             K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, prebuilt_plan);
+  const auto in =
+      detail::consistency_inputs(kind, target_depth, target_normals, source_field, contexts, src_T_tgt, K_src,
+                                 K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, prebuilt_plan);
   auto [loss, valid, selection] = detail::empty_consistency_outputs(in);
   if (loss.numel() == 0) return {loss, valid, selection};
   const auto plan = detail::plan_view(in.plan);
@@ -281,11 +280,11 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> consistency_backward_
     const std::optional<at::Tensor>& target_normals, const at::Tensor& source_field, const at::Tensor& contexts,
     const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
     const at::Tensor& groups, const std::optional<at::Tensor>& target_mask,
-    const std::optional<at::Tensor>& source_mask, double eps, bool /*deterministic*/, bool normals_grad, bool source_grad,
-    const std::optional<at::Tensor>& prebuilt_plan) {
+    const std::optional<at::Tensor>& source_mask, double eps, bool /*deterministic*/, bool normals_grad,
+    bool source_grad, const std::optional<at::Tensor>& prebuilt_plan) {
   const auto in = detail::consistency_backward_inputs(kind, grad_loss, selection, target_depth, target_normals,
-                                                      source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc,
-                                                      groups, target_mask, source_mask, eps, prebuilt_plan);
+                                                      source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups,
+                                                      target_mask, source_mask, eps, prebuilt_plan);
   const int64_t pixels = in.H * in.W, tiles = (pixels + kTile - 1) / kTile;
   detail::ConsistencyGrads grads(in, tiles, normals_grad, source_grad, /*fixed_point=*/true);
   const auto scale = detail::fixed_point_scale(detail::consistency_scatter_bound(in));
@@ -297,7 +296,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> consistency_backward_
     // takes the tasks b, b + workers, ...
     const int64_t field_bytes = in.source_field.numel() * static_cast<int64_t>(sizeof(int64_t));
     const int64_t workers = std::max<int64_t>(
-        1, std::min<int64_t>({at::get_num_threads(), tasks, source_grad ? kScatterBudget / std::max<int64_t>(field_bytes, 1) : tasks}));
+        1, std::min<int64_t>({at::get_num_threads(), tasks,
+                              source_grad ? kScatterBudget / std::max<int64_t>(field_bytes, 1) : tasks}));
     at::Tensor private_fixed;
     if (source_grad)
       private_fixed = workers > 1 ? at::zeros({workers, in.source_field.numel()}, grads.source_fixed.options())
@@ -316,7 +316,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> consistency_backward_
         BackwardScratch<scalar_t> scratch(by_pixel ? std::max(rows.most, 1) : 0);
         std::vector<scalar_t> depth_tile(by_pixel ? 0 : kTile), field_tile(by_pixel ? 0 : 3 * kTile);
         for (int64_t b = begin; b < end; ++b) {
-          const FixedPointScatter scatter{source_grad ? fixed_base + b * in.source_field.numel() : nullptr, fixed_scale};
+          const FixedPointScatter scatter{source_grad ? fixed_base + b * in.source_field.numel() : nullptr,
+                                          fixed_scale};
           for (int64_t task = b; task < tasks; task += workers) {
             const int64_t tile = task % tiles, p0 = tile * kTile, count = std::min<int64_t>(kTile, pixels - p0);
             const int n = static_cast<int>(task / tiles);

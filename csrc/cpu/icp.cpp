@@ -8,13 +8,13 @@
 
 #include <ATen/Parallel.h>
 #include <ATen/ops/empty.h>
-#include <nanoflann.hpp>
 #include <torch/library.h>
+#include <nanoflann.hpp>
 
 #include <algorithm>
 #include <atomic>
-#include <limits>
 #include <cmath>
+#include <limits>
 #include <vector>
 
 namespace articu {
@@ -36,7 +36,9 @@ struct Cloud {
   size_t kdtree_get_point_count() const { return n; }
   double kdtree_get_pt(size_t i, size_t d) const { return pts[3 * i + d]; }
   template <class BBox>
-  bool kdtree_get_bbox(BBox&) const { return false; }
+  bool kdtree_get_bbox(BBox&) const {
+    return false;
+  }
 };
 using Tree = nanoflann::KDTreeSingleIndexAdaptor<nanoflann::L2_Simple_Adaptor<double, Cloud>, Cloud, 3, uint32_t>;
 
@@ -319,8 +321,8 @@ at::Tensor estimate_normals_cpu(const at::Tensor& points_in, int64_t knn, double
   Cloud cloud{pts.data_ptr<double>(), static_cast<size_t>(n)};
   Tree tree(3, cloud, nanoflann::KDTreeSingleIndexAdaptorParams(kLeaf));
   auto out = at::empty({n, 3}, pts.options());
-  estimate_normals_into(tree, pts.data_ptr<double>(), n, knn, min_eigen_ratio, PlaneTest{max_plane_rms, plane_rms_factor},
-                        out.data_ptr<double>());
+  estimate_normals_into(tree, pts.data_ptr<double>(), n, knn, min_eigen_ratio,
+                        PlaneTest{max_plane_rms, plane_rms_factor}, out.data_ptr<double>());
   return out;
 }
 

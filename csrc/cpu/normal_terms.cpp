@@ -2,8 +2,8 @@
 // parameter gradients (K^-1, h_gt) go through per-row partials summed in row order.
 #include "articu/normal_terms.h"
 #include "articu/normal_terms_host.h"
-#include "articu/strided.h"
 #include "articu/row_partials.h"
+#include "articu/strided.h"
 #include "cpu/parallel_rows.h"
 
 #include <ATen/Dispatch.h>
@@ -95,7 +95,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> normal_te
             const int64_t p = int64_t(v) * W + u, i = row * W + u;
             NormalTermsGrads<T> g{};
             bool valid;
-            if (gnc) target_nc_pixel(est, x.prior + b * 3 * plane, plane, p, !x.nc_mask || x.nc_mask[i], valid, gnc.at(b, v, u), &g);
+            if (gnc)
+              target_nc_pixel(est, x.prior + b * 3 * plane, plane, p, !x.nc_mask || x.nc_mask[i], valid,
+                              gnc.at(b, v, u), &g);
             if (gch)
               camera_height_pixel(x.depth + b * plane, est, x.K_inv + b * 9, plane, p, u, v, x.ground[i], x.h_gt[b],
                                   valid, gch.at(b, v, u), &g);

@@ -65,7 +65,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> photometric_loss_cpu(
       std::vector<unsigned char> scratch(ph::forward_scratch_bytes<scalar_t>(kTileH, kTileW));
       for (int64_t task = begin; task < end; ++task)
         ph::forward_tile<scalar_t, scalar_t>(CpuExec{}, data, plan, static_cast<int>(task / tiles),
-                                             tile_at(task % tiles, in.H, in.W), scratch.data(), loss_ptr, valid_ptr, sel_ptr);
+                                             tile_at(task % tiles, in.H, in.W), scratch.data(), loss_ptr, valid_ptr,
+                                             sel_ptr);
     });
   });
   return {loss, valid, selection};

@@ -41,12 +41,12 @@ render::RGB colour_of(const render::Scene& S, const render::Hit& h, bool ground,
 std::tuple<at::Tensor, at::Tensor, at::Tensor> render_cameras_cpu(
     const at::Tensor& world_T_cam_in, const at::Tensor& K_in, int64_t height, int64_t width,
     const at::Tensor& skip_tag_in, const at::Tensor& boxes, const at::Tensor& cylinders, const at::Tensor& spheres,
-    const at::Tensor& info, const at::Tensor& road, double road_half_width, double sidewalk_width,
-    int64_t texture_seed, int64_t supersample, double max_depth) {
+    const at::Tensor& info, const at::Tensor& road, double road_half_width, double sidewalk_width, int64_t texture_seed,
+    int64_t supersample, double max_depth) {
   detail::render_view_inputs(kCams, "world_T_cam", world_T_cam_in, skip_tag_in);
   const int64_t N = world_T_cam_in.size(0);
-  TORCH_CHECK(K_in.defined() && K_in.dim() == 3 && K_in.size(0) == N && K_in.size(1) == 3 && K_in.size(2) == 3,
-              kCams, ": argument 'K' must have shape (N, 3, 3) with N = ", N, " of 'world_T_cam', got ",
+  TORCH_CHECK(K_in.defined() && K_in.dim() == 3 && K_in.size(0) == N && K_in.size(1) == 3 && K_in.size(2) == 3, kCams,
+              ": argument 'K' must have shape (N, 3, 3) with N = ", N, " of 'world_T_cam', got ",
               K_in.defined() ? c10::str(K_in.sizes()) : "undefined");
   TORCH_CHECK(K_in.scalar_type() == at::kDouble && K_in.device().is_cpu(), kCams,
               ": argument 'K' must be float64 on the CPU, got ", K_in.scalar_type(), " on ", K_in.device());

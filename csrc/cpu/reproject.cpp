@@ -49,8 +49,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> reproject_backward_cp
     const at::Tensor& grad_coords_in, const at::Tensor& grad_z_in, const at::Tensor& depth_in,
     const at::Tensor& K_tgt_inv_in, const at::Tensor& src_T_tgt_in, const at::Tensor& K_src_in, double eps,
     bool need_param_grads) {
-  const auto in = detail::reproject_backward_inputs(grad_coords_in, grad_z_in, depth_in, K_tgt_inv_in,
-                                                    src_T_tgt_in, K_src_in, eps);
+  const auto in =
+      detail::reproject_backward_inputs(grad_coords_in, grad_z_in, depth_in, K_tgt_inv_in, src_T_tgt_in, K_src_in, eps);
   const auto &depth = in.depth, &K_tgt_inv = in.K_tgt_inv, &src_T_tgt = in.src_T_tgt, &K_src = in.K_src;
   const auto &grad_coords = in.grad_coords, &grad_z = in.grad_z;
   const int64_t B = in.B, H = in.H, W = in.W;
@@ -72,8 +72,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> reproject_backward_cp
             const int64_t i = row * W + u;
             const auto r = reproject_eval<scalar_t>(d[i], ki + b * 9, T + b * 16, ks + b * 9, u, v, H, W,
                                                     static_cast<scalar_t>(eps));
-            gd[i] = reproject_backward_pixel<scalar_t>(r, gc[2 * i], gc[2 * i + 1], gz[i], T + b * 16,
-                                                       ks + b * 9, u, v, row_acc);
+            gd[i] = reproject_backward_pixel<scalar_t>(r, gc[2 * i], gc[2 * i + 1], gz[i], T + b * 16, ks + b * 9, u, v,
+                                                       row_acc);
           }
         }
       });

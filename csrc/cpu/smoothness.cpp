@@ -1,8 +1,8 @@
 // CPU kernels of articu::smoothness: at::parallel_for over image rows. Every
 // reduction writes per-row partials that are summed in row order afterwards, so
 // the result does not depend on the thread count.
-#include "articu/smoothness_host.h"
 #include "articu/smoothness.h"
+#include "articu/smoothness_host.h"
 #include "articu/strided.h"
 #include "cpu/parallel_rows.h"
 
@@ -51,7 +51,6 @@ SmoothnessImage<scalar_t> image_view(const SmoothnessInputs& in, int64_t b) {
   im.edge_scale = static_cast<scalar_t>(in.edge_scale);
   return im;
 }
-
 
 // The row loops below are branch-free over u so that they vectorise; values go
 // through row buffers and float sums through ordered_sum (no reassociation).
@@ -243,12 +242,9 @@ void run_grads(const SmoothnessImage<T>& im, const SmoothnessCoefs<T>& k, int di
   T *ws = sc.w.data(), *wd = sc.c.data();
   if (im.image) image_weights(im, run, ws);
   if (im.prior) prior_weights(im, spa, spb, run.n, wd);
-  if (im.image && im.prior)
-    pair_grads<true, true>(im, k, dir, run, ws, wd, ga, gb);
-  else if (im.image)
-    pair_grads<true, false>(im, k, dir, run, ws, wd, ga, gb);
-  else
-    pair_grads<false, true>(im, k, dir, run, ws, wd, ga, gb);
+  if (im.image && im.prior) pair_grads<true, true>(im, k, dir, run, ws, wd, ga, gb);
+  else if (im.image) pair_grads<true, false>(im, k, dir, run, ws, wd, ga, gb);
+  else pair_grads<false, true>(im, k, dir, run, ws, wd, ga, gb);
 }
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> smoothness_cpu(const at::Tensor& disp_in,
@@ -275,7 +271,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> smoothness_cpu(const at::Tensor& 
     for_rows(ims, H, W, [&](int64_t r, int v, const SmoothnessImage<T>& im, Scratch<T>& sc) {
       forward_row(im, v, sc, sums.row(r), counts.row(r), terms.row(r), pairs.row(r));
     });
-    std::vector<std::array<int64_t, 2>> finite(B);   // finite disparities, prior values
+    std::vector<std::array<int64_t, 2>> finite(B);  // finite disparities, prior values
     for (int64_t b = 0; b < B; ++b) {
       const auto s = sums.total(b);
       const auto& n = finite[b] = counts.total(b);
@@ -323,8 +319,8 @@ at::Tensor smoothness_backward_cpu(const at::Tensor& grad_smoothness, const at::
                                    const at::Tensor& disp_in, const std::optional<at::Tensor>& image_in,
                                    const std::optional<at::Tensor>& prior_in, const at::Tensor& stats_in,
                                    double edge_scale) {
-  const auto in = detail::smoothness_backward_inputs(grad_smoothness, grad_dsc, disp_in, image_in, prior_in, stats_in,
-                                                     edge_scale);
+  const auto in =
+      detail::smoothness_backward_inputs(grad_smoothness, grad_dsc, disp_in, image_in, prior_in, stats_in, edge_scale);
   auto grad_disp = at::empty_like(in.disp);
   if (in.disp.numel() == 0) return grad_disp;
   const int64_t B = in.N, H = in.H, W = in.W;
@@ -376,10 +372,8 @@ at::Tensor smoothness_backward_cpu(const at::Tensor& grad_smoothness, const at::
           if (down) standard_prior_row(im, v + 1, sp1);
         }
         run_grads(im, k, 0, PairRun{i0, 1, W - 1}, sp0, sp0 + 1, sc, xa.data(), xb1);
-        if (down)
-          run_grads(im, k, 1, PairRun{i0, W, W}, sp0, sp1, sc, down_a.data(), down_b.data());
-        else
-          std::fill(down_a.begin(), down_a.end(), T(0)), std::fill(down_b.begin(), down_b.end(), T(0));
+        if (down) run_grads(im, k, 1, PairRun{i0, W, W}, sp0, sp1, sc, down_a.data(), down_b.data());
+        else std::fill(down_a.begin(), down_a.end(), T(0)), std::fill(down_b.begin(), down_b.end(), T(0));
         T* gr = g + r * W;
         const T* dr = im.disp + i0;
         const T wl = weighted_loss[b], s = im.scale;

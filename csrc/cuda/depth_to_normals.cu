@@ -74,20 +74,21 @@ std::tuple<at::Tensor, at::Tensor> depth_to_normals_backward_cuda(const at::Tens
   RowPartials partials(B, H, 9, depth.options().dtype(acc_type), need_K_inv_grad && depth.numel() > 0);
   if (depth.numel() > 0) {
     auto stream = at::cuda::getCurrentCUDAStream();
-    AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, depth.scalar_type(), "depth_to_normals_backward_cuda", [&] {
-      using acc_t = at::opmath_type<scalar_t>;
-      auto* part = static_cast<acc_t*>(partials.data());
-      const auto blocks = cuda::grid_for_rows(B * H);
-      if (part)
-        depth_to_normals_backward_kernel<scalar_t, acc_t, true><<<blocks, cuda::kThreads, 0, stream>>>(
-            grad.data_ptr<scalar_t>(), depth.data_ptr<scalar_t>(), K_inv.data_ptr<acc_t>(),
-            grad_depth.data_ptr<scalar_t>(), part, B * H, H, W);
-      else
-        depth_to_normals_backward_kernel<scalar_t, acc_t, false><<<blocks, cuda::kThreads, 0, stream>>>(
-            grad.data_ptr<scalar_t>(), depth.data_ptr<scalar_t>(), K_inv.data_ptr<acc_t>(),
-            grad_depth.data_ptr<scalar_t>(), nullptr, B * H, H, W);
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
-    });
+    AT_DISPATCH_FLOATING_TYPES_AND2(
+        at::kHalf, at::kBFloat16, depth.scalar_type(), "depth_to_normals_backward_cuda", [&] {
+          using acc_t = at::opmath_type<scalar_t>;
+          auto* part = static_cast<acc_t*>(partials.data());
+          const auto blocks = cuda::grid_for_rows(B * H);
+          if (part)
+            depth_to_normals_backward_kernel<scalar_t, acc_t, true><<<blocks, cuda::kThreads, 0, stream>>>(
+                grad.data_ptr<scalar_t>(), depth.data_ptr<scalar_t>(), K_inv.data_ptr<acc_t>(),
+                grad_depth.data_ptr<scalar_t>(), part, B * H, H, W);
+          else
+            depth_to_normals_backward_kernel<scalar_t, acc_t, false><<<blocks, cuda::kThreads, 0, stream>>>(
+                grad.data_ptr<scalar_t>(), depth.data_ptr<scalar_t>(), K_inv.data_ptr<acc_t>(),
+                grad_depth.data_ptr<scalar_t>(), nullptr, B * H, H, W);
+          C10_CUDA_KERNEL_LAUNCH_CHECK();
+        });
   }
   return {grad_depth, partials.totals().view({B, 3, 3}).to(K_inv_in.scalar_type())};
 }

@@ -54,9 +54,8 @@ struct FloatScatter {
 };
 
 template <typename scalar_t>
-__global__ void __launch_bounds__(cuda::kThreads) consistency_forward_kernel(cs::Data<scalar_t> d, context::Plan plan,
-                                                                             scalar_t* loss, bool* valid,
-                                                                             int* selection) {
+__global__ void __launch_bounds__(cuda::kThreads)
+    consistency_forward_kernel(cs::Data<scalar_t> d, context::Plan plan, scalar_t* loss, bool* valid, int* selection) {
   const long pixels = static_cast<long>(d.H) * d.W;
   for (long i = blockIdx.x * static_cast<long>(blockDim.x) + threadIdx.x; i < pixels;
        i += static_cast<long>(gridDim.x) * blockDim.x)
@@ -64,15 +63,16 @@ __global__ void __launch_bounds__(cuda::kThreads) consistency_forward_kernel(cs:
 }
 
 template <typename scalar_t, typename Scatter>
-__global__ void __launch_bounds__(cuda::kThreads) consistency_backward_kernel(
-    cs::Data<scalar_t> d, context::Plan plan, int num_tiles, const scalar_t* grad_loss, const int* selection,
-    Scatter scatter, scalar_t* grad_depth, scalar_t* grad_normals, scalar_t* pose_partials) {
+__global__ void __launch_bounds__(cuda::kThreads)
+    consistency_backward_kernel(cs::Data<scalar_t> d, context::Plan plan, int num_tiles, const scalar_t* grad_loss,
+                                const int* selection, Scatter scatter, scalar_t* grad_depth, scalar_t* grad_normals,
+                                scalar_t* pose_partials) {
   __shared__ scalar_t depth_tile[cuda::kThreads], field_tile[3 * cuda::kThreads];
   const long pixels = static_cast<long>(d.H) * d.W, p0 = static_cast<long>(blockIdx.x) * cuda::kThreads;
   const int count = static_cast<int>(pixels - p0 < cuda::kThreads ? pixels - p0 : cuda::kThreads);
   cs::backward_tile<scalar_t, scalar_t>(CudaExec{}, CudaPoseReduce{}, scatter, d, plan, blockIdx.y, p0, count,
-                                        blockIdx.x, num_tiles, grad_loss, selection, depth_tile, field_tile,
-                                        grad_depth, grad_normals, pose_partials);
+                                        blockIdx.x, num_tiles, grad_loss, selection, depth_tile, field_tile, grad_depth,
+                                        grad_normals, pose_partials);
 }
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> consistency_cuda(
@@ -82,8 +82,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> consistency_cuda(
     const std::optional<at::Tensor>& target_mask, const std::optional<at::Tensor>& source_mask, double eps,
     bool /*deterministic: the forward always is*/, const std::optional<at::Tensor>& prebuilt_plan) {
   const c10::cuda::CUDAGuard guard(target_depth.device());
-  const auto in = detail::consistency_inputs(kind, target_depth, target_normals, source_field, contexts, src_T_tgt,
-                                             K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, prebuilt_plan);
+  const auto in =
+      detail::consistency_inputs(kind, target_depth, target_normals, source_field, contexts, src_T_tgt, K_src,
+                                 K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, prebuilt_plan);
   auto [loss, valid, selection] = detail::empty_consistency_outputs(in);
   if (loss.numel() == 0) return {loss, valid, selection};
   TORCH_CHECK(in.plan.G <= 65535, detail::consistency_op_name(kind), ": at most 65535 groups per call on CUDA, got ",
@@ -109,18 +110,21 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> consistency_backward_
     const std::optional<at::Tensor>& prebuilt_plan) {
   const c10::cuda::CUDAGuard guard(target_depth.device());
   const auto in = detail::consistency_backward_inputs(kind, grad_loss, selection, target_depth, target_normals,
-                                                      source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc,
-                                                      groups, target_mask, source_mask, eps, prebuilt_plan);
+                                                      source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups,
+                                                      target_mask, source_mask, eps, prebuilt_plan);
   const bool fixed_point = deterministic || at::globalContext().deterministicAlgorithms();
   if (source_grad && !fixed_point)
-    at::globalContext().alertNotDeterministic(kind == cs::kNormal ? "articu::normal_consistency backward with deterministic=False" : "articu::depth_consistency backward with deterministic=False");
+    at::globalContext().alertNotDeterministic(kind == cs::kNormal
+                                                  ? "articu::normal_consistency backward with deterministic=False"
+                                                  : "articu::depth_consistency backward with deterministic=False");
   const int64_t pixels = in.H * in.W;
   const int tiles = static_cast<int>((pixels + cuda::kThreads - 1) / cuda::kThreads);
   detail::ConsistencyGrads grads(in, tiles, normals_grad, source_grad, fixed_point);
   const auto scale = fixed_point ? detail::fixed_point_scale(detail::consistency_scatter_bound(in))
                                  : at::ones({}, in.target_depth.options().dtype(at::kDouble));
   if (in.N * pixels > 0 && in.plan.C > 0) {
-    TORCH_CHECK(in.N <= 65535, detail::consistency_op_name(kind), ": at most 65535 targets per call on CUDA, got ", in.N);
+    TORCH_CHECK(in.N <= 65535, detail::consistency_op_name(kind), ": at most 65535 targets per call on CUDA, got ",
+                in.N);
     const auto plan = detail::plan_view(in.plan);
     auto stream = at::cuda::getCurrentCUDAStream();
     AT_DISPATCH_FLOATING_TYPES(in.target_depth.scalar_type(), "geometric_consistency_backward_cuda", [&] {

@@ -3,8 +3,8 @@
 // h_gt) are fixed-order block sums into per-row partials.
 #include "articu/normal_terms.h"
 #include "articu/normal_terms_host.h"
-#include "articu/strided.h"
 #include "articu/row_partials.h"
+#include "articu/strided.h"
 #include "cuda/launch.cuh"
 
 #include <ATen/Dispatch.h>
@@ -27,9 +27,8 @@ template <typename T>
 NormalTermsData<T> data_of(const NormalTermsInputs& in) {
   auto ptr = [](const at::Tensor& t) { return t.defined() ? t.data_ptr<T>() : nullptr; };
   auto mask = [](const at::Tensor& t) { return t.defined() ? t.data_ptr<bool>() : nullptr; };
-  return {ptr(in.est),          ptr(in.prior),         ptr(in.depth),
-          ptr(in.K_inv),        ptr(in.h_gt),          mask(in.nc_mask),
-          mask(in.ground),      static_cast<int>(in.H), static_cast<int>(in.W)};
+  return {ptr(in.est),      ptr(in.prior),   ptr(in.depth),          ptr(in.K_inv),         ptr(in.h_gt),
+          mask(in.nc_mask), mask(in.ground), static_cast<int>(in.H), static_cast<int>(in.W)};
 }
 
 template <typename T>
@@ -46,8 +45,9 @@ __global__ void normal_terms_kernel(NormalTermsData<T> x, int64_t n, T* nc, bool
 }
 
 template <typename T, bool kNeedParams>
-__global__ void normal_terms_backward_kernel(NormalTermsData<T> x, int64_t rows, StridedMap<T> grad_nc, StridedMap<T> grad_ch,
-                                             T* grad_est, T* grad_prior, T* grad_depth, T* partials) {
+__global__ void normal_terms_backward_kernel(NormalTermsData<T> x, int64_t rows, StridedMap<T> grad_nc,
+                                             StridedMap<T> grad_ch, T* grad_est, T* grad_prior, T* grad_depth,
+                                             T* partials) {
   const int64_t plane = static_cast<int64_t>(x.H) * x.W;
   for (int64_t row = blockIdx.x; row < rows; row += gridDim.x) {
     const int64_t b = row / x.H;
@@ -61,13 +61,15 @@ __global__ void normal_terms_backward_kernel(NormalTermsData<T> x, int64_t rows,
       NormalTermsGrads<T> g{};
       bool valid;
       if (grad_nc)
-        target_nc_pixel(est, x.prior + b * 3 * plane, plane, p, !x.nc_mask || x.nc_mask[i], valid, grad_nc.at(b, v, u), &g);
+        target_nc_pixel(est, x.prior + b * 3 * plane, plane, p, !x.nc_mask || x.nc_mask[i], valid, grad_nc.at(b, v, u),
+                        &g);
       if (grad_ch)
         camera_height_pixel(x.depth + b * plane, est, x.K_inv + b * 9, plane, p, u, v, x.ground[i], x.h_gt[b], valid,
                             grad_ch.at(b, v, u), &g);
       const int64_t e = b * 3 * plane + p;
       grad_est[e] = g.est.x, grad_est[e + plane] = g.est.y, grad_est[e + 2 * plane] = g.est.z;
-      if (grad_prior) grad_prior[e] = g.prior.x, grad_prior[e + plane] = g.prior.y, grad_prior[e + 2 * plane] = g.prior.z;
+      if (grad_prior)
+        grad_prior[e] = g.prior.x, grad_prior[e + plane] = g.prior.y, grad_prior[e + 2 * plane] = g.prior.z;
       if (grad_depth) grad_depth[i] = g.depth;
       if (kNeedParams) {
 #pragma unroll

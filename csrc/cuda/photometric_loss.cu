@@ -41,18 +41,19 @@ __device__ ph::Tile tile_of(int tile_id, int tiles_x, int H, int W) {
 }
 
 template <typename scalar_t>
-__global__ void __launch_bounds__(cuda::kThreads) photometric_forward_kernel(ph::Data<scalar_t> d, context::Plan plan,
-                                                                             int tiles_x, scalar_t* loss, bool* valid,
-                                                                             int* selection) {
+__global__ void __launch_bounds__(cuda::kThreads)
+    photometric_forward_kernel(ph::Data<scalar_t> d, context::Plan plan, int tiles_x, scalar_t* loss, bool* valid,
+                               int* selection) {
   extern __shared__ __align__(16) unsigned char smem[];
-  ph::forward_tile<scalar_t, scalar_t>(CudaExec{}, d, plan, blockIdx.y, tile_of(blockIdx.x, tiles_x, d.H, d.W), smem, loss,
-                                       valid, selection);
+  ph::forward_tile<scalar_t, scalar_t>(CudaExec{}, d, plan, blockIdx.y, tile_of(blockIdx.x, tiles_x, d.H, d.W), smem,
+                                       loss, valid, selection);
 }
 
 template <typename scalar_t>
-__global__ void __launch_bounds__(cuda::kThreads) photometric_backward_kernel(
-    ph::Data<scalar_t> d, context::Plan plan, int tiles_x, int num_tiles, const scalar_t* grad_loss, const int* selection,
-    scalar_t* grad_depth, scalar_t* pose_partials) {
+__global__ void __launch_bounds__(cuda::kThreads)
+    photometric_backward_kernel(ph::Data<scalar_t> d, context::Plan plan, int tiles_x, int num_tiles,
+                                const scalar_t* grad_loss, const int* selection, scalar_t* grad_depth,
+                                scalar_t* pose_partials) {
   extern __shared__ __align__(16) unsigned char smem[];
   auto* tile_grad = reinterpret_cast<scalar_t*>(smem + ph::backward_scratch_bytes<scalar_t>(kTileH, kTileW));
   ph::backward_tile<scalar_t, scalar_t>(CudaExec{}, CudaPoseReduce{}, d, plan, blockIdx.y,
@@ -63,8 +64,8 @@ __global__ void __launch_bounds__(cuda::kThreads) photometric_backward_kernel(
 // Dynamic shared memory above 48 KiB must be opted into per kernel.
 template <typename Kernel>
 void allow_shared_memory(Kernel kernel, size_t bytes) {
-  if (bytes > 48 * 1024) C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize,
-                                                              static_cast<int>(bytes)));
+  if (bytes > 48 * 1024)
+    C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, static_cast<int>(bytes)));
 }
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> photometric_loss_cuda(

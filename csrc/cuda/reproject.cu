@@ -44,19 +44,20 @@ __global__ void reproject_backward_kernel(const scalar_t* __restrict__ grad_coor
     for (int k = 0; k < kReprojectNumParamGrads; ++k) acc[k] = 0;
     for (int u = threadIdx.x; u < W; u += blockDim.x) {
       const int64_t i = row * W + u;
-      const auto r = reproject_eval<scalar_t>(depth[i], K_tgt_inv + b * 9, src_T_tgt + b * 16, K_src + b * 9, u, v,
-                                              H, W, eps);
-      grad_depth[i] = reproject_backward_pixel<scalar_t>(r, grad_coords[2 * i], grad_coords[2 * i + 1], grad_z[i],
-                                                         src_T_tgt + b * 16, K_src + b * 9, u, v,
-                                                         kNeedParams ? acc : nullptr);
+      const auto r =
+          reproject_eval<scalar_t>(depth[i], K_tgt_inv + b * 9, src_T_tgt + b * 16, K_src + b * 9, u, v, H, W, eps);
+      grad_depth[i] =
+          reproject_backward_pixel<scalar_t>(r, grad_coords[2 * i], grad_coords[2 * i + 1], grad_z[i],
+                                             src_T_tgt + b * 16, K_src + b * 9, u, v, kNeedParams ? acc : nullptr);
     }
     if (kNeedParams) cuda::block_sum_to<kReprojectNumParamGrads>(acc, partials + row * kReprojectNumParamGrads);
   }
 }
 
-std::tuple<at::Tensor, at::Tensor, at::Tensor> reproject_cuda(const at::Tensor& depth_in, const at::Tensor& K_tgt_inv_in,
-                                                              const at::Tensor& src_T_tgt_in, const at::Tensor& K_src_in,
-                                                              double eps) {
+std::tuple<at::Tensor, at::Tensor, at::Tensor> reproject_cuda(const at::Tensor& depth_in,
+                                                              const at::Tensor& K_tgt_inv_in,
+                                                              const at::Tensor& src_T_tgt_in,
+                                                              const at::Tensor& K_src_in, double eps) {
   const auto in = detail::reproject_inputs(depth_in, K_tgt_inv_in, src_T_tgt_in, K_src_in, eps);
   const c10::cuda::CUDAGuard guard(depth_in.device());
   const auto &depth = in.depth, &K_tgt_inv = in.K_tgt_inv, &src_T_tgt = in.src_T_tgt, &K_src = in.K_src;
@@ -69,8 +70,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> reproject_cuda(const at::Tensor& 
   AT_DISPATCH_FLOATING_TYPES(depth.scalar_type(), "reproject_cuda", [&] {
     reproject_kernel<scalar_t><<<cuda::grid_for(n), cuda::kThreads, 0, stream>>>(
         depth.data_ptr<scalar_t>(), K_tgt_inv.data_ptr<scalar_t>(), src_T_tgt.data_ptr<scalar_t>(),
-        K_src.data_ptr<scalar_t>(), coords.data_ptr<scalar_t>(), z_src.data_ptr<scalar_t>(), valid.data_ptr<bool>(),
-        n, H, W, static_cast<scalar_t>(eps));
+        K_src.data_ptr<scalar_t>(), coords.data_ptr<scalar_t>(), z_src.data_ptr<scalar_t>(), valid.data_ptr<bool>(), n,
+        H, W, static_cast<scalar_t>(eps));
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   });
   return outputs;
@@ -80,8 +81,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> reproject_backward_cu
     const at::Tensor& grad_coords_in, const at::Tensor& grad_z_in, const at::Tensor& depth_in,
     const at::Tensor& K_tgt_inv_in, const at::Tensor& src_T_tgt_in, const at::Tensor& K_src_in, double eps,
     bool need_param_grads) {
-  const auto in = detail::reproject_backward_inputs(grad_coords_in, grad_z_in, depth_in, K_tgt_inv_in,
-                                                    src_T_tgt_in, K_src_in, eps);
+  const auto in =
+      detail::reproject_backward_inputs(grad_coords_in, grad_z_in, depth_in, K_tgt_inv_in, src_T_tgt_in, K_src_in, eps);
   const c10::cuda::CUDAGuard guard(depth_in.device());
   const auto &depth = in.depth, &K_tgt_inv = in.K_tgt_inv, &src_T_tgt = in.src_T_tgt, &K_src = in.K_src;
   const auto &grad_coords = in.grad_coords, &grad_z = in.grad_z;

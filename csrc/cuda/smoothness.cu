@@ -4,8 +4,8 @@
 // sums its slots in slot order, so the results are deterministic (no float atomics).
 //   forward:  stats + smoothness pairs [-> prior spread -> DSC pairs], losses by the last block
 //   backward: one pass (the mean normalisation's term is the loss itself, see smoothness.h)
-#include "articu/smoothness_host.h"
 #include "articu/smoothness.h"
+#include "articu/smoothness_host.h"
 #include "articu/strided.h"
 #include "cuda/launch.cuh"
 
@@ -58,7 +58,13 @@ __device__ bool last_block_of_image(unsigned* tickets, int nblk) {
 }
 
 // Float slot layout per block, then int slot layout.
-enum FloatSlot : int { kSlotDisp = 0, kSlotPrior, kSlotPriorDev, kSlotTerms, kFloatSlots = kSlotTerms + kSmoothnessSums };
+enum FloatSlot : int {
+  kSlotDisp = 0,
+  kSlotPrior,
+  kSlotPriorDev,
+  kSlotTerms,
+  kFloatSlots = kSlotTerms + kSmoothnessSums
+};
 enum IntSlot : int { kSlotFinite = 0, kSlotPriorFinite, kSlotPairs, kIntSlots = kSlotPairs + kSmoothnessSums };
 
 template <typename T>
@@ -67,9 +73,9 @@ struct Buffers {
   int C, H, W;
   T edge_scale;
   int nblk;
-  T* sums;             // (kFloatSlots, B, nblk): one array per slot kind
-  int* counts;         // (kIntSlots, B, nblk)
-  unsigned* tickets;   // (B), zeroed before each kernel that finishes images
+  T* sums;            // (kFloatSlots, B, nblk): one array per slot kind
+  int* counts;        // (kIntSlots, B, nblk)
+  unsigned* tickets;  // (B), zeroed before each kernel that finishes images
   T *smooth, *dsc, *stats;
   __device__ T* sum_slots(int kind, int b) const { return sums + (static_cast<int64_t>(kind) * gridDim.y + b) * nblk; }
   __device__ int* count_slots(int kind, int b) const {
@@ -296,8 +302,8 @@ at::Tensor smoothness_backward_cuda(const at::Tensor& grad_smoothness, const at:
                                     const at::Tensor& disp_in, const std::optional<at::Tensor>& image_in,
                                     const std::optional<at::Tensor>& prior_in, const at::Tensor& stats_in,
                                     double edge_scale) {
-  const auto in = detail::smoothness_backward_inputs(grad_smoothness, grad_dsc, disp_in, image_in, prior_in, stats_in,
-                                                     edge_scale);
+  const auto in =
+      detail::smoothness_backward_inputs(grad_smoothness, grad_dsc, disp_in, image_in, prior_in, stats_in, edge_scale);
   const c10::cuda::CUDAGuard guard(disp_in.device());
   auto grad_disp = at::empty_like(in.disp);
   if (in.disp.numel() == 0) return grad_disp;
@@ -307,9 +313,9 @@ at::Tensor smoothness_backward_cuda(const at::Tensor& grad_smoothness, const at:
     using T = scalar_t;
     auto buf = buffers_of<T>(in);
     const dim3 grid(buf.nblk, static_cast<unsigned>(in.N));
-    smoothness_grad_kernel<T><<<grid, cuda::kThreads, 0, stream>>>(
-        buf, in.stats.data_ptr<T>(), strided_vec<T>(in.grad_smoothness), strided_vec<T>(in.grad_dsc),
-        grad_disp.data_ptr<T>());
+    smoothness_grad_kernel<T>
+        <<<grid, cuda::kThreads, 0, stream>>>(buf, in.stats.data_ptr<T>(), strided_vec<T>(in.grad_smoothness),
+                                              strided_vec<T>(in.grad_dsc), grad_disp.data_ptr<T>());
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   });
   return grad_disp;

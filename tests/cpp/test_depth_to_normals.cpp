@@ -160,12 +160,10 @@ TEST_P(DepthToNormals, RejectsBadArguments) {
   EXPECT_THROW(articu::depth_to_normals(at::ones({3, 1, 4, 4}, f64(dev())), K_inv), c10::Error);  // batch
   EXPECT_THROW(articu::depth_to_normals(at::ones({2, 1, 4, 4}, f64(dev()).dtype(at::kFloat)), K_inv),
                c10::Error);  // dtype
-  EXPECT_THROW(articu::depth_to_normals(at::ones({2, 1, 4, 4}, f64(dev()).dtype(at::kInt)),
-                                        K_inv.to(at::kInt)),
+  EXPECT_THROW(articu::depth_to_normals(at::ones({2, 1, 4, 4}, f64(dev()).dtype(at::kInt)), K_inv.to(at::kInt)),
                c10::Error);  // not floating
 }
 
-INSTANTIATE_TEST_SUITE_P(Devices, DepthToNormals, testing::ValuesIn(articu_test::devices()),
-                         articu_test::device_name);
+INSTANTIATE_TEST_SUITE_P(Devices, DepthToNormals, testing::ValuesIn(articu_test::devices()), articu_test::device_name);
 
 }  // namespace

@@ -64,24 +64,22 @@ TEST_P(GeometricConsistency, DepthConsistencyOfAPlaneIsZeroAndItsGradientsMatchD
   const auto o = f64(dev());
   auto d_tgt = s.d_tgt.to(o).requires_grad_(), d_src = s.d_src.to(o), T = s.T.to(o).requires_grad_();
   const auto K = s.K.to(o), K_inv = at::linalg_inv(s.K).to(o), ctx = s.contexts.to(dev()), grp = s.groups.to(dev());
-  auto [loss, valid, sel] =
-      articu::depth_consistency(d_tgt, d_src, ctx, T, K, K_inv, s.mvrc.to(dev()), grp);
+  auto [loss, valid, sel] = articu::depth_consistency(d_tgt, d_src, ctx, T, K, K_inv, s.mvrc.to(dev()), grp);
   ASSERT_GT(valid.sum().item<int64_t>(), H * W / 4);
   EXPECT_LT(loss.abs().max().item<double>(), 1e-9);
   // Away from the optimum (|.| is not differentiable at 0): a scaled target depth.
   const auto weights = at::rand({1, 1, H, W}, o);
   auto scaled = (s.d_tgt * 1.1).to(o).contiguous().requires_grad_();
   auto total = [&](const at::Tensor& depth, const at::Tensor& pose) {
-    return (std::get<0>(articu::depth_consistency(depth, d_src, ctx, pose, K, K_inv, s.mvrc.to(dev()), grp)) *
-            weights)
+    return (std::get<0>(articu::depth_consistency(depth, d_src, ctx, pose, K, K_inv, s.mvrc.to(dev()), grp)) * weights)
         .sum();
   };
   const auto grads = torch::autograd::grad({total(scaled, T)}, {scaled, T});
   auto depth_probe = scaled.detach().clone(), pose_probe = T.detach().clone();
-  const auto fd_depth = articu_test::central_difference([&] { return total(depth_probe, T.detach()).item<double>(); },
-                                                        depth_probe, 1e-6);
-  const auto fd_pose = articu_test::central_difference([&] { return total(scaled.detach(), pose_probe).item<double>(); },
-                                                       pose_probe, 1e-7);
+  const auto fd_depth =
+      articu_test::central_difference([&] { return total(depth_probe, T.detach()).item<double>(); }, depth_probe, 1e-6);
+  const auto fd_pose = articu_test::central_difference(
+      [&] { return total(scaled.detach(), pose_probe).item<double>(); }, pose_probe, 1e-7);
   EXPECT_TRUE(all_close(grads[0], fd_depth, 1e-4, 1e-7));
   EXPECT_TRUE(all_close(grads[1].slice(1, 0, 3), fd_pose.slice(1, 0, 3), 1e-4, 1e-6));
 }
@@ -93,10 +91,11 @@ TEST_P(GeometricConsistency, NormalConsistencyOfAPlaneIsZeroWithTheTrueRotationO
   const auto s = two_views(unit, 3.0);
   const auto o = f64(dev());
   const auto K = s.K.to(o), K_inv = at::linalg_inv(s.K).to(o);
-  const auto n_tgt = articu::depth_to_normals(s.d_tgt.to(o), K_inv), n_src = articu::depth_to_normals(s.d_src.to(o), K_inv);
+  const auto n_tgt = articu::depth_to_normals(s.d_tgt.to(o), K_inv),
+             n_src = articu::depth_to_normals(s.d_src.to(o), K_inv);
   auto run = [&](const at::Tensor& T) {
-    return articu::normal_consistency(n_tgt, s.d_tgt.to(o), n_src, s.contexts.to(dev()), T, K, K_inv,
-                                      s.mvrc.to(dev()), s.groups.to(dev()));
+    return articu::normal_consistency(n_tgt, s.d_tgt.to(o), n_src, s.contexts.to(dev()), T, K, K_inv, s.mvrc.to(dev()),
+                                      s.groups.to(dev()));
   };
   auto [loss, valid, sel] = run(s.T.to(o));
   ASSERT_GT(valid.sum().item<int64_t>(), H * W / 4);
@@ -131,8 +130,8 @@ TEST(ConsistencyKind, TheSharedImplementationRejectsAnUnknownKind) {
   const auto s = two_views(n, 6.0);
   const auto K_inv = at::linalg_inv(s.K);
   try {
-    articu::detail::consistency_inputs(2, s.d_tgt, std::nullopt, s.d_src, s.contexts, s.T, s.K, K_inv, s.mvrc,
-                                       s.groups, std::nullopt, std::nullopt, 1e-3);
+    articu::detail::consistency_inputs(2, s.d_tgt, std::nullopt, s.d_src, s.contexts, s.T, s.K, K_inv, s.mvrc, s.groups,
+                                       std::nullopt, std::nullopt, 1e-3);
     FAIL() << "kind 2 was accepted";
   } catch (const c10::Error& e) {
     EXPECT_NE(std::string(e.what()).find("'kind' must be 0 (depth) or 1 (normal)"), std::string::npos) << e.what();

@@ -17,9 +17,9 @@ namespace {
 
 using articu_test::all_close;
 
-using Icp = articu::IcpOutputs(const at::Tensor&, const at::Tensor&, const at::Tensor&, double, int64_t, double,
-                               double, c10::string_view, double, double, int64_t, const std::optional<at::Tensor>&,
-                               double, double);
+using Icp = articu::IcpOutputs(const at::Tensor&, const at::Tensor&, const at::Tensor&, double, int64_t, double, double,
+                               c10::string_view, double, double, int64_t, const std::optional<at::Tensor>&, double,
+                               double);
 
 c10::TypedOperatorHandle<Icp> icp_op() {
   return c10::Dispatcher::singleton().findSchemaOrThrow("articu::icp_point_to_plane", "").typed<Icp>();
@@ -79,9 +79,8 @@ TEST(Icp, RecoversAKnownTransformOfTheSameSamples) {
   const auto target = yard(0.25, 0.0);
   const auto T = truth();
   const auto source = transform(at::linalg_inv(T), target);
-  auto [out, fitness, rmse, iterations] =
-      icp_op().call(source, target, at::eye(4, at::kDouble), 1.0, 60, 1e-12, 1e-12, "tukey", 0.0, 0.0, 30,
-                    std::nullopt, 0.002, 2.0);
+  auto [out, fitness, rmse, iterations] = icp_op().call(source, target, at::eye(4, at::kDouble), 1.0, 60, 1e-12, 1e-12,
+                                                        "tukey", 0.0, 0.0, 30, std::nullopt, 0.002, 2.0);
   EXPECT_EQ(out.scalar_type(), at::kDouble);
   EXPECT_TRUE(all_close(out, T, 0, 1e-9));
   EXPECT_DOUBLE_EQ(fitness, 1.0);
@@ -126,9 +125,8 @@ TEST(Icp, FitnessAndRmseMatchBruteForceNearestNeighbours) {
   const double w[3] = {0.0, 0.01, 0.05}, t[3] = {0.2, 0.1, 0.0};
   auto source = transform(articu_test::pose(w, t)[0], yard(0.5, 0.2));
   const double gate = 0.3;
-  auto [out, fitness, rmse, iterations] =
-      icp_op().call(source, target, at::eye(4, at::kDouble), gate, 5, 1e-6, 1e-6, "huber", 0.05, 0.0, 10,
-                    std::nullopt, 0.002, 2.0);
+  auto [out, fitness, rmse, iterations] = icp_op().call(source, target, at::eye(4, at::kDouble), gate, 5, 1e-6, 1e-6,
+                                                        "huber", 0.05, 0.0, 10, std::nullopt, 0.002, 2.0);
   // Fitness and RMSE are reported at the returned transform.
   const auto d = at::cdist(transform(out, source), target).amin(1);
   const auto inl = d <= gate;
@@ -184,8 +182,8 @@ TEST(Icp, ZeroIterationsReturnTheInitialGuessAndItsFitness) {
 TEST(EstimateNormals, PlaneAndLine) {
   // A tilted plane: every normal is +-n. A line: no plane, zero normals.
   const auto plane = yard(0.5, 0.0).narrow(0, 0, 200);  // ground rows only
-  const auto R = articu_test::pose(std::array<double, 3>{0.3, -0.2, 0.5}.data(),
-                                   std::array<double, 3>{1, 2, 3}.data())[0];
+  const auto R =
+      articu_test::pose(std::array<double, 3>{0.3, -0.2, 0.5}.data(), std::array<double, 3>{1, 2, 3}.data())[0];
   const auto N = articu::estimate_normals(transform(R, plane), 12);
   const auto n = R.narrow(0, 0, 3).select(1, 2);  // the ground's normal z, rotated
   EXPECT_TRUE(all_close(at::matmul(N, n).abs(), at::ones({plane.size(0)}, at::kDouble), 0, 1e-9));
@@ -255,9 +253,9 @@ TEST(Icp, BadInputGivesClearErrors) {
                           "'target_normals' must have shape (M, 3) with M = 50"));
   EXPECT_TRUE(throws_with(call(pts, pts.narrow(0, 0, 2), I), "'target' needs at least 3 points"));
   EXPECT_TRUE(throws_with([&] { articu::estimate_normals(pts, 100); }, "estimate_normals: argument 'knn' must be in"));
-  EXPECT_TRUE(throws_with([&] { articu::icp_point_to_plane(pts, pts, I, 0.5, 30, 1e-6, 1e-6, "tukey", 0.0, 0.0, 30,
-                                                           std::nullopt, -1.0); },
-                          "argument 'max_plane_rms' must be a distance >= 0"));
+  EXPECT_TRUE(throws_with(
+      [&] { articu::icp_point_to_plane(pts, pts, I, 0.5, 30, 1e-6, 1e-6, "tukey", 0.0, 0.0, 30, std::nullopt, -1.0); },
+      "argument 'max_plane_rms' must be a distance >= 0"));
   EXPECT_TRUE(throws_with([&] { articu::estimate_normals(pts, 10, 0.0, 0.0, -2.0); },
                           "argument 'plane_rms_factor' must be >= 0"));
 }

@@ -40,9 +40,9 @@ TEST(Registration, EverySchemaIsFound) {
        {"grad_coords", "grad_z_src", "depth", "K_tgt_inv", "src_T_tgt", "K_src", "eps", "need_param_grads"},
        4},
       {"articu::icp_point_to_plane",
-       {"source", "target", "init_target_T_source", "max_correspondence_distance", "max_iterations",
-        "relative_fitness", "relative_rmse", "robust_kernel", "kernel_scale", "trim_fraction", "normal_knn",
-        "target_normals", "max_plane_rms", "plane_rms_factor"},
+       {"source", "target", "init_target_T_source", "max_correspondence_distance", "max_iterations", "relative_fitness",
+        "relative_rmse", "robust_kernel", "kernel_scale", "trim_fraction", "normal_knn", "target_normals",
+        "max_plane_rms", "plane_rms_factor"},
        4},
       {"articu::estimate_normals", {"points", "knn", "min_eigen_ratio", "max_plane_rms", "plane_rms_factor"}, 1},
   };

@@ -59,11 +59,13 @@ TEST_P(Reproject, XTranslationOfFrontoParallelPlaneShiftsU) {
     // Rows 0 and H-1 map to v' = v exactly on the border, where rounding
     // decides; there valid must agree with the coordinates returned.
     const auto inner = at::indexing::Slice(1, H - 1);
-    EXPECT_TRUE(ok.cpu().index({at::indexing::Ellipsis, inner, at::indexing::Slice()}).equal(
-        valid.index({at::indexing::Ellipsis, inner, at::indexing::Slice()}))) << dtype;
+    EXPECT_TRUE(ok.cpu()
+                    .index({at::indexing::Ellipsis, inner, at::indexing::Slice()})
+                    .equal(valid.index({at::indexing::Ellipsis, inner, at::indexing::Slice()})))
+        << dtype;
     const auto cc = c.cpu().to(at::kDouble);
-    const auto inside = (cc.select(3, 0) >= 0) & (cc.select(3, 0) <= W - 1) & (cc.select(3, 1) >= 0) &
-                        (cc.select(3, 1) <= H - 1);
+    const auto inside =
+        (cc.select(3, 0) >= 0) & (cc.select(3, 0) <= W - 1) & (cc.select(3, 1) >= 0) & (cc.select(3, 1) <= H - 1);
     EXPECT_TRUE(ok.cpu().squeeze(1).equal(inside)) << dtype;
   }
   EXPECT_EQ(valid.sum().item<int64_t>(), 5 * 5 + 5 * 5);  // the shift drops two columns per camera
@@ -127,8 +129,8 @@ TEST_P(Reproject, GradientsMatchFiniteDifferences) {
     for (int v = 0; v < H; ++v)
       for (int u = 0; u < W; ++u) depth[b][0][v][u] = 2.5 + b + 0.4 * std::sin(0.8 * u + v) + 0.05 * v;
   depth = depth.to(dev());
-  auto K_tgt_inv = at::linalg_inv(K_tgt).contiguous().to(dev()), src_T_tgt = at::cat({articu_test::pose(w0, t0),
-                                                                          articu_test::pose(w1, t1)}).to(dev());
+  auto K_tgt_inv = at::linalg_inv(K_tgt).contiguous().to(dev()),
+       src_T_tgt = at::cat({articu_test::pose(w0, t0), articu_test::pose(w1, t1)}).to(dev());
   K_src = K_src.to(dev());
   at::manual_seed(2);
   const auto wc = at::randn({2, H, W, 2}, f64(dev())), wz = at::randn({2, 1, H, W}, f64(dev()));
@@ -142,10 +144,9 @@ TEST_P(Reproject, GradientsMatchFiniteDifferences) {
     ASSERT_TRUE((coords != -1.0).all().item<bool>());
     ASSERT_TRUE((z_src > 0.5).all().item<bool>());
   }
-  const at::Tensor fd[4] = {articu_test::central_difference(loss, depth, 1e-6),
-                            articu_test::central_difference(loss, K_tgt_inv, 1e-7),
-                            articu_test::central_difference(loss, src_T_tgt, 1e-7),
-                            articu_test::central_difference(loss, K_src, 1e-6)};
+  const at::Tensor fd[4] = {
+      articu_test::central_difference(loss, depth, 1e-6), articu_test::central_difference(loss, K_tgt_inv, 1e-7),
+      articu_test::central_difference(loss, src_T_tgt, 1e-7), articu_test::central_difference(loss, K_src, 1e-6)};
   at::Tensor in[4] = {depth.clone(), K_tgt_inv.clone(), src_T_tgt.clone(), K_src.clone()};
   for (auto& x : in) x.requires_grad_(true);
   loss_of(in[0], in[1], in[2], in[3]).backward();

@@ -66,8 +66,8 @@ TEST_P(FusedTerms, NormalTermsKnownAnswers) {
   auto K_inv = at::eye(3, f64(dev())).view({1, 3, 3});
   auto ground = at::ones({1, 1, H, W}, f64(dev()).dtype(at::kBool));
   auto h_gt = at::full({1}, 1.5, f64(dev()));
-  auto [nc1, nc1_valid, ch, ch_valid] = articu::normal_terms(ground_normal, std::nullopt, std::nullopt, depth, K_inv,
-                                                             ground, h_gt);
+  auto [nc1, nc1_valid, ch, ch_valid] =
+      articu::normal_terms(ground_normal, std::nullopt, std::nullopt, depth, K_inv, ground, h_gt);
   auto v = at::arange(H, at::kDouble).view({1, 1, H, 1}).expand({1, 1, H, W});
   EXPECT_TRUE(all_close(ch, (2 * v - 1.5).abs(), 0, 1e-14));
   EXPECT_TRUE(ch_valid.all().item<bool>());

@@ -21,10 +21,9 @@ inline std::string device_name(const testing::TestParamInfo<c10::DeviceType>& in
   return info.param == c10::kCPU ? "CPU" : "CUDA";
 }
 
-#define ARTICU_SKIP_IF_UNAVAILABLE(dev)                                     \
-  do {                                                                      \
-    if ((dev) == c10::kCUDA && !torch::cuda::is_available())                \
-      GTEST_SKIP() << "no CUDA device";                                     \
+#define ARTICU_SKIP_IF_UNAVAILABLE(dev)                                                        \
+  do {                                                                                         \
+    if ((dev) == c10::kCUDA && !torch::cuda::is_available()) GTEST_SKIP() << "no CUDA device"; \
   } while (0)
 
 inline at::TensorOptions f64(c10::Device dev) { return at::TensorOptions().dtype(at::kDouble).device(dev); }
@@ -83,8 +82,8 @@ inline testing::AssertionResult all_close(const at::Tensor& actual_in, const at:
   if (e <= atol) return testing::AssertionSuccess();
   return testing::AssertionFailure() << "element " << worst << " of " << actual.sizes() << ": got "
                                      << actual.view({-1})[worst].item<double>() << ", expected "
-                                     << expected.view({-1})[worst].item<double>() << " (rtol " << rtol
-                                     << ", atol " << atol << ")";
+                                     << expected.view({-1})[worst].item<double>() << " (rtol " << rtol << ", atol "
+                                     << atol << ")";
 }
 
 }  // namespace articu_test

@@ -16,7 +16,7 @@ namespace context {
 template <typename acc_t>
 struct Projection {
   ReprojectPixel<acc_t> r;
-  acc_t u, v;         // p' (the no-coordinate sentinel where undefined)
+  acc_t u, v;  // p' (the no-coordinate sentinel where undefined)
   bool valid;
   acc_t T[16], Ks[9];  // the row's src_T_tgt and K_src in the maths type
 };
@@ -32,8 +32,8 @@ ARTICU_HD void project(const Data& d, int k, int target, int source, int x, int 
     p.Ks[i] = static_cast<acc_t>(d.K_src[k * 9 + i]);
     Ki[i] = static_cast<acc_t>(d.K_tgt_inv[k * 9 + i]);
   }
-  p.r = reproject_eval<acc_t>(static_cast<acc_t>(d.target_depth[target * plane + idx]), Ki, p.T, p.Ks, x, y, d.H,
-                              d.W, static_cast<acc_t>(d.eps));
+  p.r = reproject_eval<acc_t>(static_cast<acc_t>(d.target_depth[target * plane + idx]), Ki, p.T, p.Ks, x, y, d.H, d.W,
+                              static_cast<acc_t>(d.eps));
   acc_t z;
   reproject_outputs(p.r, p.u, p.v, z);
   p.valid = p.r.valid;

@@ -26,10 +26,10 @@ struct Plan {
   const int* group_padding;   // (G) photometric::Padding
   const int* target_offsets;  // (N + 1) groups of each target
   const int* target_groups;
-  const int* ctx_target;      // (C)
-  const int* ctx_source;      // (C)
-  const int* mvrc_a;          // (R)
-  const int* mvrc_b;          // (R)
+  const int* ctx_target;  // (C)
+  const int* ctx_source;  // (C)
+  const int* mvrc_a;      // (R)
+  const int* mvrc_b;      // (R)
 };
 
 // Number of arrays in the buffer, in Plan's field order.

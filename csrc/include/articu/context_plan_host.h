@@ -33,8 +33,8 @@ ContextPlan context_plan_of(const char* op, const std::optional<at::Tensor>& pla
 // Device pointers into plan.buffer.
 context::Plan plan_view(const ContextPlan& plan);
 // A visibility mask (count, 1, H, W) with the H, W and device of `like`.
-void check_context_mask(const char* op, const char* name, const at::Tensor& mask, int64_t count,
-                        const char* count_name, const char* like_name, const at::Tensor& like);
+void check_context_mask(const char* op, const char* name, const at::Tensor& mask, int64_t count, const char* count_name,
+                        const char* like_name, const at::Tensor& like);
 // (C, tiles, 12) per-tile partials of dL/d(top 3x4 of src_T_tgt) -> (C, 4, 4), summed in tile order.
 at::Tensor pose_grad_from_partials(const at::Tensor& partials, int64_t C);
 

@@ -15,8 +15,8 @@ struct NormalStencil {
 // Loads the stencil of pixel (u, v) as 3D points; false if any depth is unusable
 // or the image has no neighbour in one direction.
 template <typename scalar_t, typename acc_t>
-ARTICU_HD bool load_normal_stencil(const scalar_t* depth, const acc_t* K_inv, int u, int v, int H,
-                                   int W, NormalStencil<scalar_t, acc_t>& s) {
+ARTICU_HD bool load_normal_stencil(const scalar_t* depth, const acc_t* K_inv, int u, int v, int H, int W,
+                                   NormalStencil<scalar_t, acc_t>& s) {
   const int ua = normal_neighbour(u, W), vb = normal_neighbour(v, H);
   if (ua < 0 || vb < 0) return false;
   const acc_t dc = static_cast<acc_t>(depth[v * W + u]);
@@ -32,8 +32,8 @@ ARTICU_HD bool load_normal_stencil(const scalar_t* depth, const acc_t* K_inv, in
 // Writes the unit normal of pixel (u, v) into channel planes normals[k*plane];
 // zero where the normal is undefined.
 template <typename scalar_t, typename acc_t>
-ARTICU_HD void depth_to_normals_pixel(const scalar_t* depth, const acc_t* K_inv, int u, int v,
-                                      int H, int W, scalar_t* normals) {
+ARTICU_HD void depth_to_normals_pixel(const scalar_t* depth, const acc_t* K_inv, int u, int v, int H, int W,
+                                      scalar_t* normals) {
   const long plane = static_cast<long>(H) * W, idx = static_cast<long>(v) * W + u;
   Vec3<acc_t> n{0, 0, 0};
   NormalStencil<scalar_t, acc_t> s;
@@ -48,12 +48,11 @@ ARTICU_HD void depth_to_normals_pixel(const scalar_t* depth, const acc_t* K_inv,
 // dL/dP of the three stencil points (centre, horizontal, vertical neighbour)
 // of pixel (u, v)'s normal; false (and nothing written) where it has none.
 template <typename scalar_t, typename acc_t>
-ARTICU_HD bool normal_stencil_grads(const scalar_t* grad_normals, const scalar_t* depth, const acc_t* K_inv,
-                                    int u, int v, int H, int W, Vec3<acc_t> (&grads)[3]) {
+ARTICU_HD bool normal_stencil_grads(const scalar_t* grad_normals, const scalar_t* depth, const acc_t* K_inv, int u,
+                                    int v, int H, int W, Vec3<acc_t> (&grads)[3]) {
   NormalStencil<scalar_t, acc_t> s;
   NormalParts<acc_t> parts;
-  if (!load_normal_stencil(depth, K_inv, u, v, H, W, s) || !normal_from_points(s.c, s.a, s.b, parts))
-    return false;
+  if (!load_normal_stencil(depth, K_inv, u, v, H, W, s) || !normal_from_points(s.c, s.a, s.b, parts)) return false;
   const long plane = static_cast<long>(H) * W, idx = static_cast<long>(v) * W + u;
   const Vec3<acc_t> g{static_cast<acc_t>(grad_normals[idx]), static_cast<acc_t>(grad_normals[plane + idx]),
                       static_cast<acc_t>(grad_normals[2 * plane + idx])};
@@ -91,8 +90,7 @@ struct StoredStencilGrads {
 // dL/dD_q. If grad_K_inv is non-null, adds q's share of dL/dK^-1 (row-major 3x3).
 template <typename scalar_t, typename acc_t, typename StencilGrads>
 ARTICU_HD acc_t depth_to_normals_backward_pixel(const StencilGrads& stencil_grads, const scalar_t* depth,
-                                                const acc_t* K_inv, int u, int v, int H, int W,
-                                                acc_t* grad_K_inv) {
+                                                const acc_t* K_inv, int u, int v, int H, int W, acc_t* grad_K_inv) {
   Vec3<acc_t> grad_point{0, 0, 0};
   // Pixels p whose stencil (c = p, a = horizontal, b = vertical neighbour) holds q.
   const int cand_u[5] = {u, u - 1, u + 1, u, u};

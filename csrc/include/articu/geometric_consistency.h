@@ -34,12 +34,12 @@ constexpr double kDefinedNormalSq = 0.25;
 
 template <typename scalar_t>
 struct Data {
-  const scalar_t* target_depth;   // (N, 1, H, W)
-  const scalar_t* target_field;   // (N, ch, H, W): the depth again, or the normals
-  const scalar_t* source_field;   // (M, ch, H, W)
-  const scalar_t* src_T_tgt;      // (C, 4, 4)
-  const scalar_t* K_src;          // (C, 3, 3)
-  const scalar_t* K_tgt_inv;      // (C, 3, 3)
+  const scalar_t* target_depth;      // (N, 1, H, W)
+  const scalar_t* target_field;      // (N, ch, H, W): the depth again, or the normals
+  const scalar_t* source_field;      // (M, ch, H, W)
+  const scalar_t* src_T_tgt;         // (C, 4, 4)
+  const scalar_t* K_src;             // (C, 3, 3)
+  const scalar_t* K_tgt_inv;         // (C, 3, 3)
   const unsigned char* target_mask;  // (N, H, W) or null
   const unsigned char* source_mask;  // (M, H, W) or null
   int H, W, kind;
@@ -102,15 +102,16 @@ struct Sample {
   context::Projection<acc_t> p;
   BilinearTaps<acc_t> taps;
   Value<acc_t> value;
-  acc_t tap[4][3];     // per tap: depth: zeta = r3 . (Y - t) in [0]; normal: N_s in [0..2]
-  acc_t Ks_inv[9];     // depth only
-  Vec3<acc_t> unit;    // normal only: S / |S|
-  acc_t inv_norm;      // normal only: 1 / |S|
+  acc_t tap[4][3];   // per tap: depth: zeta = r3 . (Y - t) in [0]; normal: N_s in [0..2]
+  acc_t Ks_inv[9];   // depth only
+  Vec3<acc_t> unit;  // normal only: S / |S|
+  acc_t inv_norm;    // normal only: 1 / |S|
 };
 
 // Samples context k's source value at target pixel (x, y).
 template <typename scalar_t, typename acc_t>
-ARTICU_HD void sample_context(const Data<scalar_t>& d, const context::Plan& plan, int k, int x, int y, Sample<acc_t>& s) {
+ARTICU_HD void sample_context(const Data<scalar_t>& d, const context::Plan& plan, int k, int x, int y,
+                              Sample<acc_t>& s) {
   const int src = plan.ctx_source[k];
   context::project<acc_t>(d, k, plan.ctx_target[k], src, x, y, s.p);
   s.value.valid = s.p.valid;
@@ -188,8 +189,9 @@ ARTICU_HD void pair_error_vjp(int kind, const Vec3<acc_t>& a, const Vec3<acc_t>&
 // dL/dD_t (returned, through p'), dL/dT_k (pose_grad, top 3x4) and the source
 // field (scatter(index, value)).
 template <typename scalar_t, typename acc_t, typename Scatter>
-ARTICU_HD acc_t sample_backward(const Data<scalar_t>& d, const context::Plan& plan, int k, int x, int y, const Sample<acc_t>& s,
-                                Vec3<acc_t> g, acc_t pose_grad[kPoseGrads], const Scatter& scatter) {
+ARTICU_HD acc_t sample_backward(const Data<scalar_t>& d, const context::Plan& plan, int k, int x, int y,
+                                const Sample<acc_t>& s, Vec3<acc_t> g, acc_t pose_grad[kPoseGrads],
+                                const Scatter& scatter) {
   if (g.x == acc_t(0) && g.y == acc_t(0) && g.z == acc_t(0)) return acc_t(0);
   if (!s.value.valid) return acc_t(0);
   const acc_t* T = s.p.T;
@@ -310,8 +312,8 @@ struct GroupReduction {
 
 // Forward of group g at pixel index i (y * W + x).
 template <typename scalar_t, typename acc_t>
-ARTICU_HD void forward_pixel(const Data<scalar_t>& d, const context::Plan& plan, int g, long i, scalar_t* loss, bool* valid,
-                             int* selection) {
+ARTICU_HD void forward_pixel(const Data<scalar_t>& d, const context::Plan& plan, int g, long i, scalar_t* loss,
+                             bool* valid, int* selection) {
   const int x = static_cast<int>(i % d.W), y = static_cast<int>(i / d.W);
   const int n = plan.group_target[g], first = plan.group_offsets[g], last = plan.group_offsets[g + 1];
   GroupReduction<acc_t> group(plan.group_reduce[g] == kMin);
@@ -332,8 +334,7 @@ template <typename scalar_t, typename acc_t, typename Exec, typename ReducePose,
 ARTICU_HD void backward_tile(const Exec& ex, const ReducePose& reduce_pose, const Scatter& scatter,
                              const Data<scalar_t>& d, const context::Plan& plan, int n, long p0, int count, int tile,
                              int num_tiles, const scalar_t* grad_loss, const int* selection, acc_t* grad_depth_tile,
-                             acc_t* grad_field_tile, scalar_t* grad_depth, scalar_t* grad_field,
-                             acc_t* pose_partials) {
+                             acc_t* grad_field_tile, scalar_t* grad_depth, scalar_t* grad_field, acc_t* pose_partials) {
   const long plane = static_cast<long>(d.H) * d.W;
   const int ch = d.channels();
   ex.for_each(count, [&](int i) {
@@ -390,7 +391,8 @@ ARTICU_HD void backward_tile(const Exec& ex, const ReducePose& reduce_pose, cons
     grad_depth[n * plane + p0 + i] = static_cast<scalar_t>(grad_depth_tile[i]);
     if (grad_field && d.kind == kNormal)
       for (int c = 0; c < 3; ++c)
-        grad_field[(static_cast<long>(n) * 3 + c) * plane + p0 + i] = static_cast<scalar_t>(grad_field_tile[c * count + i]);
+        grad_field[(static_cast<long>(n) * 3 + c) * plane + p0 + i] =
+            static_cast<scalar_t>(grad_field_tile[c * count + i]);
   });
 }
 

@@ -30,7 +30,7 @@ struct ConsistencyInputs {
   at::Tensor target_depth, target_normals, source_field, src_T_tgt, K_src, K_tgt_inv;
   at::Tensor target_mask, source_mask;  // uint8 (N|M, 1, H, W) or undefined
   ContextPlan plan;
-  at::Tensor grad_loss, selection;      // backward only
+  at::Tensor grad_loss, selection;  // backward only
   int64_t N, M, H, W;
   double eps;
 };
@@ -40,16 +40,13 @@ ConsistencyInputs consistency_inputs(int64_t kind, const at::Tensor& target_dept
                                      const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups,
                                      const std::optional<at::Tensor>& target_mask,
                                      const std::optional<at::Tensor>& source_mask, double eps,
-    const std::optional<at::Tensor>& plan);
-ConsistencyInputs consistency_backward_inputs(int64_t kind, const at::Tensor& grad_loss, const at::Tensor& selection,
-                                              const at::Tensor& target_depth,
-                                              const std::optional<at::Tensor>& target_normals,
-                                              const at::Tensor& source_field, const at::Tensor& contexts,
-                                              const at::Tensor& src_T_tgt, const at::Tensor& K_src,
-                                              const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
-                                              const at::Tensor& groups, const std::optional<at::Tensor>& target_mask,
-                                              const std::optional<at::Tensor>& source_mask, double eps,
-    const std::optional<at::Tensor>& plan);
+                                     const std::optional<at::Tensor>& plan);
+ConsistencyInputs consistency_backward_inputs(
+    int64_t kind, const at::Tensor& grad_loss, const at::Tensor& selection, const at::Tensor& target_depth,
+    const std::optional<at::Tensor>& target_normals, const at::Tensor& source_field, const at::Tensor& contexts,
+    const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
+    const at::Tensor& groups, const std::optional<at::Tensor>& target_mask,
+    const std::optional<at::Tensor>& source_mask, double eps, const std::optional<at::Tensor>& plan);
 // Upper bound of sum |dL/d source_field| over all contributions (0-dim, on the device):
 // the scale of the fixed-point accumulation of the deterministic scatter.
 at::Tensor consistency_scatter_bound(const ConsistencyInputs& in);
@@ -92,7 +89,8 @@ struct ConsistencyGrads {
   ConsistencyGrads(const ConsistencyInputs& in, int64_t tiles, bool normals_grad, bool source_grad, bool fixed_point) {
     const auto opts = in.target_depth.options();
     depth = at::zeros_like(in.target_depth);
-    normals = normals_grad && in.kind == consistency::kNormal ? at::zeros_like(in.target_normals) : at::empty({0}, opts);
+    normals =
+        normals_grad && in.kind == consistency::kNormal ? at::zeros_like(in.target_normals) : at::empty({0}, opts);
     source = source_grad && !fixed_point ? at::zeros_like(in.source_field) : at::empty({0}, opts);
     if (source_grad && fixed_point) source_fixed = at::zeros(in.source_field.sizes(), opts.dtype(at::kLong));
     partials = at::zeros({in.plan.C, tiles, photometric::kPoseGrads}, opts);
@@ -120,8 +118,8 @@ struct ConsistencySchemas {
                        const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv,
                        const at::Tensor& mvrc, const at::Tensor& groups, const OptTensor& target_mask,
                        const OptTensor& source_mask, double eps, bool deterministic, const OptTensor& plan) {
-    return Forward(consistency::kDepth, target_depth, std::nullopt, source_depth, contexts, src_T_tgt, K_src,
-                   K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic, plan);
+    return Forward(consistency::kDepth, target_depth, std::nullopt, source_depth, contexts, src_T_tgt, K_src, K_tgt_inv,
+                   mvrc, groups, target_mask, source_mask, eps, deterministic, plan);
   }
 
   static Outputs normal(const at::Tensor& target_normals, const at::Tensor& target_depth,
@@ -152,10 +150,9 @@ struct ConsistencySchemas {
       const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
       const at::Tensor& groups, const OptTensor& target_mask, const OptTensor& source_mask, double eps,
       bool deterministic, bool normals_grad, bool source_grad, const OptTensor& plan) {
-    auto [grad_depth, grad_normals, grad_source, grad_pose] =
-        Backward(consistency::kNormal, grad_loss, selection, target_depth, target_normals, source_normals, contexts,
-                 src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic,
-                 normals_grad, source_grad, plan);
+    auto [grad_depth, grad_normals, grad_source, grad_pose] = Backward(
+        consistency::kNormal, grad_loss, selection, target_depth, target_normals, source_normals, contexts, src_T_tgt,
+        K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic, normals_grad, source_grad, plan);
     return {grad_normals, grad_depth, grad_source, grad_pose};
   }
 };

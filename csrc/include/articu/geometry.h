@@ -24,13 +24,21 @@ struct Vec3 {
 };
 
 template <typename T>
-ARTICU_HD Vec3<T> operator+(Vec3<T> a, Vec3<T> b) { return {a.x + b.x, a.y + b.y, a.z + b.z}; }
+ARTICU_HD Vec3<T> operator+(Vec3<T> a, Vec3<T> b) {
+  return {a.x + b.x, a.y + b.y, a.z + b.z};
+}
 template <typename T>
-ARTICU_HD Vec3<T> operator-(Vec3<T> a, Vec3<T> b) { return {a.x - b.x, a.y - b.y, a.z - b.z}; }
+ARTICU_HD Vec3<T> operator-(Vec3<T> a, Vec3<T> b) {
+  return {a.x - b.x, a.y - b.y, a.z - b.z};
+}
 template <typename T>
-ARTICU_HD Vec3<T> operator*(T s, Vec3<T> a) { return {s * a.x, s * a.y, s * a.z}; }
+ARTICU_HD Vec3<T> operator*(T s, Vec3<T> a) {
+  return {s * a.x, s * a.y, s * a.z};
+}
 template <typename T>
-ARTICU_HD T dot(Vec3<T> a, Vec3<T> b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
+ARTICU_HD T dot(Vec3<T> a, Vec3<T> b) {
+  return a.x * b.x + a.y * b.y + a.z * b.z;
+}
 template <typename T>
 ARTICU_HD Vec3<T> cross(Vec3<T> a, Vec3<T> b) {
   return {a.y * b.z - a.z * b.y, a.z * b.x - a.x * b.z, a.x * b.y - a.y * b.x};
@@ -40,15 +48,13 @@ ARTICU_HD Vec3<T> cross(Vec3<T> a, Vec3<T> b) {
 // rotation inside a 4x4 pose).
 template <typename T>
 ARTICU_HD Vec3<T> matvec3(const T* m, int ld, Vec3<T> x) {
-  return {m[0] * x.x + m[1] * x.y + m[2] * x.z,
-          m[ld] * x.x + m[ld + 1] * x.y + m[ld + 2] * x.z,
+  return {m[0] * x.x + m[1] * x.y + m[2] * x.z, m[ld] * x.x + m[ld + 1] * x.y + m[ld + 2] * x.z,
           m[2 * ld] * x.x + m[2 * ld + 1] * x.y + m[2 * ld + 2] * x.z};
 }
 // y = M^T x, the vector-Jacobian product of matvec3 with respect to x.
 template <typename T>
 ARTICU_HD Vec3<T> matvec3_t(const T* m, int ld, Vec3<T> g) {
-  return {m[0] * g.x + m[ld] * g.y + m[2 * ld] * g.z,
-          m[1] * g.x + m[ld + 1] * g.y + m[2 * ld + 1] * g.z,
+  return {m[0] * g.x + m[ld] * g.y + m[2 * ld] * g.z, m[1] * g.x + m[ld + 1] * g.y + m[2 * ld + 1] * g.z,
           m[2] * g.x + m[ld + 2] * g.y + m[2 * ld + 2] * g.z};
 }
 // acc += g x^T (row-major 3x3 block, row stride ld): the matrix gradient of y = M x.
@@ -103,9 +109,7 @@ template <typename T>
 struct BilinearTaps {
   int x0, y0;
   T ax, ay;
-  ARTICU_HD T weight(int dx, int dy) const {
-    return (dx ? ax : T(1) - ax) * (dy ? ay : T(1) - ay);
-  }
+  ARTICU_HD T weight(int dx, int dy) const { return (dx ? ax : T(1) - ax) * (dy ? ay : T(1) - ay); }
 };
 
 template <typename T>
@@ -126,7 +130,7 @@ template <typename T>
 struct NormalParts {
   Vec3<T> n;  // unnormalised cross product
   T inv_norm;
-  T sign;     // orientation, +1 or -1
+  T sign;  // orientation, +1 or -1
 };
 
 template <typename T>
@@ -154,8 +158,8 @@ ARTICU_HD Vec3<T> unit_normal(const NormalParts<T>& p) {
 // Vector-Jacobian product of unit_normal(normal_from_points(c, a, b)):
 // given dL/dN, the gradients with respect to the three points.
 template <typename T>
-ARTICU_HD void normal_from_points_vjp(Vec3<T> c, Vec3<T> a, Vec3<T> b, const NormalParts<T>& p,
-                                      Vec3<T> grad_normal, Vec3<T>& gc, Vec3<T>& ga, Vec3<T>& gb) {
+ARTICU_HD void normal_from_points_vjp(Vec3<T> c, Vec3<T> a, Vec3<T> b, const NormalParts<T>& p, Vec3<T> grad_normal,
+                                      Vec3<T>& gc, Vec3<T>& ga, Vec3<T>& gb) {
   // N = s n/|n|  =>  dL/dn = s (g - nh (nh . g)) / |n|
   const Vec3<T> nh = p.inv_norm * p.n;
   const Vec3<T> gn = (p.sign * p.inv_norm) * (grad_normal - dot(nh, grad_normal) * nh);
@@ -169,8 +173,6 @@ ARTICU_HD void normal_from_points_vjp(Vec3<T> c, Vec3<T> a, Vec3<T> b, const Nor
 // Stencil of pixel (u, v) for the normal: the neighbour to the right and the
 // one below, or to the left / above on the last column / row. -1 when the
 // image has a single column (row) and there is no neighbour.
-ARTICU_HD int normal_neighbour(int i, int n) {
-  return i + 1 < n ? i + 1 : i - 1;
-}
+ARTICU_HD int normal_neighbour(int i, int n) { return i + 1 < n ? i + 1 : i - 1; }
 
 }  // namespace articu

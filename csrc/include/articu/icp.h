@@ -28,15 +28,18 @@ inline bool parse_kernel(const std::string& name, Kernel& out) {
 inline double robust_weight(Kernel kernel, double r, double k) {
   const double a = std::abs(r);
   switch (kernel) {
-    case Kernel::Huber: return a <= k ? 1.0 : k / a;
+    case Kernel::Huber:
+      return a <= k ? 1.0 : k / a;
     case Kernel::Tukey: {
       if (a > k) return 0.0;
       const double q = 1.0 - (r / k) * (r / k);
       return q * q;
     }
-    case Kernel::Cauchy: return 1.0 / (1.0 + (r / k) * (r / k));
+    case Kernel::Cauchy:
+      return 1.0 / (1.0 + (r / k) * (r / k));
     case Kernel::L2:
-    default: return 1.0;
+    default:
+      return 1.0;
   }
 }
 

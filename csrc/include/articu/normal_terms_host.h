@@ -16,14 +16,13 @@ constexpr int kNormalTermsParamGrads = 10;
 namespace detail {
 struct NormalTermsInputs {
   at::Tensor est, prior, nc_mask, depth, K_inv, ground, h_gt;  // masks as bool; undefined when off
-  at::Tensor grad_nc, grad_ch;                                  // backward only; empty = zero
+  at::Tensor grad_nc, grad_ch;                                 // backward only; empty = zero
   bool nc, ch;
   int64_t N, H, W;
 };
 NormalTermsInputs normal_terms_inputs(const at::Tensor& normals_est, const std::optional<at::Tensor>& normals_prior,
-                                      const std::optional<at::Tensor>& nc_mask,
-                                      const std::optional<at::Tensor>& depth, const std::optional<at::Tensor>& K_inv,
-                                      const std::optional<at::Tensor>& ground,
+                                      const std::optional<at::Tensor>& nc_mask, const std::optional<at::Tensor>& depth,
+                                      const std::optional<at::Tensor>& K_inv, const std::optional<at::Tensor>& ground,
                                       const std::optional<at::Tensor>& h_gt);
 NormalTermsInputs normal_terms_backward_inputs(
     const at::Tensor& grad_nc, const at::Tensor& grad_ch, const at::Tensor& normals_est,

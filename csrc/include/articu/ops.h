@@ -19,10 +19,8 @@ at::Tensor depth_to_normals(const at::Tensor& depth, const at::Tensor& K_inv);
 
 // Source-pixel coordinates (B,H,W,2), source z-depth (B,1,H,W) and validity
 // (B,1,H,W, bool) of every target pixel. See articu_ops.reproject.
-std::tuple<at::Tensor, at::Tensor, at::Tensor> reproject(const at::Tensor& depth,
-                                                         const at::Tensor& K_tgt_inv,
-                                                         const at::Tensor& src_T_tgt,
-                                                         const at::Tensor& K_src,
+std::tuple<at::Tensor, at::Tensor, at::Tensor> reproject(const at::Tensor& depth, const at::Tensor& K_tgt_inv,
+                                                         const at::Tensor& src_T_tgt, const at::Tensor& K_src,
                                                          double eps = 1e-3);
 
 // The group plan of context rows (contexts (C,3), mvrc (R,3), groups (G,3)) for
@@ -30,8 +28,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> reproject(const at::Tensor& depth
 // built once (it reads the rows on the host) and passed as `plan` to every context op
 // call with those rows, which then never reads the rows. allow_automask=false for the
 // consistency ops. See articu_ops.context_plan.
-at::Tensor context_plan(const at::Tensor& contexts, const at::Tensor& mvrc, const at::Tensor& groups,
-                        int64_t n_targets, int64_t n_sources, bool allow_automask = true);
+at::Tensor context_plan(const at::Tensor& contexts, const at::Tensor& mvrc, const at::Tensor& groups, int64_t n_targets,
+                        int64_t n_sources, bool allow_automask = true);
 
 // Fused multi-context photometric loss: per group, the loss map (G,1,H,W), its
 // validity (bool) and the selection (int32: winning candidate of min groups,
@@ -85,9 +83,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> normal_terms(
 // aligns `source` (N,3) to `target` (M,3), with its fitness, inlier RMSE and
 // the iterations used. See articu_ops.icp_point_to_plane for the full contract.
 using IcpOutputs = std::tuple<at::Tensor, double, double, int64_t>;
-IcpOutputs icp_point_to_plane(const at::Tensor& source, const at::Tensor& target, const at::Tensor& init_target_T_source,
-                              double max_correspondence_distance, int64_t max_iterations = 30,
-                              double relative_fitness = 1e-6, double relative_rmse = 1e-6,
+IcpOutputs icp_point_to_plane(const at::Tensor& source, const at::Tensor& target,
+                              const at::Tensor& init_target_T_source, double max_correspondence_distance,
+                              int64_t max_iterations = 30, double relative_fitness = 1e-6, double relative_rmse = 1e-6,
                               c10::string_view robust_kernel = "tukey", double kernel_scale = 0.0,
                               double trim_fraction = 0.0, int64_t normal_knn = 30,
                               const std::optional<at::Tensor>& target_normals = std::nullopt,
@@ -104,11 +102,13 @@ at::Tensor estimate_normals(const at::Tensor& points, int64_t knn = 30, double m
 // Ray-cast images (N,3,H,W) float32, z-depth (N,1,H,W) float32 (0 = sky / beyond
 // max_depth) and tags (N,1,H,W) int32 of the procedural town (CPU only). See
 // train/data/render.py and articu/render.h for the scene tensors.
-std::tuple<at::Tensor, at::Tensor, at::Tensor> render_cameras(
-    const at::Tensor& world_T_cam, const at::Tensor& K, int64_t height, int64_t width, const at::Tensor& skip_tag,
-    const at::Tensor& boxes, const at::Tensor& cylinders, const at::Tensor& spheres, const at::Tensor& info,
-    const at::Tensor& road, double road_half_width = 3.5, double sidewalk_width = 3.0, int64_t texture_seed = 0,
-    int64_t supersample = 1, double max_depth = 300.0);
+std::tuple<at::Tensor, at::Tensor, at::Tensor> render_cameras(const at::Tensor& world_T_cam, const at::Tensor& K,
+                                                              int64_t height, int64_t width, const at::Tensor& skip_tag,
+                                                              const at::Tensor& boxes, const at::Tensor& cylinders,
+                                                              const at::Tensor& spheres, const at::Tensor& info,
+                                                              const at::Tensor& road, double road_half_width = 3.5,
+                                                              double sidewalk_width = 3.0, int64_t texture_seed = 0,
+                                                              int64_t supersample = 1, double max_depth = 300.0);
 
 // Spinning-LiDAR sweeps (CPU only): ranges (S,beams,azimuth_steps) float64 along unit
 // rays (0 = no return) and tags (S,beams,azimuth_steps) int32.

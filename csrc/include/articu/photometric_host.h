@@ -16,7 +16,7 @@ struct PhotometricInputs {
   at::Tensor target_images, target_depth, source_images, src_T_tgt, K_src, K_tgt_inv;
   at::Tensor target_mask, source_mask;  // uint8 (N|M, 1, H, W) or undefined
   ContextPlan plan;
-  at::Tensor grad_loss, selection;      // backward only
+  at::Tensor grad_loss, selection;  // backward only
   int64_t N, M, C, R, G, H, W;
   double eps;
 };
@@ -26,14 +26,15 @@ PhotometricInputs photometric_inputs(const at::Tensor& target_images, const at::
                                      const at::Tensor& mvrc, const at::Tensor& groups,
                                      const std::optional<at::Tensor>& target_mask,
                                      const std::optional<at::Tensor>& source_mask, double eps,
-    const std::optional<at::Tensor>& plan);
-PhotometricInputs photometric_backward_inputs(
-    const at::Tensor& grad_loss, const at::Tensor& selection, const at::Tensor& target_images,
-    const at::Tensor& target_depth, const at::Tensor& source_images, const at::Tensor& contexts,
-    const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
-    const at::Tensor& groups, const std::optional<at::Tensor>& target_mask,
-    const std::optional<at::Tensor>& source_mask, double eps,
-    const std::optional<at::Tensor>& plan);
+                                     const std::optional<at::Tensor>& plan);
+PhotometricInputs photometric_backward_inputs(const at::Tensor& grad_loss, const at::Tensor& selection,
+                                              const at::Tensor& target_images, const at::Tensor& target_depth,
+                                              const at::Tensor& source_images, const at::Tensor& contexts,
+                                              const at::Tensor& src_T_tgt, const at::Tensor& K_src,
+                                              const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
+                                              const at::Tensor& groups, const std::optional<at::Tensor>& target_mask,
+                                              const std::optional<at::Tensor>& source_mask, double eps,
+                                              const std::optional<at::Tensor>& plan);
 
 template <typename scalar_t>
 photometric::Data<scalar_t> photometric_data(const PhotometricInputs& in) {

@@ -41,12 +41,12 @@ enum Padding : int { kZeros = 0, kBorder = 1 };
 // Image tensors and per-context geometry, all contiguous.
 template <typename scalar_t>
 struct Data {
-  const scalar_t* target_images;  // (N, 3, H, W)
-  const scalar_t* target_depth;   // (N, 1, H, W)
-  const scalar_t* source_images;  // (M, 3, H, W)
-  const scalar_t* src_T_tgt;      // (C, 4, 4)
-  const scalar_t* K_src;          // (C, 3, 3)
-  const scalar_t* K_tgt_inv;      // (C, 3, 3)
+  const scalar_t* target_images;     // (N, 3, H, W)
+  const scalar_t* target_depth;      // (N, 1, H, W)
+  const scalar_t* source_images;     // (M, 3, H, W)
+  const scalar_t* src_T_tgt;         // (C, 4, 4)
+  const scalar_t* K_src;             // (C, 3, 3)
+  const scalar_t* K_tgt_inv;         // (C, 3, 3)
   const unsigned char* target_mask;  // (N, H, W) or null
   const unsigned char* source_mask;  // (M, H, W) or null
   int H, W;
@@ -71,8 +71,7 @@ ARTICU_HD int window_multiplicity(int p, int q, int n) {
 // Border padding samples at the coordinate clamped to the image (as
 // grid_sample does); zeros padding reads zero outside.
 template <typename acc_t>
-ARTICU_HD void clamp_for_padding(int padding, int W, int H, acc_t& u, acc_t& v, acc_t& du_scale,
-                                 acc_t& dv_scale) {
+ARTICU_HD void clamp_for_padding(int padding, int W, int H, acc_t& u, acc_t& v, acc_t& du_scale, acc_t& dv_scale) {
   du_scale = dv_scale = acc_t(1);
   if (padding == kBorder) {
     // grid_sample's clip: zero gradient on and beyond the edge.
@@ -134,7 +133,7 @@ struct WindowSums {
 
 template <typename acc_t>
 struct SsimTerm {
-  acc_t loss;   // clamp((1 - SSIM)/2, 0, 1)
+  acc_t loss;  // clamp((1 - SSIM)/2, 0, 1)
   // d loss / d(mean a, E[a^2], E[ab], mean b, E[b^2]): the coefficients of the backward.
   acc_t d_mu_a, d_e_aa, d_e_ab, d_mu_b, d_e_bb;
 };
@@ -202,8 +201,8 @@ struct PixelSample {
 // Warp of context k evaluated at target pixel (x, y): colour (if `a`), validity
 // and the projection.
 template <typename scalar_t, typename acc_t>
-ARTICU_HD void warp_context(const Data<scalar_t>& d, const context::Plan& plan, int k, int padding, int x, int y, acc_t a[3],
-                            bool& valid, context::Projection<acc_t>* projection = nullptr) {
+ARTICU_HD void warp_context(const Data<scalar_t>& d, const context::Plan& plan, int k, int padding, int x, int y,
+                            acc_t a[3], bool& valid, context::Projection<acc_t>* projection = nullptr) {
   context::Projection<acc_t> p;
   context::project<acc_t>(d, k, plan.ctx_target[k], plan.ctx_source[k], x, y, p);
   const long plane = static_cast<long>(d.H) * d.W;
@@ -248,8 +247,8 @@ ARTICU_HD PixelSample<acc_t> sample_member(const Data<scalar_t>& d, const contex
 // entry holds the value at the reflected image pixel (see Tile).
 ARTICU_EXEC_TEMPLATE
 template <typename scalar_t, typename acc_t, typename Exec>
-ARTICU_HD void fill_region(const Exec& ex, const Data<scalar_t>& d, const context::Plan& plan, const Tile& tile, int halo,
-                           int member, int padding, bool identity, PixelSample<acc_t>* region) {
+ARTICU_HD void fill_region(const Exec& ex, const Data<scalar_t>& d, const context::Plan& plan, const Tile& tile,
+                           int halo, int member, int padding, bool identity, PixelSample<acc_t>* region) {
   ex.for_each(tile.size(halo), [&](int i) {
     int y, x;
     tile.pixel(halo, i, y, x);
@@ -316,9 +315,7 @@ ARTICU_HD void forward_tile(const Exec& ex, const Data<scalar_t>& d, const conte
   const int reduce = plan.group_reduce[g], padding = plan.group_padding[g];
   const bool automask = reduce == kMin && plan.group_automask[g] != 0;
   const acc_t inf = acc_t(INFINITY);
-  ex.for_each(tile.TH * tile.TW, [&](int i) {
-    state[i] = Reduction<acc_t>{inf, inf, acc_t(0), -1, 0};
-  });
+  ex.for_each(tile.TH * tile.TW, [&](int i) { state[i] = Reduction<acc_t>{inf, inf, acc_t(0), -1, 0}; });
   const int first = plan.group_offsets[g], last = plan.group_offsets[g + 1];
   for (int pass = 0; pass < (automask ? 2 : 1); ++pass) {
     const bool identity = pass == 1;
@@ -410,10 +407,10 @@ ARTICU_HD acc_t warp_backward(const Data<scalar_t>& d, const context::Plan& plan
 // `reduce_pose(acc, out)` adds a per-thread accumulator into out over the executor.
 ARTICU_EXEC_TEMPLATE
 template <typename scalar_t, typename acc_t, typename Exec, typename ReducePose>
-ARTICU_HD void backward_tile(const Exec& ex, const ReducePose& reduce_pose, const Data<scalar_t>& d, const context::Plan& plan,
-                             int n, Tile tile, int tile_id, int num_tiles, void* scratch, const scalar_t* grad_loss,
-                             const int* selection, acc_t* grad_depth_tile, scalar_t* grad_depth,
-                             acc_t* pose_partials) {
+ARTICU_HD void backward_tile(const Exec& ex, const ReducePose& reduce_pose, const Data<scalar_t>& d,
+                             const context::Plan& plan, int n, Tile tile, int tile_id, int num_tiles, void* scratch,
+                             const scalar_t* grad_loss, const int* selection, acc_t* grad_depth_tile,
+                             scalar_t* grad_depth, acc_t* pose_partials) {
   PixelSample<acc_t>* region = static_cast<PixelSample<acc_t>*>(scratch);
   Coeffs<acc_t>* coeffs = reinterpret_cast<Coeffs<acc_t>*>(region + tile.size(2));
   int* active = reinterpret_cast<int*>(coeffs + tile.size(1));
@@ -503,14 +500,16 @@ ARTICU_HD void backward_tile(const Exec& ex, const ReducePose& reduce_pose, cons
         grad_depth_tile[i] += gd;
       });
       reduce_pose(pose_a, pose_partials + (static_cast<long>(ctx_a) * num_tiles + tile_id) * kPoseGrads);
-      if (ctx_b >= 0) reduce_pose(pose_b, pose_partials + (static_cast<long>(ctx_b) * num_tiles + tile_id) * kPoseGrads);
+      if (ctx_b >= 0)
+        reduce_pose(pose_b, pose_partials + (static_cast<long>(ctx_b) * num_tiles + tile_id) * kPoseGrads);
     }
   }
   ex.sync();
   ex.for_each(tile.TH * tile.TW, [&](int i) {
     const int y = tile.y0 + i / tile.TW, x = tile.x0 + i % tile.TW;
-    if (y < H && x < W) grad_depth[static_cast<long>(n) * H * W + static_cast<long>(y) * W + x] =
-        static_cast<scalar_t>(grad_depth_tile[i]);
+    if (y < H && x < W)
+      grad_depth[static_cast<long>(n) * H * W + static_cast<long>(y) * W + x] =
+          static_cast<scalar_t>(grad_depth_tile[i]);
   });
 }
 

@@ -26,7 +26,7 @@ namespace articu {
 namespace render {
 
 enum Material : int64_t {
-  kGround = 0,    // implicit plane z = 0 (not a primitive)
+  kGround = 0,  // implicit plane z = 0 (not a primitive)
   kBuilding = 1,
   kVehicle = 2,
   kPole = 3,
@@ -58,16 +58,16 @@ inline V3 normalized(V3 a) {
 struct Prim {
   int type;
   double p[7];
-  double c, s;          // cos / sin of a box's yaw
+  double c, s;  // cos / sin of a box's yaw
   int64_t material, tag, texture;
   double xmin, xmax, ymin, ymax, zmax;  // bounds (grid binning, early exit)
 };
 
 struct Hit {
   double t = kInf;
-  int prim = -1;         // -1: ground (when t finite) or nothing
-  V3 n{0, 0, 1};         // world normal
-  V3 local{0, 0, 0};     // hit point in the primitive's texture frame
+  int prim = -1;      // -1: ground (when t finite) or nothing
+  V3 n{0, 0, 1};      // world normal
+  V3 local{0, 0, 0};  // hit point in the primitive's texture frame
 };
 
 // ------------------------------------------------------------------ intersections
@@ -174,13 +174,13 @@ struct Grid {
   double x0 = 0, y0 = 0, cell = 1;
   int nx = 0, ny = 0;
   double zmax = 0;
-  std::vector<int> start, items;        // primitives, CSR over cells
-  std::vector<float> cell_top;          // highest primitive top per cell (rays above it skip the cell)
+  std::vector<int> start, items;  // primitives, CSR over cells
+  std::vector<float> cell_top;    // highest primitive top per cell (rays above it skip the cell)
   std::vector<int> road_start, road_items;
 
   template <class Bounds>
-  static void bin(int n, int nx, int ny, double x0, double y0, double cell, Bounds bounds,
-                  std::vector<int>& start, std::vector<int>& items) {
+  static void bin(int n, int nx, int ny, double x0, double y0, double cell, Bounds bounds, std::vector<int>& start,
+                  std::vector<int>& items) {
     start.assign(static_cast<size_t>(nx) * ny + 1, 0);
     auto range = [&](int i, int& ia, int& ib, int& ja, int& jb) {
       double a, b, c, d;
@@ -454,12 +454,13 @@ inline Scene build_scene(const double* boxes, int nb, const double* cylinders, i
   g.nx = std::max(1, int(std::ceil((x1 - x0) / cell)));
   g.ny = std::max(1, int(std::ceil((y1 - y0) / cell)));
   g.zmax = zmax;
-  Grid::bin(int(S.prims.size()), g.nx, g.ny, g.x0, g.y0, cell,
-            [&](int i, double& a, double& b, double& c, double& d) {
-              const auto& p = S.prims[i];
-              a = p.xmin, b = p.xmax, c = p.ymin, d = p.ymax;
-            },
-            g.start, g.items);
+  Grid::bin(
+      int(S.prims.size()), g.nx, g.ny, g.x0, g.y0, cell,
+      [&](int i, double& a, double& b, double& c, double& d) {
+        const auto& p = S.prims[i];
+        a = p.xmin, b = p.xmax, c = p.ymin, d = p.ymax;
+      },
+      g.start, g.items);
   Grid::bin(nr, g.nx, g.ny, g.x0, g.y0, cell, road_bounds, g.road_start, g.road_items);
   g.cell_top.assign(size_t(g.nx) * g.ny, -std::numeric_limits<float>::infinity());
   for (size_t c = 0; c + 1 < g.start.size(); ++c)

@@ -8,19 +8,21 @@
 namespace articu {
 
 // Gradient slots of the per-pixel parameter accumulator (row-major blocks).
-constexpr int kReprojectGradKtgtInv = 0;   // 9: dL/dK_tgt^-1
-constexpr int kReprojectGradPose = 9;      // 12: dL/d(top 3x4 of src_T_tgt)
-constexpr int kReprojectGradKsrc = 21;     // 9: dL/dK_src
+constexpr int kReprojectGradKtgtInv = 0;  // 9: dL/dK_tgt^-1
+constexpr int kReprojectGradPose = 9;     // 12: dL/d(top 3x4 of src_T_tgt)
+constexpr int kReprojectGradKsrc = 21;    // 9: dL/dK_src
 constexpr int kReprojectNumParamGrads = 30;
 
 // Coordinates given to pixels without a projection: one pixel outside the
 // image, where zero-padded bilinear sampling reads nothing.
 template <typename T>
-ARTICU_HD T reproject_no_coord() { return T(-1); }
+ARTICU_HD T reproject_no_coord() {
+  return T(-1);
+}
 
 template <typename acc_t>
 struct ReprojectPixel {
-  acc_t depth;      // the depth used (0 where unusable)
+  acc_t depth;  // the depth used (0 where unusable)
   Vec3<acc_t> ray, X, Y, proj;
   bool has_z;       // depth usable: z_src defined and differentiable
   bool has_coords;  // z_src > eps and projective depth > eps: coords defined
@@ -28,9 +30,8 @@ struct ReprojectPixel {
 };
 
 template <typename acc_t>
-ARTICU_HD ReprojectPixel<acc_t> reproject_eval(acc_t depth, const acc_t* K_tgt_inv,
-                                               const acc_t* src_T_tgt, const acc_t* K_src, int u,
-                                               int v, int H, int W, acc_t eps) {
+ARTICU_HD ReprojectPixel<acc_t> reproject_eval(acc_t depth, const acc_t* K_tgt_inv, const acc_t* src_T_tgt,
+                                               const acc_t* K_src, int u, int v, int H, int W, acc_t eps) {
   ReprojectPixel<acc_t> r;
   r.ray = pixel_ray(K_tgt_inv, acc_t(u), acc_t(v));
   r.has_z = usable_depth(depth);
@@ -60,9 +61,8 @@ ARTICU_HD void reproject_outputs(const ReprojectPixel<acc_t>& r, acc_t& cu, acc_
 // Backward of one pixel: returns dL/dD and, if param_grads is non-null, adds
 // this pixel's share of the parameter gradients (layout above).
 template <typename acc_t>
-ARTICU_HD acc_t reproject_backward_pixel(const ReprojectPixel<acc_t>& r, acc_t grad_u,
-                                         acc_t grad_v, acc_t grad_z, const acc_t* src_T_tgt,
-                                         const acc_t* K_src, int u, int v, acc_t* param_grads) {
+ARTICU_HD acc_t reproject_backward_pixel(const ReprojectPixel<acc_t>& r, acc_t grad_u, acc_t grad_v, acc_t grad_z,
+                                         const acc_t* src_T_tgt, const acc_t* K_src, int u, int v, acc_t* param_grads) {
   if (!r.has_z || !is_finite_value(r.Y.z)) return acc_t(0);
   Vec3<acc_t> grad_Y{0, 0, grad_z};
   if (r.has_coords) {
@@ -81,8 +81,7 @@ ARTICU_HD acc_t reproject_backward_pixel(const ReprojectPixel<acc_t>& r, acc_t g
     gT[7] += grad_Y.y;
     gT[11] += grad_Y.z;
     // X = D K^-1 [u v 1]^T
-    add_outer3(param_grads + kReprojectGradKtgtInv, 3, r.depth * grad_X,
-               Vec3<acc_t>{acc_t(u), acc_t(v), acc_t(1)});
+    add_outer3(param_grads + kReprojectGradKtgtInv, 3, r.depth * grad_X, Vec3<acc_t>{acc_t(u), acc_t(v), acc_t(1)});
   }
   return dot(grad_X, r.ray);
 }

@@ -25,15 +25,15 @@ namespace articu {
 
 // Layout of the per-image statistics the forward returns and the backward reads.
 enum SmoothnessStat : int {
-  kStatScale = 0,      // s = mean of the finite disparities + 1e-7
-  kStatFinite,         // number of finite disparities
-  kStatPriorMean,      // mean of the finite prior values
-  kStatPriorSpread,    // their mean absolute deviation, clamped to the smallest normal
-  kStatPairsSmoothX,   // valid pairs of each term and direction
+  kStatScale = 0,     // s = mean of the finite disparities + 1e-7
+  kStatFinite,        // number of finite disparities
+  kStatPriorMean,     // mean of the finite prior values
+  kStatPriorSpread,   // their mean absolute deviation, clamped to the smallest normal
+  kStatPairsSmoothX,  // valid pairs of each term and direction
   kStatPairsSmoothY,
   kStatPairsDscX,
   kStatPairsDscY,
-  kStatLossSmooth,     // the two losses (the backward's mean-normalisation term)
+  kStatLossSmooth,  // the two losses (the backward's mean-normalisation term)
   kStatLossDsc,
   kNumSmoothnessStats
 };
@@ -68,7 +68,7 @@ struct SmoothnessImage {
   const T* image;  // (C, H, W)
   const T* prior;  // (H, W)
   int C, H, W;
-  T scale;         // s
+  T scale;  // s
   T prior_mean, prior_spread, edge_scale;
 };
 
@@ -97,9 +97,9 @@ struct WeightExpTraits<double> {
   static constexpr double ln2_hi = 0.6931471803691238;  // 32 bits
   static constexpr double ln2_lo = 1.9082149292705877e-10;
   static constexpr int mant = 52, bias = 1023, degree = 13;
-  static constexpr double taylor[degree + 1] = {1.,          1.,           1. / 2,         1. / 6,         1. / 24,
-                                                1. / 120,    1. / 720,     1. / 5040,      1. / 40320,     1. / 362880,
-                                                1. / 3628800, 1. / 39916800, 1. / 479001600, 1. / 6227020800};
+  static constexpr double taylor[degree + 1] = {
+      1.,        1.,         1. / 2,      1. / 6,       1. / 24,       1. / 120,       1. / 720,
+      1. / 5040, 1. / 40320, 1. / 362880, 1. / 3628800, 1. / 39916800, 1. / 479001600, 1. / 6227020800};
 };
 
 template <typename T>
@@ -181,8 +181,7 @@ ARTICU_HD void smoothness_pair_forward(const SmoothnessImage<T>& im, long a, lon
 
 // Forward contribution of pixel (u, v): its right (dir 0) and lower (dir 1) pairs.
 template <typename T, typename Count>
-ARTICU_HD void smoothness_pixel_forward(const SmoothnessImage<T>& im, int u, int v, int parts, T* sums,
-                                        Count* counts) {
+ARTICU_HD void smoothness_pixel_forward(const SmoothnessImage<T>& im, int u, int v, int parts, T* sums, Count* counts) {
   const long i = static_cast<long>(v) * im.W + u;
   if (u + 1 < im.W) smoothness_pair_forward(im, i, i + 1, 0, parts, sums, counts);
   if (v + 1 < im.H) smoothness_pair_forward(im, i, i + im.W, 1, parts, sums, counts);
