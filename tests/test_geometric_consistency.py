@@ -1,5 +1,6 @@
-"""articu::geometric_consistency (SDC, SNC / PNC) against the whole-image grid_sample
-reference, exact planar scenes, gradcheck, degenerate and bad input, determinism."""
+"""articu::depth_consistency (SDC) and articu::normal_consistency (SNC / PNC) against the
+whole-image grid_sample reference, exact planar scenes, gradcheck, degenerate and bad input,
+determinism."""
 import math
 
 import pytest

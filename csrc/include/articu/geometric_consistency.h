@@ -1,5 +1,6 @@
-// articu::geometric_consistency: per-pixel maths of the depth (SDC) and normal
-// (SNC / PNC) consistency of context rows, shared by the CPU and CUDA backends.
+// articu::depth_consistency and articu::normal_consistency: per-pixel maths of the depth
+// (SDC) and normal (SNC / PNC) consistency of context rows, shared by the CPU and CUDA
+// backends and by both ops.
 // The rows, groups and MVRC pairs are those of every context op (context::Plan).
 //
 // Each candidate compares a value sampled from the source at p' with the target's
