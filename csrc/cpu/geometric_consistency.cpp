@@ -1,10 +1,8 @@
-// CPU kernels of articu::geometric_consistency: pixels of a group (forward) or of a
-// target tile (backward) spread with at::parallel_for. The source field's scattered
-// gradient always accumulates in fixed point (int64) in buffers private to each
-// worker, summed at the end: deterministic for any thread count.
-#include "articu/consistency_host.h"
-#include "articu/geometric_consistency.h"
-#include "articu/ops.h"
+// CPU kernels of articu::depth_consistency and articu::normal_consistency: pixels of a
+// group (forward) or of a target tile (backward) spread with at::parallel_for. The source
+// field's scattered gradient always accumulates in fixed point (int64) in buffers private
+// to each worker, summed at the end: deterministic for any thread count.
+#include "articu/geometric_consistency_host.h"
 
 #include <ATen/Dispatch.h>
 #include <ATen/Parallel.h>
@@ -24,8 +22,8 @@ namespace {
 namespace cs = consistency;
 namespace ph = photometric;
 
-constexpr int64_t kTile = 4096;          // pixels per backward task
-constexpr int64_t kForwardChunk = 512;   // pixels per forward task
+constexpr int64_t kTile = 4096;                         // pixels per backward task
+constexpr int64_t kForwardChunk = 512;                  // pixels per forward task
 constexpr int64_t kScatterBudget = int64_t(256) << 20;  // bytes of private fixed-point buffers
 
 struct CpuExec {
@@ -51,8 +49,8 @@ struct CpuPoseReduce {
 // group by group (one source image and one row's constants at a time), which
 // measured 5-20% faster than sampling every row per pixel (forward_target).
 template <typename scalar_t>
-ARTICU_CPU_FLATTEN void forward_groups(const cs::Data<scalar_t>& data, const ph::Plan& plan, int64_t pixels,
-                                      int64_t begin, int64_t end, scalar_t* loss, bool* valid, int* selection) {
+ARTICU_CPU_FLATTEN void forward_groups(const cs::Data<scalar_t>& data, const context::Plan& plan, int64_t pixels,
+                                       int64_t begin, int64_t end, scalar_t* loss, bool* valid, int* selection) {
   for (int64_t task = begin; task < end; ++task)
     cs::forward_pixel<scalar_t, scalar_t>(data, plan, static_cast<int>(task / pixels), task % pixels, loss, valid,
                                           selection);
@@ -62,7 +60,7 @@ ARTICU_CPU_FLATTEN void forward_groups(const cs::Data<scalar_t>& data, const ph:
 struct TargetRows {
   std::vector<int> offsets, rows, slot;
   int most = 0;  // rows of the busiest target
-  TargetRows(const ph::Plan& plan, int64_t N, int64_t C) : offsets(N + 1, 0), slot(C) {
+  TargetRows(const context::Plan& plan, int64_t N, int64_t C) : offsets(N + 1, 0), slot(C) {
     for (int64_t k = 0; k < C; ++k) ++offsets[plan.ctx_target[k] + 1];
     for (int64_t n = 0; n < N; ++n) {
       most = std::max(most, offsets[n + 1]);
@@ -84,8 +82,8 @@ struct TargetRows {
 // instead of 152 in the paper's PNC set, ~2x the time), then each group reduces its
 // candidates exactly as cs::forward_pixel does.
 template <typename scalar_t>
-ARTICU_CPU_FLATTEN void forward_target(const cs::Data<scalar_t>& d, const ph::Plan& plan, const TargetRows& tr, int n,
-                                       int64_t begin, int64_t end, cs::Value<scalar_t>* values, scalar_t* loss,
+ARTICU_CPU_FLATTEN void forward_target(const cs::Data<scalar_t>& d, const context::Plan& plan, const TargetRows& tr,
+                                       int n, int64_t begin, int64_t end, cs::Value<scalar_t>* values, scalar_t* loss,
                                        bool* valid, int* selection) {
   const int first_row = tr.offsets[n], rows = tr.offsets[n + 1] - first_row;
   for (int64_t i = begin; i < end; ++i) {
@@ -135,11 +133,11 @@ struct FixedPointScatter {
 // Without MVRC rows: the shared backward tile (cs::backward_tile), member by member
 // over the tile's pixels.
 template <typename scalar_t, typename Scatter>
-ARTICU_CPU_FLATTEN void backward_members(const Scatter& scatter, const cs::Data<scalar_t>& data, const ph::Plan& plan,
-                                         int n, int64_t p0, int64_t count, int tile, int num_tiles,
-                                         const scalar_t* grad_loss, const int* selection, scalar_t* depth_tile,
-                                         scalar_t* field_tile, scalar_t* grad_depth, scalar_t* grad_normals,
-                                         scalar_t* pose_partials) {
+ARTICU_CPU_FLATTEN void backward_members(const Scatter& scatter, const cs::Data<scalar_t>& data,
+                                         const context::Plan& plan, int n, int64_t p0, int64_t count, int tile,
+                                         int num_tiles, const scalar_t* grad_loss, const int* selection,
+                                         scalar_t* depth_tile, scalar_t* field_tile, scalar_t* grad_depth,
+                                         scalar_t* grad_normals, scalar_t* pose_partials) {
   cs::backward_tile<scalar_t, scalar_t>(CpuExec{}, CpuPoseReduce{}, scatter, data, plan, n, p0, static_cast<int>(count),
                                         tile, num_tiles, grad_loss, selection, depth_tile, field_tile, grad_depth,
                                         grad_normals, pose_partials);
@@ -164,10 +162,10 @@ struct BackwardScratch {
 // pose_partials[(k * num_tiles + tile) * 12] (fixed order: deterministic, and the
 // same for every thread count); the source field receives scatter(index, value).
 template <typename scalar_t, typename Scatter>
-ARTICU_CPU_FLATTEN void backward_pixels(const Scatter& scatter, const cs::Data<scalar_t>& d, const ph::Plan& plan,
-                                      const TargetRows& tr, int n, int64_t p0, int64_t count, int tile, int num_tiles,
-                                      const scalar_t* grad_loss, const int* selection, BackwardScratch<scalar_t>& sc,
-                                      scalar_t* grad_depth, scalar_t* grad_normals, scalar_t* pose_partials) {
+ARTICU_CPU_FLATTEN void backward_pixels(const Scatter& scatter, const cs::Data<scalar_t>& d, const context::Plan& plan,
+                                        const TargetRows& tr, int n, int64_t p0, int64_t count, int tile, int num_tiles,
+                                        const scalar_t* grad_loss, const int* selection, BackwardScratch<scalar_t>& sc,
+                                        scalar_t* grad_depth, scalar_t* grad_normals, scalar_t* pose_partials) {
   const int64_t plane = static_cast<int64_t>(d.H) * d.W;
   const int first_row = tr.offsets[n], rows = tr.offsets[n + 1] - first_row;
   std::fill(sc.pose.begin(), sc.pose.begin() + rows * ph::kPoseGrads, scalar_t(0));
@@ -212,10 +210,8 @@ ARTICU_CPU_FLATTEN void backward_pixels(const Scatter& scatter, const cs::Data<s
         Vec3<scalar_t> ga, gb;
         cs::pair_error_vjp(d.kind, a.value.v, b.v, G, ga, gb);
         sc.grads[tr.slot[ctx_a]] = sc.grads[tr.slot[ctx_a]] + ga;
-        if (ctx_b >= 0)
-          sc.grads[tr.slot[ctx_b]] = sc.grads[tr.slot[ctx_b]] + gb;
-        else
-          grad_target = grad_target + gb;
+        if (ctx_b >= 0) sc.grads[tr.slot[ctx_b]] = sc.grads[tr.slot[ctx_b]] + gb;
+        else grad_target = grad_target + gb;
       }
     }
     scalar_t gd = d.kind == cs::kDepth ? grad_target.x : scalar_t(0);  // the target depth compared directly
@@ -240,14 +236,15 @@ ARTICU_CPU_FLATTEN void backward_pixels(const Scatter& scatter, const cs::Data<s
   }
 }
 
-std::tuple<at::Tensor, at::Tensor, at::Tensor> geometric_consistency_cpu(
+std::tuple<at::Tensor, at::Tensor, at::Tensor> consistency_cpu(
     int64_t kind, const at::Tensor& target_depth, const std::optional<at::Tensor>& target_normals,
     const at::Tensor& source_field, const at::Tensor& contexts, const at::Tensor& src_T_tgt, const at::Tensor& K_src,
     const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups,
     const std::optional<at::Tensor>& target_mask, const std::optional<at::Tensor>& source_mask, double eps,
-    bool /*deterministic: always on the CPU*/) {
-  const auto in = detail::consistency_inputs(kind, target_depth, target_normals, source_field, contexts, src_T_tgt,
-                                             K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask, eps);
+    bool /*deterministic: always on the CPU*/, const std::optional<at::Tensor>& prebuilt_plan) {
+  const auto in =
+      detail::consistency_inputs(kind, target_depth, target_normals, source_field, contexts, src_T_tgt, K_src,
+                                 K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, prebuilt_plan);
   auto [loss, valid, selection] = detail::empty_consistency_outputs(in);
   if (loss.numel() == 0) return {loss, valid, selection};
   const auto plan = detail::plan_view(in.plan);
@@ -278,15 +275,16 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> geometric_consistency_cpu(
   return {loss, valid, selection};
 }
 
-std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> geometric_consistency_backward_cpu(
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> consistency_backward_cpu(
     int64_t kind, const at::Tensor& grad_loss, const at::Tensor& selection, const at::Tensor& target_depth,
     const std::optional<at::Tensor>& target_normals, const at::Tensor& source_field, const at::Tensor& contexts,
     const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
     const at::Tensor& groups, const std::optional<at::Tensor>& target_mask,
-    const std::optional<at::Tensor>& source_mask, double eps, bool /*deterministic*/, bool normals_grad, bool source_grad) {
+    const std::optional<at::Tensor>& source_mask, double eps, bool /*deterministic*/, bool normals_grad,
+    bool source_grad, const std::optional<at::Tensor>& prebuilt_plan) {
   const auto in = detail::consistency_backward_inputs(kind, grad_loss, selection, target_depth, target_normals,
-                                                      source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc,
-                                                      groups, target_mask, source_mask, eps);
+                                                      source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups,
+                                                      target_mask, source_mask, eps, prebuilt_plan);
   const int64_t pixels = in.H * in.W, tiles = (pixels + kTile - 1) / kTile;
   detail::ConsistencyGrads grads(in, tiles, normals_grad, source_grad, /*fixed_point=*/true);
   const auto scale = detail::fixed_point_scale(detail::consistency_scatter_bound(in));
@@ -298,7 +296,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> geometric_consistency
     // takes the tasks b, b + workers, ...
     const int64_t field_bytes = in.source_field.numel() * static_cast<int64_t>(sizeof(int64_t));
     const int64_t workers = std::max<int64_t>(
-        1, std::min<int64_t>({at::get_num_threads(), tasks, source_grad ? kScatterBudget / std::max<int64_t>(field_bytes, 1) : tasks}));
+        1, std::min<int64_t>({at::get_num_threads(), tasks,
+                              source_grad ? kScatterBudget / std::max<int64_t>(field_bytes, 1) : tasks}));
     at::Tensor private_fixed;
     if (source_grad)
       private_fixed = workers > 1 ? at::zeros({workers, in.source_field.numel()}, grads.source_fixed.options())
@@ -317,7 +316,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> geometric_consistency
         BackwardScratch<scalar_t> scratch(by_pixel ? std::max(rows.most, 1) : 0);
         std::vector<scalar_t> depth_tile(by_pixel ? 0 : kTile), field_tile(by_pixel ? 0 : 3 * kTile);
         for (int64_t b = begin; b < end; ++b) {
-          const FixedPointScatter scatter{source_grad ? fixed_base + b * in.source_field.numel() : nullptr, fixed_scale};
+          const FixedPointScatter scatter{source_grad ? fixed_base + b * in.source_field.numel() : nullptr,
+                                          fixed_scale};
           for (int64_t task = b; task < tasks; task += workers) {
             const int64_t tile = task % tiles, p0 = tile * kTile, count = std::min<int64_t>(kTile, pixels - p0);
             const int n = static_cast<int>(task / tiles);
@@ -340,6 +340,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> geometric_consistency
 }  // namespace articu
 
 TORCH_LIBRARY_IMPL(articu, CPU, m) {
-  m.impl("geometric_consistency", &articu::geometric_consistency_cpu);
-  m.impl("_geometric_consistency_backward", &articu::geometric_consistency_backward_cpu);
+  using Schemas = articu::detail::ConsistencySchemas<&articu::consistency_cpu, &articu::consistency_backward_cpu>;
+  m.impl("depth_consistency", &Schemas::depth);
+  m.impl("_depth_consistency_backward", &Schemas::depth_backward);
+  m.impl("normal_consistency", &Schemas::normal);
+  m.impl("_normal_consistency_backward", &Schemas::normal_backward);
 }
