@@ -231,8 +231,13 @@ class ContextGraph:
         key = (tuple((k, tuple(int(x) for x in v)) for k, v in terms.items()), batch_size, str(device), with_mvrc,
                source_at_t, reduce_min, automask, temporal_border)
         if key not in self._plans:
-            self._plans[key] = _make_plan(self, terms, batch_size, device, with_mvrc, source_at_t, reduce_min,
-                                          automask, temporal_border)
+            plan = _make_plan(self, terms, batch_size, device, with_mvrc, source_at_t, reduce_min, automask,
+                              temporal_border)
+            # The ops' own flattened plan, built (and checked) once here instead of in every call.
+            from articu_ops.ops import context_plan
+            plan.op_plan = context_plan(plan.contexts, plan.mvrc, plan.groups, plan.n_targets, plan.n_sources,
+                                        allow_automask=automask)
+            self._plans[key] = plan
         return self._plans[key]
 
 
@@ -466,7 +471,7 @@ class ContextPlan:
         >>> src_T_tgt, K_src, K_tgt_inv = plan.select(rows)
         >>> depth = torch.full((10, 1, 48, 80), 8.0)
         >>> loss, valid, _ = articu_ops.depth_consistency(depth, depth, plan.contexts, src_T_tgt, K_src, K_tgt_inv,
-        ...                                               plan.groups)
+        ...                                               plan.groups, plan=plan.op_plan)
         >>> sorted(plan.reduce(loss, valid))
         ['cv', 'wv']
     """
@@ -481,7 +486,7 @@ class ContextPlan:
     n_targets: int
     n_sources: int
     n_rows: int             # rows of the composed ContextRows the plan indexes (B * rows of one rig)
-    op_plan: Optional[Tensor] = None   # the ops' own pre-built index plan, where the extension offers one
+    op_plan: Optional[Tensor] = None   # articu_ops.context_plan of the index rows: pass as ``plan=`` to the op
 
     @property
     def n_groups(self) -> int:

@@ -256,14 +256,16 @@ step_autograd_floor() {
   keep "$md" "$(basename "$md")" ops; return $rc
 }
 
-#: train-bench     the training step at 384x640 (python -m train.experiments.benchmark) for TRAIN_MODES ("fp32 amp") at TRAIN_BATCHES (1,2,4,8,12,16)
+#: train-bench     the training step at 384x640 (python -m train.experiments.benchmark) for TRAIN_MODES ("fp32 amp") at TRAIN_BATCHES
+#:                 (1,2,4,8,12,16) with the objective TRAIN_OBJECTIVES (articu,eager,compiled); TRAIN_BENCH_TIMEOUT=300
 step_train_bench() {
   ensure_built || return 1
   local mode amp rc=0
   for mode in ${TRAIN_MODES-fp32 amp}; do
     amp=(); [ "$mode" = amp ] && amp=(--amp)
-    run 150 "$RES/train_step-$mode.log" "$PY" -m train.experiments.benchmark --height 384 --width 640 \
-      --batches "${TRAIN_BATCHES:-1,2,4,8,12,16}" --steps 5 --warmup 2 ${amp[@]+"${amp[@]}"} --out "$RES/train_step-$mode" || rc=1
+    run "${TRAIN_BENCH_TIMEOUT:-300}" "$RES/train_step-$mode.log" "$PY" -m train.experiments.benchmark --height 384 --width 640 \
+      --batches "${TRAIN_BATCHES:-1,2,4,8,12,16}" --steps 5 --warmup 2 ${amp[@]+"${amp[@]}"} \
+      --objectives "${TRAIN_OBJECTIVES:-articu,eager,compiled}" --out "$RES/train_step-$mode" || rc=1
     show "$RES/train_step-$mode.log" 7
     keep "$RES/train_step-$mode/benchmark.md" "train_step-$(slug)-$mode.md" training
     keep "$RES/train_step-$mode/benchmark.json" "train_step-$(slug)-$mode.json" training

@@ -27,7 +27,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 import articu_ops
-from articu_ops import pointwise
+from articu_ops import pointwise, reference
 from articu_ops.contexts import MVRC_KIND, ContextConfig, ContextPlan, Kind, build_context_graph
 from articu_ops.poses import rig_vpc_loss
 from articu_ops.rig import Rig
@@ -70,6 +70,51 @@ TERMS: Tuple[Term, ...] = (
 TERM = {t.name: t for t in TERMS}
 
 
+@dataclasses.dataclass(frozen=True)
+class Backend:
+    """The functions the objective calls: the fused articu ops, or their eager references
+    (whole-image warps and per-group Python loops, the way the peers' loss code is written),
+    so that the same objective can be timed both ways (:mod:`train.experiments.benchmark`)."""
+    name: str
+    photometric_loss: Callable
+    depth_consistency: Callable
+    normal_consistency: Callable
+    depth_to_normals: Callable
+    smoothness: Callable            # (disp, image, prior) -> (smoothness (N,), dsc (N,)); (0,) for a None input
+    normal_terms: Callable          # (n_est, n_prior, mask, depth, K_inv, ground, h) -> nc, nc_valid, ch, ch_valid
+    target_normal_consistency: Callable
+    camera_height_loss: Callable
+
+
+def _eager_smoothness(disp, image=None, prior_disp=None, edge_scale=1.0):
+    empty = disp.new_zeros(0)
+    smooth = reference.edge_aware_smoothness(disp, image) if image is not None else empty
+    dsc = reference.disparity_smoothness_consistency(disp, prior_disp, edge_scale) if prior_disp is not None else empty
+    return smooth, dsc
+
+
+def _eager_normal_terms(n_est, n_prior=None, nc_mask=None, depth=None, K_inv=None, ground=None, h_gt=None):
+    nc, nc_valid = reference.target_normal_consistency(n_est, n_prior, nc_mask)
+    ch, ch_valid = reference.camera_height_loss(depth, K_inv, n_est, ground, h_gt)
+    return nc, nc_valid, ch, ch_valid
+
+
+def _without_plan(fn: Callable) -> Callable:
+    def call(*args, plan=None, **kw):
+        return fn(*args, **kw)
+    return call
+
+
+BACKENDS = {
+    "articu": Backend("articu", articu_ops.photometric_loss, articu_ops.depth_consistency, articu_ops.normal_consistency,
+                      articu_ops.depth_to_normals, articu_ops.smoothness, articu_ops.normal_terms,
+                      pointwise.target_normal_consistency, pointwise.camera_height_loss),
+    "eager": Backend("eager", _without_plan(reference.photometric_loss), _without_plan(reference.depth_consistency),
+                     _without_plan(reference.normal_consistency), reference.depth_to_normals, _eager_smoothness,
+                     _eager_normal_terms, reference.target_normal_consistency, reference.camera_height_loss),
+}
+
+
 @dataclasses.dataclass
 class Step:
     """What the calls of one objective evaluation share."""
@@ -108,11 +153,15 @@ class Objective:
     ``batch``: a collated SAMPLE_SPEC dict; ``disp`` / ``depth``: {scale: (B*n_cams, 1, ., .)}
     from :class:`train.nets.SurroundModel` (depth at full resolution); ``body_motion``
     ``(B, n_taus, n_bodies, 4, 4)``. ``terms`` holds every enabled term unweighted, in
-    :data:`TERMS` order; ``total = sum(w * term)``.
+    :data:`TERMS` order; ``total = sum(w * term)``. ``backend``: ``"articu"`` (the fused ops) or
+    ``"eager"`` (their references, for timing the peers' way of writing the same objective).
     """
 
-    def __init__(self, rig: Rig, cfg: ObjectiveConfig):
+    def __init__(self, rig: Rig, cfg: ObjectiveConfig, backend: str = "articu"):
         self.rig, self.cfg = rig, cfg
+        if backend not in BACKENDS:
+            raise ValueError(f"Objective: backend must be one of {sorted(BACKENDS)}, got {backend!r}")
+        self.ops = BACKENDS[backend]
         self.context_config = ContextConfig(
             temporal=cfg.temporal, wv_spatial=cfg.wv_spatial, cv_spatial=tuple(cfg.cv_spatial),
             wv_spatial_temporal=cfg.wv_spatial_temporal, cv_spatial_temporal=tuple(cfg.cv_spatial_temporal),
@@ -192,9 +241,9 @@ class Objective:
         scales = sorted(st.depth)
         acc = {t: 0.0 for t in names}
         for s in scales:
-            loss, valid, _ = articu_ops.photometric_loss(
+            loss, valid, _ = self.ops.photometric_loss(
                 st.targets, st.depth[s], st.pool, plan.contexts, src_T_tgt, K_src, K_tgt_inv, plan.mvrc, plan.groups,
-                st.tmask, st.smask)
+                st.tmask, st.smask, plan=plan.op_plan)
             for t, v in plan.reduce(loss, valid).items():
                 acc[t] = acc[t] + v / len(scales)
             if s == 0:
@@ -219,7 +268,7 @@ class Objective:
                 d = st.disp[s].float()
                 # The scale-0 call also gives DSC (one read of the disparity).
                 prior = at(st.prior_t, d) if s == 0 and "dsc" in names else None
-                smooth, dsc_s = articu_ops.smoothness(d, at(st.targets, d), prior)
+                smooth, dsc_s = self.ops.smoothness(d, at(st.targets, d), prior)
                 if prior is not None:
                     dsc = dsc_s
                 acc = acc + smooth.mean() / (2 ** s) / len(scales)
@@ -227,19 +276,19 @@ class Objective:
         if "dsc" in names:
             if dsc is None:
                 d0 = st.disp[0].float()
-                dsc = articu_ops.smoothness(d0, None, at(st.prior_t, d0))[1]
+                dsc = self.ops.smoothness(d0, None, at(st.prior_t, d0))[1]
             values["dsc"] = dsc.mean()
 
     def _normal_terms(self, st: Step, values, aux) -> None:
         D0 = st.depth[0]
-        st.normals = articu_ops.depth_to_normals(D0, st.K_inv)
+        st.normals = self.ops.depth_to_normals(D0, st.K_inv)
         aux["normals"] = st.normals.detach()
         if any(TERM[t].prior for t in self.weights if t != "dsc") or (self.enabled("snc") and self.cfg.snc_mode == "depth"):
             B, S, n, H, W = st.B, st.S, st.n, st.H, st.W
             with torch.no_grad():
                 K_pool_inv = torch.linalg.inv(st.K)[:, None].expand(B, S, n, 3, 3).flatten(0, 2)
                 st.pseudo = pointwise.pseudo_depth_from_prior(st.batch["prior"].flatten(0, 2).float())
-                st.prior_normals = articu_ops.depth_to_normals(st.pseudo, K_pool_inv)
+                st.prior_normals = self.ops.depth_to_normals(st.pseudo, K_pool_inv)
                 st.pseudo_t = st.pseudo.view(B, S, n, 1, H, W)[:, self.slot_t].flatten(0, 1)
                 st.prior_normals_t = st.prior_normals.view(B, S, n, 3, H, W)[:, self.slot_t].flatten(0, 1)
             aux["prior_normals"] = st.prior_normals_t
@@ -254,11 +303,11 @@ class Objective:
             return
         cams = torch.arange(st.n_targets, device=D0.device)
         if self._nc_ch_fused:
-            nc, nc_valid, ch, ch_valid = articu_ops.normal_terms(st.normals, st.prior_normals_t, st.tmask, D0,
+            nc, nc_valid, ch, ch_valid = self.ops.normal_terms(st.normals, st.prior_normals_t, st.tmask, D0,
                                                                  st.K_inv, st.ground, self._heights(st))
             values["ch"] = articu_ops.masked_mean(ch, ch_valid, cams, st.n_targets)
         else:
-            nc, nc_valid = pointwise.target_normal_consistency(st.normals, st.prior_normals_t, st.tmask)
+            nc, nc_valid = self.ops.target_normal_consistency(st.normals, st.prior_normals_t, st.tmask)
         values["nc"] = articu_ops.masked_mean(nc, nc_valid, cams, st.n_targets)
 
     def _depth_consistency(self, st: Step, values, aux) -> None:
@@ -267,8 +316,8 @@ class Objective:
         D0 = st.depth[0]
         plan = self._plan("depth_consistency", st.B, D0.device)
         src_T_tgt, K_src, K_tgt_inv = plan.select(st.rows)
-        loss, valid, _ = articu_ops.depth_consistency(D0, D0, plan.contexts, src_T_tgt, K_src, K_tgt_inv, plan.groups,
-                                                      st.tmask, st.tmask)
+        loss, valid, _ = self.ops.depth_consistency(D0, D0, plan.contexts, src_T_tgt, K_src, K_tgt_inv, plan.groups,
+                                                      st.tmask, st.tmask, plan=plan.op_plan)
         values["sdc"] = plan.reduce(loss, valid)["spatial"]
 
     def _normal_consistency(self, st: Step, values, aux) -> None:
@@ -278,9 +327,9 @@ class Objective:
         plan = self._plan("normal_consistency", st.B, D0.device)
         src_T_tgt, K_src, K_tgt_inv = plan.select(st.rows)
         if self.cfg.snc_mode == "direct":
-            loss, valid, _ = articu_ops.normal_consistency(
+            loss, valid, _ = self.ops.normal_consistency(
                 st.normals, D0, st.normals, plan.contexts, src_T_tgt, K_src, K_tgt_inv, plan.mvrc, plan.groups,
-                st.tmask, st.tmask)
+                st.tmask, st.tmask, plan=plan.op_plan)
             values["snc"] = plan.reduce(loss, valid)["spatial"]
         else:   # GeoSurDepth's ~L_NC: one row per spatial group, reduced per target camera
             loss, valid = pointwise.depth_interpolation_normal_consistency(
@@ -295,9 +344,9 @@ class Objective:
         D0 = st.depth[0]
         plan = self._plan("prior_normal_consistency", st.B, D0.device)
         src_T_tgt, K_src, K_tgt_inv = plan.select(st.rows)
-        loss, valid, _ = articu_ops.normal_consistency(
+        loss, valid, _ = self.ops.normal_consistency(
             st.prior_normals_t, D0, st.prior_normals, plan.contexts, src_T_tgt, K_src, K_tgt_inv, plan.mvrc,
-            plan.groups, st.tmask, st.smask)
+            plan.groups, st.tmask, st.smask, plan=plan.op_plan)
         values.update(plan.reduce(loss, valid))
 
     def _camera_height(self, st: Step, values, aux) -> None:
@@ -305,7 +354,7 @@ class Objective:
             return
         if not self._nc_ch_fused:
             n_h = st.normals if self.cfg.ch_normals == "estimated" else st.prior_normals_t
-            ch, ch_valid = pointwise.camera_height_loss(st.depth[0], st.K_inv, n_h, st.ground, self._heights(st))
+            ch, ch_valid = self.ops.camera_height_loss(st.depth[0], st.K_inv, n_h, st.ground, self._heights(st))
             cams = torch.arange(st.n_targets, device=ch.device)
             values["ch"] = articu_ops.masked_mean(ch, ch_valid, cams, st.n_targets)
         aux["ground"] = st.ground

@@ -67,17 +67,26 @@ def _time(fn, steps, warmup, cuda):
     return statistics.median(times)
 
 
-def measure(cfg: Config, rig, B: int, device, steps: int, warmup: int, batch=None):
+OBJECTIVES = {   # name: (Objective backend, torch.compile it)
+    "articu": ("articu", False),     # the fused ops
+    "eager": ("eager", False),       # articu_ops.reference: whole-image warps, per-group loops (the peers' way)
+    "compiled": ("eager", True),     # torch.compile of the eager objective
+}
+
+
+def measure(cfg: Config, rig, B: int, device, steps: int, warmup: int, batch=None, variant: str = "articu"):
     cuda = device.type == "cuda"
     torch.manual_seed(0)
     model = SurroundModel(rig, cfg.model, cfg.objective.taus).to(device)
+    backend, compiled = OBJECTIVES[variant]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        objective = Objective(rig, cfg.objective)
+        objective = Objective(rig, cfg.objective, backend=backend)
+    call = torch.compile(objective) if compiled else objective
     opt = torch.optim.Adam(model.parameters(), lr=1e-4)
     batch = batch or synthetic_batch(rig, B, cfg.data.height, cfg.data.width, cfg.objective.taus, device)
     amp = cfg.train.amp and cuda
-    out = {"batch": B}
+    out = {"batch": B, "objective_variant": variant}
 
     def forward():
         with torch.autocast("cuda", dtype=torch.bfloat16, enabled=amp):
@@ -94,16 +103,20 @@ def measure(cfg: Config, rig, B: int, device, steps: int, warmup: int, batch=Non
     del disp, depth, motion
 
     def obj():
-        loss, _, _ = objective(batch, dd, dp, mo)
+        loss, _, _ = call(batch, dd, dp, mo)
         loss.backward()
 
     def step():
         disp, depth, motion = forward()
-        loss, _, _ = objective(batch, disp, depth, motion)
+        loss, _, _ = call(batch, disp, depth, motion)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
 
+    if compiled:   # the first call compiles: timed apart from the steady state
+        t0 = time.perf_counter()
+        obj()
+        out["compile_s"] = time.perf_counter() - t0
     for name, fn in (("networks", nets), ("objective", obj), ("step", step)):
         if cuda:
             torch.cuda.empty_cache()
@@ -113,6 +126,7 @@ def measure(cfg: Config, rig, B: int, device, steps: int, warmup: int, batch=Non
             out[f"{name}_peak_gib"] = torch.cuda.max_memory_allocated() / 2 ** 30
         model.zero_grad(set_to_none=True)
     out["dropped_terms"] = sorted(objective.dropped)
+    out["samples_per_s"] = B / out["step_s"]
     return out
 
 
@@ -128,7 +142,12 @@ def main(argv=None):
     p.add_argument("--threads", type=int, default=os.cpu_count() or 1)
     p.add_argument("--out", help="folder for benchmark.json / benchmark.md")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
+    p.add_argument("--objectives", default="articu", help="comma list of: " + ", ".join(OBJECTIVES))
     args = p.parse_args(argv)
+    variants = [v for v in args.objectives.split(",") if v]
+    unknown = [v for v in variants if v not in OBJECTIVES]
+    if unknown:
+        raise SystemExit(f"benchmark: unknown objectives {unknown}; known: {', '.join(OBJECTIVES)}")
     torch.set_num_threads(args.threads)
     cfg = Config()
     cfg.data.height, cfg.data.width, cfg.train.amp = args.height, args.width, args.amp
@@ -137,31 +156,46 @@ def main(argv=None):
     device = torch.device(args.device)
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU, {args.threads} threads"
     rows = []
-    for B in [int(b) for b in args.batches.split(",")]:
-        try:
-            r = measure(cfg, rig, B, device, args.steps, args.warmup)
-        except torch.OutOfMemoryError:
-            print(f"benchmark: batch {B} does not fit on {name}", flush=True)
-            rows.append({"batch": B, "oom": True})
-            break
-        rows.append(r)
-        print(json.dumps(r), flush=True)
-        if device.type == "cuda":
-            torch.cuda.empty_cache()
+    for variant in variants:
+        for B in [int(b) for b in args.batches.split(",")]:
+            try:
+                r = measure(cfg, rig, B, device, args.steps, args.warmup, variant=variant)
+            except torch.OutOfMemoryError:
+                print(f"benchmark: {variant} batch {B} does not fit on {name}", flush=True)
+                rows.append({"batch": B, "objective_variant": variant, "oom": True})
+                if device.type == "cuda":
+                    torch.cuda.empty_cache()
+                break
+            rows.append(r)
+            print(json.dumps(r), flush=True)
+            if device.type == "cuda":
+                torch.cuda.empty_cache()
     head = (f"### Training step at {args.height}x{args.width}, {rig.n_cams} cameras, full objective, "
-            f"{'bf16 AMP' if args.amp else 'fp32'}, ResNet-{cfg.model.layers}; {name}\n")
-    lines = [head, "| batch | step s | networks s | objective s | step peak GiB | networks peak GiB | objective peak GiB |",
-             "|---|---|---|---|---|---|---|"]
+            f"{'bf16 AMP' if args.amp else 'fp32'}, ResNet-{cfg.model.layers}; {name}\n\n"
+            "Objective: articu = the fused ops; eager = articu_ops.reference (whole-image warps, per-group loops, "
+            "as the peers write the losses); compiled = torch.compile of eager (compile time apart).\n")
+    lines = [head, "| objective | batch | step s | samples/s | networks s | objective s | step peak GiB | "
+             "networks peak GiB | objective peak GiB |", "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
+        v = r["objective_variant"]
         if r.get("oom"):
-            lines.append(f"| {r['batch']} | out of memory | | | | | |")
+            lines.append(f"| {v} | {r['batch']} | out of memory | | | | | | |")
             continue
         g = lambda k: f"{r[k]:.2f}" if k in r else "-"  # noqa: E731
-        lines.append(f"| {r['batch']} | {r['step_s']:.3f} | {r['networks_s']:.3f} | {r['objective_s']:.3f} | "
-                     f"{g('step_peak_gib')} | {g('networks_peak_gib')} | {g('objective_peak_gib')} |")
-    dropped = rows[0].get("dropped_terms") if rows and not rows[0].get("oom") else None
-    if dropped:
-        lines.append(f"\nTerms dropped (op not installed): {', '.join(dropped)}")
+        lines.append(f"| {v} | {r['batch']} | {r['step_s']:.3f} | {r['samples_per_s']:.1f} | {r['networks_s']:.3f} | "
+                     f"{r['objective_s']:.3f} | {g('step_peak_gib')} | {g('networks_peak_gib')} | {g('objective_peak_gib')} |")
+    if device.type == "cuda":
+        lines += ["", "Largest batch that fits (step peak memory; the first out-of-memory batch bounds the card's):"]
+        for v in variants:
+            ok = [r for r in rows if r["objective_variant"] == v and not r.get("oom")]
+            fit24 = max((r["batch"] for r in ok if r.get("step_peak_gib", 1e9) <= 24), default=None)
+            oom = [r["batch"] for r in rows if r["objective_variant"] == v and r.get("oom")]
+            card = f"{max(r['batch'] for r in ok)}" if ok else "none"
+            lines.append(f"- {v}: 24 GB: {fit24}; this card: {card}" + (f" (batch {oom[0]} out of memory)" if oom else
+                                                                          " (no batch tried ran out of memory)"))
+    if any("compile_s" in r for r in rows):
+        lines.append("\nCompile time of the first compiled call (s): " + ", ".join(
+            f"batch {r['batch']} {r['compile_s']:.0f}" for r in rows if "compile_s" in r))
     text = "\n".join(lines) + "\n"
     print(text)
     if args.out:
