@@ -6,7 +6,7 @@ from torch import Tensor
 
 
 def masked_mean(loss: Tensor, valid: Tensor, group_camera: Optional[Tensor] = None,
-                num_cameras: Optional[int] = None) -> Tensor:
+                num_cameras: Optional[int] = None, min_count: float = 0.0) -> Tensor:
     """Masked mean of per-group loss maps: per camera, then over cameras.
 
     Normalising per camera first (the FSM_stable fix of CVCDepth's pooled mean)
@@ -18,9 +18,15 @@ def masked_mean(loss: Tensor, valid: Tensor, group_camera: Optional[Tensor] = No
             groups as one camera.
         num_cameras: number of cameras (default ``group_camera.max() + 1``; pass it
             under ``torch.compile`` to keep the graph free of data-dependent sizes).
+        min_count: support a camera needs for full weight. With the default 0 every camera
+            with a valid pixel weighs the same, so one stray valid pixel (a "ground" pixel on
+            a wall) weighs as much as a camera of thousands. With ``min_count > 0`` a camera
+            of ``c`` valid pixels weighs ``min(1, c / min_count)`` in the mean over cameras:
+            well-supported cameras keep the per-camera normalisation, a stray pixel cannot
+            dominate.
 
     Returns:
-        A scalar: the mean over cameras that have at least one valid pixel of
+        A scalar: the (weighted) mean over cameras that have at least one valid pixel of
         ``sum(loss * valid) / sum(valid)`` over that camera's groups (0 if none).
     """
     mask = valid.to(loss.dtype)
@@ -33,4 +39,35 @@ def masked_mean(loss: Tensor, valid: Tensor, group_camera: Optional[Tensor] = No
     den = loss.new_zeros(num_cameras).index_add(0, group_camera, mask.flatten(1).sum(1))
     seen = den > 0
     per_camera = torch.where(seen, num / den.clamp_min(1), torch.zeros_like(num))
+    if min_count > 0:
+        weight = (den / min_count).clamp(max=1)
+        return (per_camera * weight).sum() / weight.sum().clamp_min(1e-12)
     return per_camera.sum() / seen.sum().clamp_min(1)
+
+
+def trimmed_valid(loss: Tensor, valid: Tensor, keep: float) -> Tensor:
+    """``valid`` without each group's largest losses: the ``keep`` fraction of a group's valid
+    pixels with the smallest loss stays valid (ties at the threshold stay too).
+
+    A robust reduction for terms whose error at the true depth is concentrated on a few
+    pixels the model cannot explain (occlusion boundaries, blended depth edges): their mean
+    would be dominated by those pixels, and their gradient would push where the term is
+    wrong. The trimmed mean still rises with a wrong depth scale, because then every
+    pixel's error grows, not only the worst ones. No gradient flows through the selection.
+
+    Args:
+        loss, valid: ``(G, 1, H, W)`` per-group maps.
+        keep: fraction in ``(0, 1]`` (1: ``valid`` unchanged).
+    """
+    if not (0 < keep <= 1):
+        raise ValueError(f"trimmed_valid: 'keep' must lie in (0, 1], got {keep}")
+    if keep == 1 or loss.numel() == 0:
+        return valid
+    with torch.no_grad():
+        G = loss.shape[0]
+        flat = torch.where(valid, loss, torch.full_like(loss, float("inf"))).reshape(G, -1)
+        srt = flat.sort(dim=1).values
+        n = valid.reshape(G, -1).sum(1)
+        k = (torch.ceil(keep * n.to(loss.dtype)).long() - 1).clamp(min=0, max=srt.shape[1] - 1)
+        thr = srt.gather(1, k[:, None]).view(G, 1, 1, 1)
+        return valid & (loss <= thr)

@@ -101,7 +101,8 @@ def _finite_mean(x: Tensor, finite: Tensor) -> Tensor:
 
 # ---------------------------------------------------------------- the terms
 
-def pseudo_depth_from_prior(prior: Tensor, min_ratio: float = DEFAULT_MIN_PRIOR_RATIO) -> Tensor:
+def pseudo_depth_from_prior(prior: Tensor, min_ratio: float = DEFAULT_MIN_PRIOR_RATIO,
+                            shift: Optional[Tensor] = None) -> Tensor:
     """Pseudo depth for normal computation from a relative inverse-depth prior.
 
     The prior (Depth Anything style) is an affine-invariant disparity: ``prior = a / z + b``
@@ -111,12 +112,19 @@ def pseudo_depth_from_prior(prior: Tensor, min_ratio: float = DEFAULT_MIN_PRIOR_
 
         pseudo = mean(prior) / prior        where prior > min_ratio * mean(prior), else 0
 
-    with the mean over the image's finite, positive prior values. Why this choice: the shift
-    cannot be recovered from one image without metric information, and a disparity shift is
-    the least harmful error. A plane ``n . P = c`` has a disparity affine in ``(u, v)``, so a
+    with the mean over the image's finite, positive prior values (GeoSurDepth's DA pseudo
+    normals; ``shift=None``). The shift cannot be recovered from one image without metric
+    information, and a disparity shift is the least harmful error, but it is not harmless: A plane ``n . P = c`` has a disparity affine in ``(u, v)``, so a
     shifted disparity is still the disparity of a plane, with normal ``n + b c e_z``
     (normalised): planes stay planes and only tilt towards the optical axis, while a shift of
-    the *depth* would bend them. The mean only fixes the unit (pseudo depth ~1 at the mean
+    the *depth* would bend them. The tilt grows with the plane's distance ``c``: for the
+    ground (``c`` = camera height) a shift of 0.1 of a prior scaled to 1/m tilts the normal
+    by ~8 deg, enough to make a height read through it 1.3-1.6x too large at 8-20 m, so a
+    term that measures metric geometry through these normals (camera height) is biased
+    towards too-near depth. Given ``shift`` (per image, e.g. from :func:`fit_prior_affine`
+    against a metric depth), it is removed first: ``pseudo = mean(q) / q`` with
+    ``q = prior - shift``, and the normals are those of the true surfaces up to the fit's
+    error. The mean only fixes the unit (pseudo depth ~1 at the mean
     disparity) for well-conditioned arithmetic; normals do not depend on it. Pixels with a
     non-finite, non-positive or tiny prior (sky, far background) get depth 0, which
     :func:`articu_ops.depth_to_normals` and the terms here treat as undefined.
@@ -125,6 +133,7 @@ def pseudo_depth_from_prior(prior: Tensor, min_ratio: float = DEFAULT_MIN_PRIOR_
         prior: ``(N, 1, H, W)`` floating relative inverse depth.
         min_ratio: smallest kept prior relative to the image's mean (default 1e-2: beyond
             ~100x the typical depth the prior's orientation is noise).
+        shift: optional ``(N,)`` disparity shift of each prior, removed before the reciprocal.
 
     Returns:
         ``(N, 1, H, W)`` pseudo depth, for scale- and shift-free uses only (normals, ground
@@ -135,10 +144,237 @@ def pseudo_depth_from_prior(prior: Tensor, min_ratio: float = DEFAULT_MIN_PRIOR_
     _check_first(fn, "prior", prior, 1)
     if not (min_ratio >= 0):
         raise ValueError(f"{fn}: 'min_ratio' must be >= 0, got {min_ratio}")
+    if shift is not None:
+        _check(fn, "shift", shift, [("N", prior.shape[0])], prior)
+        prior = prior - shift.view(-1, 1, 1, 1)
     positive = torch.isfinite(prior) & (prior > 0)
     scale = _finite_mean(prior, positive)
     ok = positive & (prior > min_ratio * scale)
     return torch.where(ok, scale / torch.where(ok, prior, 1.0), 0.0)
+
+
+def fit_prior_affine(prior: Tensor, disp: Tensor, valid: Optional[Tensor] = None, group: Optional[Tensor] = None,
+                     num_groups: Optional[int] = None, iterations: int = 3) -> Tuple[Tensor, Tensor]:
+    """Per-image robust least-squares fit ``prior ~ scale * disp + shift``.
+
+    The foundation-model prior is affine in disparity with unknown per-image ``scale`` and
+    ``shift``; against a metric disparity (the detached predicted one, or LiDAR) the fit
+    recovers both. The shift it finds does not depend on the metric scale of ``disp``
+    (``disp / s`` only changes ``scale``), so normals of the shift-corrected prior are the
+    same for any predicted scale: a term that reads metric geometry through them is not
+    pulled towards a scale. Robust: iteratively reweighted with Huber weights (threshold
+    1.5 x the weighted mean absolute residual), so blurred depth edges and a mispredicted
+    region move the fit little.
+
+    Args:
+        prior: ``(R, 1, H, W)`` prior samples (maps, or any ``(R, ...)``).
+        disp: same shape, metric disparity (1/m); no gradient is taken.
+        valid: optional bool, same shape; besides it a sample needs a finite prior and a
+            finite, positive ``disp``.
+        group: optional ``(R,)`` int64: the image each row's samples belong to (several rows
+            may fit one image, ``num_groups`` images); default: each row is an image.
+        iterations: reweighting steps after the plain least-squares fit.
+
+    Returns:
+        ``scale (G,)``, ``shift (G,)``; an image with fewer than 3 samples or a degenerate
+        spread of ``disp`` gets ``scale = 1``, ``shift = 0`` (the zero-shift convention).
+    """
+    fn = "fit_prior_affine"
+    if not isinstance(prior, Tensor) or not isinstance(disp, Tensor) or prior.shape != disp.shape or prior.dim() < 1:
+        raise ValueError(f"{fn}: arguments 'prior' and 'disp' must be tensors of one shape (R, ...), got "
+                         f"{getattr(prior, 'shape', type(prior))} and {getattr(disp, 'shape', type(disp))}")
+    R = prior.shape[0]
+    if group is None:
+        group = torch.arange(R, device=prior.device)
+        num_groups = R
+    elif group.shape != (R,):
+        raise ValueError(f"{fn}: argument 'group' must have shape ({R},) (one image index per row), "
+                         f"got {tuple(group.shape)}")
+    elif num_groups is None:
+        num_groups = int(group.max()) + 1 if group.numel() else 0
+    with torch.no_grad():
+        y, x = prior.reshape(R, -1).to(torch.float64), disp.reshape(R, -1).to(torch.float64)
+        ok = torch.isfinite(y) & torch.isfinite(x) & (x > 0)
+        if valid is not None:
+            ok &= valid.reshape(R, -1).bool()
+        y, x = torch.where(ok, y, 0.0), torch.where(ok, x, 0.0)
+        g = group.to(prior.device, torch.int64)
+        w = ok.to(torch.float64)
+
+        def sums(v):   # per row along the pixels, then rows into their images
+            return torch.zeros(num_groups, dtype=torch.float64, device=prior.device).index_add_(0, g, v.sum(1))
+
+        for it in range(iterations + 1):
+            wx = w * x
+            Sw, Sx, Sy, Sxx, Sxy = sums(w), sums(wx), sums(w * y), sums(wx * x), sums(wx * y)
+            det = Sw * Sxx - Sx * Sx
+            good = (Sw >= 3) & (det > 1e-12 * Sxx.clamp_min(1e-300) * Sw)
+            scale = torch.where(good, (Sw * Sxy - Sx * Sy) / torch.where(good, det, 1.0), 1.0)
+            shift = torch.where(good, (Sy - scale * Sx) / Sw.clamp_min(1), 0.0)
+            if it == iterations:
+                break
+            r = (y - scale[g, None] * x - shift[g, None]).abs()
+            k = (1.5 * sums(w * r) / Sw.clamp_min(1))[g, None]
+            w = torch.where(r > k, k / r.clamp_min(1e-30), 1.0) * ok
+        return scale.to(prior.dtype), shift.to(prior.dtype)
+
+
+def warped_prior_samples(prior_src: Tensor, depth_tgt: Tensor, K_tgt_inv: Tensor, src_T_tgt: Tensor, K_src: Tensor,
+                         valid_tgt: Optional[Tensor] = None, eps: float = 1e-3) -> Tuple[Tensor, Tensor, Tensor]:
+    """Samples of source priors against the metric disparity of warped target points.
+
+    Each row's target depth is moved into its source camera (:func:`articu_ops.reproject`);
+    the source prior sampled bilinearly at ``p'`` is paired with ``1 / z_src``. This gives
+    :func:`fit_prior_affine` metric disparities for priors of frames without a predicted
+    depth (the temporal sources). No gradient.
+
+    Args:
+        prior_src: ``(C, 1, H, W)`` source prior of each row.
+        depth_tgt: ``(C, 1, H, W)`` target depth of each row.
+        K_tgt_inv, src_T_tgt, K_src: ``(C, 3, 3)``, ``(C, 4, 4)``, ``(C, 3, 3)`` as for reproject.
+        valid_tgt: optional ``(C, 1, H, W)`` bool of target pixels to use.
+
+    Returns:
+        ``prior (C, 1, H, W)``, ``disp (C, 1, H, W)`` and ``valid`` bool (warp valid, prior taps
+        finite).
+    """
+    fn = "warped_prior_samples"
+    _check_first(fn, "prior_src", prior_src, 1)
+    _check_map(fn, "depth_tgt", depth_tgt, 1, prior_src)
+    with torch.no_grad():
+        H, W = depth_tgt.shape[-2:]
+        coords, z, valid = torch.ops.articu.reproject(depth_tgt, K_tgt_inv, src_T_tgt, K_src, eps)
+        grid = coords * torch.tensor([2.0 / (W - 1), 2.0 / (H - 1)], dtype=coords.dtype, device=coords.device) - 1
+        finite = torch.isfinite(prior_src)
+        p = torch.nn.functional.grid_sample(torch.where(finite, prior_src, 0.0), grid, mode="bilinear",
+                                            padding_mode="zeros", align_corners=True)
+        bad = torch.nn.functional.grid_sample((~finite).to(prior_src.dtype), grid, mode="bilinear",
+                                              padding_mode="zeros", align_corners=True) > 0
+        valid = valid & ~bad
+        if valid_tgt is not None:
+            valid = valid & valid_tgt.bool()
+        disp = torch.where(valid, 1.0 / torch.where(valid, z, 1.0), 0.0)
+        return p, disp, valid
+
+
+def pool_prior_affine(prior: Tensor, depth: Tensor, target_pool: Tensor, contexts: Optional[Tensor] = None,
+                      src_T_tgt: Optional[Tensor] = None, K_src: Optional[Tensor] = None,
+                      K_tgt_inv: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
+    """The affine map (scale, shift) of every prior of a pool, fitted against a metric depth.
+
+    Priors of the target images (``target_pool[i]`` is the pool index of target ``i``) are
+    fitted against ``1 / depth`` pixel by pixel; any other pool prior (a frame at t +- tau,
+    which has no depth of its own) against the target depths of the context rows whose
+    source it is, moved into it (:func:`warped_prior_samples`). :func:`fit_prior_affine` does
+    the robust fit; a pool prior without samples keeps shift 0 (the zero-shift convention).
+
+    Why a fit and to what: the prior is affine in disparity with an unknown shift per
+    image, and the shift tilts every plane's pseudo normal (:func:`pseudo_depth_from_prior`).
+    The shift found against ``depth / s`` is the same for every ``s``, so the detached
+    predicted depth serves during training (its errors enter only through the residual of
+    the fit, not through its scale); LiDAR depth serves as well where it is available.
+
+    Args:
+        prior: ``(M, 1, H, W)`` pool of priors.
+        depth: ``(N, 1, H, W)`` metric depth of the targets (no gradient is taken).
+        target_pool: ``(N,)`` int64 pool index of each target.
+        contexts: optional ``(C, >=2)`` rows ``(target, source pool index, ...)``;
+            src_T_tgt ``(C, 4, 4)``, K_src ``(C, 3, 3)``, K_tgt_inv ``(C, 3, 3)`` as for
+            :func:`articu_ops.reproject`.
+
+    Returns:
+        ``scale (M,)``, ``shift (M,)``: ``prior ~ scale / depth + shift``. Host sync: the rows
+        of non-target sources are selected by a data-dependent index.
+    """
+    fn = "pool_prior_affine"
+    _check_first(fn, "prior", prior, 1)
+    _check(fn, "depth", depth, [("N", -1), ("1", 1), ("H", prior.shape[2]), ("W", prior.shape[3])], prior)
+    M = prior.shape[0]
+    with torch.no_grad():
+        target_pool = target_pool.to(prior.device, torch.int64)
+        d = depth.detach()
+        ok = _usable(d)
+        ys = [prior[target_pool]]
+        xs = [torch.where(ok, 1.0 / torch.where(ok, d, 1.0), 0.0)]
+        vs = [ok]
+        gs = [target_pool]
+        if contexts is not None and contexts.numel():
+            is_target = torch.zeros(M, dtype=torch.bool, device=prior.device)
+            is_target[target_pool] = True
+            rows = (~is_target[contexts[:, 1]]).nonzero().flatten()
+            if rows.numel():
+                c = contexts[rows]
+                p, x, v = warped_prior_samples(prior[c[:, 1]], d[c[:, 0]], K_tgt_inv[rows], src_T_tgt[rows],
+                                               K_src[rows])
+                ys.append(p)
+                xs.append(x)
+                vs.append(v)
+                gs.append(c[:, 1])
+        return fit_prior_affine(torch.cat(ys), torch.cat(xs), torch.cat(vs), torch.cat(gs), M)
+
+
+def prior_far_mask(prior: Tensor, scale: Tensor, shift: Tensor, far: float) -> Tensor:
+    """Pixels the fitted prior puts beyond ``far`` metres (sky, far background), bool ``(N, 1, H, W)``.
+
+    ``(prior - shift) / scale < 1 / far`` with the affine map of :func:`pool_prior_affine`:
+    independent of any predicted depth scale. Metric terms in metres skip these pixels: a
+    depth there carries no information a metre-scale baseline could check, and a
+    network's saturated sky depth is made up (tens of metres of "error" at the truth)."""
+    fn = "prior_far_mask"
+    _check_first(fn, "prior", prior, 1)
+    _check(fn, "scale", scale, [("N", prior.shape[0])], prior)
+    _check(fn, "shift", shift, [("N", prior.shape[0])], prior)
+    if not far > 0:
+        raise ValueError(f"{fn}: 'far' must be > 0 metres, got {far}")
+    with torch.no_grad():
+        q = prior - shift.view(-1, 1, 1, 1)
+        return ~(q >= scale.view(-1, 1, 1, 1) / far)
+
+
+def source_occlusion(target_depth: Tensor, source_depth: Tensor, contexts: Tensor, src_T_tgt: Tensor, K_src: Tensor,
+                     K_tgt_inv: Tensor, rel: float = 0.05, far_rel: Optional[float] = 1.0, edge: Optional[float] = 0.1,
+                     eps: float = 1e-3) -> Tensor:
+    """Target pixels a depth comparison with the source cannot judge, per row ``(C, 1, H, W)`` bool.
+
+    * occluded: the source's own depth at ``p'`` (re-expressed in the target camera,
+      :func:`reprojected_depth`) is closer than the target depth by more than ``rel`` of
+      it: the source sees another surface in front of the target point;
+    * seen through (``far_rel`` not None): the source's depth there is farther than
+      ``1 + far_rel`` times the target depth (default: twice as far): the source sees past the
+      target point, which only happens where a thin or grazing surface falls between the
+      source's pixel centres (aliasing) or at a silhouette; a wrong depth scale gives
+      errors of ``(s - 1)`` baselines, far below that for all but the nearest points;
+    * at a source depth edge (``edge`` not None): the depth of the source's 3 x 3
+      neighbourhood of ``p'`` spans more than a factor ``1 + edge``: the bilinear sample
+      there blends two surfaces into a point on neither.
+
+    Both are properties of the scene, not of the depth scale: the source edges are the same
+    for any ``s * D``, and at a wrong scale the errors of all other pixels still grow (an
+    error of ``(s - 1)`` times the baseline, the metric signal). False where the warp is
+    invalid. No gradient (a mask)."""
+    if not (rel >= 0):
+        raise ValueError(f"source_occlusion: 'rel' must be >= 0, got {rel}")
+    if edge is not None and not (edge > 0):
+        raise ValueError(f"source_occlusion: 'edge' must be > 0 or None, got {edge}")
+    with torch.no_grad():
+        z, valid = reprojected_depth(target_depth, source_depth, contexts, src_T_tgt, K_src, K_tgt_inv, eps)
+        d = target_depth[contexts[:, 0]]
+        out = valid & (z < (1 - rel) * d)
+        if far_rel is not None:
+            out = out | (valid & (z > (1 + far_rel) * d))
+        if edge is not None:
+            src = source_depth[contexts[:, 1]]
+            ok = _usable(src)
+            hi = torch.nn.functional.max_pool2d(torch.where(ok, src, torch.inf), 3, 1, 1)
+            lo = -torch.nn.functional.max_pool2d(torch.where(ok, -src, -torch.inf), 3, 1, 1)
+            at_edge = ~(hi <= (1 + edge) * lo)
+            H, W = src.shape[-2:]
+            coords, _, _ = torch.ops.articu.reproject(d, K_tgt_inv, src_T_tgt, K_src, eps)
+            grid = coords * torch.tensor([2.0 / (W - 1), 2.0 / (H - 1)], dtype=coords.dtype, device=coords.device) - 1
+            hit = torch.nn.functional.grid_sample(at_edge.to(src.dtype), grid, mode="bilinear", padding_mode="zeros",
+                                                  align_corners=True) > 0
+            out = out | (valid & hit)
+        return out
 
 
 def target_normal_consistency(normals_est: Tensor, normals_prior: Tensor,
@@ -148,6 +384,10 @@ def target_normal_consistency(normals_est: Tensor, normals_prior: Tensor,
     The absolute value makes the loss independent of the normals' orientation (ours face
     the camera); the normalisation makes it exact for any non-zero input (a no-op for the
     unit normals of :func:`articu_ops.depth_to_normals`).
+
+    Scale-invariant by nature: the normals of ``s * D`` are those of ``D``, so this term
+    cannot pin the metric scale (it is exempt from the scale checks of tests/test_physics.py;
+    it does rise under depth noise that bends surfaces).
 
     Args:
         normals_est: ``(N, 3, H, W)`` normals of the estimated depth (differentiable).
@@ -174,7 +414,9 @@ def edge_aware_smoothness(disp: Tensor, image: Tensor) -> Tensor:
 
         L = mean |d_x| exp(-mean_c |I_x|) + mean |d_y| exp(-mean_c |I_y|)
 
-    with forward differences to the right / lower neighbour. The mean of the returned
+    with forward differences to the right / lower neighbour. Exempt from the physics checks
+    by nature: scale-invariant (mean-normalised) and minimised by a constant disparity, not by
+    the true depth (a regulariser). The mean of the returned
     values over the batch is monodepth2's scalar (which averages over the whole batch); the
     ``1 / 2^scale`` factor of multi-scale training is the caller's. Non-finite disparities
     are left out of the mean and of every difference that touches them; a non-finite image
@@ -213,7 +455,8 @@ def disparity_smoothness_consistency(disp: Tensor, prior_disp: Tensor, edge_scal
     a box at 6 m) smooth surfaces change by at most ~0.02 per pixel (weight ~1) and the
     box's boundary by ~1 (weight ~e^-1), hence ``edge_scale = 1``. Same magnitude as :func:`edge_aware_smoothness` (same ``d``), so
     their loss weights are comparable. Pairs with a non-finite disparity or prior are left
-    out.
+    out. Like the smoothness, scale-invariant and minimised by a constant disparity (a
+    regulariser, exempt from the physics checks).
 
     Args:
         disp: ``(N, 1, H, W)`` disparity (differentiable).

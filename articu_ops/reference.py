@@ -5,6 +5,7 @@ Written from the maths, vectorised over whole images with ordinary torch ops
 kernels. Autograd through these functions gives the reference gradients.
 The same conventions as :mod:`articu_ops.ops` apply.
 """
+import math
 from typing import Tuple
 
 import torch
@@ -354,8 +355,10 @@ def _nan_mean(x: Tensor, keep: Tensor) -> Tensor:
     return total / keep.sum((2, 3), keepdim=True).clamp_min(1)
 
 
-def pseudo_depth_from_prior(prior: Tensor, min_ratio: float = 1e-2) -> Tensor:
+def pseudo_depth_from_prior(prior: Tensor, min_ratio: float = 1e-2, shift: Tensor = None) -> Tensor:
     """Reference of :func:`articu_ops.pointwise.pseudo_depth_from_prior`."""
+    if shift is not None:
+        prior = prior - shift[:, None, None, None]
     positive = torch.isfinite(prior) & (prior > 0)
     scale = _nan_mean(prior, positive)
     keep = positive & (prior > min_ratio * scale)
@@ -438,3 +441,66 @@ def camera_height_loss(depth: Tensor, K_inv: Tensor, normals_est: Tensor, ground
     height = torch.linalg.vecdot(unit, points, dim=1).unsqueeze(1).abs()
     valid = ok & ok_depth & (ground != 0)
     return torch.where(valid, (height - h_gt[:, None, None, None]).abs(), torch.zeros_like(height)), valid
+
+
+# ---- robust fits and reductions (per image / per group loops, numpy-free formulas)
+
+def fit_prior_affine(prior: Tensor, disp: Tensor, valid: Tensor = None, iterations: int = 3):
+    """Reference of :func:`articu_ops.pointwise.fit_prior_affine` for maps: per image, a loop of
+    weighted least squares by ``torch.linalg.lstsq`` with Huber weights (1.5 x the weighted
+    mean absolute residual)."""
+    scales, shifts = [], []
+    for i in range(prior.shape[0]):
+        y, x = prior[i].reshape(-1).double(), disp[i].reshape(-1).double()
+        ok = torch.isfinite(y) & torch.isfinite(x) & (x > 0)
+        if valid is not None:
+            ok &= valid[i].reshape(-1).bool()
+        y, x = y[ok], x[ok]
+        if y.numel() < 3 or float(x.std()) == 0:
+            scales.append(1.0)
+            shifts.append(0.0)
+            continue
+        w = torch.ones_like(x)
+        A = torch.stack([x, torch.ones_like(x)], 1)
+        for it in range(iterations + 1):
+            sw = w.sqrt()
+            sol = torch.linalg.lstsq(A * sw[:, None], (y * sw)[:, None]).solution[:, 0]
+            if it == iterations:
+                break
+            r = (y - A @ sol).abs()
+            k = 1.5 * (w * r).sum() / w.sum()
+            w = torch.where(r > k, k / r.clamp_min(1e-30), torch.ones_like(r))
+        scales.append(float(sol[0]))
+        shifts.append(float(sol[1]))
+    return (torch.tensor(scales, dtype=prior.dtype), torch.tensor(shifts, dtype=prior.dtype))
+
+
+def trimmed_valid(loss: Tensor, valid: Tensor, keep: float) -> Tensor:
+    """Reference of :func:`articu_ops.losses.trimmed_valid`: per group, the threshold is the
+    ``ceil(keep * n)``-th smallest valid loss."""
+    out = valid.clone()
+    for g in range(loss.shape[0]):
+        vals = loss[g][valid[g]]
+        if vals.numel() == 0:
+            continue
+        k = max(int(math.ceil(keep * vals.numel())), 1)
+        thr = torch.kthvalue(vals, k).values
+        out[g] = valid[g] & (loss[g] <= thr)
+    return out
+
+
+def masked_mean(loss: Tensor, valid: Tensor, group_camera: Tensor, num_cameras: int, min_count: float = 0.0):
+    """Reference of :func:`articu_ops.masked_mean` with per-camera support weights."""
+    means, weights = [], []
+    for c in range(num_cameras):
+        sel = group_camera == c
+        v = valid[sel]
+        n = int(v.sum())
+        if n == 0:
+            continue
+        means.append(loss[sel][v].sum() / n)
+        weights.append(min(1.0, n / min_count) if min_count > 0 else 1.0)
+    if not means:
+        return loss.new_zeros(())
+    w = torch.tensor(weights, dtype=loss.dtype)
+    return (torch.stack(means) * w).sum() / w.sum()
