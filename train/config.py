@@ -75,6 +75,18 @@ class ObjectiveConfig:
     ch_normals: str = "estimated" # normals in h = N . P: estimated (paper) | prior: the prior's normals, so the term
                                   # moves only the depth (the paper form at 10x weight drags depth far too low early on)
     ground_thr_deg: Optional[float] = None   # s_thr; None: articu_ops.pointwise's default
+    ch_min_support: float = 0.01  # ground pixels (fraction of the image) a camera needs for full weight in CH; fewer
+                                  # weigh proportionally (one stray "ground" pixel cannot dominate); 0: plain per-camera mean
+    prior_affine: str = "fit"     # fit: the prior's disparity shift fitted per image to the detached predicted depth
+                                  # before its normals are taken (unbiased prior normals: CH, NC, PNC); zero_shift:
+                                  # GeoSurDepth's pseudo depth mean/prior (tilted normals, CH 15-20% too near)
+    sdc_occlusion: Optional[float] = 0.05   # SDC skips target pixels the source sees a surface >5% nearer in front of
+                                            # (occluded there); None: CVCDepth's form (every valid pixel)
+    sdc_prior_far: Optional[float] = 100.0  # SDC skips pixels the fitted prior puts beyond 100 m (sky: a made-up
+                                            # depth, tens of metres of "error" at the truth); None: keep them
+    sdc_min_support: float = 0.01 # as ch_min_support, for a camera's SDC pixels (a few aliased pixels of a small overlap)
+    sdc_keep: float = 0.9         # SDC per-group trimmed mean: the 90% smallest errors (edge blends dominate the rest);
+                                  # 1: plain mean (CVCDepth)
     w_vpc: float = 0.1            # paper L_VPC: no value; VFDepth's FSM pose-consistency weight 0.1
     vpc_lambda_r: float = 1.0     # paper lambda_R, lambda_t: no values; 1
     vpc_lambda_t: float = 1.0
