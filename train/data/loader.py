@@ -5,8 +5,9 @@ per target frame as specified in /work/coord/SAMPLE_SPEC.md (keys ``images``, ``
 
 Resizing to the training resolution maps pixel centres as ``u' = (u + 0.5) s - 0.5`` (the
 convention of :meth:`articu_ops.rig.Rig.intrinsics`): images and priors are resampled
-bilinearly with ``align_corners=False`` (antialiased when shrinking), labels and dense depth by
-``nearest-exact``; LiDAR depth is projected straight at the training resolution.
+bilinearly with ``align_corners=False`` (antialiased when shrinking), labels by ``nearest-exact``,
+dense depth in disparity at the new pixel centres (:func:`resize_depth`: exact on planes, the
+nearest tap across discontinuities); LiDAR depth is projected straight at the training resolution.
 """
 from __future__ import annotations
 
@@ -38,6 +39,57 @@ def resize(x: Tensor, height: int, width: int, mode: str) -> Tensor:
         return F.interpolate(x, size=(height, width), mode="bilinear", align_corners=False,
                              antialias=x.shape[-1] > width)
     return F.interpolate(x, size=(height, width), mode="nearest-exact")
+
+
+def resize_depth(depth: Tensor, height: int, width: int, step_ratio: float = 2.0, tol: float = 0.01) -> Tensor:
+    """Dense z-depth ``(N, 1, h, w)`` (0 = none) -> ``(N, 1, height, width)`` at the new pixel centres.
+
+    Nearest-neighbour resizing takes each new pixel's depth from an old pixel up to half an
+    old pixel away, with an offset that changes from pixel to pixel at a non-integer ratio:
+    planes become staircases, their normals jitter by tens of degrees and a camera height
+    read through them is off by decimetres. Here the depth is interpolated bilinearly *in
+    disparity* at the exact position of the new pixel centre (``u = (u' + 0.5) w / width -
+    0.5``, the convention of :meth:`articu_ops.rig.Rig.intrinsics`): the disparity of a plane
+    is affine in the pixel coordinates, so planes stay exact. Where the 2 x 2 taps straddle a
+    depth discontinuity (their step exceeds ``step_ratio`` x the neighbouring steps in that
+    direction plus ``tol`` of the disparity) or touch a pixel without depth, blending would
+    invent a floating point: the nearest tap is taken there instead."""
+    N, _, h, w = depth.shape
+    if (h, w) == (height, width):
+        return depth
+    d = depth.to(torch.float64)
+    has = torch.isfinite(d) & (d > 0)
+    disp = torch.where(has, 1.0 / torch.where(has, d, 1.0), 0.0)
+    u = ((torch.arange(width, dtype=torch.float64) + 0.5) * w / width - 0.5).clamp(0, w - 1)
+    v = ((torch.arange(height, dtype=torch.float64) + 0.5) * h / height - 0.5).clamp(0, h - 1)
+    u0 = u.floor().long().clamp(max=max(w - 2, 0))
+    v0 = v.floor().long().clamp(max=max(h - 2, 0))
+    u1, v1 = (u0 + 1).clamp(max=w - 1), (v0 + 1).clamp(max=h - 1)
+    fu, fv = (u - u0).clamp(0, 1), (v - v0).clamp(0, 1)
+    tap = lambda x, vi, ui: x[:, :, vi][:, :, :, ui]  # noqa: E731
+    q00, q01, q10, q11 = tap(disp, v0, u0), tap(disp, v0, u1), tap(disp, v1, u0), tap(disp, v1, u1)
+    fu, fv = fu.view(1, 1, 1, -1), fv.view(1, 1, -1, 1)
+    blend = (q00 * (1 - fu) + q01 * fu) * (1 - fv) + (q10 * (1 - fu) + q11 * fu) * fv
+    # Steps across the cell and beside it, per direction (an affine disparity has equal steps).
+    def cell_steps(x, dim, i0, n):
+        prev, nxt = (i0 - 1).clamp(min=0), (i0 + 2).clamp(max=n - 1)
+        pick = (lambda idx: x.index_select(dim, idx))  # noqa: E731
+        mid = (pick(i0 + 1 if n > 1 else i0) - pick(i0)).abs()
+        side = torch.maximum((pick(i0) - pick(prev)).abs(), (pick(nxt) - pick(torch.minimum(i0 + 1, nxt))).abs())
+        return mid, side
+    disc = torch.zeros_like(blend, dtype=torch.bool)
+    rows_sel = disp[:, :, torch.cat([v0, v1])]           # the two tap rows, for steps along u
+    m, sd = cell_steps(rows_sel, 3, u0, w)
+    m, sd = m.view(N, 1, 2, height, width), sd.view(N, 1, 2, height, width)
+    disc |= (m > step_ratio * sd + tol * blend.unsqueeze(2)).any(2)
+    cols_sel = disp[:, :, :, torch.cat([u0, u1])]        # the two tap columns, for steps along v
+    m, sd = cell_steps(cols_sel, 2, v0, h)
+    m, sd = m.view(N, 1, height, 2, width), sd.view(N, 1, height, 2, width)
+    disc |= (m > step_ratio * sd + tol * blend.unsqueeze(3)).any(3)
+    disc |= (q00 <= 0) | (q01 <= 0) | (q10 <= 0) | (q11 <= 0)
+    nearest = F.interpolate(d, size=(height, width), mode="nearest-exact")
+    out = torch.where(disc | (blend <= 0), nearest, 1.0 / torch.where(blend > 0, blend, 1.0))
+    return out.to(depth.dtype)
 
 
 @dataclass(frozen=True)
@@ -263,7 +315,7 @@ class RigDataset(Dataset):
             lp = self._cam_file(si, t, meta_t, c, "label")
             lab = labels_t.get(c) if c in labels_t else (fmt.read_label(lp) if lp is not None else None)
             dynamic.append((lab == LABEL_DYNAMIC).float() if lab is not None else torch.zeros(1, *self.stored_size))
-        depth_gt = self._resize(torch.stack(depth), "nearest")
+        depth_gt = resize_depth(torch.stack(depth), H, W)   # exact on planes (nearest breaks normals)
         dynamic = self._resize(torch.stack(dynamic), "nearest")
         # Sparse LiDAR depth at t: both bodies' sweeps in every camera (ground-truth body poses at t).
         lid = self._lidar(si, t, meta_t)
