@@ -199,6 +199,8 @@ class Objective:
             raise ValueError(f"objective.snc_mode must be 'direct' or 'depth', got {cfg.snc_mode!r}")
         if cfg.ch_mask not in ("prior", "estimated"):
             raise ValueError(f"objective.ch_mask must be 'prior' or 'estimated', got {cfg.ch_mask!r}")
+        if cfg.prior_affine not in ("fit", "zero_shift"):
+            raise ValueError(f"objective.prior_affine must be 'fit' or 'zero_shift', got {cfg.prior_affine!r}")
         if cfg.ch_normals not in ("prior", "estimated"):
             raise ValueError(f"objective.ch_normals must be 'prior' or 'estimated', got {cfg.ch_normals!r}")
         self.weights = {k: float(v) for k, v in cfg.term_weights().items() if v != 0}
@@ -293,11 +295,25 @@ class Objective:
         normals = articu_ops.depth_to_normals(D0, K_inv)
         aux["normals"] = normals.detach()
         prior_needed = any(t in w for t in ("nc", "pnc_t", "pnc_s", "pnc_st", "pnc_mvrc", "ch")) or \
-            ("snc" in w and self.cfg.snc_mode == "depth")
+            ("snc" in w and self.cfg.snc_mode == "depth") or \
+            ("sdc" in w and self.cfg.sdc_prior_far and self.cfg.prior_affine == "fit" and "prior" in batch)
+        prior_far_t = None
         if prior_needed:
             with torch.no_grad():
                 K_pool_inv = torch.linalg.inv(K)[:, None].expand(B, S, n, 3, 3).flatten(0, 2)
-                pseudo = self.ops["pseudo_depth_from_prior"](batch["prior"].flatten(0, 2).float())
+                prior_pool = batch["prior"].flatten(0, 2).float()
+                if self.cfg.prior_affine == "fit":   # the prior's shift tilts its normals: fit it per image
+                    rs_p = select_rows(rows, (Kind.TEMPORAL, Kind.WV_SPATIAL_TEMPORAL, Kind.CV_SPATIAL_TEMPORAL), False)
+                    pool_t = (torch.arange(B, device=D0.device)[:, None] * S + self.slot_t) * n + \
+                        torch.arange(n, device=D0.device)
+                    p_scale, shift = pointwise.pool_prior_affine(prior_pool, D0.detach(), pool_t.flatten(),
+                                                                 rs_p.contexts, rs_p.src_T_tgt, rs_p.K_src,
+                                                                 rs_p.K_tgt_inv)
+                    pseudo = self.ops["pseudo_depth_from_prior"](prior_pool, shift=shift)
+                    prior_far_t = pointwise.prior_far_mask(prior_pool, p_scale, shift, self.cfg.sdc_prior_far) \
+                        .view(B, S, n, 1, H, W)[:, self.slot_t].flatten(0, 1) if self.cfg.sdc_prior_far else None
+                else:
+                    pseudo = self.ops["pseudo_depth_from_prior"](prior_pool)
                 prior_normals = articu_ops.depth_to_normals(pseudo, K_pool_inv)
                 pseudo_t = pseudo.view(B, S, n, 1, H, W)[:, self.slot_t].flatten(0, 1)
                 prior_normals_t = prior_normals.view(B, S, n, 3, H, W)[:, self.slot_t].flatten(0, 1)
