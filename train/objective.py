@@ -374,7 +374,8 @@ class Objective:
             if not fused_nc_ch:
                 n_h = normals if self.cfg.ch_normals == "estimated" else prior_normals_t
                 ch, ch_valid = self.ops["camera_height_loss"](D0, K_inv, n_h, ground, h)
-            terms["ch"] = articu_ops.masked_mean(ch, ch_valid, per_camera, nT)
+            # A camera's weight grows with its ground support up to ch_min_support of the image.
+            terms["ch"] = articu_ops.masked_mean(ch, ch_valid, per_camera, nT, min_count=self.cfg.ch_min_support * H * W)
             aux["ground"] = ground
 
         if "vpc" in w:
