@@ -345,7 +345,15 @@ class Objective:
             rs = select_rows(rows, SPATIAL, False, spatial_map)
             loss, valid, _ = self.ops["depth_consistency"](
                 D0, D0, rs.contexts, rs.src_T_tgt, rs.K_src, rs.K_tgt_inv, _groups(rs), tmask, tmask)
-            terms["sdc"] = articu_ops.masked_mean(loss, valid, rs.group_target, nT)
+            if self.cfg.sdc_occlusion is not None:   # occluded in the source: the error says nothing (one row a group)
+                occ = pointwise.source_occlusion(D0.detach(), D0.detach(), rs.contexts, rs.src_T_tgt, rs.K_src,
+                                                 rs.K_tgt_inv, self.cfg.sdc_occlusion)
+                valid = valid & ~occ[torch.argsort(rs.contexts[:, 2])]
+            if prior_far_t is not None:   # sky / far background by the fitted prior: no metric information
+                valid = valid & ~prior_far_t[rs.contexts[torch.argsort(rs.contexts[:, 2]), 0]]
+            valid = articu_ops.losses.trimmed_valid(loss, valid, self.cfg.sdc_keep)   # edge blends: robust mean
+            terms["sdc"] = articu_ops.masked_mean(loss, valid, rs.group_target, nT,
+                                                  min_count=self.cfg.sdc_min_support * H * W)
 
         if "snc" in w:
             rs = select_rows(rows, SPATIAL, False, spatial_map)
