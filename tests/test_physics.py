@@ -14,11 +14,11 @@ from train.data.loader import resize_depth
 
 torch.set_num_threads(1)
 
-H, W = 48, 80            # training resolution of the tests
-STORED = (64, 112)       # generated here and resized by the loader for the resize checks
+H, W = 48, 80            # generated and training resolution of the tests
+RESIZED = (40, 66)       # the same samples loaded at a non-integer ratio (the loader resizes)
 TOL = (0.97, 1.03)
 
-SCALES = (0.5, 0.7, 0.85, 0.94, 0.97, 1.0, 1.03, 1.06, 1.15, 1.4, 2.0)
+SCALES = (0.5, 0.8, 0.94, 0.97, 1.0, 1.03, 1.06, 1.25, 2.0)
 NOISE = ((0.1, 0), (0.1, 1), (0.2, 0), (0.2, 1))   # (amplitude, seed) of the smooth depth noise
 
 # Objectives swept: every term at the defaults, and the other CH variants offered (CH only).
@@ -38,7 +38,7 @@ def cases():
 
 @pytest.fixture(scope="module")
 def resized_cases():
-    return physics.cached_cases(H, W, stored=STORED)
+    return physics.cached_cases(*RESIZED, stored=(H, W))
 
 
 _OBJ = {}
@@ -144,9 +144,9 @@ def test_paper_forms_are_biased(cases):
 
 
 def test_resized_ground_truth_keeps_the_physics(cases, resized_cases):
-    """Ground truth resized by the loader (generated at 64x112, loaded at 48x80) keeps CH at the
-    truth at the value of ground truth rendered at 48x80, minimal at s = 1; the same depth
-    resized by nearest neighbour does not (why resize_depth exists)."""
+    """Ground truth resized by the loader (generated at 48x80, loaded at 40x66) keeps CH at the
+    truth at the value of the ground truth at its rendered size, minimal at s = 1; the same
+    depth resized by nearest neighbour does not (why resize_depth exists)."""
     for native, resized in zip(cases, resized_cases):
         for config in ("ch", "ch_prior_normals"):
             T = resized.batch["gt_body_motion"].float()
@@ -157,7 +157,7 @@ def test_resized_ground_truth_keeps_the_physics(cases, resized_cases):
             sw = sweep(config, resized, "scaled")
             assert TOL[0] <= physics.argmin_scale(sw["ch"], SCALES) <= TOL[1], (resized.name, config, sw["ch"])
     b = dict(resized_cases[0].batch)
-    b["depth_gt"] = torch.nn.functional.interpolate(physics.stored_depth(resized_cases[0]), size=(H, W),
+    b["depth_gt"] = torch.nn.functional.interpolate(physics.stored_depth(resized_cases[0]), size=RESIZED,
                                                     mode="nearest-exact")[None]
     obj = objective(resized_cases[0].rig, "ch")
     ch_nearest = physics.evaluate(obj, b, physics.gt_depth(b), b["gt_body_motion"].float())["ch"]

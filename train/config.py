@@ -73,7 +73,10 @@ class ObjectiveConfig:
     w_ch: float = 0.01            # paper L_CH (metres): no value given; ours (L1 in metres is ~1 at init)
     ch_mask: str = "prior"        # prior: ground from the prior's normals (paper); estimated: from the estimated depth (ablation)
     ch_normals: str = "estimated" # normals in h = N . P: estimated (paper) | prior: the prior's normals, so the term
-                                  # moves only the depth (the paper form at 10x weight drags depth far too low early on)
+                                  # moves only the depth (the paper form at 10x weight drags depth far too low early on).
+                                  # Default estimated: at the truth 2 cm and minimal at s = 1; prior (shift fitted,
+                                  # prior_affine=fit) is minimal at s = 1-1.03 but reads the prior's normal error as
+                                  # ~0.15 m (benchmarks/results/physics-terms-cpu.md)
     ground_thr_deg: Optional[float] = None   # s_thr; None: articu_ops.pointwise's default
     ch_min_support: float = 0.01  # ground pixels (fraction of the image) a camera needs for full weight in CH; fewer
                                   # weigh proportionally (one stray "ground" pixel cannot dominate); 0: plain per-camera mean
