@@ -79,6 +79,8 @@ def test_cases_are_straight_and_turning(cases):
 @pytest.mark.parametrize("config", CONFIGS)
 @pytest.mark.parametrize("variant", ["kept", "scaled"])
 def test_scale_sensitive_terms_minimal_at_true_scale(cases, config, variant):
+    if config != "default" and variant == "kept":
+        pytest.skip("CH reads no motion: the 'scaled' sweep of this CH-only objective covers it")
     bad = []
     for case in cases:
         sw = sweep(config, case, variant)
