@@ -114,7 +114,7 @@ def test_depth_dependent_terms_rise_under_smooth_noise(cases, config):
         for amp, seed in NOISE:
             noisy = physics.evaluate(obj, b, physics.smooth_noise(D, amp, seed), T)
             for term, v in noisy.items():
-                if term in physics.EXEMPT or term in physics.NOISE_EXEMPT:
+                if term in physics.NOISE_EXEMPT:
                     continue
                 if not v > at_gt[term]:
                     bad.append(f"{case.name}/{term} noise {amp} seed {seed}: {v:.5g} <= {at_gt[term]:.5g}")

@@ -54,20 +54,19 @@ SCALE_SENSITIVE = {
 # kept its minimum is shallow (1-2% deep, at s = 1-1.06 at 48x80). It is a consistency
 # term, not a scale term; the table lists its sweep.
 WEAK = {"photo_mvrc": ("kept",)}
-# Terms exempt from the checks by nature (each op's docstring says why):
+# Terms exempt from the scale checks by nature (each op's docstring says why):
 EXEMPT = {
     "nc": "scale-invariant (normals of s*D are those of D)",
     "smooth": "scale-invariant (mean-normalised disparity) and minimised by a constant disparity, not the truth",
     "dsc": "scale-invariant (mean-normalised disparity) and minimised by a constant disparity, not the truth",
-    "vpc": "no depth input (motion only)",
 }
-
-
-# Depth-dependent terms that cannot rise under every smooth depth error, and why (measured:
-# benchmarks/results/physics-terms-cpu.md).
+# Terms exempt from the noise check, and why (measured: benchmarks/results/physics-terms-cpu.md).
 NOISE_EXEMPT = {
-    "pnc_t": "prior normals on both sides: depth moves only where they are sampled, and the prior's normals are "
-             "piecewise constant, so the term changes only near normal edges",
+    "smooth": EXEMPT["smooth"], "dsc": EXEMPT["dsc"],
+    "vpc": "no depth input (motion only)",
+    "pnc_t": "the prior's normals on both sides: the depth only moves where they are sampled, the prior's normals "
+             "are nearly constant on each surface and carry their own error (1 - |cos| ~0.1-0.2 at the truth), so "
+             "smooth depth noise changes the term by less than that error, in either direction",
     "pnc_s": "as pnc_t", "pnc_st": "as pnc_t", "pnc_mvrc": "as pnc_t",
 }
 
@@ -264,8 +263,10 @@ def valid_fractions(obj, batch, s: float) -> Dict[str, float]:
 def report(cases: List[Case], variants: Dict[str, dict], noise=(0.1, 0.2), seeds=(0, 1)) -> str:
     lines = [f"Scales s: {' '.join(str(s) for s in SCALES)}. 'kept': body translation kept metric; 'scaled': "
              f"translation scaled with s. 'noise': min over amplitudes {noise} x seeds {seeds} of "
-             "term(noisy) / term(GT) (> 1: the term rises). Terms exempt by nature: "
-             + "; ".join(f"{k}: {v}" for k, v in EXEMPT.items()) + "."]
+             "term(noisy) / term(GT) (> 1: the term rises). Exempt from the scale check by nature: "
+             + "; ".join(f"{k}: {v}" for k, v in EXEMPT.items()) + ". Exempt from the noise check: "
+             + "; ".join(f"{k}: {v}" for k, v in NOISE_EXEMPT.items()) + ". Weak scale terms (listed, not "
+             "required): " + ", ".join(WEAK) + "."]
     for vname, kw in variants.items():
         obj = make_objective(cases[0].rig, all_terms_config(**kw))
         lines.append(f"\n### {vname}\n\noverrides: `{kw or 'none'}`\n")
@@ -287,7 +288,7 @@ def report(cases: List[Case], variants: Dict[str, dict], noise=(0.1, 0.2), seeds
             for k in at_gt:
                 flag = lambda v: "" if (k not in SCALE_SENSITIVE or v not in SCALE_SENSITIVE[k]) else (  # noqa: E731
                     " ok" if 0.97 <= argmin_scale(sw[v][k]) <= 1.03 else " **FAIL**")
-                if k in NOISE_EXEMPT or k in EXEMPT:
+                if k in NOISE_EXEMPT:
                     noise_flag = ""
                 else:
                     noise_flag = " ok" if min(noisy[k]) > 1 else " **FAIL**"
@@ -302,6 +303,42 @@ def report(cases: List[Case], variants: Dict[str, dict], noise=(0.1, 0.2), seeds
     return "\n".join(lines)
 
 
+def extras(h: int = 48, w: int = 80, stored: Tuple[int, int] = (64, 112)) -> str:
+    """Two checks beside the sweeps: CH at the truth with ground truth resized by the loader
+    (resize_depth) and by nearest neighbour, and the ground support per camera with and
+    without ch_min_support."""
+    lines = [f"\n## Ground truth resized: generated at {stored[0]}x{stored[1]}, loaded at {h}x{w}\n",
+             "| CH variant | case | CH at GT native | resize_depth (argmin s, scaled) | nearest (argmin s, scaled) |",
+             "|---|---|---|---|---|"]
+    native, resized = cached_cases(h, w), cached_cases(h, w, stored)
+    for name, kw in (("ch_normals=estimated", {}), ("ch_normals=prior", {"ch_normals": "prior"})):
+        for nat, rs in zip(native, resized):
+            obj = make_objective(rs.rig, only_config(("ch",), **kw))
+            T = rs.batch["gt_body_motion"].float()
+            b = dict(rs.batch)
+            b["depth_gt"] = F.interpolate(stored_depth(rs), size=(h, w), mode="nearest-exact")[None]
+            row = [evaluate(obj, nat.batch, gt_depth(nat.batch), T)["ch"]]
+            for bb in (rs.batch, b):
+                sw = sweep(obj, bb, "scaled")["ch"]
+                row += [sw[SCALES.index(1.0)], argmin_scale(sw)]
+            lines.append(f"| {name} | {nat.name} | {row[0]:.4f} | {row[1]:.4f} ({row[2]}) | {row[3]:.4f} ({row[4]}) |")
+    lines += [f"\n## Ground support per camera ({stored[0]}x{stored[1]}, generated at this size)\n",
+              "| case | ch_mask | CH at GT, plain per-camera mean | with ch_min_support 0.01 | ground pixels per camera |",
+              "|---|---|---|---|---|"]
+    for c in cached_cases(*stored):
+        D = gt_depth(c.batch)
+        for mask in ("prior", "estimated"):
+            vals = []
+            for kw in ({"ch_min_support": 0.0}, {}):
+                obj = make_objective(c.rig, only_config(("ch",), ch_mask=mask, **kw))
+                with torch.no_grad():
+                    _, t, aux = obj(c.batch, {0: 1 / D}, {0: D}, c.batch["gt_body_motion"].float())
+                vals.append(float(t["ch"]))
+            px = aux["ground"].flatten(1).sum(1).tolist()
+            lines.append(f"| {c.name} | {mask} | {vals[0]:.4f} | {vals[1]:.4f} | {px} |")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", default=None, help="markdown file to write (default: print)")
@@ -310,12 +347,19 @@ def main(argv=None) -> int:
     p.add_argument("--stored-height", type=int, default=None, help="generate at this size, let the loader resize")
     p.add_argument("--stored-width", type=int, default=None)
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--extras", action="store_true", help="only the resize and ground-support checks")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     sizes = [((args.height, args.width), None)]
     if args.stored_height:
         sizes.append(((args.height, args.width), (args.stored_height, args.stored_width)))
     t0 = time.time()
+    if args.extras:
+        text = ("# Physics of the objective: resize and ground-support checks (CPU)\n\nRegenerate: "
+                "`python -m train.physics " + " ".join(argv if argv is not None else sys.argv[1:]) + "`\n" + extras()
+                + f"\n\n({time.time() - t0:.0f} s)\n")
+        _write(args.out, text)
+        return 0
     parts = ["# Physics of the objective's terms at the ground truth (CPU)\n",
              "Regenerate: `python -m train.physics " + " ".join(argv if argv is not None else sys.argv[1:]) + "`\n",
              "Generated samples (train.data.generate, no moving cars): a straight drive and the turn closest to "
@@ -327,15 +371,18 @@ def main(argv=None) -> int:
                                          if stored else ", generated at this size") + "\n")
         parts.append(report(cases, VARIANTS))
     parts.append(f"\n\n({time.time() - t0:.0f} s on {torch.get_num_threads()} threads)\n")
-    text = "\n".join(parts)
-    if args.out:
-        tmp = f"{args.out}.tmp{os.getpid()}"
-        with open(tmp, "w") as f:
-            f.write(text)
-        os.replace(tmp, args.out)
-    else:
-        print(text)
+    _write(args.out, "\n".join(parts))
     return 0
+
+
+def _write(out: Optional[str], text: str) -> None:
+    if not out:
+        print(text)
+        return
+    tmp = f"{out}.tmp{os.getpid()}"
+    with open(tmp, "w") as f:
+        f.write(text)
+    os.replace(tmp, out)
 
 
 if __name__ == "__main__":
