@@ -5,7 +5,11 @@ and :func:`articu_ops.depth_to_normals`; the two smoothness terms run the fused
 :func:`articu_ops.smoothness` op, target NC and camera height :func:`articu_ops.normal_terms`:
 
 * :func:`pseudo_depth_from_prior` turns the foundation model's relative inverse depth into
-  a depth map that gives its surface normals ("pseudo normals");
+  a depth map that gives its surface normals ("pseudo normals"), after removing the prior's
+  disparity shift fitted by :func:`fit_prior_affine` / :func:`pool_prior_affine` (the shift
+  tilts every plane's normal; the fit against a metric depth does not depend on its scale);
+* :func:`prior_far_mask` (sky by the fitted prior) and :func:`source_occlusion` (occluded,
+  seen-through and source-edge pixels): the pixels a metric depth comparison cannot judge;
 * :func:`target_normal_consistency` ``NC = 1 - |a . b|`` between estimated and pseudo normals;
 * :func:`edge_aware_smoothness` (monodepth2) and :func:`disparity_smoothness_consistency`
   (DSC, after GeoSurDepth, defined here from its aim);
