@@ -267,3 +267,17 @@ def test_resize_depth_is_exact_on_planes_and_keeps_edges():
     step = torch.where(u < 47.3, torch.full_like(u, 5.0), torch.full_like(u, 20.0))[None, None]
     out = resize_depth(step, H2, W2)
     assert bool(((out == 5.0) | (out == 20.0)).all())
+
+
+def test_prior_far_mask_and_bad_inputs():
+    prior = torch.tensor([0.1, 0.1005, 0.2, 1.1]).view(1, 1, 2, 2)
+    far = pointwise.prior_far_mask(prior, torch.tensor([1.0]), torch.tensor([0.1]), 100.0)
+    # (prior - shift) / scale < 1/100 m^-1: the first two (sky at the shift, 2 km) are far.
+    assert far.flatten().tolist() == [True, True, False, False]
+    with pytest.raises(ValueError, match="'far'"):
+        pointwise.prior_far_mask(prior, torch.tensor([1.0]), torch.tensor([0.1]), 0.0)
+    with pytest.raises(ValueError, match="'shift'"):
+        pointwise.prior_far_mask(prior, torch.tensor([1.0]), torch.tensor([0.1, 0.2]), 10.0)
+    with pytest.raises(ValueError, match="'rel'"):
+        pointwise.source_occlusion(prior, prior, torch.zeros(1, 3, dtype=torch.long), torch.eye(4)[None],
+                                   torch.eye(3)[None], torch.eye(3)[None], rel=-1)
