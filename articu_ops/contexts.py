@@ -500,10 +500,11 @@ class ContextPlan:
         i = self.row_index
         return rows.src_T_tgt.index_select(0, i), rows.K_src.index_select(0, i), rows.K_tgt_inv.index_select(0, i)
 
-    def reduce(self, loss: Tensor, valid: Tensor) -> Dict[str, Tensor]:
-        """Each term's masked mean of its groups' maps: per target camera, then over cameras."""
+    def reduce(self, loss: Tensor, valid: Tensor, min_count: float = 0.0) -> Dict[str, Tensor]:
+        """Each term's masked mean of its groups' maps: per target camera, then over cameras
+        (``min_count``: :func:`articu_ops.masked_mean`'s support weighting)."""
         from articu_ops.losses import masked_mean
-        out = {name: masked_mean(loss.index_select(0, g), valid.index_select(0, g), cam, self.n_targets)
+        out = {name: masked_mean(loss.index_select(0, g), valid.index_select(0, g), cam, self.n_targets, min_count)
                for name, (g, cam) in self.term_groups.items()}
         for name in self.empty_terms:
             out[name] = loss.new_zeros(())

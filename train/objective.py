@@ -141,6 +141,7 @@ class Step:
     pseudo_t: Optional[Tensor] = None
     prior_normals_t: Optional[Tensor] = None
     ground: Optional[Tensor] = None
+    prior_far_t: Optional[Tensor] = None       # target pixels the fitted prior puts beyond sdc_prior_far
 
     @property
     def n_targets(self) -> int:
@@ -170,7 +171,7 @@ class Objective:
         self.slots = self.graph.slots
         self.slot_t = self.graph.slot(0)
         for key, allowed in (("snc_mode", ("direct", "depth")), ("ch_mask", ("prior", "estimated")),
-                             ("ch_normals", ("prior", "estimated"))):
+                             ("ch_normals", ("prior", "estimated")), ("prior_affine", ("fit", "zero_shift"))):
             if getattr(cfg, key) not in allowed:
                 raise ValueError(f"objective.{key} must be one of {allowed}, got {getattr(cfg, key)!r}")
         weights = cfg.term_weights()
@@ -201,6 +202,8 @@ class Objective:
                                    automask=self.cfg.automask, temporal_border=self.cfg.temporal_border)
         if call == "prior_normal_consistency":
             return self.graph.plan({t: TERM[t].kinds for t in names}, B, device, with_mvrc="pnc_mvrc" in names)
+        if call == "prior_fit":   # the rows that carry target depth into every other frame's prior
+            return self.graph.plan({"fit": (Kind.TEMPORAL,) + SPATIAL_TEMPORAL}, B, device)
         # SDC and SNC share one plan: the spatial rows, sources read at t.
         return self.graph.plan({"spatial": SPATIAL}, B, device, source_at_t=True)
 
@@ -283,11 +286,24 @@ class Objective:
         D0 = st.depth[0]
         st.normals = self.ops.depth_to_normals(D0, st.K_inv)
         aux["normals"] = st.normals.detach()
-        if any(TERM[t].prior for t in self.weights if t != "dsc") or (self.enabled("snc") and self.cfg.snc_mode == "depth"):
+        fit = self.cfg.prior_affine == "fit"
+        if any(TERM[t].prior for t in self.weights if t != "dsc") or (self.enabled("snc") and self.cfg.snc_mode == "depth") \
+                or (self.enabled("sdc") and self.cfg.sdc_prior_far and fit and "prior" in st.batch):
             B, S, n, H, W = st.B, st.S, st.n, st.H, st.W
             with torch.no_grad():
                 K_pool_inv = torch.linalg.inv(st.K)[:, None].expand(B, S, n, 3, 3).flatten(0, 2)
-                st.pseudo = pointwise.pseudo_depth_from_prior(st.batch["prior"].flatten(0, 2).float())
+                prior_pool = st.batch["prior"].flatten(0, 2).float()
+                if fit:   # the prior's disparity shift tilts its normals: fit the affine map per image
+                    plan = self._plan("prior_fit", B, D0.device)
+                    src_T_tgt, K_src, K_tgt_inv = plan.select(st.rows)
+                    p_scale, shift = pointwise.pool_prior_affine(prior_pool, D0.detach(), self._pool_targets(st),
+                                                                 plan.contexts, src_T_tgt, K_src, K_tgt_inv)
+                    st.pseudo = pointwise.pseudo_depth_from_prior(prior_pool, shift=shift)
+                    if self.cfg.sdc_prior_far:
+                        st.prior_far_t = pointwise.prior_far_mask(prior_pool, p_scale, shift, self.cfg.sdc_prior_far) \
+                            .view(B, S, n, 1, H, W)[:, self.slot_t].flatten(0, 1)
+                else:
+                    st.pseudo = pointwise.pseudo_depth_from_prior(prior_pool)
                 st.prior_normals = self.ops.depth_to_normals(st.pseudo, K_pool_inv)
                 st.pseudo_t = st.pseudo.view(B, S, n, 1, H, W)[:, self.slot_t].flatten(0, 1)
                 st.prior_normals_t = st.prior_normals.view(B, S, n, 3, H, W)[:, self.slot_t].flatten(0, 1)
@@ -305,7 +321,7 @@ class Objective:
         if self._nc_ch_fused:
             nc, nc_valid, ch, ch_valid = self.ops.normal_terms(st.normals, st.prior_normals_t, st.tmask, D0,
                                                                  st.K_inv, st.ground, self._heights(st))
-            values["ch"] = articu_ops.masked_mean(ch, ch_valid, cams, st.n_targets)
+            values["ch"] = articu_ops.masked_mean(ch, ch_valid, cams, st.n_targets, self._ch_support(st))
         else:
             nc, nc_valid = self.ops.target_normal_consistency(st.normals, st.prior_normals_t, st.tmask)
         values["nc"] = articu_ops.masked_mean(nc, nc_valid, cams, st.n_targets)
@@ -318,7 +334,16 @@ class Objective:
         src_T_tgt, K_src, K_tgt_inv = plan.select(st.rows)
         loss, valid, _ = self.ops.depth_consistency(D0, D0, plan.contexts, src_T_tgt, K_src, K_tgt_inv, plan.groups,
                                                       st.tmask, st.tmask, plan=plan.op_plan)
-        values["sdc"] = plan.reduce(loss, valid)["spatial"]
+        # Spatial groups hold one row each, so a group's row is its target's context.
+        row_of_group = plan.contexts[:, 2].argsort()
+        if self.cfg.sdc_occlusion is not None:   # occluded in the source: the error says nothing about the depth
+            occ = pointwise.source_occlusion(D0.detach(), D0.detach(), plan.contexts, src_T_tgt, K_src, K_tgt_inv,
+                                             self.cfg.sdc_occlusion)
+            valid = valid & ~occ[row_of_group]
+        if st.prior_far_t is not None:   # sky / far background by the fitted prior: no metric information
+            valid = valid & ~st.prior_far_t[plan.contexts[row_of_group, 0]]
+        valid = articu_ops.losses.trimmed_valid(loss, valid, self.cfg.sdc_keep)   # edge blends: a robust mean
+        values["sdc"] = plan.reduce(loss, valid, self.cfg.sdc_min_support * st.H * st.W)["spatial"]
 
     def _normal_consistency(self, st: Step, values, aux) -> None:
         if not self.enabled("snc"):
@@ -356,7 +381,7 @@ class Objective:
             n_h = st.normals if self.cfg.ch_normals == "estimated" else st.prior_normals_t
             ch, ch_valid = self.ops.camera_height_loss(st.depth[0], st.K_inv, n_h, st.ground, self._heights(st))
             cams = torch.arange(st.n_targets, device=ch.device)
-            values["ch"] = articu_ops.masked_mean(ch, ch_valid, cams, st.n_targets)
+            values["ch"] = articu_ops.masked_mean(ch, ch_valid, cams, st.n_targets, self._ch_support(st))
         aux["ground"] = st.ground
 
     def _vpc(self, st: Step, values, aux) -> None:
@@ -368,6 +393,15 @@ class Objective:
                                      self.cfg.vpc_lambda_r, self.cfg.vpc_lambda_t)
 
     # ------------------------------------------------------------------ helpers
+    def _pool_targets(self, st: Step) -> Tensor:
+        """Pool index of every target image (the slot of t of each rig)."""
+        rig = torch.arange(st.B, device=st.pool.device)[:, None]
+        return ((rig * st.S + self.slot_t) * st.n + torch.arange(st.n, device=st.pool.device)).flatten()
+
+    def _ch_support(self, st: Step) -> float:
+        """A camera's CH weight grows with its ground support up to ch_min_support of the image."""
+        return self.cfg.ch_min_support * st.H * st.W
+
     @staticmethod
     def _heights(st: Step) -> Tensor:
         return st.batch["camera_height"].float().flatten(0, 1)
