@@ -515,7 +515,7 @@ def _make_plan(graph: "ContextGraph", terms: Dict[str, Sequence[int]], batch_siz
                source_at_t: bool, reduce_min: bool, automask: bool, temporal_border: bool) -> ContextPlan:
     """Host-side construction of a :class:`ContextPlan` (plain Python lists; one upload)."""
     edges, n_cams, B = graph.edges, graph.rig.n_cams, batch_size
-    R, G_all = len(edges), max((e.group for e in edges), default=-1) + 1
+    R = len(edges)
     kinds = {int(k) for ks in terms.values() for k in ks if int(k) != MVRC_KIND}
     keep = [int(e.kind) in kinds for e in edges]
     use_mvrc = with_mvrc and bool(graph.mvrc)
@@ -539,7 +539,6 @@ def _make_plan(graph: "ContextGraph", terms: Dict[str, Sequence[int]], batch_siz
         return (b * n_slots + graph.slot(e.tau)) * n_cams + e.source
 
     row_index, contexts = [], []
-    ctx_kind, ctx_target = [], []
     for b in range(B):
         for r in local:
             e = edges[r]

@@ -1,4 +1,4 @@
-"""Pointwise geometric terms of the ArticuSurDepth objective (issue 4).
+"""Pointwise geometric terms of the ArticuSurDepth objective.
 
 Per-pixel (or per-image) terms that need no warp, written as compositions of torch ops
 and :func:`articu_ops.depth_to_normals`; the two smoothness terms run the fused

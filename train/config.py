@@ -142,7 +142,7 @@ class TrainConfig:
 @dataclass
 class EvalConfig:
     min_depth: float = 0.1
-    max_depth: float = 100.0      # paper default protocol: 100 m (issue 7)
+    max_depth: float = 100.0      # the paper evaluates metric depth up to 100 m
     gt: str = "dense"             # dense | lidar
     median_scaling: bool = False  # metric (paper) vs per-image median-scaled
     mask_dynamic: bool = False

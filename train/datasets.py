@@ -16,11 +16,6 @@ def load_dataset(cfg: Config, split: str, factory: Optional[str] = None):
     if factory:
         mod, fn = factory.split(":")
         return getattr(importlib.import_module(mod), fn)(cfg, split)
-    try:
-        data = importlib.import_module("train.data")
-    except ImportError as e:
-        raise RuntimeError("train.data (the rig dataset loader, issue 6) is not installed; pass --dataset-factory "
-                           "module:function") from e
     return rig_dataset(cfg, split)
 
 
