@@ -131,7 +131,7 @@ TEST(ConsistencyKind, TheSharedImplementationRejectsAnUnknownKind) {
   const auto K_inv = at::linalg_inv(s.K);
   try {
     articu::detail::consistency_inputs(2, s.d_tgt, std::nullopt, s.d_src, s.contexts, s.T, s.K, K_inv, s.mvrc, s.groups,
-                                       std::nullopt, std::nullopt, 1e-3);
+                                       std::nullopt, std::nullopt, 1e-3, std::nullopt);
     FAIL() << "kind 2 was accepted";
   } catch (const c10::Error& e) {
     EXPECT_NE(std::string(e.what()).find("'kind' must be 0 (depth) or 1 (normal)"), std::string::npos) << e.what();
