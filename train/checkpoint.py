@@ -1,10 +1,19 @@
-"""Checkpoint I/O of a run: atomic writes, the full training state, and the trained model back."""
+"""Checkpoint I/O of a run: atomic writes, the full training state, and the trained model back.
+
+A run's ``checkpoints/`` holds ``last.pt`` and the newest ``train.keep_checkpoints`` step files
+``step_XXXXXXX.pt``. Every file is written to ``<name>.tmp<pid>`` and renamed, so a killed writer
+leaves at most a temporary file (removed by the next run once that process is gone), never a
+half-written checkpoint. A checkpoint that does not load (truncated, corrupt, missing fields) is
+skipped with a warning for the newest intact one (:func:`load_latest`).
+"""
 from __future__ import annotations
 
 import os
 import random
+import re
+import warnings
 from pathlib import Path
-from typing import Any, Dict
+from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 import torch
@@ -39,23 +48,130 @@ def atomic_save(obj: Any, path: Path) -> None:
     os.replace(tmp, path)
 
 
+class CheckpointError(RuntimeError):
+    """A checkpoint file is missing, truncated or corrupt; the message names the file."""
+
+
+REQUIRED = ("model", "optimizer", "scheduler", "step", "rng", "config")
+_STEP_FILE = re.compile(r"step_(\d+)\.pt$")
+_TMP_FILE = re.compile(r"\.tmp(\d+)$")
+
+
+def read_checkpoint(path, required=REQUIRED) -> Dict[str, Any]:
+    """The state dict of a checkpoint, or a :class:`CheckpointError` naming the file and what is wrong."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:   # zip / pickle / EOF errors of a truncated or foreign file
+        raise CheckpointError(f"{path}: truncated or corrupt checkpoint ({type(e).__name__}: {e})") from None
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{path}: not a training checkpoint (a {type(state).__name__}, expected a dict)")
+    missing = [k for k in required if k not in state]
+    if missing:
+        raise CheckpointError(f"{path}: not a training checkpoint (missing {', '.join(missing)})")
+    return state
+
+
+def step_files(folder: Path) -> List[Tuple[int, Path]]:
+    """``(step, path)`` of the ``step_XXXXXXX.pt`` files in ``folder``, oldest first."""
+    out = []
+    for p in Path(folder).glob("step_*.pt"):
+        m = _STEP_FILE.search(p.name)
+        if m:
+            out.append((int(m.group(1)), p))
+    return sorted(out)
+
+
+def load_latest(out: Path) -> Optional[Tuple[Dict[str, Any], Path]]:
+    """The newest intact checkpoint of run folder ``out``: ``last.pt`` or a newer step file (a
+    writer killed between the two renames), else the step files newest first; each file that
+    does not load is skipped with a warning. None when there is no checkpoint file at all;
+    :class:`CheckpointError` when there are some but none loads."""
+    folder = Path(out) / "checkpoints"
+    last = folder / "last.pt"
+    steps = list(reversed(step_files(folder)))
+    if not last.is_file() and not steps:
+        return None
+    problems: List[str] = []
+    best: Optional[Tuple[Dict[str, Any], Path]] = None
+    if last.is_file():
+        try:
+            best = (read_checkpoint(last), last)
+        except CheckpointError as e:
+            problems.append(str(e))
+    for n, p in steps:
+        if best is not None and n <= int(best[0]["step"]):
+            break
+        try:
+            best = (read_checkpoint(p), p)
+            break
+        except CheckpointError as e:
+            problems.append(str(e))
+    if best is None:
+        raise CheckpointError("no intact checkpoint in " + str(folder) + ":\n  " + "\n  ".join(problems))
+    for msg in problems:
+        warnings.warn(f"{msg}; using {best[1]} (step {best[0]['step']}) instead", RuntimeWarning, stacklevel=2)
+    return best
+
+
+def _pid_alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return False     # this process is not writing now: its own leftovers are stale
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def remove_stale_temporaries(folder: Path) -> List[Path]:
+    """Delete ``*.tmp<pid>`` files in ``folder`` whose writing process no longer runs; returns them."""
+    removed = []
+    for p in Path(folder).glob("*.tmp*"):
+        m = _TMP_FILE.search(p.name)
+        if m and p.is_file() and not _pid_alive(int(m.group(1))):
+            p.unlink(missing_ok=True)
+            removed.append(p)
+    return removed
+
+
+def prune_step_files(folder: Path, keep: Optional[int]) -> List[Path]:
+    """Delete all but the newest ``keep`` step files (None: keep all); returns the deleted ones."""
+    if keep is None:
+        return []
+    old = step_files(folder)[:-keep] if keep > 0 else step_files(folder)
+    for _, p in old:
+        p.unlink(missing_ok=True)
+    return [p for _, p in old]
+
+
 def unwrap(model):
     return model.module if hasattr(model, "module") else model
 
 
-def save_checkpoint(out: Path, model, opt, sched, step: int, cfg: Config, keep_step_file: bool = True) -> Path:
+def save_checkpoint(out: Path, model, opt, sched, step: int, cfg: Config, keep_step_file: bool = True,
+                    extra: Optional[Dict[str, Any]] = None) -> Path:
+    """``last.pt`` and (``keep_step_file``) ``step_XXXXXXX.pt``; then only the newest
+    ``cfg.train.keep_checkpoints`` step files are kept."""
     state = {"model": unwrap(model).state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
-             "step": step, "rng": rng_state(), "config": cfg.to_dict()}
-    last = out / "checkpoints" / "last.pt"
+             "step": step, "rng": rng_state(), "config": cfg.to_dict(), **(extra or {})}
+    folder = out / "checkpoints"
+    last = folder / "last.pt"
+    if keep_step_file:
+        atomic_save(state, folder / f"step_{step:07d}.pt")
     atomic_save(state, last)
     if keep_step_file:
-        atomic_save(state, out / "checkpoints" / f"step_{step:07d}.pt")
+        prune_step_files(folder, cfg.train.keep_checkpoints)
     return last
 
 
 def load_model(path: str, rig=None, device="cpu"):
     """A trained :class:`SurroundModel` and its :class:`Config` from a checkpoint."""
-    state = torch.load(path, map_location="cpu", weights_only=False)
+    state = read_checkpoint(path, required=("model", "config"))
     cfg = Config.from_dict(state["config"])
     if rig is None:
         from articu_ops.rig import load_rig

@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
+import os
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
@@ -119,6 +121,9 @@ class TrainConfig:
     device: str = "auto"          # auto | cpu | cuda
     threads: Optional[int] = None
     deterministic: bool = True    # torch deterministic algorithms on CPU (exact resume)
+    keep_checkpoints: Optional[int] = 3   # newest step_XXXXXXX.pt files kept (older ones deleted); None: all
+    on_nonfinite: str = "stop"    # a non-finite loss or gradient: stop (error naming step, samples, terms) | skip
+                                  # (no update for that step; counted and reported)
 
 
 @dataclass
@@ -151,14 +156,195 @@ class Config:
                 _set(sub, f"{section}.{k}", k, v)
         return cfg
 
+    def validate(self) -> "Config":
+        """:func:`validate`: every value's type and range, all problems in one :class:`ConfigError`."""
+        return validate(self)
+
     def save(self, path: str) -> None:
-        with open(path, "w") as f:
+        """Written to a temporary file and renamed: a reader sees the old file or the new one."""
+        tmp = f"{path}.tmp{os.getpid()}"
+        with open(tmp, "w") as f:
             json.dump(self.to_dict(), f, indent=2)
+        os.replace(tmp, path)
 
     @staticmethod
     def load(path: str) -> "Config":
-        with open(path) as f:
-            return Config.from_dict(json.load(f))
+        try:
+            with open(path) as f:
+                d = json.load(f)
+        except FileNotFoundError:
+            raise ConfigError(f"{path}: no such config file") from None
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise ConfigError(f"{path}: corrupt JSON ({e})") from None
+        if not isinstance(d, dict) or not all(isinstance(v, dict) for v in d.values()):
+            raise ConfigError(f"{path}: expected an object of sections (model, objective, data, train, eval)")
+        return Config.from_dict(d)
+
+
+class ConfigError(ValueError):
+    """A configuration value is out of its range; the message names every bad key."""
+
+
+# Keys a resumed run may change: where it stops, how it logs and where it runs. Everything else
+# shaped the saved weights, optimiser state or sample order.
+RESUME_CHANGEABLE = ("train.out", "train.epochs", "train.max_steps", "train.max_minutes", "train.log_every",
+                     "train.image_every", "train.ckpt_every", "train.keep_checkpoints", "train.on_nonfinite",
+                     "train.device", "train.threads", "data.num_workers", "eval.")
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_real(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def validate(cfg: "Config") -> "Config":
+    """Check every value's type and range; raises :class:`ConfigError` listing all problems at once."""
+    errs: List[str] = []
+
+    def need(ok: bool, key: str, expected: str, value) -> None:
+        if not ok:
+            errs.append(f"config key '{key}' must be {expected}, got {value!r}")
+
+    def integer(key, lo=None, optional=False):
+        v = _get(cfg, key)
+        if v is None and optional:
+            return
+        need(_is_int(v) and (lo is None or v >= lo), key, f"an integer >= {lo}" if lo is not None else "an integer", v)
+
+    def real(key, lo=None, hi=None, lo_open=False, hi_open=False, optional=False):
+        v = _get(cfg, key)
+        if v is None and optional:
+            return
+        ok = _is_real(v) and math.isfinite(v)
+        if ok and lo is not None:
+            ok = v > lo if lo_open else v >= lo
+        if ok and hi is not None:
+            ok = v < hi if hi_open else v <= hi
+        rng = ""
+        if lo is not None:
+            rng += f" {'>' if lo_open else '>='} {lo}"
+        if hi is not None:
+            rng += f"{' and' if rng else ''} {'<' if hi_open else '<='} {hi}"
+        need(ok, key, "a finite number" + rng, v)
+
+    def choice(key, options):
+        v = _get(cfg, key)
+        need(v in options, key, "one of " + ", ".join(repr(o) for o in options), v)
+
+    def boolean(key):
+        v = _get(cfg, key)
+        need(isinstance(v, bool), key, "true or false", v)
+
+    # model
+    choice("model.layers", (18, 34))
+    choice("model.norm", ("batch", "group", "syncbatch"))
+    real("model.min_depth", 0, lo_open=True)
+    real("model.max_depth", 0, lo_open=True)
+    m = cfg.model
+    if _is_real(m.min_depth) and _is_real(m.max_depth) and not m.min_depth < m.max_depth:
+        errs.append(f"config keys 'model.min_depth' < 'model.max_depth' expected, got {m.min_depth} and {m.max_depth}")
+    real("model.focal_scale", 0, lo_open=True)
+    integer("model.focal_ref_width", 1)
+    real("model.init_depth", 0, lo_open=True, optional=True)
+    v = m.scales
+    need(isinstance(v, tuple) and len(v) > 0 and all(_is_int(s) and 0 <= s <= 3 for s in v)
+         and len(set(v)) == len(v), "model.scales", "distinct decoder scales in 0..3 (e.g. 0 or 0,1,2,3)", v)
+    choice("model.pose", ("joint", "single"))
+    for k in ("model.pose_rot_scale", "model.pose_trans_scale", "model.pose_scale"):
+        real(k, 0, lo_open=True)
+    # objective
+    for k in ("temporal", "wv_spatial", "wv_spatial_temporal", "mvrc", "automask", "temporal_border", "use_masks"):
+        boolean(f"objective.{k}")
+    o = cfg.objective
+    for k in ("cv_spatial", "cv_spatial_temporal"):
+        v = getattr(o, k)
+        need(isinstance(v, tuple) and all(t in (0, 1, 2) for t in v) and len(set(v)) == len(v),
+             f"objective.{k}", "distinct cross-vehicle types among 0, 1, 2 (empty: none)", v)
+    v = o.taus
+    need(isinstance(v, tuple) and len(v) > 0 and all(_is_int(t) and t != 0 for t in v) and len(set(v)) == len(v),
+         "objective.taus", "distinct non-zero frame offsets (e.g. -1,1)", v)
+    weights = o.term_weights()
+    for name in weights:
+        real(f"objective.w_{name}", 0)
+    if all(_is_real(w) and math.isfinite(w) and w >= 0 for w in weights.values()) and not any(weights.values()):
+        errs.append("config keys 'objective.w_*': every loss weight is 0, so there is nothing to train; "
+                    "set at least one weight > 0 (e.g. objective.w_photo_t=1)")
+    choice("objective.snc_mode", ("direct", "depth"))
+    choice("objective.ch_mask", ("prior", "estimated"))
+    choice("objective.ch_normals", ("estimated", "prior"))
+    real("objective.ground_thr_deg", 0, 90, lo_open=True, hi_open=True, optional=True)
+    real("objective.vpc_lambda_r", 0)
+    real("objective.vpc_lambda_t", 0)
+    # data
+    need(isinstance(cfg.data.root, str) and cfg.data.root != "", "data.root", "a dataset folder", cfg.data.root)
+    integer("data.height", 1)
+    integer("data.width", 1)
+    integer("data.num_workers", 0)
+    integer("data.val_sequences", 1)
+    boolean("data.augment")
+    choice("data.mask_source", ("label", "boxes"))
+    choice("data.ref_pose_source", ("angle", "icp"))
+    # train
+    t = cfg.train
+    need(isinstance(t.out, str) and t.out != "", "train.out", "a run folder", t.out)
+    integer("train.epochs", 1)
+    integer("train.max_steps", 1, optional=True)
+    real("train.max_minutes", 0, lo_open=True, optional=True)
+    integer("train.batch_size", 1)
+    real("train.lr", 0, lo_open=True)
+    v = t.betas
+    need(isinstance(v, tuple) and len(v) == 2 and all(_is_real(b) and 0 <= b < 1 for b in v), "train.betas",
+         "two numbers in [0, 1) (Adam's beta1, beta2)", v)
+    integer("train.lr_step", 1)
+    choice("train.lr_step_unit", ("epoch", "step"))
+    real("train.lr_gamma", 0, lo_open=True)
+    boolean("train.amp")
+    integer("train.seed", 0)
+    integer("train.log_every", 1)
+    integer("train.image_every", 0)
+    integer("train.ckpt_every", 1)
+    choice("train.device", ("auto", "cpu", "cuda"))
+    integer("train.threads", 1, optional=True)
+    boolean("train.deterministic")
+    integer("train.keep_checkpoints", 1, optional=True)
+    choice("train.on_nonfinite", ("stop", "skip"))
+    # eval
+    real("eval.min_depth", 0, lo_open=True)
+    real("eval.max_depth", 0, lo_open=True)
+    e = cfg.eval
+    if _is_real(e.min_depth) and _is_real(e.max_depth) and not e.min_depth < e.max_depth:
+        errs.append(f"config keys 'eval.min_depth' < 'eval.max_depth' expected, got {e.min_depth} and {e.max_depth}")
+    choice("eval.gt", ("dense", "lidar"))
+    boolean("eval.median_scaling")
+    boolean("eval.mask_dynamic")
+    integer("eval.num_vis", 0)
+    if errs:
+        raise ConfigError("invalid configuration:\n  " + "\n  ".join(errs))
+    return cfg
+
+
+def _get(cfg: "Config", key: str):
+    section, name = key.split(".", 1)
+    return getattr(getattr(cfg, section), name)
+
+
+def resume_changes(saved: Dict[str, Any], cfg: "Config") -> List[str]:
+    """``section.key: saved -> new`` for each value of ``cfg`` that differs from the run's saved
+    config and that a resumed run may not change (see :data:`RESUME_CHANGEABLE`)."""
+    now = json.loads(json.dumps(cfg.to_dict()))
+    old = json.loads(json.dumps(Config.from_dict(saved).to_dict()))
+    out = []
+    for section, values in now.items():
+        for k, v in values.items():
+            key = f"{section}.{k}"
+            if any(key == c or (c.endswith(".") and key.startswith(c)) for c in RESUME_CHANGEABLE):
+                continue
+            if old.get(section, {}).get(k) != v:
+                out.append(f"{key}: {old.get(section, {}).get(k)!r} -> {v!r}")
+    return out
 
 
 def _field(obj, name: str, key: str):
@@ -175,19 +361,26 @@ def _convert(f, key: str, value: Any) -> Any:
         if ann.startswith("Tuple") or isinstance(default, tuple):
             if "str" in ann:
                 return tuple(x for x in value.split(",") if x)
-            if "float" in ann:
-                return tuple(float(x) for x in value.split(",") if x)
-            return tuple(int(x) for x in value.split(",") if x)
+            try:
+                if "float" in ann:
+                    return tuple(float(x) for x in value.split(",") if x)
+                return tuple(int(x) for x in value.split(",") if x)
+            except ValueError:
+                raise ConfigError(f"config key '{key}' expects comma-separated numbers, got {value!r}") from None
         if value.lower() in ("none", "null") and "Optional" in ann:
             return None
         if "bool" in ann:
             if value.lower() not in ("1", "0", "true", "false", "yes", "no", "on", "off"):
                 raise ValueError(f"config key '{key}' expects a boolean, got {value!r}")
             return value.lower() in ("1", "true", "yes", "on")
-        if "int" in ann:
-            return int(value)
-        if "float" in ann:
-            return float(value)
+        try:
+            if "int" in ann:
+                return int(value)
+            if "float" in ann:
+                return float(value)
+        except ValueError:
+            raise ConfigError(f"config key '{key}' expects {'an integer' if 'int' in ann else 'a number'}, "
+                              f"got {value!r}") from None
         return value
     if isinstance(value, list):
         return tuple(value)

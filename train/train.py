@@ -13,6 +13,11 @@
   (with ``data.num_workers=0`` or a dataset that seeds its augmentation by sample index).
 * Data parallel under torchrun: gloo on CPU, NCCL on GPUs, ``train.batch_size`` rigs per
   process; every process reads its own slice of the same per-epoch permutation.
+* Guards: the config is validated before anything is written; an existing run folder is
+  refused without ``--resume`` (or ``--overwrite``, which clears the old run first); a
+  non-finite loss or gradient never reaches the weights: the run stops naming the step, the
+  samples and the terms (``train.on_nonfinite=stop``) or skips that update and counts it
+  (``skip``); only the newest ``train.keep_checkpoints`` step files are kept.
 """
 from __future__ import annotations
 
@@ -31,8 +36,8 @@ import torch
 import torch.distributed as dist
 from torch import Tensor
 
-from train.checkpoint import save_checkpoint, set_rng_state
-from train.config import Config, apply_overrides
+from train.checkpoint import CheckpointError, load_latest, remove_stale_temporaries, save_checkpoint, set_rng_state
+from train.config import RESUME_CHANGEABLE, Config, ConfigError, apply_overrides, resume_changes
 from train.datasets import load_dataset
 from train.distributed import Dist, setup_distributed
 from train.nets import SurroundModel
@@ -64,7 +69,10 @@ def build(cfg: Config, rig, d: Dist, steps_per_epoch: int):
     model = SurroundModel(rig, cfg.model, cfg.objective.taus).to(d.device)
     if cfg.model.norm == "syncbatch" and d.world > 1:
         model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.train.lr, betas=tuple(cfg.train.betas))
+    # On GPUs the fused Adam skips an update on the device when its found_inf flag is set, so the
+    # non-finite guard needs no device-to-host sync of its own.
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.train.lr, betas=tuple(cfg.train.betas),
+                           fused=d.device.type == "cuda")
     t = cfg.train
     if t.lr_step_unit not in ("epoch", "step"):
         raise ValueError(f"train.lr_step_unit must be 'epoch' or 'step', got {t.lr_step_unit!r}")
@@ -90,9 +98,17 @@ class Logger:
             return
         out.mkdir(parents=True, exist_ok=True)
         if resume_step is not None and self.metrics.exists():
-            # Drop what a killed run logged after its last checkpoint.
-            keep = [l for l in self.metrics.read_text().splitlines() if l and json.loads(l)["step"] <= resume_step]
-            self.metrics.write_text("".join(l + "\n" for l in keep))
+            # Drop what a killed run logged after its last checkpoint (and a line cut off by the kill).
+            keep = []
+            for l in self.metrics.read_text().splitlines():
+                try:
+                    if json.loads(l)["step"] <= resume_step:
+                        keep.append(l)
+                except (ValueError, KeyError, TypeError):
+                    pass
+            tmp = self.metrics.with_name(self.metrics.name + f".tmp{os.getpid()}")
+            tmp.write_text("".join(l + "\n" for l in keep))
+            os.replace(tmp, self.metrics)
         elif resume_step is None and self.metrics.exists():
             self.metrics.unlink()
         if tensorboard:
@@ -159,14 +175,91 @@ def warped_sources(objective: Objective, batch, depth: Tensor, motion: Tensor) -
         return warped * valid
 
 
+# ---------------------------------------------------------------- guards
+
+class RunFolderError(RuntimeError):
+    """The run folder already holds a run and neither --resume nor --overwrite was given."""
+
+
+class NonFiniteError(RuntimeError):
+    """A training step gave a non-finite loss or gradient (``train.on_nonfinite=stop``)."""
+
+
+RUN_FILES = ("config.json", "metrics.jsonl", "timing.json", "checkpoints", "tb", "eval")
+
+
+def existing_run(out: Path) -> List[str]:
+    """The files of a previous run in ``out`` (empty: no run there)."""
+    found = [n for n in ("config.json", "metrics.jsonl") if (out / n).is_file()]
+    ck = out / "checkpoints"
+    if ck.is_dir() and any(p.suffix == ".pt" for p in ck.iterdir()):
+        found.append("checkpoints/")
+    return found
+
+
+def clear_run(out: Path) -> None:
+    """Delete a previous run's files (only those a run writes: config, metrics, timing,
+    checkpoints, TensorBoard logs, evaluation)."""
+    import shutil
+    for name in RUN_FILES:
+        p = out / name
+        if p.is_dir():
+            shutil.rmtree(p)
+        elif p.exists():
+            p.unlink()
+
+
+def nonfinite_flag(loss: Tensor, params: List[Tensor]) -> Tensor:
+    """``(1,)`` float on the loss's device: 1 if the loss or any gradient is NaN/inf (one fused pass
+    over the gradients, no host sync)."""
+    bad = (~torch.isfinite(loss.detach())).float().reshape(1)
+    grads = [p.grad for p in params if p.grad is not None]
+    if grads:
+        found = torch.zeros(1, device=loss.device)
+        torch._amp_foreach_non_finite_check_and_unscale_(grads, found, torch.ones(1, device=loss.device))
+        bad = torch.maximum(bad, found)
+    return bad
+
+
+def nonfinite_report(step: int, batch: Dict[str, Tensor], loss: float, terms: Dict[str, float], model,
+                     d: Dist) -> str:
+    """What went non-finite at ``step``: the samples, the terms, else the parameters whose gradient did,
+    and any non-finite input of the batch."""
+    idx = batch["index"].flatten().tolist() if "index" in batch else "?"
+    where = f"samples {idx}" + (f" of rank {d.rank}" if d.world > 1 else "")
+    bad_terms = [f"{k}={v}" for k, v in terms.items() if not math.isfinite(v)]
+    if bad_terms or not math.isfinite(loss):
+        what = f"loss {loss}; non-finite terms: {', '.join(bad_terms) or 'none (the total only)'}"
+    else:
+        names = [n for n, p in unwrap_model(model).named_parameters()
+                 if p.grad is not None and not bool(torch.isfinite(p.grad).all())]
+        what = (f"finite loss {loss:.6g} but a non-finite gradient in {len(names)} parameter tensor(s): "
+                f"{', '.join(names[:4])}{' ...' if len(names) > 4 else ''}")
+    inputs = [k for k, v in batch.items() if torch.is_tensor(v) and v.is_floating_point()
+              and not bool(torch.isfinite(v).all())]
+    hint = (f"; non-finite inputs in the batch: {', '.join(inputs)} (check the dataset: python -m train.data.check DIR)"
+            if inputs else "")
+    return f"step {step} ({where}): {what}{hint}"
+
+
+def unwrap_model(model):
+    return model.module if hasattr(model, "module") else model
+
+
 # ---------------------------------------------------------------- the loop
 
 def train(cfg: Config, dataset, resume: bool = False, stop_after: Optional[int] = None, die_after: Optional[int] = None,
-          d: Optional[Dist] = None, log: bool = True) -> List[Dict[str, float]]:
+          d: Optional[Dist] = None, log: bool = True, overwrite: bool = True) -> List[Dict[str, float]]:
     """Train on ``dataset`` (SAMPLE_SPEC items); returns this run's per-step records.
 
+    ``resume``: continue the run in ``train.out`` from its newest intact checkpoint (from step 0
+    if it has none yet); only the keys of :data:`train.config.RESUME_CHANGEABLE` may differ from
+    the run's saved config (others raise :class:`ConfigError`). Without ``resume``, a previous
+    run in ``train.out`` is cleared (``overwrite``, the default of this function) or refused
+    with :class:`RunFolderError` (``overwrite=False``, what the CLI does without ``--overwrite``).
     ``stop_after``: return after that many steps in this call (checkpointing first);
     ``die_after``: hard-exit the process after that step (tests of kill + resume)."""
+    cfg.validate()
     d = d or setup_distributed(cfg.train.device)
     t = cfg.train
     if t.threads:
@@ -175,6 +268,32 @@ def train(cfg: Config, dataset, resume: bool = False, stop_after: Optional[int] 
         # Exact CPU resume. (On GPUs deterministic kernels cost speed; resume there is close, not bitwise.)
         torch.use_deterministic_algorithms(True, warn_only=True)
     out = Path(t.out)
+    state, resume_from = None, None
+    if resume:
+        found = load_latest(out)
+        if found is not None:
+            state, resume_from = found
+            saved = state["config"]
+        elif (out / "config.json").is_file():
+            saved = Config.load(str(out / "config.json")).to_dict()
+            if d.main:
+                print(f"train: --resume: {out} has no checkpoint yet; starting from step 0", file=sys.stderr, flush=True)
+        else:
+            raise FileNotFoundError(f"--resume: {out} holds no run (no checkpoints/last.pt, no config.json)")
+        changed = resume_changes(saved, cfg)
+        if changed:
+            raise ConfigError(f"--resume of {out}: these values differ from the run's saved config: "
+                              f"{'; '.join(changed)}. A resumed run keeps the settings its weights, optimiser "
+                              f"state and sample order were made with; start a new run (another --out, or "
+                              f"--overwrite) to change them. A resume may change only: "
+                              f"{', '.join(k.rstrip('.') + ('.*' if k.endswith('.') else '') for k in RESUME_CHANGEABLE)}")
+    else:
+        previous = existing_run(out)
+        if previous and not overwrite:
+            raise RunFolderError(f"{out} already holds a run ({', '.join(previous)}); continue it with --resume, "
+                                 f"or pass --overwrite to delete it and start again, or choose another --out")
+    if d.world > 1:
+        dist.barrier()   # every rank has looked at the folder before rank 0 changes it
     rig = dataset.rig
     steps_per_epoch = len(dataset) // (t.batch_size * d.world)
     if steps_per_epoch == 0:
@@ -187,23 +306,30 @@ def train(cfg: Config, dataset, resume: bool = False, stop_after: Optional[int] 
     model, opt, sched = build(cfg, rig, d, steps_per_epoch)
     objective = Objective(rig, cfg.objective)
     step = 0
-    ckpt = out / "checkpoints" / "last.pt"
-    if resume:
-        if not ckpt.exists():
-            raise FileNotFoundError(f"--resume: no checkpoint at {ckpt}")
-        state = torch.load(ckpt, map_location="cpu", weights_only=False)
+    skipped = 0     # updates skipped for a non-finite loss or gradient (train.on_nonfinite=skip)
+    if state is not None:
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
         sched.load_state_dict(state["scheduler"])
         step = state["step"]
+        skipped = int(state.get("nonfinite_skipped", 0))
         set_rng_state(state["rng"])
-    elif d.main:
+        if d.main and resume_from.name != "last.pt":
+            print(f"train: resuming from {resume_from} (step {step})", file=sys.stderr, flush=True)
+    if d.main:
+        if not resume:
+            clear_run(out)
         out.mkdir(parents=True, exist_ok=True)
+        stale = remove_stale_temporaries(out / "checkpoints") if (out / "checkpoints").is_dir() else []
+        if stale and log:
+            print(f"train: removed {len(stale)} temporary file(s) of interrupted checkpoint writes", file=sys.stderr)
         cfg.save(str(out / "config.json"))
+    params = [p for p in model.parameters() if p.requires_grad]
+    fused = d.device.type == "cuda"
     if d.world > 1:
         kw = {"device_ids": [d.local_rank]} if d.device.type == "cuda" else {}
         model = torch.nn.parallel.DistributedDataParallel(model, **kw)
-    logger = Logger(out, d.main and log, step if resume else None, total, taus=cfg.objective.taus)
+    logger = Logger(out, d.main and log, step if state is not None else None, total, taus=cfg.objective.taus)
     if d.main and log and objective.dropped:
         for k, v in objective.dropped.items():
             print(f"train: {v}: term dropped", flush=True)
@@ -228,14 +354,32 @@ def train(cfg: Config, dataset, resume: bool = False, stop_after: Optional[int] 
             loss, terms, aux = objective(batch, disp, depth, motion)
             opt.zero_grad(set_to_none=True)
             loss.backward()
-            opt.step()
+            bad = nonfinite_flag(loss, params)
+            if fused:
+                opt.found_inf = bad          # the fused step leaves weights and state alone when set
+                opt.step()
+            elif not bool(bad):              # CPU: reading the flag costs no device sync
+                opt.step()
             sched.step()
             step += 1
             done_here += 1
             lr = opt.param_groups[0]["lr"]
-            vals = torch.stack([loss.detach()] + [v.detach().float() for v in terms.values()])
-            vals = d.mean(vals).tolist()
+            vals = torch.stack([loss.detach().float()] + [v.detach().float() for v in terms.values()]
+                               + [bad.reshape(())])
+            vals = d.mean(vals).tolist()     # the step's one host sync (logging), the flag read with it
+            went_bad = vals.pop() > 0
             rec = {"step": step, "loss": vals[0], **dict(zip(terms, vals[1:]))}
+            if went_bad:
+                report = nonfinite_report(step, batch, vals[0], dict(zip(terms, vals[1:])), model, d)
+                if t.on_nonfinite == "stop":
+                    logger.close()
+                    raise NonFiniteError(f"non-finite loss or gradient at {report}. Nothing of this step was "
+                                         f"applied or saved; the last checkpoint is intact. "
+                                         f"(train.on_nonfinite=skip skips such steps instead.)")
+                skipped += 1
+                rec["skipped"] = 1
+                if d.main and log:
+                    print(f"train: update skipped (non-finite): {report}", file=sys.stderr, flush=True)
             history.append(rec)
             logged = dict(zip(terms, vals[1:]))
             if motion is not None:
@@ -248,6 +392,8 @@ def train(cfg: Config, dataset, resume: bool = False, stop_after: Optional[int] 
             now = time.time()
             step_seconds.append(now - t_step)
             t_step = now
+            if went_bad:
+                logged["skipped"] = 1
             logger.step(step, epoch, vals[0], logged, lr, step % t.log_every == 0 or step == 1 or step == total)
             if d.main and log and t.image_every and (step % t.image_every == 0 or step == 1):
                 logger.images(step, batch, depth[0].detach(), aux,
@@ -263,7 +409,8 @@ def train(cfg: Config, dataset, resume: bool = False, stop_after: Optional[int] 
             if out_of_time:
                 stop_after = done_here
             if d.main and (step % t.ckpt_every == 0 or last):
-                save_checkpoint(out, model, opt, sched, step, cfg, keep_step_file=True)
+                save_checkpoint(out, model, opt, sched, step, cfg, keep_step_file=True,
+                                extra={"nonfinite_skipped": skipped})
             if d.world > 1 and (step % t.ckpt_every == 0 or last):
                 dist.barrier()
             if die_after is not None and step >= die_after:
@@ -275,6 +422,9 @@ def train(cfg: Config, dataset, resume: bool = False, stop_after: Optional[int] 
     logger.close()
     if d.main and log:
         write_timing(out, d, t.batch_size, step_seconds)
+        if skipped:
+            print(f"train: {skipped} update(s) skipped for a non-finite loss or gradient "
+                  f"(steps marked \"skipped\" in {out / 'metrics.jsonl'})", file=sys.stderr, flush=True)
     return history
 
 
@@ -296,7 +446,11 @@ def parse_args(argv=None):
     p.add_argument("--out", help="run folder (train.out)")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override a config value, e.g. objective.w_sdc=0 (repeatable)")
-    p.add_argument("--resume", action="store_true", help="continue from <out>/checkpoints/last.pt")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run in --out from its newest intact checkpoint (its config.json; only "
+                        "schedule-length, logging and device keys may be changed with --set)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="delete the run already in --out (checkpoints, metrics, config, logs) and start again")
     p.add_argument("--dataset-factory", help="module:function(cfg, split) returning the training dataset")
     p.add_argument("--eval", action="store_true", help="evaluate on the validation split at the end")
     p.add_argument("--die-after-step", type=int, help=argparse.SUPPRESS)
@@ -304,18 +458,38 @@ def parse_args(argv=None):
 
 
 def main(argv=None):
+    errors = (ConfigError, RunFolderError, CheckpointError, NonFiniteError, FileNotFoundError)
+    try:
+        from train.data.format import DatasetError   # needs Pillow; a factory dataset may not
+        errors += (DatasetError,)
+    except ImportError:
+        pass
+    try:
+        return _main(argv)
+    except errors as e:
+        sys.exit(f"train: error: {e}")
+
+
+def _main(argv=None):
     args = parse_args(argv)
+    if args.resume and args.overwrite:
+        raise ConfigError("--resume and --overwrite contradict each other: continue the run, or delete it")
     cfg = Config.load(args.config) if args.config else Config()
     if args.resume and args.config is None and args.out and (Path(args.out) / "config.json").exists():
         cfg = Config.load(str(Path(args.out) / "config.json"))
     if args.out:
         cfg.train.out = args.out
     apply_overrides(cfg, args.set)
+    cfg.validate()
+    if not args.resume and not args.overwrite and existing_run(Path(cfg.train.out)):
+        train_out = Path(cfg.train.out)
+        raise RunFolderError(f"{train_out} already holds a run ({', '.join(existing_run(train_out))}); continue it "
+                             f"with --resume, or pass --overwrite to delete it and start again, or choose another --out")
     if cfg.train.threads is None and cfg.train.device != "cuda":
         torch.set_num_threads(max(1, (os.cpu_count() or 1) // int(os.environ.get("LOCAL_WORLD_SIZE", "1"))))
     d = setup_distributed(cfg.train.device)
     ds = load_dataset(cfg, cfg.data.split_train, args.dataset_factory)
-    train(cfg, ds, resume=args.resume, die_after=args.die_after_step, d=d)
+    train(cfg, ds, resume=args.resume, die_after=args.die_after_step, d=d, overwrite=args.overwrite)
     if args.eval and d.main:
         from train.evaluate import evaluate_checkpoint
         val = load_dataset(cfg, cfg.data.split_val, args.dataset_factory)
