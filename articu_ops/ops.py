@@ -6,6 +6,7 @@ frame a (last row taken as [0,0,0,1]). Pixel (u, v) has its centre at integer
 coordinates (``align_corners=True``); u runs along W, v along H.
 """
 import math
+import warnings
 from typing import NamedTuple, Optional, Sequence, Tuple
 
 import torch
@@ -307,6 +308,7 @@ def icp_point_to_plane(
     """
     if init_target_T_source is None:
         init_target_T_source = torch.eye(4, dtype=torch.float64)
+    source, target, target_normals = _drop_nonfinite_points("icp_point_to_plane", source, target, target_normals)
     for name, t in (("source", source), ("target", target), ("init_target_T_source", init_target_T_source),
                     ("target_normals", target_normals)):
         if t is not None and t.device.type != "cpu":
@@ -356,6 +358,7 @@ def icp_multiscale(
         raise ValueError("icp_multiscale: 'yaw_seeds_deg' must list at least one yaw (0.0: the initial guess itself)")
     if max_deviation is not None and (len(max_deviation) != 2 or min(max_deviation) <= 0):
         raise ValueError(f"icp_multiscale: 'max_deviation' must be (degrees, metres), both positive, got {max_deviation}")
+    source, target, target_normals = _drop_nonfinite_points("icp_multiscale", source, target, target_normals)
     if target_normals is None:
         target_normals = estimate_normals(target, normal_knn, max_plane_rms=max_plane_rms,
                                           plane_rms_factor=plane_rms_factor)
@@ -374,6 +377,40 @@ def icp_multiscale(
         keep = [r for r in results if _within(init, r.target_T_source, *max_deviation)] or results
     best = max(keep, key=lambda r: (r.fitness, -r.inlier_rmse))
     return IcpResult(best.target_T_source, best.fitness, best.inlier_rmse, total)
+
+
+def _drop_nonfinite_points(fn: str, source: Tensor, target: Tensor, target_normals: Optional[Tensor]):
+    """``source``, ``target`` (and the matching ``target_normals`` rows) without the points that
+    hold a NaN / inf coordinate (LiDAR exports mark "no return" so; one such point corrupts the
+    KD-tree and its neighbours' normals); a warning gives the counts. Inputs of the wrong kind
+    pass through to the op's own argument checks."""
+    def rows_ok(x):
+        if not (torch.is_tensor(x) and x.dim() == 2 and x.shape[-1] == 3 and x.is_floating_point()):
+            return None
+        ok = torch.isfinite(x).all(dim=1)
+        return None if bool(ok.all()) else ok
+
+    ok_s = rows_ok(source)
+    ok_t = rows_ok(target)
+    if target_normals is not None and torch.is_tensor(target) and torch.is_tensor(target_normals) \
+            and target_normals.shape == target.shape and target.dim() == 2:
+        ok_n = rows_ok(target_normals)
+        if ok_n is not None:
+            ok_t = ok_n if ok_t is None else ok_t & ok_n
+    if ok_s is None and ok_t is None:
+        return source, target, target_normals
+    n_s = 0 if ok_s is None else int((~ok_s).sum())
+    n_t = 0 if ok_t is None else int((~ok_t).sum())
+    warnings.warn(f"{fn}: dropped {n_s} of {source.shape[0]} source and {n_t} of {target.shape[0]} target points "
+                  f"with NaN/inf coordinates{' or normals' if target_normals is not None else ''}",
+                  RuntimeWarning, stacklevel=3)
+    if ok_s is not None:
+        source = source[ok_s]
+    if ok_t is not None:
+        target = target[ok_t]
+        if target_normals is not None:
+            target_normals = target_normals[ok_t]
+    return source, target, target_normals
 
 
 def _yaw_matrix(deg: float) -> Tensor:

@@ -89,7 +89,13 @@ def evaluate(model, dataset, cfg: EvalConfig = EvalConfig(), device="cpu", out_d
     if cfg.gt not in ("dense", "lidar"):
         raise ValueError(f"eval.gt must be 'dense' or 'lidar', got {cfg.gt!r}")
     key = "depth_gt" if cfg.gt == "dense" else "depth_lidar"
+    bad = [n for n, t in model.state_dict().items() if t.is_floating_point() and not bool(torch.isfinite(t).all())]
+    if bad:
+        raise ValueError(f"evaluate{' ' + label if label else ''}: the model has NaN/inf in {len(bad)} of "
+                         f"{len(model.state_dict())} tensors ({', '.join(bad[:3])}{' ...' if len(bad) > 3 else ''}); "
+                         f"its training diverged: nothing to evaluate")
     was_training = model.training
+    gt_images = 0   # images with at least one ground-truth pixel in range
     model.eval()
     names = list(dataset.rig.camera_names)
     per = {mode: {c: [] for c in names} for mode in ("metric", "median")}
@@ -100,6 +106,7 @@ def evaluate(model, dataset, cfg: EvalConfig = EvalConfig(), device="cpu", out_d
         pred = predict_depth(model, batch)
         gt = batch[key]
         mask = (1 - batch["dynamic"]) if cfg.mask_dynamic and "dynamic" in batch else None
+        gt_images += int(((gt > cfg.min_depth) & (gt < cfg.max_depth)).flatten(2).any(-1).sum())
         for b in range(pred.shape[0]):
             for c, name in enumerate(names):
                 for mode, med in (("metric", False), ("median", True)):
@@ -110,6 +117,13 @@ def evaluate(model, dataset, cfg: EvalConfig = EvalConfig(), device="cpu", out_d
         if len(vis) < cfg.num_vis:
             vis.append((batch, pred))
     model.train(was_training)
+    if not any(per["metric"][c] for c in names):
+        if gt_images == 0:
+            raise ValueError(f"evaluate: no ground-truth depth within {cfg.min_depth}-{cfg.max_depth} m in any of the "
+                             f"{len(dataset)} samples (eval.gt={cfg.gt}: '{key}' is empty; a dataset without "
+                             f"{'dense depth files' if cfg.gt == 'dense' else 'LiDAR sweeps'}? try eval.gt="
+                             f"{'lidar' if cfg.gt == 'dense' else 'dense'})")
+        raise ValueError("evaluate: the predicted depth is NaN/inf wherever there is ground truth")
     results = {mode: aggregate(per[mode]) for mode in per}
     results["protocol"] = {"gt": cfg.gt, "min_depth": cfg.min_depth, "max_depth": cfg.max_depth,
                            "mask_dynamic": cfg.mask_dynamic, "samples": len(dataset), "label": label}
@@ -183,12 +197,17 @@ def main(argv=None):
     p.add_argument("--split", help="dataset split (default data.split_val)")
     p.add_argument("--device", default="cpu")
     args = p.parse_args(argv)
+    from train.checkpoint import CheckpointError
     from train.config import apply_overrides
-    model, cfg = load_model(args.checkpoint, device=args.device)
-    apply_overrides(cfg, args.set)
-    ds = load_dataset(cfg, args.split or cfg.data.split_val, args.dataset_factory)
-    out = args.out or str(Path(args.checkpoint).parent.parent / "eval")
-    res = evaluate(model, ds, cfg.eval, args.device, out)
+    try:
+        model, cfg = load_model(args.checkpoint, device=args.device)
+        apply_overrides(cfg, args.set)
+        cfg.validate()
+        ds = load_dataset(cfg, args.split or cfg.data.split_val, args.dataset_factory)
+        out = args.out or str(Path(args.checkpoint).parent.parent / "eval")
+        res = evaluate(model, ds, cfg.eval, args.device, out)
+    except (CheckpointError, ValueError, KeyError, FileNotFoundError) as e:   # DatasetError / ConfigError: ValueError
+        raise SystemExit(f"train.evaluate: error: {e}")
     print(markdown(res))
 
 

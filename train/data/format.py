@@ -7,8 +7,10 @@ exists only when complete (``frame.json`` is written last, inside the temporary 
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, Dict, Optional, Union
@@ -27,6 +29,8 @@ SEQUENCE_JSON = "sequence.json"
 DATASET_JSON = "dataset.json"
 RIG_JSON = "rig.json"
 PNG_COMPRESS_LEVEL = 1       # fast zlib; PNG stays lossless
+MAX_ARTICULATION = math.pi / 2   # |joint angle| in radians beyond which the two bodies would fold into each other
+RIGID_TOL = 1e-4             # |R^T R - I|, |det R - 1| and the last row's deviation allowed in a stored pose
 
 PathLike = Union[str, Path]
 
@@ -44,7 +48,8 @@ def frame_name(index: int) -> str:
 def write_json_atomic(path: PathLike, data: Dict[str, Any]) -> None:
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(data, indent=1))
+    # allow_nan=False: a NaN or inf would write non-standard JSON that other readers reject
+    tmp.write_text(json.dumps(data, indent=1, allow_nan=False))
     os.replace(tmp, path)
 
 
@@ -74,6 +79,9 @@ def write_frame(frame_dir: PathLike, meta: Dict[str, Any], images: Tensor, depth
     LiDAR frame, saved as ``<lidar name>.npy``; ``meta``: the frame's JSON fields (poses,
     angle, timestamp), completed here with the file names."""
     frame_dir = Path(frame_dir)
+    if frame_dir.exists():
+        raise FileExistsError(f"{frame_dir}: frame folder exists already (remove_incomplete_frames clears "
+                              f"incomplete ones)")
     tmp = frame_dir.with_name(f".tmp-{frame_dir.name}-{os.getpid()}")
     if tmp.exists():
         shutil.rmtree(tmp)
@@ -104,7 +112,7 @@ def write_frame(frame_dir: PathLike, meta: Dict[str, Any], images: Tensor, depth
         np.save(tmp / fname, pts.to(torch.float32).numpy())
         lid[body] = fname
     meta = dict(meta, cameras=cams, lidar=lid)
-    (tmp / FRAME_JSON).write_text(json.dumps(meta, indent=1))
+    (tmp / FRAME_JSON).write_text(json.dumps(meta, indent=1, allow_nan=False))
     os.rename(tmp, frame_dir)  # atomic: the frame appears complete or not at all
 
 
@@ -112,13 +120,47 @@ def frame_complete(frame_dir: PathLike) -> bool:
     return (Path(frame_dir) / FRAME_JSON).is_file()
 
 
+def _writer_alive(name: str) -> bool:
+    """Whether the process whose pid ends a temporary name (``...-<pid>``) still runs (not this one)."""
+    tail = name.rsplit("-", 1)[-1]
+    if not tail.isdigit() or int(tail) == os.getpid():
+        return False
+    try:
+        os.kill(int(tail), 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 def remove_stale_temporaries(seq_dir: PathLike) -> int:
-    """Delete temporary frame folders left by an interrupted writer; returns how many."""
+    """Delete temporary frames and JSON files left by interrupted writers (processes that no
+    longer run); returns how many."""
     n = 0
-    for p in Path(seq_dir).glob(".tmp-*"):
-        shutil.rmtree(p, ignore_errors=True)
+    for p in list(Path(seq_dir).glob(".tmp-*")) + list(Path(seq_dir).glob(".*.tmp-*")):
+        if _writer_alive(p.name):
+            continue
+        if p.is_dir():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
         n += 1
     return n
+
+
+def incomplete_frames(seq_dir: PathLike):
+    """Frame folders (6-digit names) without ``frame.json``: an interrupted copy or move."""
+    return sorted(p for p in Path(seq_dir).iterdir()
+                  if p.is_dir() and p.name.isdigit() and not frame_complete(p)) if Path(seq_dir).is_dir() else []
+
+
+def remove_incomplete_frames(seq_dir: PathLike) -> int:
+    """Delete incomplete frame folders (the generator writes them again); returns how many."""
+    frames = incomplete_frames(seq_dir)
+    for p in frames:
+        shutil.rmtree(p)
+    return len(frames)
 
 
 # ---------------------------------------------------------------- reading
@@ -172,8 +214,31 @@ def read_prior(path: PathLike, prior_max: float) -> Tensor:
     return torch.from_numpy(a.astype(np.float32))[None] * float(prior_max / PRIOR_LEVELS)
 
 
+# Points dropped by the LiDAR readers (NaN / inf coordinates: "no return" in many exports), per file.
+DROPPED_POINTS: Dict[str, int] = {}
+_warned_drop = False
+
+
+def finite_points(xyz: np.ndarray, path: PathLike) -> np.ndarray:
+    """``xyz (P, 3)`` without the rows holding a NaN or inf (real exports mark "no return" so);
+    the count goes to :data:`DROPPED_POINTS` and a warning (once per process)."""
+    global _warned_drop
+    ok = np.isfinite(xyz).all(axis=1)
+    n = int(ok.size - ok.sum())
+    if n == 0:
+        return xyz
+    DROPPED_POINTS[str(path)] = n
+    if not _warned_drop:
+        _warned_drop = True
+        warnings.warn(f"{path}: dropped {n} of {ok.size} LiDAR points with NaN/inf coordinates (no return); "
+                      f"later files are counted in train.data.format.DROPPED_POINTS without a warning",
+                      RuntimeWarning, stacklevel=3)
+    return xyz[ok]
+
+
 def read_lidar(path: PathLike) -> Tensor:
-    """``(P, 3)`` float32 points (``.npy`` of shape (P, >=3); extra columns are ignored)."""
+    """``(P, 3)`` float32 points (``.npy`` of shape (P, >=3); extra columns are ignored). Rows with a
+    NaN or inf coordinate (no return) are dropped: :func:`finite_points`."""
     path = Path(path)
     if not path.is_file():
         raise DatasetError(f"{path}: missing file")
@@ -181,10 +246,10 @@ def read_lidar(path: PathLike) -> Tensor:
         a = np.load(path, allow_pickle=False)
     except Exception as e:
         raise DatasetError(f"{path}: corrupt .npy ({type(e).__name__}: {e})") from e
-    if a.ndim != 2 or a.shape[1] < 3:
+    if a.ndim != 2 or a.shape[1] < 3 or a.dtype.kind not in "fiu":
         raise DatasetError(f"{path}: LiDAR array must have shape (P, 3) (x, y, z in the body's LiDAR frame), "
-                           f"got {a.shape}")
-    return torch.from_numpy(np.ascontiguousarray(a[:, :3], dtype=np.float32))
+                           f"got {a.shape} of {a.dtype}")
+    return torch.from_numpy(np.ascontiguousarray(finite_points(a[:, :3], path), dtype=np.float32))
 
 
 def field(meta: Dict[str, Any], key: str, path: PathLike):
@@ -201,5 +266,37 @@ def pose(meta_value, path: PathLike, what: str) -> Tensor:
     except (TypeError, ValueError) as e:
         raise DatasetError(f"{path}: '{what}' is not a 4x4 matrix ({e})") from e
     if T.shape != (4, 4) or not torch.isfinite(T).all():
-        raise DatasetError(f"{path}: '{what}' must be a finite 4x4 matrix, got shape {tuple(T.shape)}")
+        raise DatasetError(f"{path}: '{what}' must be a finite 4x4 matrix, got shape {tuple(T.shape)}"
+                           f"{'' if T.shape != (4, 4) else ' with NaN/inf entries'}")
+    err = rigid_error(T)
+    if err > RIGID_TOL:
+        raise DatasetError(f"{path}: '{what}' must be a rigid transform (orthonormal rotation with det +1, last row "
+                           f"0 0 0 1); it is off by {err:.3g} (tolerance {RIGID_TOL})")
     return T
+
+
+def rigid_error(T: Tensor) -> float:
+    """The largest of ``|R^T R - I|``, ``|det R - 1|`` and the last row's deviation from ``0 0 0 1``."""
+    T = T.to(torch.float64)
+    R = T[:3, :3]
+    e1 = float((R.T @ R - torch.eye(3, dtype=torch.float64)).abs().max())
+    e2 = abs(float(torch.linalg.det(R)) - 1.0)
+    e3 = float((T[3] - torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64)).abs().max())
+    return max(e1, e2, e3)
+
+
+def angles(meta_value, path: PathLike, n_joints: int) -> Tensor:
+    """``(n_joints,)`` float64 articulation angles of a frame file, checked: a list of that many
+    finite numbers within +-:data:`MAX_ARTICULATION` radians."""
+    try:
+        a = torch.tensor(meta_value, dtype=torch.float64).reshape(-1)
+    except (TypeError, ValueError) as e:
+        raise DatasetError(f"{path}: 'articulation' must be a list of {n_joints} angle(s) in radians ({e})") from e
+    if a.numel() != n_joints:
+        raise DatasetError(f"{path}: 'articulation' must list {n_joints} angle(s), got {a.numel()}")
+    if not torch.isfinite(a).all():
+        raise DatasetError(f"{path}: 'articulation' must be finite, got {a.tolist()}")
+    if (a.abs() > MAX_ARTICULATION).any():
+        raise DatasetError(f"{path}: 'articulation' {a.tolist()} is beyond +-{MAX_ARTICULATION:.4f} rad (90 deg); "
+                           f"the angles are in radians (degrees given?)")
+    return a

@@ -4,8 +4,11 @@
 
 Resumable: frames already complete are skipped (each frame is written to a temporary
 folder and renamed into place, so an interrupted run leaves no half-written frame; stale
-temporaries are removed on the next run). Everything is deterministic in ``--seed`` and the
-sequence index, so a resumed sequence continues exactly where it stopped.
+temporaries and frame folders without ``frame.json`` are removed on the next run). Everything
+is deterministic in ``--seed`` and the sequence index, so a resumed sequence continues exactly
+where it stopped. Every setting and every existing metadata file is checked before anything is
+written; ``dataset.json`` is written last, once every sequence is complete, so a refused or
+interrupted run leaves an existing dataset as it was.
 """
 from __future__ import annotations
 
@@ -48,6 +51,37 @@ class GeneratorConfig:
     lidar_azimuth_steps: int = 2048
     seed: int = 0
     prior: PriorConfig = field(default_factory=PriorConfig)
+
+
+def validate(cfg: GeneratorConfig, sequences: int, frames: int) -> None:
+    """Every setting in range, or one ValueError listing each bad one (nothing is written before)."""
+    errs = []
+
+    def need(ok, name, expected, value):
+        if not ok:
+            errs.append(f"'{name}' must be {expected}, got {value!r}")
+
+    def finite(v):
+        return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+    def integer(v):
+        return isinstance(v, int) and not isinstance(v, bool)
+
+    need(integer(sequences) and sequences >= 1, "sequences", "an integer >= 1", sequences)
+    need(integer(frames) and frames >= 1, "frames", "an integer >= 1", frames)
+    need(integer(cfg.height) and cfg.height >= 8, "height", "an integer >= 8", cfg.height)
+    need(integer(cfg.width) and cfg.width >= 8, "width", "an integer >= 8", cfg.width)
+    need(finite(cfg.fps) and cfg.fps > 0, "fps", "a finite number > 0", cfg.fps)
+    need(finite(cfg.speed) and cfg.speed > 0, "speed", "a finite number > 0 (m/s)", cfg.speed)
+    need(integer(cfg.movers) and cfg.movers >= 0, "movers", "an integer >= 0", cfg.movers)
+    need(integer(cfg.supersample) and cfg.supersample >= 1, "supersample", "an integer >= 1", cfg.supersample)
+    need(finite(cfg.gain_jitter) and 0 <= cfg.gain_jitter < 1, "gain_jitter", "a number in [0, 1)", cfg.gain_jitter)
+    need(finite(cfg.noise_std) and cfg.noise_std >= 0, "noise_std", "a finite number >= 0", cfg.noise_std)
+    need(integer(cfg.lidar_azimuth_steps) and cfg.lidar_azimuth_steps >= 8, "lidar_azimuth_steps",
+         "an integer >= 8", cfg.lidar_azimuth_steps)
+    need(integer(cfg.seed) and cfg.seed >= 0, "seed", "an integer >= 0", cfg.seed)
+    if errs:
+        raise ValueError("generate: " + "; ".join(errs))
 
 
 def sequence_seed(cfg: GeneratorConfig, index: int) -> int:
@@ -150,37 +184,39 @@ def generate(out: os.PathLike, sequences: int, frames: int, cfg: GeneratorConfig
     """Write ``sequences`` x ``frames`` into ``out``; returns ``{"written": .., "skipped": ..}``.
 
     ``stop_after`` stops after writing that many frames (tests of resumption)."""
-    if sequences < 1 or frames < 1:
-        raise ValueError(f"generate: 'sequences' and 'frames' must be >= 1, got {sequences}, {frames}")
+    validate(cfg, sequences, frames)
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     rig = load_rig(cfg.rig)
+    # Every check before the first write: a refused run changes nothing.
     rig_file = out / fmt.RIG_JSON
-    if rig_file.exists():
-        if fmt.read_json(rig_file) != json.loads(json.dumps(rig.to_dict())):
-            raise ValueError(f"{rig_file}: the folder holds a dataset of another rig; use a new --out folder")
-    else:
-        fmt.write_json_atomic(rig_file, rig.to_dict())
+    if rig_file.exists() and fmt.read_json(rig_file) != json.loads(json.dumps(rig.to_dict())):
+        raise ValueError(f"{rig_file}: the folder holds a dataset of another rig; use a new --out folder")
     names = [sequence_name(i) for i in range(sequences)]
     ds_file = out / fmt.DATASET_JSON
-    old = fmt.read_json(ds_file).get("sequences", []) if ds_file.exists() else []
-    fmt.write_json_atomic(ds_file, {"format": fmt.FORMAT_NAME, "version": fmt.FORMAT_VERSION, "rig": fmt.RIG_JSON,
-                                    "sequences": sorted(set(old) | set(names))})
+    old = list(fmt.field(fmt.read_json(ds_file), "sequences", ds_file)) if ds_file.exists() else []
+    metas = [_sequence_meta(cfg, rig, i, frames) for i in range(sequences)]
+    for name, meta in zip(names, metas):
+        seq_file = out / name / fmt.SEQUENCE_JSON
+        if seq_file.exists() and fmt.read_json(seq_file) != json.loads(json.dumps(meta)):
+            raise ValueError(f"{seq_file}: written with other parameters (frames, size or generator "
+                             f"settings); use a new --out folder or the same arguments")
+    out.mkdir(parents=True, exist_ok=True)
+    if not rig_file.exists():
+        fmt.write_json_atomic(rig_file, rig.to_dict())
+    fmt.remove_stale_temporaries(out)
     bar = Progress(sequences * frames, progress)
     written = skipped = 0
     for i, name in enumerate(names):
         seq_dir = out / name
         seq_dir.mkdir(exist_ok=True)
         fmt.remove_stale_temporaries(seq_dir)
-        meta = _sequence_meta(cfg, rig, i, frames)
+        n_bad = fmt.remove_incomplete_frames(seq_dir)
+        if n_bad and progress:
+            print(f"generate: {seq_dir}: removed {n_bad} incomplete frame folder(s) (no {fmt.FRAME_JSON}); "
+                  f"writing them again", file=sys.stderr)
         seq_file = seq_dir / fmt.SEQUENCE_JSON
-        if seq_file.exists():
-            have = fmt.read_json(seq_file)
-            if have != json.loads(json.dumps(meta)):
-                raise ValueError(f"{seq_file}: written with other parameters (frames, size or generator "
-                                 f"settings); use a new --out folder or the same arguments")
-        else:
-            fmt.write_json_atomic(seq_file, meta)
+        if not seq_file.exists():
+            fmt.write_json_atomic(seq_file, metas[i])
         todo = [k for k in range(frames) if not fmt.frame_complete(seq_dir / fmt.frame_name(k))]
         for k in range(frames):
             if k not in todo:
@@ -197,6 +233,9 @@ def generate(out: os.PathLike, sequences: int, frames: int, cfg: GeneratorConfig
                             f["lidar"], rig.camera_names, {b.name: b.lidar for b in rig.bodies})
             written += 1
             bar.step(False, name)
+    # Last: the listing, once every sequence it adds is complete.
+    fmt.write_json_atomic(ds_file, {"format": fmt.FORMAT_NAME, "version": fmt.FORMAT_VERSION, "rig": fmt.RIG_JSON,
+                                    "sequences": sorted(set(old) | set(names))})
     return {"written": written, "skipped": skipped}
 
 
@@ -224,7 +263,11 @@ def main(argv=None) -> int:
                           supersample=a.supersample, gain_jitter=a.gain_jitter, noise_std=a.noise_std,
                           lidar_azimuth_steps=a.lidar_azimuth_steps, seed=a.seed)
     t = time.monotonic()
-    stats = generate(a.out, a.sequences, a.frames, cfg, progress=not a.quiet)
+    try:
+        stats = generate(a.out, a.sequences, a.frames, cfg, progress=not a.quiet)
+    except (ValueError, OSError) as e:   # DatasetError is a ValueError
+        print(f"python -m train.data.generate: error: {e}", file=sys.stderr)
+        return 2
     print(f"{a.out}: {stats['written']} frames written, {stats['skipped']} already there, "
           f"{time.monotonic() - t:.1f} s")
     return 0

@@ -180,11 +180,17 @@ class RigDataset(Dataset):
                             for b in self.rig.bodies])
 
     def _angle(self, meta: Dict) -> Tensor:
-        a = torch.tensor(meta["articulation"], dtype=torch.float64).reshape(-1)
-        if a.numel() != len(self.rig.joints):
-            raise DatasetError(f"{meta['_path']}: 'articulation' must list {len(self.rig.joints)} angle(s), "
-                               f"got {a.numel()}")
-        return a
+        return fmt.angles(meta["articulation"], meta["_path"], len(self.rig.joints))
+
+    def _sized(self, x: Tensor, path: Path) -> Tensor:
+        """``x`` if it has the sequence's stored image size, else an error naming the file."""
+        if tuple(x.shape[-2:]) != tuple(self.stored_size):
+            raise DatasetError(f"{path}: image is {x.shape[-2]}x{x.shape[-1]} (HxW), expected "
+                               f"{self.stored_size[0]}x{self.stored_size[1]} (image_size of sequence.json)")
+        return x
+
+    def _read(self, reader, path: Path, *args) -> Tensor:
+        return self._sized(reader(path, *args), path)
 
     def _cam_file(self, si: int, k: int, meta: Dict, cam: str, kind: str) -> Optional[Path]:
         entry = meta["cameras"].get(cam)
@@ -229,13 +235,17 @@ class RigDataset(Dataset):
         labels_t: Dict[str, Tensor] = {}  # stored-size labels at t, reused for 'dynamic'
         for o, meta in zip(self.slot_offsets, metas):
             k = t + o
-            images.append(torch.stack([fmt.read_image(self._cam_file(si, k, meta, c, "image")) for c in names]))
+            images.append(torch.stack([self._read(fmt.read_image, self._cam_file(si, k, meta, c, "image")) for c in names]))
             pr = []
             for c in names:
                 p = self._cam_file(si, k, meta, c, "prior")
                 if p is None:
                     raise DatasetError(f"{meta['_path']}: camera '{c}' has no 'prior' file")
-                pr.append(fmt.read_prior(p, float(fmt.field(meta["cameras"][c], "prior_max", meta["_path"]))))
+                pmax = fmt.field(meta["cameras"][c], "prior_max", meta["_path"])
+                if not isinstance(pmax, (int, float)) or not math.isfinite(pmax) or pmax <= 0:
+                    raise DatasetError(f"{meta['_path']}: cameras.{c}.prior_max must be a finite number > 0, "
+                                       f"got {pmax!r}")
+                pr.append(self._read(fmt.read_prior, p, float(pmax)))
             priors.append(torch.stack(pr))
             T, a = self._ref_T_body(si, k, meta)
             ref.append(T)
@@ -243,7 +253,7 @@ class RigDataset(Dataset):
             world.append(self._world_T_body(meta))
             labels = [self._cam_file(si, k, meta, c, "label") for c in names]
             if self.mask_source == "label" and all(p is not None for p in labels):
-                raw = [fmt.read_label(p) for p in labels]
+                raw = [self._read(fmt.read_label, p) for p in labels]
                 if o == 0:
                     labels_t = dict(zip(names, raw))
                 lab = self._resize(torch.stack(raw).float(), "nearest")
@@ -259,9 +269,9 @@ class RigDataset(Dataset):
         depth, dynamic = [], []
         for c in names:
             p = self._cam_file(si, t, meta_t, c, "depth")
-            depth.append(fmt.read_depth(p, scale) if p is not None else torch.zeros(1, *self.stored_size))
+            depth.append(self._read(fmt.read_depth, p, scale) if p is not None else torch.zeros(1, *self.stored_size))
             lp = self._cam_file(si, t, meta_t, c, "label")
-            lab = labels_t.get(c) if c in labels_t else (fmt.read_label(lp) if lp is not None else None)
+            lab = labels_t.get(c) if c in labels_t else (self._read(fmt.read_label, lp) if lp is not None else None)
             dynamic.append((lab == LABEL_DYNAMIC).float() if lab is not None else torch.zeros(1, *self.stored_size))
         depth_gt = self._resize(torch.stack(depth), "nearest")
         dynamic = self._resize(torch.stack(dynamic), "nearest")

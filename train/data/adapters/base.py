@@ -105,7 +105,8 @@ def image_size(path: Path) -> Tuple[int, int]:
 
 
 def read_float32_points(path: Path, fields: Sequence[str], what: str) -> Tensor:
-    """``(P, 3)`` float32 x, y, z of a raw LiDAR file of float32 records ``fields`` (x, y, z first)."""
+    """``(P, 3)`` float32 x, y, z of a raw LiDAR file of float32 records ``fields`` (x, y, z first);
+    points with a NaN / inf coordinate are dropped and counted (:func:`train.data.format.finite_points`)."""
     if not path.is_file():
         raise DatasetError(f"{path}: missing file")
     a = np.fromfile(path, dtype=np.float32)
@@ -113,7 +114,7 @@ def read_float32_points(path: Path, fields: Sequence[str], what: str) -> Tensor:
     if a.size % n:
         raise DatasetError(f"{path}: {what} must hold float32 ({', '.join(fields)}) records, "
                            f"got {a.size} floats (not a multiple of {n})")
-    return torch.from_numpy(a.reshape(-1, n)[:, :3].copy())
+    return torch.from_numpy(np.ascontiguousarray(fmt.finite_points(a.reshape(-1, n)[:, :3], path)))
 
 
 def read_mask(path: Path) -> Tensor:

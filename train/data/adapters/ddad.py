@@ -82,7 +82,8 @@ def read_calibration(path: Path) -> Tuple[Dict[str, Tensor], Dict[str, Tensor]]:
 
 
 def read_npz_points(path: Path, columns: Sequence[int] = (0, 1, 2)) -> Tensor:
-    """``(P, 3)`` float32 x, y, z of a dgp point cloud ``.npz`` (array ``data``)."""
+    """``(P, 3)`` float32 x, y, z of a dgp point cloud ``.npz`` (array ``data``); points with a
+    NaN / inf coordinate are dropped and counted (:func:`train.data.format.finite_points`)."""
     if not path.is_file():
         raise DatasetError(f"{path}: missing file")
     try:
@@ -96,7 +97,7 @@ def read_npz_points(path: Path, columns: Sequence[int] = (0, 1, 2)) -> Tensor:
         raise DatasetError(f"{path}: corrupt .npz ({type(e).__name__}: {e})") from e
     if a.ndim != 2 or a.shape[1] <= max(columns):
         raise DatasetError(f"{path}: point cloud 'data' must have shape (P, C >= {max(columns) + 1}), got {a.shape}")
-    return torch.from_numpy(np.ascontiguousarray(a[:, list(columns)], dtype=np.float32))
+    return torch.from_numpy(np.ascontiguousarray(fmt.finite_points(a[:, list(columns)], path), dtype=np.float32))
 
 
 class DDAD(OneBodyDataset):
