@@ -54,7 +54,7 @@ class CheckpointError(RuntimeError):
 
 REQUIRED = ("model", "optimizer", "scheduler", "step", "rng", "config")
 _STEP_FILE = re.compile(r"step_(\d+)\.pt$")
-_TMP_FILE = re.compile(r"\.tmp(\d+)$")
+_TMP_FILE = re.compile(r"\.tmp-?(\d+)$")     # <name>.tmp<pid> (torch files), .<name>.tmp-<pid> (JSON)
 
 
 def read_checkpoint(path, required=REQUIRED) -> Dict[str, Any]:
@@ -161,11 +161,21 @@ def save_checkpoint(out: Path, model, opt, sched, step: int, cfg: Config, keep_s
              "step": step, "rng": rng_state(), "config": cfg.to_dict(), **(extra or {})}
     folder = out / "checkpoints"
     last = folder / "last.pt"
-    if keep_step_file:
-        atomic_save(state, folder / f"step_{step:07d}.pt")
-    atomic_save(state, last)
-    if keep_step_file:
-        prune_step_files(folder, cfg.train.keep_checkpoints)
+    if not keep_step_file:
+        atomic_save(state, last)
+        return last
+    step_file = folder / f"step_{step:07d}.pt"
+    atomic_save(state, step_file)
+    # last.pt as a second name of the same file (written once); a copy where links are not supported
+    tmp = last.with_name(last.name + f".tmp{os.getpid()}")
+    tmp.unlink(missing_ok=True)
+    try:
+        os.link(step_file, tmp)
+        os.replace(tmp, last)
+    except OSError:
+        tmp.unlink(missing_ok=True)
+        atomic_save(state, last)
+    prune_step_files(folder, cfg.train.keep_checkpoints)
     return last
 
 

@@ -320,9 +320,10 @@ def train(cfg: Config, dataset, resume: bool = False, stop_after: Optional[int] 
         if not resume:
             clear_run(out)
         out.mkdir(parents=True, exist_ok=True)
-        stale = remove_stale_temporaries(out / "checkpoints") if (out / "checkpoints").is_dir() else []
+        stale = remove_stale_temporaries(out)
+        stale += remove_stale_temporaries(out / "checkpoints") if (out / "checkpoints").is_dir() else []
         if stale and log:
-            print(f"train: removed {len(stale)} temporary file(s) of interrupted checkpoint writes", file=sys.stderr)
+            print(f"train: removed {len(stale)} temporary file(s) of interrupted writes", file=sys.stderr)
         cfg.save(str(out / "config.json"))
     params = [p for p in model.parameters() if p.requires_grad]
     fused = d.device.type == "cuda"
