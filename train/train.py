@@ -327,6 +327,10 @@ def train(cfg: Config, dataset, resume: bool = False, stop_after: Optional[int] 
         cfg.save(str(out / "config.json"))
     params = [p for p in model.parameters() if p.requires_grad]
     fused = d.device.type == "cuda"
+    # A skipped step must not leave its batch in the normalisation statistics either: the buffers
+    # are copied before each forward (one fused copy) and put back when the step is skipped.
+    buffers = list(model.buffers()) if t.on_nonfinite == "skip" else []
+    saved_buffers = [b.clone() for b in buffers]
     if d.world > 1:
         kw = {"device_ids": [d.local_rank]} if d.device.type == "cuda" else {}
         model = torch.nn.parallel.DistributedDataParallel(model, **kw)
@@ -350,6 +354,8 @@ def train(cfg: Config, dataset, resume: bool = False, stop_after: Optional[int] 
                                              generator=torch.Generator().manual_seed(t.seed * 7919 + epoch))
         for batch in loader:
             batch = to_device(batch, d.device)
+            if buffers:
+                torch._foreach_copy_(saved_buffers, buffers)
             with torch.autocast("cuda", dtype=torch.bfloat16, enabled=amp):
                 disp, depth, motion = model(batch["images_aug"], batch["K"])
             loss, terms, aux = objective(batch, disp, depth, motion)
@@ -379,6 +385,8 @@ def train(cfg: Config, dataset, resume: bool = False, stop_after: Optional[int] 
                                          f"(train.on_nonfinite=skip skips such steps instead.)")
                 skipped += 1
                 rec["skipped"] = 1
+                if buffers:
+                    torch._foreach_copy_(buffers, saved_buffers)
                 if d.main and log:
                     print(f"train: update skipped (non-finite): {report}", file=sys.stderr, flush=True)
             history.append(rec)

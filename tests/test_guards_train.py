@@ -1,0 +1,179 @@
+"""Trainer guards: a non-finite loss stops the run naming step, sample and terms before any
+checkpoint (or is skipped without touching weights or statistics); run-folder refusal and
+--overwrite; --resume refuses changed settings; checkpoint fallback, pruning, stale temporaries."""
+import json
+import math
+import os
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import pytest
+import torch
+
+from train.checkpoint import (CheckpointError, load_latest, prune_step_files, remove_stale_temporaries,
+                              save_checkpoint, step_files)
+from train.config import Config
+from train.nets import SurroundModel
+from train.train import NonFiniteError, epoch_batches, main, nonfinite_flag, train
+from train_fixtures import cached_dataset, small_config
+
+torch.set_num_threads(1)
+H, W = 16, 24
+
+
+class Poisoned(torch.utils.data.Dataset):
+    """``base`` with one NaN written into element ``at`` (flat) of ``key`` of sample ``index``."""
+
+    def __init__(self, base, index, key, at=3):
+        self.base, self.index, self.key, self.at, self.rig = base, index, key, at, base.rig
+
+    def __len__(self):
+        return len(self.base)
+
+    def __getitem__(self, i):
+        s = dict(self.base[i])
+        if i == self.index:
+            x = s[self.key].clone()
+            x.view(-1)[self.at] = float("nan")
+            s[self.key] = x
+        return s
+
+
+def _first_sample(n):
+    return epoch_batches(n, 1, 1, 0, seed=0, epoch=0)[0][0]
+
+
+def _cfg(out, **kw):
+    return small_config(out, data__height=H, data__width=W, train__threads=1, **kw)
+
+
+@pytest.mark.parametrize("key, what", [
+    ("camera_height", "loss nan; non-finite terms: ch=nan"),                 # a term goes NaN
+    ("ref_T_body", "but a non-finite gradient in"),                          # finite loss, NaN gradient
+])
+def test_nonfinite_step_stops_naming_step_sample_and_term_before_any_checkpoint(tmp_path, key, what):
+    base = cached_dataset(2, H, W, 0)
+    bad = _first_sample(2)
+    cfg = _cfg(tmp_path, train__max_steps=2, train__ckpt_every=1)
+    with warnings.catch_warnings(), pytest.raises(NonFiniteError) as e:
+        warnings.simplefilter("ignore")
+        train(cfg, Poisoned(base, bad, key), log=False)
+    msg = str(e.value)
+    assert f"step 1 (samples [{bad}])" in msg and what in msg and f"non-finite inputs in the batch: {key}" in msg
+    assert not (tmp_path / "checkpoints").exists() or not list((tmp_path / "checkpoints").iterdir())
+
+
+def test_skipped_step_leaves_weights_and_statistics_untouched(tmp_path):
+    base = cached_dataset(2, H, W, 0)
+    cfg = _cfg(tmp_path, train__max_steps=1, train__on_nonfinite="skip")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        hist = train(cfg, Poisoned(base, _first_sample(2), "images_aug"), log=True)
+    assert len(hist) == 1 and hist[0]["skipped"] == 1 and math.isnan(hist[0]["pose_t"])   # NaN pose, finite loss
+    rec = json.loads((tmp_path / "metrics.jsonl").read_text().splitlines()[0])
+    assert rec["skipped"] == 1
+    state = torch.load(tmp_path / "checkpoints" / "last.pt", weights_only=False)
+    assert state["nonfinite_skipped"] == 1 and state["step"] == 1
+    torch.manual_seed(cfg.train.seed)   # the weights train() starts from
+    init = SurroundModel(base.rig, cfg.model, cfg.objective.taus).state_dict()
+    for k, v in init.items():
+        assert torch.equal(state["model"][k], v), k     # parameters and batch-norm statistics
+
+
+def test_nonfinite_flag_sees_a_gradient_with_a_finite_loss():
+    p = torch.nn.Parameter(torch.ones(3))
+    loss = (p * torch.tensor([1.0, 2.0, 3.0])).sum()
+    loss.backward()
+    assert float(nonfinite_flag(loss.detach(), [p])) == 0
+    p.grad[1] = float("inf")
+    assert float(nonfinite_flag(loss.detach(), [p])) == 1
+    assert float(nonfinite_flag(torch.tensor(float("nan")), [])) == 1
+
+
+def _cli(out, *extra):
+    os.environ["ARTICU_FAKE_SAMPLES"] = "2"
+    argv = ["--out", str(out), "--dataset-factory", "train_fixtures:make_dataset", "--set", f"data.height={H}",
+            "--set", f"data.width={W}", "--set", "train.threads=1", "--set", "train.image_every=0",
+            "--set", "train.max_steps=1"] + list(extra)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        main(argv)
+
+
+def test_existing_run_is_refused_then_overwritten_and_resume_refuses_changed_settings(tmp_path):
+    out = tmp_path / "run"
+    (out / "checkpoints").mkdir(parents=True)
+    (out / "config.json").write_text("{}")
+    (out / "metrics.jsonl").write_text('{"step": 1, "loss": 1.0}\n')
+    (out / "checkpoints" / "step_0000099.pt").write_bytes(b"old")
+    (out / "notes.txt").write_text("mine")
+    before = {p.name: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    with pytest.raises(SystemExit, match="already holds a run .*--resume.*--overwrite"):
+        _cli(out)
+    assert {p.name: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before   # nothing touched
+    with pytest.raises(SystemExit, match="--resume and --overwrite contradict"):
+        _cli(out, "--resume", "--overwrite")
+    _cli(out, "--overwrite")
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["last.pt", "step_0000001.pt"]
+    assert (out / "notes.txt").read_text() == "mine"          # only a run's own files are cleared
+    assert len((out / "metrics.jsonl").read_text().splitlines()) == 1
+    with pytest.raises(SystemExit, match=r"train\.lr: 0\.0001 -> 0\.5"):
+        _cli(out, "--resume", "--set", "train.lr=0.5", "--set", "train.max_steps=2")
+    with pytest.raises(SystemExit, match="'train.batch_size' must be an integer >= 1, got -1"):
+        _cli(tmp_path / "new", "--set", "train.batch_size=-1")
+    assert not (tmp_path / "new").exists()                     # refused before anything was written
+
+
+# ---------------------------------------------------------------- checkpoint files
+
+def _tiny(tmp_path, keep=3):
+    model = torch.nn.Linear(2, 1)
+    opt = torch.optim.Adam(model.parameters())
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 1.0)
+    cfg = Config()
+    cfg.train.keep_checkpoints = keep
+    for step in range(1, 6):
+        with torch.no_grad():
+            model.weight.fill_(step)
+        save_checkpoint(tmp_path, model, opt, sched, step, cfg)
+    return tmp_path / "checkpoints"
+
+
+def test_only_the_newest_step_checkpoints_are_kept(tmp_path):
+    folder = _tiny(tmp_path, keep=3)
+    assert [s for s, _ in step_files(folder)] == [3, 4, 5]
+    assert torch.load(folder / "last.pt", weights_only=False)["step"] == 5
+    assert prune_step_files(folder, None) == []
+    assert [p.name for p in prune_step_files(folder, 1)] == ["step_0000003.pt", "step_0000004.pt"]
+
+
+def test_truncated_last_checkpoint_falls_back_to_the_newest_intact_one(tmp_path):
+    folder = _tiny(tmp_path)
+    good = (folder / "last.pt").read_bytes()
+    (folder / "last.pt").unlink()
+    (folder / "last.pt").write_bytes(good[: len(good) // 2])           # a separate, truncated file
+    with pytest.warns(RuntimeWarning, match=r"last\.pt: truncated or corrupt checkpoint.*using .*step_0000005\.pt"):
+        state, path = load_latest(tmp_path)
+    assert state["step"] == 5 and path.name == "step_0000005.pt"
+    (folder / "step_0000005.pt").write_bytes(b"not a zip")
+    with pytest.warns(RuntimeWarning, match=r"step_0000005\.pt: truncated or corrupt"):
+        state, _ = load_latest(tmp_path)
+    assert state["step"] == 4
+    for p in folder.iterdir():
+        p.write_bytes(b"junk")
+    with pytest.raises(CheckpointError, match="no intact checkpoint"):
+        load_latest(tmp_path)
+    assert load_latest(tmp_path / "nothing") is None
+
+
+def test_stale_temporaries_of_dead_writers_are_removed(tmp_path):
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True).stdout.strip()
+    alive = str(os.getppid())
+    for name in (f"last.pt.tmp{dead}", f"step_0000002.pt.tmp{alive}", f".timing.json.tmp-{dead}", "last.pt"):
+        (tmp_path / name).write_bytes(b"x")
+    removed = sorted(p.name for p in remove_stale_temporaries(tmp_path))
+    assert removed == sorted([f"last.pt.tmp{dead}", f".timing.json.tmp-{dead}"])
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["last.pt", f"step_0000002.pt.tmp{alive}"])
