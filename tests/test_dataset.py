@@ -137,7 +137,7 @@ def test_generator_resumes_without_rewriting(tmp_path, dataset_dir):
     stale.mkdir()
     (stale / "C0.png").write_bytes(b"half")
     before = (seq / "000000" / "C0.png").stat().st_mtime_ns
-    with pytest.raises(DatasetError, match="000002"):
+    with pytest.raises(DatasetError, match="dataset.json: missing"):   # written last, once complete
         RigDataset(out)
     assert main(["--out", str(out), "--sequences", "1", "--frames", str(FRAMES), "--height", str(H), "--width", str(W),
                  "--lidar-azimuth-steps", "512", "--movers", "2", "--seed", "5", "--quiet", "--threads", "1"]) == 0

@@ -82,6 +82,23 @@ def test_skipped_step_leaves_weights_and_statistics_untouched(tmp_path):
         assert torch.equal(state["model"][k], v), k     # parameters and batch-norm statistics
 
 
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA: the fused Adam's on-device skip")
+def test_skipped_step_on_the_gpu_leaves_weights_and_adam_state_untouched(tmp_path):
+    base = cached_dataset(2, H, W, 0)
+    cfg = _cfg(tmp_path, train__max_steps=1, train__on_nonfinite="skip", train__device="cuda")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        hist = train(cfg, Poisoned(base, _first_sample(2), "images_aug"), log=False)
+    assert hist[0]["skipped"] == 1
+    state = torch.load(tmp_path / "checkpoints" / "last.pt", weights_only=False)
+    torch.manual_seed(cfg.train.seed)
+    init = SurroundModel(base.rig, cfg.model, cfg.objective.taus).state_dict()
+    for k, v in init.items():
+        assert torch.equal(state["model"][k].cpu(), v), k
+    for s in state["optimizer"]["state"].values():          # the fused step took its step count back
+        assert float(s["step"]) == 0 and not s["exp_avg"].any() and not s["exp_avg_sq"].any()
+
+
 def test_nonfinite_flag_sees_a_gradient_with_a_finite_loss():
     p = torch.nn.Parameter(torch.ones(3))
     loss = (p * torch.tensor([1.0, 2.0, 3.0])).sum()

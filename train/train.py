@@ -362,6 +362,8 @@ def train(cfg: Config, dataset, resume: bool = False, stop_after: Optional[int] 
             opt.zero_grad(set_to_none=True)
             loss.backward()
             bad = nonfinite_flag(loss, params)
+            if d.world > 1:   # every rank skips the same steps (a NaN loss may be one rank's alone)
+                dist.all_reduce(bad, op=dist.ReduceOp.MAX)
             if fused:
                 opt.found_inf = bad          # the fused step leaves weights and state alone when set
                 opt.step()

@@ -120,27 +120,11 @@ def frame_complete(frame_dir: PathLike) -> bool:
     return (Path(frame_dir) / FRAME_JSON).is_file()
 
 
-def _writer_alive(name: str) -> bool:
-    """Whether the process whose pid ends a temporary name (``...-<pid>``) still runs (not this one)."""
-    tail = name.rsplit("-", 1)[-1]
-    if not tail.isdigit() or int(tail) == os.getpid():
-        return False
-    try:
-        os.kill(int(tail), 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 def remove_stale_temporaries(seq_dir: PathLike) -> int:
-    """Delete temporary frames and JSON files left by interrupted writers (processes that no
-    longer run); returns how many."""
+    """Delete temporary frames and JSON files left by interrupted writers (one generator writes a
+    folder at a time); returns how many."""
     n = 0
     for p in list(Path(seq_dir).glob(".tmp-*")) + list(Path(seq_dir).glob(".*.tmp-*")):
-        if _writer_alive(p.name):
-            continue
         if p.is_dir():
             shutil.rmtree(p, ignore_errors=True)
         else:

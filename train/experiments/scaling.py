@@ -32,7 +32,7 @@ NO_MULTICAST = {"NCCL_NVLS_ENABLE": "0", "TORCH_SYMM_MEM_DISABLE_MULTICAST": "1"
 def run_training(out: Path, procs: int, batch: int, steps: int, common: List[str], threads: int) -> float:
     """One torchrun training; returns its wall time in seconds (raises on failure)."""
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={procs}",
-           "-m", "train.train", "--out", str(out), "--set", f"train.batch_size={batch}",
+           "-m", "train.train", "--out", str(out), "--overwrite", "--set", f"train.batch_size={batch}",
            "--set", f"train.max_steps={steps}", "--set", f"train.ckpt_every={steps}", "--set", "train.image_every=0",
            "--set", f"train.log_every={max(1, steps // 5)}"] + common
     env = dict(os.environ, **NO_MULTICAST, OMP_NUM_THREADS=str(threads))
