@@ -99,7 +99,7 @@ def test_skipped_step_on_the_gpu_leaves_weights_and_adam_state_untouched(tmp_pat
         assert float(s["step"]) == 0 and not s["exp_avg"].any() and not s["exp_avg_sq"].any()
 
 
-def test_nonfinite_flag_sees_a_gradient_with_a_finite_loss():
+def test_nonfinite_flag_sees_a_gradient_with_a_finite_loss_and_drives_the_fused_skip():
     p = torch.nn.Parameter(torch.ones(3))
     loss = (p * torch.tensor([1.0, 2.0, 3.0])).sum()
     loss.backward()
@@ -107,6 +107,15 @@ def test_nonfinite_flag_sees_a_gradient_with_a_finite_loss():
     p.grad[1] = float("inf")
     assert float(nonfinite_flag(loss.detach(), [p])) == 1
     assert float(nonfinite_flag(torch.tensor(float("nan")), [])) == 1
+    # The GPU path: the flag as the fused Adam's found_inf (the same fused code runs on the CPU).
+    opt = torch.optim.Adam([p], lr=0.1, fused=True)
+    opt.found_inf = nonfinite_flag(loss.detach(), [p])
+    opt.step()
+    assert torch.equal(p.detach(), torch.ones(3)) and float(opt.state[p]["step"]) == 0
+    p.grad = torch.ones(3)
+    opt.found_inf = nonfinite_flag(loss.detach(), [p])
+    opt.step()
+    assert torch.allclose(p.detach(), torch.full((3,), 0.9)) and float(opt.state[p]["step"]) == 1
 
 
 def _cli(out, *extra):

@@ -210,15 +210,15 @@ def clear_run(out: Path) -> None:
 
 
 def nonfinite_flag(loss: Tensor, params: List[Tensor]) -> Tensor:
-    """``(1,)`` float on the loss's device: 1 if the loss or any gradient is NaN/inf (one fused pass
-    over the gradients, no host sync)."""
-    bad = (~torch.isfinite(loss.detach())).float().reshape(1)
+    """0-dim float on the loss's device (the fused Adam's ``found_inf``): 1 if the loss or any
+    gradient is NaN/inf, without a host
+    sync. One fused pass over the gradients (their 2-norms: read-only, ~5x faster on the CPU than
+    an elementwise check); a gradient whose norm overflows float32 counts as non-finite too."""
+    bad = ~torch.isfinite(loss.detach().float()).all()
     grads = [p.grad for p in params if p.grad is not None]
     if grads:
-        found = torch.zeros(1, device=loss.device)
-        torch._amp_foreach_non_finite_check_and_unscale_(grads, found, torch.ones(1, device=loss.device))
-        bad = torch.maximum(bad, found)
-    return bad
+        bad = bad | ~torch.isfinite(torch.stack(torch._foreach_norm(grads)).float()).all()
+    return bad.float()
 
 
 def nonfinite_report(step: int, batch: Dict[str, Tensor], loss: float, terms: Dict[str, float], model,
@@ -232,7 +232,7 @@ def nonfinite_report(step: int, batch: Dict[str, Tensor], loss: float, terms: Di
         what = f"loss {loss}; non-finite terms: {', '.join(bad_terms) or 'none (the total only)'}"
     else:
         names = [n for n, p in unwrap_model(model).named_parameters()
-                 if p.grad is not None and not bool(torch.isfinite(p.grad).all())]
+                 if p.grad is not None and not bool(torch.isfinite(p.grad.norm()))]
         what = (f"finite loss {loss:.6g} but a non-finite gradient in {len(names)} parameter tensor(s): "
                 f"{', '.join(names[:4])}{' ...' if len(names) > 4 else ''}")
     inputs = [k for k, v in batch.items() if torch.is_tensor(v) and v.is_floating_point()
@@ -374,7 +374,7 @@ def train(cfg: Config, dataset, resume: bool = False, stop_after: Optional[int] 
             done_here += 1
             lr = opt.param_groups[0]["lr"]
             vals = torch.stack([loss.detach().float()] + [v.detach().float() for v in terms.values()]
-                               + [bad.reshape(())])
+                               + [bad])
             vals = d.mean(vals).tolist()     # the step's one host sync (logging), the flag read with it
             went_bad = vals.pop() > 0
             rec = {"step": step, "loss": vals[0], **dict(zip(terms, vals[1:]))}
