@@ -184,9 +184,11 @@ def test_truncated_last_checkpoint_falls_back_to_the_newest_intact_one(tmp_path)
         state, path = load_latest(tmp_path)
     assert state["step"] == 5 and path.name == "step_0000005.pt"
     (folder / "step_0000005.pt").write_bytes(b"not a zip")
-    with pytest.warns(RuntimeWarning, match=r"step_0000005\.pt: truncated or corrupt"):
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
         state, _ = load_latest(tmp_path)
     assert state["step"] == 4
+    assert sorted(str(w.message).split(": ")[0].rsplit("/", 1)[1] for w in caught) == ["last.pt", "step_0000005.pt"]
     for p in folder.iterdir():
         p.write_bytes(b"junk")
     with pytest.raises(CheckpointError, match="no intact checkpoint"):

@@ -189,8 +189,11 @@ RUN_FILES = ("config.json", "metrics.jsonl", "timing.json", "checkpoints", "tb",
 
 
 def existing_run(out: Path) -> List[str]:
-    """The files of a previous run in ``out`` (empty: no run there)."""
-    found = [n for n in ("config.json", "metrics.jsonl") if (out / n).is_file()]
+    """The files of a previous run in ``out`` that a new run would lose: logged steps or
+    checkpoints (empty: none; a config.json alone, of a run that failed before its first step,
+    does not count)."""
+    m = out / "metrics.jsonl"
+    found = ["metrics.jsonl"] if m.is_file() and m.stat().st_size > 0 else []
     ck = out / "checkpoints"
     if ck.is_dir() and any(p.suffix == ".pt" for p in ck.iterdir()):
         found.append("checkpoints/")
