@@ -268,6 +268,10 @@ def icp_point_to_plane(
     The registration of the two bodies' LiDAR sweeps gives the cross-vehicle extrinsic
     ``T_{Lr Lf} = Lf_T_Lr`` with the rear sweep as ``source`` and the front as ``target``.
 
+    Points with a NaN / inf coordinate (LiDAR exports mark "no return" so), and target points
+    whose given normal is NaN / inf, are dropped first with a ``RuntimeWarning`` giving the
+    counts: one such point would poison the KD-tree and its neighbours' normals.
+
     Args:
         source: ``(N, 3)`` float32/float64 CPU points to move.
         target: ``(M, 3)`` points to align to (``M >= 3``).
@@ -339,7 +343,8 @@ def icp_multiscale(
     the plane test ``max_plane_rms`` / ``plane_rms_factor`` of :func:`icp_point_to_plane`
     (default on; it drops edge and corner normals that bias the answer). Returns the last run's
     result with ``iterations`` summed over the runs. Extra keyword arguments go to every run
-    (the robust-kernel scale defaults to each run's gate distance).
+    (the robust-kernel scale defaults to each run's gate distance). NaN / inf points are dropped
+    once, before the normals are estimated, with a warning (as in :func:`icp_point_to_plane`).
 
     Multi-hypothesis start, for initial errors near the edge of ICP's basin: the schedule runs
     once from each seed ``Rz(yaw) @ init`` (``yaw_seeds_deg``, about the target frame's z axis,

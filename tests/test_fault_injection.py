@@ -136,14 +136,14 @@ def test_train_killed_during_a_checkpoint_write_resumes_to_the_same_run(tmp_path
 @pytest.mark.skipif(not (ROOT / "train" / "predict.py").exists(), reason="train/predict.py does not exist yet")
 def test_predict_killed_at_a_random_write_reruns_to_identical_files(tmp_path, trained, generated):
     ckpt, data = trained[0] / "checkpoints" / "last.pt", generated[0]
-    args = ["--checkpoint", str(ckpt), "--data", str(data), "--device", "cpu"]
+    args = ["--checkpoint", str(ckpt), "--input", str(data), "--device", "cpu", "--quiet"]
     from train.predict import main as predict_main
     ref = tmp_path / "reference"
     with counting() as sw:
-        predict_main(args + ["--out", str(ref)])
+        assert predict_main(args + ["--out", str(ref)]) in (0, None)
     kill_at = random.Random(3).randint(1, sw.count)
     out = tmp_path / "out"
     r = _harness(kill_at, "partial", "train.predict", args + ["--out", str(out)])
     assert r.returncode == -9, (kill_at, r.returncode, r.stderr[-2000:])
-    predict_main(args + ["--out", str(out)])
+    assert predict_main(args + ["--out", str(out)]) in (0, None)
     assert _tree(out) == _tree(ref)
