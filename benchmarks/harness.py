@@ -52,6 +52,28 @@ def device_slug(device: str) -> str:
     return re.sub(r"[^a-z0-9]+", "-", name.lower()).strip("-")
 
 
+RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
+OPS_RESULTS = os.path.join(RESULTS, "ops")   # op benchmarks; benchmarks/results/README.md indexes every file
+
+
+def result_stem(out_dir: str, what: str, device: str, *variants: str, threads: Optional[int] = None) -> str:
+    """``out_dir/<what>-<device>[-<N>threads][-<variant>...]``, the naming scheme of benchmarks/results.
+
+    ``what``: the op(s) measured, in benchmarks.run's order and joined by ``-`` (``all``: every op),
+    or the study's name; ``device``: :func:`device_slug`. CPU results carry their thread count
+    (``threads``, default torch's), since their timings depend on it. Names keep to letters,
+    digits, ``_``, ``-`` and ``.``.
+    """
+    parts = [what, device_slug(device)]
+    if device != "cuda":
+        parts.append(f"{threads or torch.get_num_threads()}threads")
+    parts += [v for v in variants if v]
+    name = "-".join(parts)
+    if not re.fullmatch(r"[A-Za-z0-9_.-]+", name):
+        raise ValueError(f"result name {name!r}: only letters, digits, '_', '-' and '.' are allowed")
+    return os.path.join(out_dir, name)
+
+
 def _git_commit() -> Optional[str]:
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     try:

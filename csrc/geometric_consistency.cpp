@@ -1,22 +1,24 @@
-// articu::geometric_consistency: schema, argument checks, C++ autograd, C++ API of
-// the fused depth (SDC) and normal (SNC / PNC) consistency of context rows.
+// articu::depth_consistency and articu::normal_consistency: schemas, argument checks,
+// C++ autograd and C++ API of the fused depth (SDC) and normal (SNC / PNC) consistency
+// of context rows, one implementation for both.
 #include "articu/checks.h"
-#include "articu/geometric_consistency.h"
+#include "articu/geometric_consistency_host.h"
 #include "articu/ops.h"
 
 #include <ATen/Context.h>
 #include <ATen/TensorOperators.h>
 #include <ATen/core/dispatch/Dispatcher.h>
+#include <ATen/ops/arange.h>
 #include <ATen/ops/linalg_inv_ex.h>
 #include <ATen/ops/linalg_vector_norm.h>
-#include <ATen/ops/tensor.h>
+#include <ATen/ops/ones.h>
+#include <ATen/ops/stack.h>
 #include <torch/autograd.h>
 #include <torch/library.h>
 
 namespace articu {
 namespace {
 
-constexpr const char* kOp = "articu::geometric_consistency";
 using Outputs = std::tuple<at::Tensor, at::Tensor, at::Tensor>;
 using Grads = std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor>;
 using OptTensor = std::optional<at::Tensor>;
@@ -25,63 +27,94 @@ Outputs call_forward(int64_t kind, const at::Tensor& target_depth, const OptTens
                      const at::Tensor& source_field, const at::Tensor& contexts, const at::Tensor& src_T_tgt,
                      const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
                      const at::Tensor& groups, const OptTensor& target_mask, const OptTensor& source_mask, double eps,
-                     bool deterministic) {
-  static auto op = c10::Dispatcher::singleton()
-                       .findSchemaOrThrow("articu::geometric_consistency", "")
-                       .typed<Outputs(int64_t, const at::Tensor&, const OptTensor&, const at::Tensor&,
-                                      const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
-                                      const at::Tensor&, const at::Tensor&, const OptTensor&, const OptTensor&, double,
-                                      bool)>();
-  return op.call(kind, target_depth, target_normals, source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups,
-                 target_mask, source_mask, eps, deterministic);
+                     bool deterministic, const OptTensor& plan) {
+  if (kind == consistency::kDepth) {
+    static auto op = c10::Dispatcher::singleton()
+                         .findSchemaOrThrow("articu::depth_consistency", "")
+                         .typed<Outputs(const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                                        const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                                        const OptTensor&, const OptTensor&, double, bool, const OptTensor&)>();
+    return op.call(target_depth, source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask,
+                   source_mask, eps, deterministic, plan);
+  }
+  static auto op =
+      c10::Dispatcher::singleton()
+          .findSchemaOrThrow("articu::normal_consistency", "")
+          .typed<Outputs(const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                         const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&, const OptTensor&,
+                         const OptTensor&, double, bool, const OptTensor&)>();
+  return op.call(*target_normals, target_depth, source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups,
+                 target_mask, source_mask, eps, deterministic, plan);
 }
 
+// (grad_target_depth, grad_target_normals, grad_source_field, grad_src_T_tgt) of either kind.
 Grads call_backward(int64_t kind, const at::Tensor& grad_loss, const at::Tensor& selection,
                     const at::Tensor& target_depth, const OptTensor& target_normals, const at::Tensor& source_field,
                     const at::Tensor& contexts, const at::Tensor& src_T_tgt, const at::Tensor& K_src,
                     const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups,
                     const OptTensor& target_mask, const OptTensor& source_mask, double eps, bool deterministic,
-                    bool normals_grad, bool source_grad) {
+                    bool normals_grad, bool source_grad, const OptTensor& plan) {
+  if (kind == consistency::kDepth) {
+    static auto op =
+        c10::Dispatcher::singleton()
+            .findSchemaOrThrow("articu::_depth_consistency_backward", "")
+            .typed<std::tuple<at::Tensor, at::Tensor, at::Tensor>(
+                const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                const OptTensor&, const OptTensor&, double, bool, bool, const OptTensor&)>();
+    auto [grad_depth, grad_source, grad_pose] =
+        op.call(grad_loss, selection, target_depth, source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups,
+                target_mask, source_mask, eps, deterministic, source_grad, plan);
+    return {grad_depth, at::Tensor(), grad_source, grad_pose};
+  }
   static auto op = c10::Dispatcher::singleton()
-                       .findSchemaOrThrow("articu::_geometric_consistency_backward", "")
-                       .typed<Grads(int64_t, const at::Tensor&, const at::Tensor&, const at::Tensor&,
-                                    const OptTensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                       .findSchemaOrThrow("articu::_normal_consistency_backward", "")
+                       .typed<Grads(const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
                                     const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
-                                    const OptTensor&, const OptTensor&, double, bool, bool, bool)>();
-  return op.call(kind, grad_loss, selection, target_depth, target_normals, source_field, contexts, src_T_tgt, K_src,
-                 K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic, normals_grad, source_grad);
+                                    const at::Tensor&, const at::Tensor&, const at::Tensor&, const OptTensor&,
+                                    const OptTensor&, double, bool, bool, bool, const OptTensor&)>();
+  auto [grad_normals, grad_depth, grad_source, grad_pose] =
+      op.call(grad_loss, selection, *target_normals, target_depth, source_field, contexts, src_T_tgt, K_src, K_tgt_inv,
+              mvrc, groups, target_mask, source_mask, eps, deterministic, normals_grad, source_grad, plan);
+  return {grad_depth, grad_normals, grad_source, grad_pose};
 }
 
-class GeometricConsistencyFunction : public torch::autograd::Function<GeometricConsistencyFunction> {
+// One autograd function for both kinds; `kind` is not an op argument but picks the schema.
+class ConsistencyFunction : public torch::autograd::Function<ConsistencyFunction> {
  public:
-  static torch::autograd::variable_list forward(
-      torch::autograd::AutogradContext* ctx, int64_t kind, const at::Tensor& target_depth,
-      const OptTensor& target_normals, const at::Tensor& source_field, const at::Tensor& contexts,
-      const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
-      const at::Tensor& groups, const OptTensor& target_mask, const OptTensor& source_mask, double eps,
-      bool deterministic) {
-    for (const auto& [name, t] : {std::pair<const char*, const at::Tensor*>{"K_src", &K_src}, {"K_tgt_inv", &K_tgt_inv}})
-      TORCH_CHECK(!t->requires_grad(), kOp, ": argument '", name,
+  static torch::autograd::variable_list forward(torch::autograd::AutogradContext* ctx, int64_t kind,
+                                                const at::Tensor& target_depth, const OptTensor& target_normals,
+                                                const at::Tensor& source_field, const at::Tensor& contexts,
+                                                const at::Tensor& src_T_tgt, const at::Tensor& K_src,
+                                                const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
+                                                const at::Tensor& groups, const OptTensor& target_mask,
+                                                const OptTensor& source_mask, double eps, bool deterministic,
+                                                const OptTensor& plan) {
+    for (const auto& [name, t] :
+         {std::pair<const char*, const at::Tensor*>{"K_src", &K_src}, {"K_tgt_inv", &K_tgt_inv}})
+      TORCH_CHECK(!t->requires_grad(), detail::consistency_op_name(kind), ": argument '", name,
                   "' requires grad, but intrinsics are data here; pass it detached");
     at::AutoDispatchBelowADInplaceOrView guard;
-    auto [loss, valid, selection] = call_forward(kind, target_depth, target_normals, source_field, contexts,
-                                                 src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask,
-                                                 eps, deterministic);
-    ctx->save_for_backward({target_depth, source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups,
-                            selection});
+    auto [loss, valid, selection] =
+        call_forward(kind, target_depth, target_normals, source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc,
+                     groups, target_mask, source_mask, eps, deterministic, plan);
+    ctx->save_for_backward(
+        {target_depth, source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups, selection});
     ctx->saved_data["target_normals"] = target_normals;
     ctx->saved_data["target_mask"] = target_mask;
     ctx->saved_data["source_mask"] = source_mask;
     ctx->saved_data["kind"] = kind;
     ctx->saved_data["eps"] = eps;
     ctx->saved_data["deterministic"] = deterministic;
+    // The backward takes the same plan: it never reads the rows either.
+    ctx->saved_data["plan"] = plan;
     ctx->mark_non_differentiable({valid, selection});
     return {loss, valid, selection};
   }
 
   static torch::autograd::variable_list backward(torch::autograd::AutogradContext* ctx,
                                                  torch::autograd::variable_list grads) {
-    torch::autograd::variable_list out(14);  // one per argument of forward
+    torch::autograd::variable_list out(15);  // one per argument of forward
     if (!grads[0].defined()) return out;
     const auto s = ctx->get_saved_variables();
     const auto normals = ctx->saved_data["target_normals"].toOptional<at::Tensor>();
@@ -89,10 +122,12 @@ class GeometricConsistencyFunction : public torch::autograd::Function<GeometricC
     // are target_depth, [target_normals], source_field, contexts, src_T_tgt.
     const int shift = normals.has_value() && normals->defined() ? 1 : 0;
     const bool need_normals = shift && ctx->needs_input_grad(1), need_source = ctx->needs_input_grad(1 + shift);
-    auto [grad_depth, grad_normals, grad_source, grad_pose] = call_backward(
-        ctx->saved_data["kind"].toInt(), grads[0], s[8], s[0], normals, s[1], s[2], s[3], s[4], s[5], s[6], s[7],
-        ctx->saved_data["target_mask"].toOptional<at::Tensor>(), ctx->saved_data["source_mask"].toOptional<at::Tensor>(),
-        ctx->saved_data["eps"].toDouble(), ctx->saved_data["deterministic"].toBool(), need_normals, need_source);
+    auto [grad_depth, grad_normals, grad_source, grad_pose] =
+        call_backward(ctx->saved_data["kind"].toInt(), grads[0], s[8], s[0], normals, s[1], s[2], s[3], s[4], s[5],
+                      s[6], s[7], ctx->saved_data["target_mask"].toOptional<at::Tensor>(),
+                      ctx->saved_data["source_mask"].toOptional<at::Tensor>(), ctx->saved_data["eps"].toDouble(),
+                      ctx->saved_data["deterministic"].toBool(), need_normals, need_source,
+                      ctx->saved_data["plan"].toOptional<at::Tensor>());
     if (ctx->needs_input_grad(0)) out[1] = grad_depth;
     if (need_normals) out[2] = grad_normals;
     if (need_source) out[3] = grad_source;
@@ -101,15 +136,26 @@ class GeometricConsistencyFunction : public torch::autograd::Function<GeometricC
   }
 };
 
-Outputs geometric_consistency_autograd(int64_t kind, const at::Tensor& target_depth, const OptTensor& target_normals,
-                                       const at::Tensor& source_field, const at::Tensor& contexts,
-                                       const at::Tensor& src_T_tgt, const at::Tensor& K_src,
-                                       const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups,
-                                       const OptTensor& target_mask, const OptTensor& source_mask, double eps,
-                                       bool deterministic) {
-  auto out = GeometricConsistencyFunction::apply(kind, target_depth, target_normals, source_field, contexts,
-                                                 src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask,
-                                                 eps, deterministic);
+Outputs depth_consistency_autograd(const at::Tensor& target_depth, const at::Tensor& source_depth,
+                                   const at::Tensor& contexts, const at::Tensor& src_T_tgt, const at::Tensor& K_src,
+                                   const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups,
+                                   const OptTensor& target_mask, const OptTensor& source_mask, double eps,
+                                   bool deterministic, const OptTensor& plan) {
+  auto out = ConsistencyFunction::apply(int64_t(consistency::kDepth), target_depth, OptTensor(), source_depth, contexts,
+                                        src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask, eps,
+                                        deterministic, plan);
+  return {out[0], out[1], out[2]};
+}
+
+Outputs normal_consistency_autograd(const at::Tensor& target_normals, const at::Tensor& target_depth,
+                                    const at::Tensor& source_normals, const at::Tensor& contexts,
+                                    const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv,
+                                    const at::Tensor& mvrc, const at::Tensor& groups, const OptTensor& target_mask,
+                                    const OptTensor& source_mask, double eps, bool deterministic,
+                                    const OptTensor& plan) {
+  auto out = ConsistencyFunction::apply(int64_t(consistency::kNormal), target_depth, OptTensor(target_normals),
+                                        source_normals, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups,
+                                        target_mask, source_mask, eps, deterministic, plan);
   return {out[0], out[1], out[2]};
 }
 
@@ -121,9 +167,10 @@ ConsistencyInputs consistency_inputs(int64_t kind, const at::Tensor& target_dept
                                      const at::Tensor& source_field, const at::Tensor& contexts,
                                      const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv,
                                      const at::Tensor& mvrc, const at::Tensor& groups, const OptTensor& target_mask,
-                                     const OptTensor& source_mask, double eps) {
-  TORCH_CHECK(kind == consistency::kDepth || kind == consistency::kNormal, kOp,
-              ": argument 'kind' must be 0 (depth) or 1 (normal), got ", kind);
+                                     const OptTensor& source_mask, double eps, const OptTensor& plan) {
+  TORCH_CHECK(kind == consistency::kDepth || kind == consistency::kNormal,
+              "articu consistency ops: argument 'kind' must be 0 (depth) or 1 (normal), got ", kind);
+  const char* const kOp = consistency_op_name(kind);
   const bool normal = kind == consistency::kNormal;
   TORCH_CHECK(target_depth.defined() && target_depth.dim() == 4 && target_depth.size(1) == 1, kOp,
               ": argument 'target_depth' must have shape (N, 1, H, W), got ",
@@ -131,8 +178,8 @@ ConsistencyInputs consistency_inputs(int64_t kind, const at::Tensor& target_dept
   check_floating(kOp, "target_depth", target_depth, /*allow_reduced_precision=*/false);
   const int64_t N = target_depth.size(0), H = target_depth.size(2), W = target_depth.size(3);
   const int64_t ch = normal ? 3 : 1;
-  TORCH_CHECK(source_field.defined() && source_field.dim() == 4, kOp, ": argument '", normal ? "source_normals" : "source_depth",
-              "' must have shape (M, ", ch, ", H, W)");
+  TORCH_CHECK(source_field.defined() && source_field.dim() == 4, kOp, ": argument '",
+              normal ? "source_normals" : "source_depth", "' must have shape (M, ", ch, ", H, W)");
   const int64_t M = source_field.size(0);
   check_arg(kOp, normal ? "source_normals" : "source_depth", source_field, {M, ch, H, W},
             normal ? "(M, 3, H, W) with H, W of 'target_depth'" : "(M, 1, H, W) with H, W of 'target_depth'",
@@ -145,7 +192,7 @@ ConsistencyInputs consistency_inputs(int64_t kind, const at::Tensor& target_dept
               "target_depth");
     in.target_normals = target_normals->contiguous();
   }
-  in.plan = build_context_plan(kOp, contexts, mvrc, groups, N, M, target_depth.device(), /*allow_automask=*/false);
+  in.plan = context_plan_of(kOp, plan, contexts, mvrc, groups, N, M, target_depth.device(), /*allow_automask=*/false);
   const int64_t C = in.plan.C;
   check_arg(kOp, "src_T_tgt", src_T_tgt, {C, 4, 4}, "(C, 4, 4), one per row of 'contexts'", target_depth,
             "target_depth");
@@ -182,10 +229,11 @@ ConsistencyInputs consistency_backward_inputs(int64_t kind, const at::Tensor& gr
                                               const at::Tensor& src_T_tgt, const at::Tensor& K_src,
                                               const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
                                               const at::Tensor& groups, const OptTensor& target_mask,
-                                              const OptTensor& source_mask, double eps) {
+                                              const OptTensor& source_mask, double eps, const OptTensor& plan) {
   auto in = consistency_inputs(kind, target_depth, target_normals, source_field, contexts, src_T_tgt, K_src, K_tgt_inv,
-                               mvrc, groups, target_mask, source_mask, eps);
+                               mvrc, groups, target_mask, source_mask, eps, plan);
   const int64_t G = in.plan.G;
+  const char* const kOp = consistency_op_name(kind);
   TORCH_CHECK(grad_loss.sizes() == at::IntArrayRef({G, 1, in.H, in.W}), kOp,
               "_backward: 'grad_loss' must have shape (G, 1, H, W), got ", grad_loss.sizes());
   TORCH_CHECK(selection.sizes() == at::IntArrayRef({G, 1, in.H, in.W}) && selection.scalar_type() == at::kInt, kOp,
@@ -204,7 +252,10 @@ at::Tensor consistency_scatter_bound(const ConsistencyInputs& in) {
   at::Tensor bound;
   if (in.kind == consistency::kDepth) {
     const double w = static_cast<double>(in.W - 1), h = static_cast<double>(in.H - 1);
-    const auto corners = at::tensor({0.0, w, 0.0, w, 0.0, 0.0, h, h, 1.0, 1.0, 1.0, 1.0}, opts).view({3, 4});
+    // Columns (u, v, 1) of the corners {0, w} x {0, h}, made on the device: a host tensor
+    // copied there would synchronise.
+    const auto index = at::arange(4, opts);
+    const auto corners = at::stack({index.remainder(2).mul(w), index.div(2, "floor").mul(h), at::ones({4}, opts)});
     // linalg_inv_ex: no error check, so no host sync (a singular K fails the op's checks elsewhere anyway).
     const auto K_inv = std::get<0>(at::linalg_inv_ex(in.K_src.to(at::kDouble)));
     bound = at::linalg_vector_norm(K_inv.matmul(corners), 2, at::IntArrayRef{1}, false, at::kDouble).max();
@@ -219,31 +270,50 @@ at::Tensor consistency_scatter_bound(const ConsistencyInputs& in) {
 
 }  // namespace detail
 
-Outputs geometric_consistency(int64_t kind, const at::Tensor& target_depth, const OptTensor& target_normals,
-                              const at::Tensor& source_field, const at::Tensor& contexts, const at::Tensor& src_T_tgt,
-                              const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
-                              const at::Tensor& groups, const OptTensor& target_mask, const OptTensor& source_mask,
-                              double eps, bool deterministic) {
-  return call_forward(kind, target_depth, target_normals, source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc,
-                      groups, target_mask, source_mask, eps, deterministic);
+Outputs depth_consistency(const at::Tensor& target_depth, const at::Tensor& source_depth, const at::Tensor& contexts,
+                          const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv,
+                          const at::Tensor& mvrc, const at::Tensor& groups, const OptTensor& target_mask,
+                          const OptTensor& source_mask, double eps, bool deterministic, const OptTensor& plan) {
+  return call_forward(consistency::kDepth, target_depth, std::nullopt, source_depth, contexts, src_T_tgt, K_src,
+                      K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic, plan);
+}
+
+Outputs normal_consistency(const at::Tensor& target_normals, const at::Tensor& target_depth,
+                           const at::Tensor& source_normals, const at::Tensor& contexts, const at::Tensor& src_T_tgt,
+                           const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
+                           const at::Tensor& groups, const OptTensor& target_mask, const OptTensor& source_mask,
+                           double eps, bool deterministic, const OptTensor& plan) {
+  return call_forward(consistency::kNormal, target_depth, target_normals, source_normals, contexts, src_T_tgt, K_src,
+                      K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic, plan);
 }
 
 }  // namespace articu
 
+// Two schemas over one implementation (the kind picks the compared field).
 TORCH_LIBRARY_FRAGMENT(articu, m) {
   m.def(
-      "geometric_consistency(int kind, Tensor target_depth, Tensor? target_normals, Tensor source_field, "
+      "depth_consistency(Tensor target_depth, Tensor source_depth, Tensor contexts, Tensor src_T_tgt, Tensor K_src, "
+      "Tensor K_tgt_inv, Tensor mvrc, Tensor groups, Tensor? target_mask=None, Tensor? source_mask=None, "
+      "float eps=1e-3, bool deterministic=False, Tensor? plan=None) -> (Tensor loss, Tensor valid, Tensor selection)");
+  m.def(
+      "_depth_consistency_backward(Tensor grad_loss, Tensor selection, Tensor target_depth, Tensor source_depth, "
       "Tensor contexts, Tensor src_T_tgt, Tensor K_src, Tensor K_tgt_inv, Tensor mvrc, Tensor groups, "
-      "Tensor? target_mask=None, Tensor? source_mask=None, float eps=1e-3, bool deterministic=False) "
+      "Tensor? target_mask, Tensor? source_mask, float eps, bool deterministic, bool source_grad, Tensor? plan=None) "
+      "-> (Tensor grad_target_depth, Tensor grad_source_depth, Tensor grad_src_T_tgt)");
+  m.def(
+      "normal_consistency(Tensor target_normals, Tensor target_depth, Tensor source_normals, Tensor contexts, "
+      "Tensor src_T_tgt, Tensor K_src, Tensor K_tgt_inv, Tensor mvrc, Tensor groups, Tensor? target_mask=None, "
+      "Tensor? source_mask=None, float eps=1e-3, bool deterministic=False, Tensor? plan=None) "
       "-> (Tensor loss, Tensor valid, Tensor selection)");
   m.def(
-      "_geometric_consistency_backward(int kind, Tensor grad_loss, Tensor selection, Tensor target_depth, "
-      "Tensor? target_normals, Tensor source_field, Tensor contexts, Tensor src_T_tgt, Tensor K_src, "
-      "Tensor K_tgt_inv, Tensor mvrc, Tensor groups, Tensor? target_mask, Tensor? source_mask, float eps, "
-      "bool deterministic, bool normals_grad, bool source_grad) "
-      "-> (Tensor grad_target_depth, Tensor grad_target_normals, Tensor grad_source_field, Tensor grad_src_T_tgt)");
+      "_normal_consistency_backward(Tensor grad_loss, Tensor selection, Tensor target_normals, Tensor target_depth, "
+      "Tensor source_normals, Tensor contexts, Tensor src_T_tgt, Tensor K_src, Tensor K_tgt_inv, Tensor mvrc, "
+      "Tensor groups, Tensor? target_mask, Tensor? source_mask, float eps, bool deterministic, bool normals_grad, "
+      "bool source_grad, Tensor? plan=None) "
+      "-> (Tensor grad_target_normals, Tensor grad_target_depth, Tensor grad_source_normals, Tensor grad_src_T_tgt)");
 }
 
 TORCH_LIBRARY_IMPL(articu, Autograd, m) {
-  m.impl("geometric_consistency", &articu::geometric_consistency_autograd);
+  m.impl("depth_consistency", &articu::depth_consistency_autograd);
+  m.impl("normal_consistency", &articu::normal_consistency_autograd);
 }

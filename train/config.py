@@ -121,6 +121,9 @@ class TrainConfig:
     device: str = "auto"          # auto | cpu | cuda
     threads: Optional[int] = None
     deterministic: bool = True    # torch deterministic algorithms on CPU (exact resume)
+    eval_every: int = 0           # evaluate on the held-out split every N steps into eval_curve.jsonl (0: never)
+    eval_samples: int = 0         # held-out samples of each such evaluation, evenly spaced (0: all)
+    gt_motion: bool = False       # diagnostic: warp with the dataset's true body motions instead of the pose network's
     keep_checkpoints: Optional[int] = 3   # newest step_XXXXXXX.pt files kept (older ones deleted); None: all
     on_nonfinite: str = "stop"    # a non-finite loss or gradient: stop (error naming step, samples, terms) | skip
                                   # (no update for that step; counted and reported)
@@ -189,6 +192,7 @@ class ConfigError(ValueError):
 # shaped the saved weights, optimiser state or sample order.
 RESUME_CHANGEABLE = ("train.out", "train.epochs", "train.max_steps", "train.max_minutes", "train.log_every",
                      "train.image_every", "train.ckpt_every", "train.keep_checkpoints", "train.on_nonfinite",
+                     "train.eval_every", "train.eval_samples",
                      "train.device", "train.threads", "data.num_workers", "eval.")
 
 
@@ -309,6 +313,9 @@ def validate(cfg: "Config") -> "Config":
     choice("train.device", ("auto", "cpu", "cuda"))
     integer("train.threads", 1, optional=True)
     boolean("train.deterministic")
+    integer("train.eval_every", 0)
+    integer("train.eval_samples", 0)
+    boolean("train.gt_motion")
     integer("train.keep_checkpoints", 1, optional=True)
     choice("train.on_nonfinite", ("stop", "skip"))
     # eval

@@ -1,8 +1,6 @@
 // CPU kernels of articu::photometric_loss: the shared tile engine run by one
 // thread per tile, tiles spread with at::parallel_for.
-#include "articu/ops.h"
 #include "articu/photometric_host.h"
-#include "articu/photometric_loss.h"
 
 #include <ATen/Dispatch.h>
 #include <ATen/Parallel.h>
@@ -49,14 +47,14 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> photometric_loss_cpu(
     const at::Tensor& target_images, const at::Tensor& target_depth, const at::Tensor& source_images,
     const at::Tensor& contexts, const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv,
     const at::Tensor& mvrc, const at::Tensor& groups, const std::optional<at::Tensor>& target_mask,
-    const std::optional<at::Tensor>& source_mask, double eps) {
+    const std::optional<at::Tensor>& source_mask, double eps, const std::optional<at::Tensor>& prebuilt_plan) {
   const auto in = detail::photometric_inputs(target_images, target_depth, source_images, contexts, src_T_tgt, K_src,
-                                             K_tgt_inv, mvrc, groups, target_mask, source_mask, eps);
+                                             K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, prebuilt_plan);
   auto loss = at::empty({in.G, 1, in.H, in.W}, in.target_images.options());
   auto valid = at::empty({in.G, 1, in.H, in.W}, in.target_images.options().dtype(at::kBool));
   auto selection = at::empty({in.G, 1, in.H, in.W}, in.target_images.options().dtype(at::kInt));
   if (loss.numel() == 0) return {loss, valid, selection};
-  const auto plan = detail::plan_view(in);
+  const auto plan = detail::plan_view(in.plan);
   const int64_t tiles = num_tiles(in.H, in.W);
   AT_DISPATCH_FLOATING_TYPES(in.target_images.scalar_type(), "photometric_loss_cpu", [&] {
     const auto data = detail::photometric_data<scalar_t>(in);
@@ -67,7 +65,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> photometric_loss_cpu(
       std::vector<unsigned char> scratch(ph::forward_scratch_bytes<scalar_t>(kTileH, kTileW));
       for (int64_t task = begin; task < end; ++task)
         ph::forward_tile<scalar_t, scalar_t>(CpuExec{}, data, plan, static_cast<int>(task / tiles),
-                                             tile_at(task % tiles, in.H, in.W), scratch.data(), loss_ptr, valid_ptr, sel_ptr);
+                                             tile_at(task % tiles, in.H, in.W), scratch.data(), loss_ptr, valid_ptr,
+                                             sel_ptr);
     });
   });
   return {loss, valid, selection};
@@ -78,15 +77,15 @@ std::tuple<at::Tensor, at::Tensor> photometric_loss_backward_cpu(
     const at::Tensor& target_depth, const at::Tensor& source_images, const at::Tensor& contexts,
     const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
     const at::Tensor& groups, const std::optional<at::Tensor>& target_mask,
-    const std::optional<at::Tensor>& source_mask, double eps) {
+    const std::optional<at::Tensor>& source_mask, double eps, const std::optional<at::Tensor>& prebuilt_plan) {
   const auto in = detail::photometric_backward_inputs(grad_loss, selection, target_images, target_depth, source_images,
                                                       contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask,
-                                                      source_mask, eps);
+                                                      source_mask, eps, prebuilt_plan);
   auto grad_depth = at::zeros_like(in.target_depth);
   const int64_t tiles = num_tiles(in.H, in.W);
   auto partials = at::zeros({in.C, tiles, ph::kPoseGrads}, in.target_images.options());
   if (in.N * in.H * in.W > 0 && in.C > 0) {
-    const auto plan = detail::plan_view(in);
+    const auto plan = detail::plan_view(in.plan);
     AT_DISPATCH_FLOATING_TYPES(in.target_images.scalar_type(), "photometric_loss_backward_cpu", [&] {
       const auto data = detail::photometric_data<scalar_t>(in);
       const scalar_t* g = in.grad_loss.data_ptr<scalar_t>();
