@@ -183,7 +183,7 @@ def main(argv=None):
                 sets.append(f"train.max_minutes={max(0.2, left / waves):.2f}")
             cmd = [sys.executable, "-m", "train.train", "--out", str(run), "--eval"] + \
                 [x for kv in sets for x in ("--set", kv)]
-            if (run / "checkpoints" / "last.pt").exists():
+            if (run / "config.json").exists():   # continued (from step 0 when it has no checkpoint yet)
                 cmd.append("--resume")
             run.mkdir(parents=True, exist_ok=True)
             log = open(run / "train.log", "a")
