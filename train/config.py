@@ -78,7 +78,7 @@ class ObjectiveConfig:
                                   # moves only the depth (the paper form at 10x weight drags depth far too low early on).
                                   # Default estimated: at the truth 2 cm and minimal at s = 1; prior (shift fitted,
                                   # prior_affine=fit) is minimal at s = 1-1.03 but reads the prior's normal error as
-                                  # ~0.15 m (benchmarks/results/physics-terms-cpu.md)
+                                  # ~0.15 m (benchmarks/results/training/physics_terms-cpu-intel-xeon-processor-1threads.md)
     ground_thr_deg: Optional[float] = None   # s_thr; None: articu_ops.pointwise's default
     ch_min_support: float = 0.01  # ground pixels (fraction of the image) a camera needs for full weight in CH; fewer
                                   # weigh proportionally (one stray "ground" pixel cannot dominate); 0: plain per-camera mean

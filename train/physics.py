@@ -7,7 +7,7 @@ This module builds small generated samples (a straight drive and a turn), sweeps
 ``depth * s`` for every term of :class:`train.objective.Objective` in two variants (the body
 translation kept, and scaled with ``s``) and writes the table::
 
-    python -m train.physics --out benchmarks/results/physics-terms-cpu.md
+    python -m train.physics --out benchmarks/results/training/physics_terms-cpu-intel-xeon-processor-1threads.md
 
 (``--height/--width`` for the sample size; ``--stored-height/--stored-width`` generate at
 another size and let the loader resize.) tests/test_physics.py asserts the same properties.
@@ -60,7 +60,7 @@ EXEMPT = {
     "smooth": "scale-invariant (mean-normalised disparity) and minimised by a constant disparity, not the truth",
     "dsc": "scale-invariant (mean-normalised disparity) and minimised by a constant disparity, not the truth",
 }
-# Terms exempt from the noise check, and why (measured: benchmarks/results/physics-terms-cpu.md).
+# Terms exempt from the noise check, and why (measured: benchmarks/results/training/physics_terms-cpu-intel-xeon-processor-1threads.md).
 NOISE_EXEMPT = {
     "smooth": EXEMPT["smooth"], "dsc": EXEMPT["dsc"],
     "vpc": "no depth input (motion only)",
