@@ -225,3 +225,14 @@ def test_variant_switches_change_only_their_term(batch, switch, value, term):
     total_v.backward()
     assert torch.isfinite(depth[0].grad).all() and depth[0].grad.abs().sum() > 0
 
+
+
+def test_configs_saved_by_older_versions_still_load():
+    from train.config import Config
+    d = Config().to_dict()
+    d["objective"]["allow_missing"] = True          # a key older versions wrote
+    cfg = Config.from_dict(d)
+    assert not hasattr(cfg.objective, "allow_missing")
+    d["objective"]["no_such_key"] = 1               # anything else is still an error naming the key
+    with pytest.raises(KeyError, match="objective.no_such_key"):
+        Config.from_dict(d)

@@ -171,6 +171,8 @@ class Config:
         for section, values in d.items():
             sub = getattr(cfg, section)
             for k, v in values.items():
+                if f"{section}.{k}" in REMOVED_KEYS:   # configs saved by older versions still load
+                    continue
                 _set(sub, f"{section}.{k}", k, v)
         return cfg
 
@@ -205,6 +207,9 @@ class ConfigError(ValueError):
 
 # Keys a resumed run may change: where it stops, how it logs and where it runs. Everything else
 # shaped the saved weights, optimiser state or sample order.
+# Keys older versions wrote that no longer exist (every op is part of articu_ops: nothing to drop).
+REMOVED_KEYS = frozenset({"objective.allow_missing"})
+
 RESUME_CHANGEABLE = ("train.out", "train.epochs", "train.max_steps", "train.max_minutes", "train.log_every",
                      "train.image_every", "train.ckpt_every", "train.keep_checkpoints", "train.on_nonfinite",
                      "train.eval_every", "train.eval_samples",
