@@ -193,18 +193,18 @@ def test_fit_prior_affine_recovers_the_map_and_matches_reference():
 def test_pool_prior_affine_of_generated_priors(cases):
     """The shift fitted against the true depth (targets directly, temporal sources through the
     warp) is the generator's hidden one, up to the prior's structured noise."""
-    from train.objective import select_rows
     from articu_ops.contexts import Kind
     case = cases[1]
     b = case.batch
     obj = objective(case.rig, "default")
     K = b["K"].float()
     rows = obj.graph.compose(body_motion=b["gt_body_motion"].float(), ref_T_body=b["ref_T_body"][:, 1].float(), K=K)
-    rs = select_rows(rows, (Kind.TEMPORAL,), False)
+    plan = obj.graph.plan({"t": (Kind.TEMPORAL,)}, b["images"].shape[0])
+    src_T_tgt, K_src, K_tgt_inv = plan.select(rows)
     n = case.rig.n_cams
     prior = b["prior"].flatten(0, 2).float()
-    _, shift = pointwise.pool_prior_affine(prior, physics.gt_depth(b), torch.arange(n) + n, rs.contexts,
-                                           rs.src_T_tgt, rs.K_src, rs.K_tgt_inv)
+    _, shift = pointwise.pool_prior_affine(prior, physics.gt_depth(b), torch.arange(n) + n, plan.contexts,
+                                           src_T_tgt, K_src, K_tgt_inv)
     true = physics.hidden_prior_shifts(case)                         # (3 slots * n,)
     err = (shift - true).abs()
     # The prior's 8% low-frequency error leaves ~0.01 (a few per cent of the shift range).
