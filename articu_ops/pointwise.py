@@ -38,7 +38,7 @@ from torch import Tensor
 
 from articu_ops.ops import normal_terms, smoothness
 
-# 15 deg: the rigs' cameras pitch 5 deg down (rigs/*.json), roads add a few degrees of grade
+# 15 deg: the rigs' cameras pitch 5 deg down (articu_ops/rigs/*.json), roads add a few degrees of grade
 # and bank, and pseudo normals carry a few degrees of noise plus the tilt of the prior's
 # unknown shift (see pseudo_depth_from_prior); 15 deg still rejects walls, kerb faces and
 # vehicle sides (~90 deg) and any slope steeper than ~27%.

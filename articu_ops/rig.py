@@ -3,7 +3,7 @@
 A rig is a vehicle made of ``n_bodies >= 1`` rigid bodies (an ordinary car is the
 one-body case; the ArticuSurDepth platform has two, ``front`` and ``rear``, joined by a
 ball joint). Each body carries one LiDAR whose frame *is* the body frame, and some
-cameras. Files live in ``rigs/`` (``rigs/README.md`` documents every field);
+cameras. Files live in ``articu_ops/rigs/`` (its ``README.md`` documents every field);
 :func:`load_rig` accepts a file path or the stem of a file there
 (``"articulated_10cam"``, ``"car_6cam"``).
 
@@ -39,7 +39,8 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 import torch
 from torch import Tensor
 
-RIG_DIR = Path(__file__).resolve().parent.parent / "rigs"
+# Shipped inside the package (package data), so installed copies find them too.
+RIG_DIR = Path(__file__).resolve().parent / "rigs"
 
 # Rotations in a rig file are written with ~12 digits; this still catches typos.
 ORTHONORMAL_TOL = 1e-6
@@ -215,7 +216,7 @@ class Rig:
 
 
 def load_rig(name_or_path: Union[str, Path]) -> Rig:
-    """Load a rig file: a path, or the stem of a file in ``rigs/`` (e.g. ``"articulated_10cam"``)."""
+    """Load a rig file: a path, or the stem of a file in ``articu_ops/rigs/`` (e.g. ``"articulated_10cam"``)."""
     p = Path(name_or_path)
     if not p.suffix and not p.exists():
         p = RIG_DIR / f"{name_or_path}.json"

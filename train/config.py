@@ -20,7 +20,8 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 @dataclass
 class ModelConfig:
     layers: int = 18                    # ResNet-18 or 34 (CVCDepth/VFDepth/MCDP: 18 or 34)
-    weights: Optional[str] = None       # local state_dict for the encoders; random init by default
+    weights: Optional[str] = None       # encoders' initial weights: None random, "imagenet" torchvision's from the
+                                        # local torch hub cache, or a path to a ResNet state_dict
     norm: str = "batch"                 # batch | group (per-sample: DDP-exact without SyncBN) | syncbatch (GPU DDP)
     min_depth: float = 0.1              # disparity range of the sigmoid (SurroundDepth 0.1-200 m)
     max_depth: float = 120.0

@@ -16,6 +16,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import Dict, List, Optional, Sequence
 
 import torch
@@ -38,6 +39,21 @@ def _norm_layer(kind: str):
     raise ValueError(f"model.norm must be 'batch', 'syncbatch' or 'group', got {kind!r}")
 
 
+# torchvision's ImageNet ResNet weights, as its download names them in the torch hub cache.
+IMAGENET_FILES = {18: "resnet18-f37072fd.pth", 34: "resnet34-b627a593.pth"}
+
+
+def imagenet_weights_file(layers: int) -> str:
+    """torchvision's ImageNet weights of ResNet-``layers`` in the local torch hub cache (never downloaded)."""
+    path = Path(torch.hub.get_dir()) / "checkpoints" / IMAGENET_FILES[layers]
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"model.weights='imagenet': {path} not found. Put torchvision's ImageNet ResNet-{layers} weights "
+            f"file {IMAGENET_FILES[layers]} there (the torch hub cache: $TORCH_HOME/hub/checkpoints, default "
+            f"~/.cache/torch/hub/checkpoints), or pass model.weights=PATH to a local state_dict")
+    return str(path)
+
+
 def resnet_encoder(layers: int, in_images: int = 1, norm: str = "batch", weights: Optional[str] = None) -> nn.Module:
     """torchvision ResNet without its head; ``in_images`` stacked RGB images in (pose: 2)."""
     import torchvision
@@ -46,6 +62,11 @@ def resnet_encoder(layers: int, in_images: int = 1, norm: str = "batch", weights
         raise ValueError(f"model.layers must be 18 or 34, got {layers}")
     net = getattr(torchvision.models, f"resnet{layers}")(weights=None, norm_layer=_norm_layer(norm))
     if weights:
+        if weights == "imagenet":
+            weights = imagenet_weights_file(layers)
+        elif not Path(weights).is_file():
+            raise FileNotFoundError(f"model.weights={weights!r}: no such file (a ResNet-{layers} state_dict, "
+                                    "or 'imagenet' for torchvision's weights from the local torch hub cache)")
         state = torch.load(weights, map_location="cpu", weights_only=True)
         missing, unexpected = net.load_state_dict(state, strict=False)
         if [k for k in missing if not k.startswith("fc.")]:

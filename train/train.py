@@ -263,7 +263,7 @@ def train(cfg: Config, dataset, resume: bool = False, stop_after: Optional[int] 
             if out_of_time:
                 stop_after = done_here
             if d.main and (step % t.ckpt_every == 0 or last):
-                save_checkpoint(out, model, opt, sched, step, cfg, keep_step_file=True)
+                save_checkpoint(out, model, opt, sched, step, cfg, keep_step_file=True, rig=rig)
             if d.world > 1 and (step % t.ckpt_every == 0 or last):
                 dist.barrier()
             if die_after is not None and step >= die_after:
@@ -292,7 +292,9 @@ def write_timing(out: Path, d: Dist, batch_size: int, step_seconds: List[float])
 def parse_args(argv=None):
     p = argparse.ArgumentParser(prog="python -m train.train", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", help="JSON config (train.config.Config); defaults otherwise")
+    p.add_argument("--config", help="JSON config (train.config.Config) or a preset name; defaults otherwise")
+    p.add_argument("--preset", help="preset of train/configs (e.g. paper_synthetic, ddad, nuscenes, kitti) applied "
+                                    "over --config / the defaults; sets the dataset factory unless given")
     p.add_argument("--out", help="run folder (train.out)")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override a config value, e.g. objective.w_sdc=0 (repeatable)")
@@ -305,9 +307,13 @@ def parse_args(argv=None):
 
 def main(argv=None):
     args = parse_args(argv)
-    cfg = Config.load(args.config) if args.config else Config()
+    from train.configs import apply_preset, config_or_preset
+    cfg, presets = config_or_preset(args.config, args.preset)
     if args.resume and args.config is None and args.out and (Path(args.out) / "config.json").exists():
         cfg = Config.load(str(Path(args.out) / "config.json"))
+    for name in presets:
+        factory = apply_preset(cfg, name)
+        args.dataset_factory = args.dataset_factory or factory
     if args.out:
         cfg.train.out = args.out
     apply_overrides(cfg, args.set)

@@ -207,7 +207,7 @@ def main(argv=None) -> int:
     p.add_argument("--frames", type=int, default=250, help="frames per sequence")
     p.add_argument("--height", type=int, default=384)
     p.add_argument("--width", type=int, default=640)
-    p.add_argument("--rig", default="articulated_10cam", help="rig name in rigs/ or a rig JSON path")
+    p.add_argument("--rig", default="articulated_10cam", help="rig name in articu_ops/rigs/ or a rig JSON path")
     p.add_argument("--fps", type=float, default=10.0)
     p.add_argument("--speed", type=float, default=5.0, help="m/s")
     p.add_argument("--movers", type=int, default=3, help="oncoming cars per sequence")

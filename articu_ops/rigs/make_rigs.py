@@ -1,4 +1,4 @@
-"""Writes the default rig files from their nominal geometry: `python rigs/make_rigs.py`.
+"""Writes the default rig files from their nominal geometry: `python articu_ops/rigs/make_rigs.py`.
 
 The numbers are a nominal layout, not a calibration: the paper gives the camera count,
 their placement around the two bodies (Fig. 1, 3, Table I), the 100 deg field of view
