@@ -12,10 +12,11 @@ from train.nets import SurroundModel
 
 
 def write_checkpoint(out: Path, rig_name: str = "articulated_10cam", height: int = 32, width: int = 64,
-                     with_rig: bool = True, seed: int = 0) -> Path:
-    """An untrained model's checkpoint, as train.train writes it (random weights, seeded)."""
+                     with_rig: bool = True, seed: int = 0, config_rig: str = None) -> Path:
+    """An untrained model's checkpoint, as train.train writes it (random weights, seeded).
+    ``config_rig``: the ``data.rig`` recorded (a dataset factory's rig need not be it)."""
     cfg = Config()
-    cfg.data.rig, cfg.data.height, cfg.data.width = rig_name, height, width
+    cfg.data.rig, cfg.data.height, cfg.data.width = config_rig or rig_name, height, width
     rig = load_rig(rig_name)
     torch.manual_seed(seed)
     model = SurroundModel(rig, cfg.model, cfg.objective.taus)

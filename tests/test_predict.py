@@ -231,3 +231,48 @@ def test_incomplete_dataset_frame(articulated, tmp_path):
     with pytest.raises(DatasetError, match=r"000004: frame folder missing or incomplete"):
         P.predict(ds, tmp_path / "out", model=gt_depth_model, progress=False)
     assert_nothing_written(tmp_path / "out")
+
+
+# ---------------------------------------------------------------- evaluation from a checkpoint
+
+def test_evaluate_rebuilds_the_checkpoints_rig_saves_depth_and_shows_progress(tmp_path, capsys):
+    from train import evaluate as E
+    from train.checkpoint import load_model
+    from train.data.loader import RigDataset
+    ds_root = generate(tmp_path / "car", frames=3, sequences=2, rig="car_6cam")
+    # Trained on a six-camera rig while data.rig still names the default ten-camera one
+    # (as with --dataset-factory): the model must come from the stored rig.
+    ckpt = write_checkpoint(tmp_path / "run", "car_6cam", 24, 40, config_rig="articulated_10cam")
+    out = tmp_path / "eval"
+    E.main(["--checkpoint", str(ckpt), "--set", f"data.root={ds_root}", "--out", str(out), "--save-depth"])
+    err = capsys.readouterr().err
+    assert "1/1 samples" in err                                        # progress bar
+    res = json.loads((out / "metrics.json").read_text())
+    assert set(res["metric"]) == {"CAMERA_01", "CAMERA_05", "CAMERA_06", "CAMERA_07", "CAMERA_08", "CAMERA_09", "mean"}
+    model, _ = load_model(str(ckpt))
+    sample = RigDataset(ds_root, 24, 40, sequences=["seq_0001"])[0]
+    with torch.no_grad():
+        net = model.eval().depth_net
+        want = net.depth(net(sample["images"][1])[0], sample["K"], 40)
+    for c, name in enumerate(model.rig.camera_names):
+        got = np.load(out / "depth" / "000000" / f"{name}_depth.npy")
+        assert np.allclose(got, want[c, 0].numpy(), rtol=1e-5, atol=1e-5)
+        mm = np.array(Image.open(out / "depth" / "000000" / f"{name}_depth.png"))
+        assert np.array_equal(mm, P.depth_mm(want[c, 0]))
+
+
+def test_old_checkpoint_without_rig_loads_with_a_warning(tmp_path):
+    from train.checkpoint import load_model
+    ckpt = write_checkpoint(tmp_path / "run", "articulated_10cam", 24, 40, with_rig=False)
+    with pytest.warns(UserWarning, match="no rig definition .* data.rig='articulated_10cam'"):
+        model, cfg = load_model(str(ckpt))
+    assert model.rig.n_cams == 10
+
+
+def test_evaluate_refuses_a_checkpoint_of_another_rig(tmp_path):
+    from train import evaluate as E
+    ds_root = generate(tmp_path / "car", frames=3, sequences=2, rig="car_6cam")
+    ckpt = write_checkpoint(tmp_path / "run", "articulated_10cam", 24, 40)
+    with pytest.raises(ValueError, match=r"checkpoint of rig 'articulated_10cam' .*data is of rig"):
+        E.main(["--checkpoint", str(ckpt), "--set", f"data.root={ds_root}", "--out", str(tmp_path / "e"), "--quiet"])
+    assert not (tmp_path / "e").exists()

@@ -6,7 +6,13 @@ the prediction clamped to that range after optional per-image median scaling. Tw
 are always computed: ``metric`` (no scaling, the paper's protocol) and ``median``
 (per-image ``median(gt) / median(pred)``). Per image, averaged per camera, then over
 cameras. Ground truth: dense depth or LiDAR-projected depth (``eval.gt``); no flip
-post-processing. Writes ``metrics.json``, ``metrics.md`` and PNG visualisations.
+post-processing. Writes ``metrics.json``, ``metrics.md`` and PNG visualisations; with
+``--save-depth`` also every prediction, ``depth/<sample>/<camera>_depth.npy`` (float32 metres) and
+``_depth.png`` (16-bit millimetres).
+
+The model is rebuilt from the rig and model configuration stored in the checkpoint; the data's
+rig must have the same cameras. ``--preset NAME`` (train/configs) sets the evaluation protocol
+and data settings of a dataset (and its ``--dataset-factory``) over the checkpoint's.
 """
 from __future__ import annotations
 
@@ -84,8 +90,12 @@ def predict_depth(model, batch: Dict[str, Tensor]) -> Tensor:
 
 
 def evaluate(model, dataset, cfg: EvalConfig = EvalConfig(), device="cpu", out_dir: Optional[str] = None,
-             label: str = "") -> Dict[str, Dict]:
-    """Both modes' per-camera and mean metrics on ``dataset``; writes files under ``out_dir``."""
+             label: str = "", save_depth: bool = False, progress: bool = False) -> Dict[str, Dict]:
+    """Both modes' per-camera and mean metrics on ``dataset``; writes files under ``out_dir``
+    (``save_depth``: also every prediction under ``out_dir/depth``; ``progress``: a bar on stderr)."""
+    from train.progress import Progress
+    if save_depth and not out_dir:
+        raise ValueError("evaluate: save_depth needs an out_dir")
     if cfg.gt not in ("dense", "lidar"):
         raise ValueError(f"eval.gt must be 'dense' or 'lidar', got {cfg.gt!r}")
     key = "depth_gt" if cfg.gt == "dense" else "depth_lidar"
@@ -95,9 +105,13 @@ def evaluate(model, dataset, cfg: EvalConfig = EvalConfig(), device="cpu", out_d
     per = {mode: {c: [] for c in names} for mode in ("metric", "median")}
     vis = []
     loader = torch.utils.data.DataLoader(dataset, batch_size=1, shuffle=False, collate_fn=torch.utils.data.default_collate)
+    bar = Progress(len(dataset), "samples", progress)
     for i, batch in enumerate(loader):
         batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
         pred = predict_depth(model, batch)
+        if save_depth:
+            save_predictions(Path(out_dir) / "depth", batch, pred, names)
+        bar.update()
         gt = batch[key]
         mask = (1 - batch["dynamic"]) if cfg.mask_dynamic and "dynamic" in batch else None
         for b in range(pred.shape[0]):
@@ -109,18 +123,33 @@ def evaluate(model, dataset, cfg: EvalConfig = EvalConfig(), device="cpu", out_d
                         per[mode][name].append(r)
         if len(vis) < cfg.num_vis:
             vis.append((batch, pred))
+    bar.close()
     model.train(was_training)
     results = {mode: aggregate(per[mode]) for mode in per}
     results["protocol"] = {"gt": cfg.gt, "min_depth": cfg.min_depth, "max_depth": cfg.max_depth,
                            "mask_dynamic": cfg.mask_dynamic, "samples": len(dataset), "label": label}
     if out_dir:
+        from train.data.format import write_json_atomic
         os.makedirs(out_dir, exist_ok=True)
-        with open(os.path.join(out_dir, "metrics.json"), "w") as f:
-            json.dump(results, f, indent=2)
-        with open(os.path.join(out_dir, "metrics.md"), "w") as f:
-            f.write(markdown(results, label))
+        write_json_atomic(os.path.join(out_dir, "metrics.json"), results)
+        md = Path(out_dir) / "metrics.md"
+        tmp = md.with_name(f".{md.name}.tmp-{os.getpid()}")
+        tmp.write_text(markdown(results, label))
+        os.replace(tmp, md)
         write_visualisations(vis, os.path.join(out_dir, "vis"), key, m_slot=None)
     return results
+
+
+def save_predictions(folder: Path, batch: Dict[str, Tensor], pred: Tensor, names: List[str]) -> None:
+    """Every image's predicted depth: ``folder/<sample index>/<camera>_depth.npy`` / ``_depth.png``."""
+    from train.predict import depth_mm, write_npy, write_png
+    for b in range(pred.shape[0]):
+        d = folder / f"{int(batch['index'][b]):06d}"
+        d.mkdir(parents=True, exist_ok=True)
+        for c, name in enumerate(names):
+            depth = pred[b, c, 0].float().cpu()
+            write_npy(d / f"{name}_depth.npy", depth.numpy())
+            write_png(d / f"{name}_depth.png", depth_mm(depth))
 
 
 def markdown(results: Dict, label: str = "") -> str:
@@ -169,26 +198,42 @@ def write_visualisations(vis, folder: str, key: str, m_slot=None) -> None:
         V.write_png(os.path.join(folder, f"sample_{k:02d}_{int(batch['index'][0])}.png"), V.grid(rows, n))
 
 
-def evaluate_checkpoint(path: str, dataset, cfg: EvalConfig, out_dir: Optional[str] = None, device="cpu", label=""):
+def evaluate_checkpoint(path: str, dataset, cfg: EvalConfig, out_dir: Optional[str] = None, device="cpu", label="",
+                        save_depth: bool = False, progress: bool = False):
     model, _ = load_model(path, dataset.rig, device)
-    return evaluate(model, dataset, cfg, device, out_dir, label)
+    return evaluate(model, dataset, cfg, device, out_dir, label, save_depth, progress)
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m train.evaluate", description=__doc__.split("\n\n")[0])
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--out", help="folder for metrics.json / metrics.md / vis (default: next to the checkpoint)")
+    p.add_argument("--preset", help="preset of train/configs whose eval.* and data.* settings (but the resolution) and "
+                                    "dataset factory apply over the checkpoint's, e.g. ddad, nuscenes, kitti")
     p.add_argument("--set", action="append", default=[], help="config overrides (eval.*, data.*)")
     p.add_argument("--dataset-factory", help="module:function(cfg, split)")
     p.add_argument("--split", help="dataset split (default data.split_val)")
-    p.add_argument("--device", default="cpu")
+    p.add_argument("--device", default="auto", help="auto (GPU if visible) | cpu | cuda | cuda:N")
+    p.add_argument("--save-depth", action="store_true", help="keep every prediction under OUT/depth")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
+    from train.checkpoint import check_same_rig
     from train.config import apply_overrides
-    model, cfg = load_model(args.checkpoint, device=args.device)
+    from train.predict import pick_device
+    device = pick_device(args.device)
+    model, cfg = load_model(args.checkpoint, device=device)
+    factory = args.dataset_factory
+    if args.preset:
+        from train.configs import apply_preset
+        size = (cfg.data.height, cfg.data.width)           # the network's resolution stays the trained one
+        preset_factory = apply_preset(cfg, args.preset, sections=["eval", "data"])
+        cfg.data.height, cfg.data.width = size
+        factory = factory or preset_factory
     apply_overrides(cfg, args.set)
-    ds = load_dataset(cfg, args.split or cfg.data.split_val, args.dataset_factory)
+    ds = load_dataset(cfg, args.split or cfg.data.split_val, factory)
+    check_same_rig(model.rig, ds.rig, args.checkpoint)
     out = args.out or str(Path(args.checkpoint).parent.parent / "eval")
-    res = evaluate(model, ds, cfg.eval, args.device, out)
+    res = evaluate(model, ds, cfg.eval, device, out, save_depth=args.save_depth, progress=not args.quiet)
     print(markdown(res))
 
 
