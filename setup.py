@@ -1,4 +1,6 @@
-"""Builds articu_ops._C with torch.utils.cpp_extension (ninja).
+"""Builds articu_ops._C with torch.utils.cpp_extension (ninja); the rest of the packaging is pyproject.toml.
+
+    pip install --no-build-isolation .        (or -e . for a development install)
 
 Environment switches (all optional):
   ARTICU_WITH_CUDA=0/1     force the CUDA kernels off/on (default: on when nvcc is found)
@@ -12,7 +14,7 @@ import os
 import shutil
 from pathlib import Path
 
-from setuptools import find_packages, setup
+from setuptools import setup
 from torch.utils.cpp_extension import BuildExtension, CppExtension, CUDAExtension, CUDA_HOME
 
 ROOT = Path(__file__).resolve().parent
@@ -70,12 +72,8 @@ def extension():
     )
 
 
+# Metadata, packages, package data (the rigs, the presets) and console scripts: pyproject.toml.
 setup(
-    name="articu_ops",
-    version="0.1.0",
-    description="Fused, tested torch ops for self-supervised surround-view depth (ArticuSurDepth)",
-    packages=find_packages(include=["articu_ops", "articu_ops.*"]),
     ext_modules=[extension()],
     cmdclass={"build_ext": BuildExtension.with_options(use_ninja=True)},
-    python_requires=">=3.10",
 )

@@ -9,14 +9,15 @@ cd "$ROOT"
 # --- Debian packages the build needs ------------------------------------------
 need=()
 # libeigen3-dev, libnanoflann-dev: ICP. libusb-1.0-0: needed by open3d's wheel (the ICP test oracle).
-for pkg in cmake ninja-build ccache libgtest-dev libgmock-dev libeigen3-dev libnanoflann-dev libusb-1.0-0; do
+# libopencv-dev: the C++ example (examples/cpp: libtorch + OpenCV), built by tests/test_export.py.
+for pkg in cmake ninja-build ccache libgtest-dev libgmock-dev libeigen3-dev libnanoflann-dev libusb-1.0-0 libopencv-dev; do
   dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" || need+=("$pkg")
 done
 if [ ${#need[@]} -gt 0 ]; then
   echo "setup: installing Debian packages: ${need[*]}"
   SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
   $SUDO apt-get update -qq
-  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${need[@]}" >/dev/null
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends "${need[@]}" >/dev/null
 fi
 
 # --- Python venv ----------------------------------------------------------------

@@ -33,3 +33,63 @@ def generate(out: Path, frames: int = 3, sequences: int = 1, height: int = 24, w
                    "--speed", str(speed), "--quiet", "--threads", "2"])
     assert rc in (0, None)
     return Path(out)
+
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def cmake_env():
+    """CMake adds ccache itself: drop the ccache masquerade from PATH; paths relative to the repo
+    so that every checkout hits the same cache entries (as scripts/cpp_tests.sh)."""
+    import os
+    env = dict(os.environ)
+    env["PATH"] = ":".join(p for p in env.get("PATH", "").split(":") if p != "/usr/lib/ccache")
+    env.setdefault("CCACHE_BASEDIR", str(REPO))
+    env.setdefault("CCACHE_NOHASHDIR", "1")
+    env.setdefault("CCACHE_SLOPPINESS", "include_file_mtime,include_file_ctime,time_macros")
+    return env
+
+
+_PREFIX = []
+
+
+def installed_cmake_package() -> Path:
+    """The C++ library of the top-level CMakeLists.txt installed into build/cmake-install: the
+    prefix that find_package(articu_ops) uses. Built in build/cmake, configured exactly as
+    scripts/cpp_tests.sh does, so that the C++ test run afterwards reuses the library (one build)."""
+    import os
+    import shutil
+    import subprocess
+    import sys
+    if _PREFIX:
+        return _PREFIX[0]
+    if shutil.which("cmake") is None:
+        import pytest
+        pytest.skip("cmake is not installed (scripts/setup.sh installs it)")
+    build = REPO / os.environ.get("BUILD_DIR", "build/cmake")
+    prefix = REPO / "build" / "cmake-install"
+    env = cmake_env()
+    cmd = ["cmake", "-S", str(REPO), "-B", str(build), "-DARTICU_BUILD_TESTS=ON"]
+    if shutil.which("ninja") and (not (build / "CMakeCache.txt").exists() or (build / "build.ninja").exists()):
+        cmd += ["-G", "Ninja"]
+    cuda = os.environ.get("ARTICU_WITH_CUDA", "")
+    if cuda:
+        cmd.append(f"-DARTICU_WITH_CUDA={'ON' if cuda.upper() in ('1', 'ON', 'TRUE') else 'OFF'}")
+    cmd.append(f"-DARTICU_PYTHON={os.environ.get('ARTICU_PYTHON', sys.executable)}")
+    for c in (cmd, ["cmake", "--build", str(build), "--target", "articu_ops", "-j", os.environ.get("JOBS", "2")],
+              ["cmake", "--install", str(build), "--prefix", str(prefix)]):
+        r = subprocess.run(c, env=env, capture_output=True, text=True, cwd=REPO)
+        assert r.returncode == 0, f"{' '.join(c)} failed:\n{r.stdout[-4000:]}\n{r.stderr[-4000:]}"
+    _PREFIX.append(prefix)
+    return prefix
+
+
+def torch_cmake_prefix() -> str:
+    import torch.utils
+    return torch.utils.cmake_prefix_path
+
+
+def opencv_dev_installed() -> bool:
+    import glob
+    return bool(glob.glob("/usr/lib/*/cmake/opencv4/OpenCVConfig.cmake") + glob.glob("/usr/lib/cmake/opencv4/OpenCVConfig.cmake")
+                + glob.glob("/usr/local/lib/cmake/opencv4/OpenCVConfig.cmake"))
