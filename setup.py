@@ -12,6 +12,8 @@ Environment switches (all optional):
 """
 import os
 import shutil
+import sys
+import sysconfig
 from pathlib import Path
 
 from setuptools import setup
@@ -72,8 +74,19 @@ def extension():
     )
 
 
+class ArticuBuildExt(BuildExtension.with_options(use_ninja=True)):
+    """An editable install (``pip install -e .``) builds in a new temporary folder every time;
+    keep its objects in the project's build/ as ``build_ext --inplace`` does, so ninja rebuilds
+    only what changed."""
+
+    def finalize_options(self):
+        super().finalize_options()
+        if getattr(self, "editable_mode", False):
+            self.build_temp = str(ROOT / "build" / f"temp.{sysconfig.get_platform()}-{sys.implementation.cache_tag}")
+
+
 # Metadata, packages, package data (the rigs, the presets) and console scripts: pyproject.toml.
 setup(
     ext_modules=[extension()],
-    cmdclass={"build_ext": BuildExtension.with_options(use_ninja=True)},
+    cmdclass={"build_ext": ArticuBuildExt},
 )

@@ -120,3 +120,27 @@ def test_cpp_example_builds_runs_and_matches(exported, tmp_path):
     r = subprocess.run([str(build / "depth_example"), str(out / "depth.pt"), str(out / "intrinsics.txt"), str(img_dir),
                         str(res)], capture_output=True, text=True)
     assert r.returncode == 1 and f"{model.rig.camera_names[2]}.png: missing image" in r.stderr
+
+
+# ---------------------------------------------------------------- pretrained encoders (model.weights)
+
+def test_imagenet_weights_come_from_the_local_torch_hub_cache(tmp_path, monkeypatch):
+    import torchvision
+    from train.nets import resnet_encoder
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "th"))
+    want = tmp_path / "th" / "hub" / "checkpoints" / "resnet18-f37072fd.pth"
+    with pytest.raises(FileNotFoundError, match=f"{want}.* not found. Put torchvision's ImageNet ResNet-18 weights"):
+        resnet_encoder(18, 1, "batch", "imagenet")
+    torch.manual_seed(11)
+    ref = torchvision.models.resnet18(weights=None)
+    want.parent.mkdir(parents=True)
+    torch.save(ref.state_dict(), want)
+    enc = resnet_encoder(18, 1, "batch", "imagenet")
+    torch.testing.assert_close(enc.conv1.weight, ref.conv1.weight, rtol=0, atol=0)
+    torch.testing.assert_close(enc.layer4[1].bn2.running_var, ref.layer4[1].bn2.running_var, rtol=0, atol=0)
+    pose = resnet_encoder(18, 2, "batch", "imagenet")       # two stacked frames: filters repeated, halved
+    torch.testing.assert_close(pose.conv1.weight, ref.conv1.weight.repeat(1, 2, 1, 1) / 2)
+    with pytest.raises(FileNotFoundError, match="resnet34-b627a593.pth not found"):
+        resnet_encoder(34, 1, "batch", "imagenet")
+    with pytest.raises(FileNotFoundError, match=r"model.weights='/nope.pth': no such file"):
+        resnet_encoder(18, 1, "batch", "/nope.pth")

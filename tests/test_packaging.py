@@ -18,8 +18,13 @@ from model_fixtures import REPO, cmake_env, installed_cmake_package, torch_cmake
 
 pytestmark = pytest.mark.packaging
 
-IGNORE = shutil.ignore_patterns(".git", ".venv", "build", "runs", "data", "dist", "*.so", "__pycache__", "*.egg-info",
-                                ".pytest_cache", ".hypothesis")
+_ANYWHERE = shutil.ignore_patterns(".git", "*.so", "__pycache__", "*.egg-info", ".pytest_cache", ".hypothesis")
+_TOP = {".venv", "build", "runs", "data", "dist", ".whl"}      # the checkout's own outputs (top level only)
+
+
+def IGNORE(folder, names):
+    top = _TOP & set(names) if Path(folder) == REPO else set()
+    return top | set(_ANYWHERE(folder, names))
 
 
 def run(cmd, cwd, env=None, timeout=900):
