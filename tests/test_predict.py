@@ -115,6 +115,10 @@ def test_rerun_is_idempotent_and_resumes(articulated, tmp_path):
     after = sorted(p for p in out.rglob("*") if p.is_file())
     assert after == files
     assert all(first[p] == p.read_bytes() for p in files)      # the same bytes as the uninterrupted run
+    # Other settings into the same folder are refused, not mixed.
+    with pytest.raises(ValueError, match=r"predict.json: the output folder holds a prediction with other settings "
+                                         r"\(max_depth: 100.0 here, 50.0 now\)"):
+        P.predict(articulated, out, model=counting, device="cpu", max_depth=50.0, progress=False)
 
 
 def image_folder(root: Path, cams, frames=("a", "b"), size=(24, 40), seed=0):
@@ -170,7 +174,7 @@ def test_checkpoint_cli_writes_every_output_and_video(tmp_path, capsys):
     cap = cv2.VideoCapture(str(out / "mosaic.mp4"))
     assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 2 and int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)) == 3 * 64
     summary = json.loads((out / "predict.json").read_text())
-    assert summary["frames"] == ["000000", "000001"] and summary["rig"] == "car_6cam"
+    assert summary["frames"] == ["000000", "000001"] and summary["rig"] == "car_6cam" and summary["height"] == 32
     assert not [p for p in out.rglob(".*tmp*")]
 
 
@@ -276,3 +280,34 @@ def test_evaluate_refuses_a_checkpoint_of_another_rig(tmp_path):
     with pytest.raises(ValueError, match=r"checkpoint of rig 'articulated_10cam' .*data is of rig"):
         E.main(["--checkpoint", str(ckpt), "--set", f"data.root={ds_root}", "--out", str(tmp_path / "e"), "--quiet"])
     assert not (tmp_path / "e").exists()
+
+
+# ---------------------------------------------------------------- presets
+
+def test_presets_hold_the_papers_and_the_datasets_settings():
+    import importlib
+    from train.config import Config
+    from train.configs import apply_preset, config_or_preset, preset_names
+    assert {"paper_synthetic", "ddad", "nuscenes", "kitti"} <= set(preset_names())
+    cfg = Config()
+    assert apply_preset(cfg, "paper_synthetic") is None
+    t = cfg.train
+    assert (cfg.data.height, cfg.data.width, cfg.data.rig) == (384, 640, "articulated_10cam")
+    assert (t.lr, t.betas, t.epochs, t.batch_size, t.lr_step, t.lr_gamma, t.lr_step_unit) == \
+        (1e-4, (0.9, 0.999), 20, 1, 15, 0.1, "epoch")
+    assert cfg.objective.taus == (-1, 1) and cfg.model.layers == 18
+    want = {"ddad": ((384, 640), 100.0, False), "nuscenes": ((352, 640), 80.0, False), "kitti": ((192, 640), 80.0, True)}
+    for name, (size, cap, median) in want.items():
+        cfg = Config()
+        factory = apply_preset(cfg, name)
+        mod, fn = factory.split(":")
+        assert callable(getattr(importlib.import_module(mod), fn))
+        assert (cfg.data.height, cfg.data.width) == size and cfg.eval.max_depth == cap
+        assert cfg.eval.median_scaling == median and cfg.eval.gt == "lidar"
+    # --config NAME is a preset when no such file exists; --preset applies after it.
+    cfg, presets = config_or_preset("kitti", "ddad")
+    assert presets == ["kitti", "ddad"]
+    with pytest.raises(KeyError, match=r"unknown preset 'nope' .*paper_synthetic"):
+        apply_preset(Config(), "nope")
+    with pytest.raises(FileNotFoundError, match=r"--config 'nope.json': no such file and no preset"):
+        config_or_preset("nope.json")

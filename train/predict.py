@@ -21,7 +21,7 @@ Written per frame, under ``DIR/<sequence>/<frame>/`` (dataset) or ``DIR/<frame>/
   z up); the other bodies' cameras are placed through the articulation
   (``articu_ops.poses.body_poses``), as the training loader does.
 
-and ``DIR/predict.json`` (settings and frame list), ``DIR/mosaic.mp4`` with ``--video`` (per frame
+and ``DIR/predict.json`` (settings and frame list; a folder of other settings is refused), ``DIR/mosaic.mp4`` with ``--video`` (per frame
 the camera images above their colourised depth; OpenCV). Every file is written to a temporary
 name and renamed into place; frames whose outputs all exist are skipped, so an interrupted run
 resumes with the same command and ends with the same files. Bad input (a missing camera, images
@@ -390,9 +390,16 @@ def predict(source: PathLike, out: PathLike, model: Optional[Callable] = None, c
     K_inv = torch.linalg.inv(K).float()
     names = rig.camera_names
     out = Path(out)
+    expected = frame_outputs(rig)
+    summary = {"source": str(Path(source).resolve()),
+               "checkpoint": None if checkpoint is None else str(Path(checkpoint).resolve()),
+               "rig": rig.name, "cameras": list(names), "height": H, "width": W, "max_depth": max_depth,
+               "frames": [fr.key for fr in src.frames], "files_per_frame": expected,
+               "vehicle_frame": f"body '{rig.bodies[0].name}' LiDAR frame (x forward, y left, z up)"}
+    check_settings(out / SUMMARY_NAME, summary)
     out.mkdir(parents=True, exist_ok=True)
     remove_temporaries(out)
-    expected = frame_outputs(rig)
+    fmt.write_json_atomic(out / SUMMARY_NAME, summary)     # first: a resumed run checks its settings against it
     bar = Progress(len(src.frames), "frames", progress)
     computed = 0
     for fr in src.frames:
@@ -426,16 +433,25 @@ def predict(source: PathLike, out: PathLike, model: Optional[Callable] = None, c
         computed += 1
         bar.update()
     bar.close()
-    summary = {"source": str(source), "checkpoint": None if checkpoint is None else str(checkpoint),
-               "rig": rig.name, "cameras": list(names), "height": H, "width": W, "max_depth": max_depth,
-               "frames": [fr.key for fr in src.frames], "files_per_frame": expected,
-               "vehicle_frame": f"body '{rig.bodies[0].name}' LiDAR frame (x forward, y left, z up)"}
     if video:
         if computed or not (out / VIDEO_NAME).is_file():
             write_video(out / VIDEO_NAME, src, out, H, W, fps)
-        summary["video"] = VIDEO_NAME
-    fmt.write_json_atomic(out / SUMMARY_NAME, summary)
     return summary
+
+
+SETTINGS = ("source", "checkpoint", "rig", "cameras", "height", "width", "max_depth")
+
+
+def check_settings(path: Path, summary: Dict[str, Any]) -> None:
+    """An output folder holds one prediction: refuse to mix frames of other settings into it."""
+    if not path.is_file():
+        return
+    old = fmt.read_json(path)
+    diff = [k for k in SETTINGS if old.get(k) != summary[k]]
+    if diff:
+        raise ValueError(f"{path}: the output folder holds a prediction with other settings ("
+                         + ", ".join(f"{k}: {old.get(k)!r} here, {summary[k]!r} now" for k in diff)
+                         + "); use another --out or delete it")
 
 
 def mosaic(images: Tensor, colors: Tensor) -> np.ndarray:
