@@ -10,6 +10,8 @@ find_package(Torch REQUIRED)
 find_package(OpenCV REQUIRED COMPONENTS core imgproc imgcodecs)
 find_package(articu_ops 0.1 REQUIRED)
 add_executable(depth_example depth_example.cpp)
-target_link_libraries(depth_example PRIVATE articu::articu_ops torch ${OpenCV_LIBS})
+# The example only reaches the ops through the dispatcher (no articu symbol referenced): keep the
+# library linked so that its op registrations run at start-up (as torch does for libtorch_cpu).
+target_link_libraries(depth_example PRIVATE "-Wl,--no-as-needed" articu::articu_ops "-Wl,--as-needed" torch ${OpenCV_LIBS})
 target_include_directories(depth_example PRIVATE ${OpenCV_INCLUDE_DIRS})
 set_target_properties(depth_example PROPERTIES BUILD_RPATH "${TORCH_INSTALL_PREFIX}/lib")
