@@ -311,3 +311,16 @@ def test_presets_hold_the_papers_and_the_datasets_settings():
         apply_preset(Config(), "nope")
     with pytest.raises(FileNotFoundError, match=r"--config 'nope.json': no such file and no preset"):
         config_or_preset("nope.json")
+
+
+def test_train_cli_with_a_preset_stores_the_rig_and_the_presets_settings(tmp_path, monkeypatch):
+    from train import train as T
+    monkeypatch.setenv("ARTICU_FAKE_SAMPLES", "1")
+    T.main(["--config", "paper_synthetic", "--out", str(tmp_path / "run"), "--dataset-factory",
+            "train_fixtures:make_dataset", "--set", "data.height=24", "--set", "data.width=40",
+            "--set", "train.max_steps=1", "--set", "train.image_every=0", "--set", "train.threads=2",
+            "--set", "train.device=cpu"])
+    state = torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=False)
+    assert state["rig"]["name"] == "articulated_10cam" and len(state["rig"]["cameras"]) == 10
+    assert state["config"]["train"]["lr_step"] == 15 and state["config"]["train"]["epochs"] == 20
+    assert (state["config"]["data"]["height"], state["config"]["data"]["width"]) == (24, 40)   # --set after the preset
