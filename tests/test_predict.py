@@ -1,6 +1,5 @@
 """train.predict: metric depth, normals and fused point clouds of a rig from a checkpoint or any depth model."""
 import json
-import math
 import shutil
 from pathlib import Path
 

@@ -31,7 +31,6 @@ that frame is written, with the file and what was expected.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import warnings
