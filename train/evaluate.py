@@ -89,9 +89,11 @@ def predict_depth(model, batch: Dict[str, Tensor]) -> Tensor:
 
 
 def evaluate(model, dataset, cfg: EvalConfig = EvalConfig(), device="cpu", out_dir: Optional[str] = None,
-             label: str = "", save_depth: bool = False, progress: bool = False) -> Dict[str, Dict]:
-    """Both modes' per-camera and mean metrics on ``dataset``; writes files under ``out_dir``
-    (``save_depth``: also every prediction under ``out_dir/depth``; ``progress``: a bar on stderr)."""
+             label: str = "", indices: Optional[List[int]] = None, save_depth: bool = False,
+             progress: bool = False) -> Dict[str, Dict]:
+    """Both modes' per-camera and mean metrics on ``dataset`` (or its samples ``indices``);
+    writes files under ``out_dir`` (``save_depth``: also every prediction under ``out_dir/depth``;
+    ``progress``: a bar on stderr)."""
     from train.progress import Progress
     if save_depth and not out_dir:
         raise ValueError("evaluate: save_depth needs an out_dir")
@@ -103,8 +105,9 @@ def evaluate(model, dataset, cfg: EvalConfig = EvalConfig(), device="cpu", out_d
     names = list(dataset.rig.camera_names)
     per = {mode: {c: [] for c in names} for mode in ("metric", "median")}
     vis = []
-    loader = torch.utils.data.DataLoader(dataset, batch_size=1, shuffle=False, collate_fn=torch.utils.data.default_collate)
-    bar = Progress(len(dataset), "samples", progress)
+    source = dataset if indices is None else torch.utils.data.Subset(dataset, indices)
+    loader = torch.utils.data.DataLoader(source, batch_size=1, shuffle=False, collate_fn=torch.utils.data.default_collate)
+    bar = Progress(len(source), "samples", progress)
     for i, batch in enumerate(loader):
         batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
         pred = predict_depth(model, batch)
@@ -126,7 +129,7 @@ def evaluate(model, dataset, cfg: EvalConfig = EvalConfig(), device="cpu", out_d
     model.train(was_training)
     results = {mode: aggregate(per[mode]) for mode in per}
     results["protocol"] = {"gt": cfg.gt, "min_depth": cfg.min_depth, "max_depth": cfg.max_depth,
-                           "mask_dynamic": cfg.mask_dynamic, "samples": len(dataset), "label": label}
+                           "mask_dynamic": cfg.mask_dynamic, "samples": len(source), "label": label}
     if out_dir:
         from train.data.format import write_json_atomic
         os.makedirs(out_dir, exist_ok=True)
@@ -200,7 +203,7 @@ def write_visualisations(vis, folder: str, key: str, m_slot=None) -> None:
 def evaluate_checkpoint(path: str, dataset, cfg: EvalConfig, out_dir: Optional[str] = None, device="cpu", label="",
                         save_depth: bool = False, progress: bool = False):
     model, _ = load_model(path, dataset.rig, device)
-    return evaluate(model, dataset, cfg, device, out_dir, label, save_depth, progress)
+    return evaluate(model, dataset, cfg, device, out_dir, label, save_depth=save_depth, progress=progress)
 
 
 def main(argv=None):

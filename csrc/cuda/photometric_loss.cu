@@ -1,9 +1,7 @@
 // CUDA kernels of articu::photometric_loss: the shared tile engine run by the
 // threads of a block, one block per (group or target, tile), stage buffers in
 // shared memory.
-#include "articu/ops.h"
 #include "articu/photometric_host.h"
-#include "articu/photometric_loss.h"
 #include "cuda/launch.cuh"
 
 #include <ATen/Dispatch.h>
@@ -43,18 +41,19 @@ __device__ ph::Tile tile_of(int tile_id, int tiles_x, int H, int W) {
 }
 
 template <typename scalar_t>
-__global__ void __launch_bounds__(cuda::kThreads) photometric_forward_kernel(ph::Data<scalar_t> d, ph::Plan plan,
-                                                                             int tiles_x, scalar_t* loss, bool* valid,
-                                                                             int* selection) {
+__global__ void __launch_bounds__(cuda::kThreads)
+    photometric_forward_kernel(ph::Data<scalar_t> d, context::Plan plan, int tiles_x, scalar_t* loss, bool* valid,
+                               int* selection) {
   extern __shared__ __align__(16) unsigned char smem[];
-  ph::forward_tile<scalar_t, scalar_t>(CudaExec{}, d, plan, blockIdx.y, tile_of(blockIdx.x, tiles_x, d.H, d.W), smem, loss,
-                                       valid, selection);
+  ph::forward_tile<scalar_t, scalar_t>(CudaExec{}, d, plan, blockIdx.y, tile_of(blockIdx.x, tiles_x, d.H, d.W), smem,
+                                       loss, valid, selection);
 }
 
 template <typename scalar_t>
-__global__ void __launch_bounds__(cuda::kThreads) photometric_backward_kernel(
-    ph::Data<scalar_t> d, ph::Plan plan, int tiles_x, int num_tiles, const scalar_t* grad_loss, const int* selection,
-    scalar_t* grad_depth, scalar_t* pose_partials) {
+__global__ void __launch_bounds__(cuda::kThreads)
+    photometric_backward_kernel(ph::Data<scalar_t> d, context::Plan plan, int tiles_x, int num_tiles,
+                                const scalar_t* grad_loss, const int* selection, scalar_t* grad_depth,
+                                scalar_t* pose_partials) {
   extern __shared__ __align__(16) unsigned char smem[];
   auto* tile_grad = reinterpret_cast<scalar_t*>(smem + ph::backward_scratch_bytes<scalar_t>(kTileH, kTileW));
   ph::backward_tile<scalar_t, scalar_t>(CudaExec{}, CudaPoseReduce{}, d, plan, blockIdx.y,
@@ -65,18 +64,18 @@ __global__ void __launch_bounds__(cuda::kThreads) photometric_backward_kernel(
 // Dynamic shared memory above 48 KiB must be opted into per kernel.
 template <typename Kernel>
 void allow_shared_memory(Kernel kernel, size_t bytes) {
-  if (bytes > 48 * 1024) C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize,
-                                                              static_cast<int>(bytes)));
+  if (bytes > 48 * 1024)
+    C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, static_cast<int>(bytes)));
 }
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> photometric_loss_cuda(
     const at::Tensor& target_images, const at::Tensor& target_depth, const at::Tensor& source_images,
     const at::Tensor& contexts, const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv,
     const at::Tensor& mvrc, const at::Tensor& groups, const std::optional<at::Tensor>& target_mask,
-    const std::optional<at::Tensor>& source_mask, double eps) {
+    const std::optional<at::Tensor>& source_mask, double eps, const std::optional<at::Tensor>& prebuilt_plan) {
   const c10::cuda::CUDAGuard guard(target_images.device());
   const auto in = detail::photometric_inputs(target_images, target_depth, source_images, contexts, src_T_tgt, K_src,
-                                             K_tgt_inv, mvrc, groups, target_mask, source_mask, eps);
+                                             K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, prebuilt_plan);
   auto loss = at::empty({in.G, 1, in.H, in.W}, in.target_images.options());
   auto valid = at::empty({in.G, 1, in.H, in.W}, in.target_images.options().dtype(at::kBool));
   auto selection = at::empty({in.G, 1, in.H, in.W}, in.target_images.options().dtype(at::kInt));
@@ -84,7 +83,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> photometric_loss_cuda(
   TORCH_CHECK(in.G <= 65535, "articu::photometric_loss: at most 65535 groups per call on CUDA, got ", in.G);
   const int tiles_x = static_cast<int>((in.W + kTileW - 1) / kTileW);
   const int tiles = tiles_x * static_cast<int>((in.H + kTileH - 1) / kTileH);
-  const auto plan = detail::plan_view(in);
+  const auto plan = detail::plan_view(in.plan);
   auto stream = at::cuda::getCurrentCUDAStream();
   AT_DISPATCH_FLOATING_TYPES(in.target_images.scalar_type(), "photometric_loss_cuda", [&] {
     const size_t bytes = ph::forward_scratch_bytes<scalar_t>(kTileH, kTileW);
@@ -102,18 +101,18 @@ std::tuple<at::Tensor, at::Tensor> photometric_loss_backward_cuda(
     const at::Tensor& target_depth, const at::Tensor& source_images, const at::Tensor& contexts,
     const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
     const at::Tensor& groups, const std::optional<at::Tensor>& target_mask,
-    const std::optional<at::Tensor>& source_mask, double eps) {
+    const std::optional<at::Tensor>& source_mask, double eps, const std::optional<at::Tensor>& prebuilt_plan) {
   const c10::cuda::CUDAGuard guard(target_images.device());
   const auto in = detail::photometric_backward_inputs(grad_loss, selection, target_images, target_depth, source_images,
                                                       contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask,
-                                                      source_mask, eps);
+                                                      source_mask, eps, prebuilt_plan);
   auto grad_depth = at::zeros_like(in.target_depth);
   const int tiles_x = static_cast<int>((in.W + kTileW - 1) / kTileW);
   const int tiles = tiles_x * static_cast<int>((in.H + kTileH - 1) / kTileH);
   auto partials = at::zeros({in.C, tiles, ph::kPoseGrads}, in.target_images.options());
   if (in.N * in.H * in.W > 0 && in.C > 0) {
     TORCH_CHECK(in.N <= 65535, "articu::photometric_loss: at most 65535 targets per call on CUDA, got ", in.N);
-    const auto plan = detail::plan_view(in);
+    const auto plan = detail::plan_view(in.plan);
     auto stream = at::cuda::getCurrentCUDAStream();
     AT_DISPATCH_FLOATING_TYPES(in.target_images.scalar_type(), "photometric_loss_backward_cuda", [&] {
       const size_t bytes = ph::backward_scratch_bytes<scalar_t>(kTileH, kTileW) + kTileH * kTileW * sizeof(scalar_t);
