@@ -19,7 +19,7 @@ int main() {
   auto grid = at::stack(at::meshgrid({at::arange(W, at::kDouble), at::arange(H, at::kDouble)}, "xy"), -1);
   const double err = (coords[0] - grid).abs().max().item<double>();
   const double zerr = (z - 3.0).abs().max().item<double>();
-  auto normals = articu::depth_to_normals(depth, at::linalg_inv(K));   // the C++ API: normals face the camera
+  auto normals = articu::depth_to_normals(depth, at::linalg_inv(K));  // the C++ API: normals face the camera
   const double nerr = (normals.select(1, 2) + 1.0).abs().max().item<double>();
   std::cout << "consumer: reproject max error " << err << ", z error " << zerr << ", valid "
             << valid.sum().item<double>() << "/" << H * W << ", normals error " << nerr << "\n";

@@ -70,18 +70,19 @@ int main(int argc, char** argv) try {
   const std::vector<Camera> cams = read_intrinsics(argv[2]);
   torch::jit::Module model = torch::jit::load(argv[1]);
   model.eval();
-  const int H = cams[0].H, W = cams[0].W;   // the traced graph's input size
+  const int H = cams[0].H, W = cams[0].W;  // the traced graph's input size
   const int64_t n = static_cast<int64_t>(cams.size());
   torch::Tensor images = torch::empty({n, 3, H, W}, torch::kFloat32);
   torch::Tensor K = torch::empty({n, 3, 3}, torch::kFloat32);
   for (int64_t i = 0; i < n; ++i) {
     cv::Mat rgb = read_image(argv[3], cams[i].name, H, W);
-    torch::Tensor t = torch::from_blob(rgb.data, {H, W, 3}, torch::kUInt8).permute({2, 0, 1}).to(torch::kFloat32) / 255.0;
+    torch::Tensor t =
+        torch::from_blob(rgb.data, {H, W, 3}, torch::kUInt8).permute({2, 0, 1}).to(torch::kFloat32) / 255.0;
     images[i].copy_(t);
     K[i].copy_(torch::from_blob(const_cast<float*>(cams[i].K), {3, 3}, torch::kFloat32));
   }
   torch::NoGradGuard no_grad;
-  torch::Tensor depth = model.forward({images, K}).toTensor().contiguous();   // (n, 1, H, W) metres
+  torch::Tensor depth = model.forward({images, K}).toTensor().contiguous();  // (n, 1, H, W) metres
 
   // Normals of the predicted depth: the articu op, looked up in the dispatcher by name.
   auto op = c10::Dispatcher::singleton()
@@ -97,14 +98,15 @@ int main(int argc, char** argv) try {
     cv::Mat d16(H, W, CV_16UC1, mm.data_ptr());
     fs::path out = fs::path(argv[4]) / (cams[i].name + "_depth.png");
     if (!cv::imwrite(out.string(), d16)) throw std::runtime_error(out.string() + ": cannot write");
-    torch::Tensor rgb = ((normals[i] + 1) * 0.5 * 255.0 + 0.5).clamp(0, 255).to(torch::kUInt8).permute({1, 2, 0}).contiguous();
+    torch::Tensor rgb =
+        ((normals[i] + 1) * 0.5 * 255.0 + 0.5).clamp(0, 255).to(torch::kUInt8).permute({1, 2, 0}).contiguous();
     cv::Mat n8(H, W, CV_8UC3, rgb.data_ptr()), bgr;
     cv::cvtColor(n8, bgr, cv::COLOR_RGB2BGR);
     out = fs::path(argv[4]) / (cams[i].name + "_normals.png");
     if (!cv::imwrite(out.string(), bgr)) throw std::runtime_error(out.string() + ": cannot write");
   }
-  std::cout << "depth_example: " << n << " camera(s) at " << W << "x" << H << ", depth "
-            << depth.min().item<float>() << ".." << depth.max().item<float>() << " m\n";
+  std::cout << "depth_example: " << n << " camera(s) at " << W << "x" << H << ", depth " << depth.min().item<float>()
+            << ".." << depth.max().item<float>() << " m\n";
   return 0;
 } catch (const std::exception& e) {
   std::cerr << "depth_example: error: " << e.what() << "\n";
