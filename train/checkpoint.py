@@ -8,6 +8,7 @@ skipped with a warning for the newest intact one (:func:`load_latest`).
 """
 from __future__ import annotations
 
+import dataclasses
 import os
 import random
 import re
@@ -48,7 +49,7 @@ def atomic_save(obj: Any, path: Path) -> None:
     os.replace(tmp, path)
 
 
-class CheckpointError(RuntimeError):
+class CheckpointError(ValueError):
     """A checkpoint file is missing, truncated or corrupt; the message names the file."""
 
 
@@ -61,7 +62,7 @@ def read_checkpoint(path, required=REQUIRED) -> Dict[str, Any]:
     """The state dict of a checkpoint, or a :class:`CheckpointError` naming the file and what is wrong."""
     path = Path(path)
     if not path.is_file():
-        raise CheckpointError(f"{path}: no such checkpoint file")
+        raise CheckpointError(f"{path}: no such file (a training checkpoint was expected)")
     try:
         state = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as e:   # zip / pickle / EOF errors of a truncated or foreign file
@@ -154,11 +155,14 @@ def unwrap(model):
 
 
 def save_checkpoint(out: Path, model, opt, sched, step: int, cfg: Config, keep_step_file: bool = True,
-                    extra: Optional[Dict[str, Any]] = None) -> Path:
+                    extra: Optional[Dict[str, Any]] = None, rig=None) -> Path:
     """``last.pt`` and (``keep_step_file``) ``step_XXXXXXX.pt``; then only the newest
-    ``cfg.train.keep_checkpoints`` step files are kept."""
+    ``cfg.train.keep_checkpoints`` step files are kept. ``rig``: the rig trained on, stored so
+    that the model is rebuilt for it, not for ``data.rig``."""
     state = {"model": unwrap(model).state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
              "step": step, "rng": rng_state(), "config": cfg.to_dict(), **(extra or {})}
+    if rig is not None:
+        state["rig"] = rig.to_dict()
     folder = out / "checkpoints"
     last = folder / "last.pt"
     if not keep_step_file:
@@ -179,13 +183,34 @@ def save_checkpoint(out: Path, model, opt, sched, step: int, cfg: Config, keep_s
     return last
 
 
+def check_same_rig(trained, rig, path) -> None:
+    """The model's per-camera weights follow the rig's cameras: refuse another rig, naming both."""
+    if tuple(trained.camera_names) != tuple(rig.camera_names) or trained.n_bodies != rig.n_bodies:
+        raise ValueError(f"{path}: checkpoint of rig '{trained.name}' (cameras {', '.join(trained.camera_names)}; "
+                         f"{trained.n_bodies} bodies), but the data is of rig '{rig.name}' (cameras "
+                         f"{', '.join(rig.camera_names)}; {rig.n_bodies} bodies)")
+
+
+def checkpoint_rig(state: Dict[str, Any], cfg: Config, path):
+    """The rig stored in a checkpoint; older checkpoints without one fall back to ``data.rig`` with a warning."""
+    from articu_ops.rig import Rig, load_rig
+    if "rig" in state:
+        return Rig.from_dict(state["rig"], source=f"{path}:rig")
+    warnings.warn(f"{path}: checkpoint has no rig definition (written by an older version); rebuilding the model "
+                  f"for data.rig={cfg.data.rig!r}", stacklevel=3)
+    return load_rig(cfg.data.rig)
+
+
 def load_model(path: str, rig=None, device="cpu"):
-    """A trained :class:`SurroundModel` and its :class:`Config` from a checkpoint."""
+    """A trained :class:`SurroundModel` and its :class:`Config` from a checkpoint, built for the rig and
+    model configuration stored in it. ``rig`` (the data's rig), if given, must have the same cameras."""
     state = read_checkpoint(path, required=("model", "config"))
     cfg = Config.from_dict(state["config"])
-    if rig is None:
-        from articu_ops.rig import load_rig
-        rig = load_rig(cfg.data.rig)
-    model = SurroundModel(rig, cfg.model, cfg.objective.taus)
+    trained = checkpoint_rig(state, cfg, path)
+    if rig is not None:
+        check_same_rig(trained, rig, path)
+    # The trained weights replace any initialisation: do not read pretrained encoder files again.
+    model = SurroundModel(trained, dataclasses.replace(cfg.model, weights=None), cfg.objective.taus)
     model.load_state_dict(state["model"])
+    model.rig = trained
     return model.to(device), cfg
