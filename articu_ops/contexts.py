@@ -486,6 +486,7 @@ class ContextPlan:
     n_targets: int
     n_sources: int
     n_rows: int             # rows of the composed ContextRows the plan indexes (B * rows of one rig)
+    batch_size: int = 1     # B: reductions are per rig, then over rigs
     op_plan: Optional[Tensor] = None   # articu_ops.context_plan of the index rows: pass as ``plan=`` to the op
 
     @property
@@ -504,7 +505,8 @@ class ContextPlan:
         """Each term's masked mean of its groups' maps: per target camera, then over cameras
         (``min_count``: :func:`articu_ops.masked_mean`'s support weighting)."""
         from articu_ops.losses import masked_mean
-        out = {name: masked_mean(loss.index_select(0, g), valid.index_select(0, g), cam, self.n_targets, min_count)
+        out = {name: masked_mean(loss.index_select(0, g), valid.index_select(0, g), cam, self.n_targets, min_count,
+                                 self.batch_size)
                for name, (g, cam) in self.term_groups.items()}
         for name in self.empty_terms:
             out[name] = loss.new_zeros(())
@@ -577,4 +579,4 @@ def _make_plan(graph: "ContextGraph", terms: Dict[str, Sequence[int]], batch_siz
         group_kind=torch.tensor(group_kind, **long),
         group_target=torch.tensor(group_target, **long),
         term_groups=term_groups, empty_terms=tuple(empty),
-        n_targets=B * n_cams, n_sources=B * (n_cams if source_at_t else n_slots * n_cams), n_rows=B * R)
+        n_targets=B * n_cams, n_sources=B * (n_cams if source_at_t else n_slots * n_cams), n_rows=B * R, batch_size=B)

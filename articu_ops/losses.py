@@ -6,7 +6,7 @@ from torch import Tensor
 
 
 def masked_mean(loss: Tensor, valid: Tensor, group_camera: Optional[Tensor] = None,
-                num_cameras: Optional[int] = None, min_count: float = 0.0) -> Tensor:
+                num_cameras: Optional[int] = None, min_count: float = 0.0, num_rigs: Optional[int] = None) -> Tensor:
     """Masked mean of per-group loss maps: per camera, then over cameras.
 
     Normalising per camera first (the FSM_stable fix of CVCDepth's pooled mean)
@@ -21,9 +21,13 @@ def masked_mean(loss: Tensor, valid: Tensor, group_camera: Optional[Tensor] = No
         min_count: support a camera needs for full weight. With the default 0 every camera
             with a valid pixel weighs the same, so one stray valid pixel (a "ground" pixel on
             a wall) weighs as much as a camera of thousands. With ``min_count > 0`` a camera
-            of ``c`` valid pixels weighs ``min(1, c / min_count)`` in the mean over cameras:
-            well-supported cameras keep the per-camera normalisation, a stray pixel cannot
-            dominate.
+            of ``c`` valid pixels has its mean scaled by ``min(1, c / min_count)`` before the
+            mean over cameras: well-supported cameras keep the per-camera normalisation, a
+            stray pixel cannot dominate.
+        num_rigs: cameras are ``num_rigs`` rigs of ``num_cameras / num_rigs`` cameras each
+            (the targets ordered by rig): the mean over cameras is taken per rig, then over the
+            rigs, so a batch gives the mean of its rigs' values whatever cameras each rig sees
+            (a data-parallel run then equals one process on the same global batch).
 
     Returns:
         A scalar: the (weighted) mean over cameras that have at least one valid pixel of
@@ -40,8 +44,13 @@ def masked_mean(loss: Tensor, valid: Tensor, group_camera: Optional[Tensor] = No
     seen = den > 0
     per_camera = torch.where(seen, num / den.clamp_min(1), torch.zeros_like(num))
     if min_count > 0:
-        weight = (den / min_count).clamp(max=1)
-        return (per_camera * weight).sum() / weight.sum().clamp_min(1e-12)
+        # Divided by the camera count, not by the weights' sum: a rig's value stays a sum over its
+        # own cameras, so a data-parallel average over rigs equals the mean over the global batch.
+        per_camera = per_camera * (den / min_count).clamp(max=1)
+    if num_rigs is not None and num_rigs > 1:
+        # Per rig, then over rigs: a rig's value does not depend on the other rigs of the batch.
+        per_rig = per_camera.view(num_rigs, -1).sum(1) / seen.view(num_rigs, -1).sum(1).clamp_min(1)
+        return per_rig.mean()
     return per_camera.sum() / seen.sum().clamp_min(1)
 
 

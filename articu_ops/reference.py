@@ -489,8 +489,13 @@ def trimmed_valid(loss: Tensor, valid: Tensor, keep: float) -> Tensor:
     return out
 
 
-def masked_mean(loss: Tensor, valid: Tensor, group_camera: Tensor, num_cameras: int, min_count: float = 0.0):
+def masked_mean(loss: Tensor, valid: Tensor, group_camera: Tensor, num_cameras: int, min_count: float = 0.0,
+                num_rigs: int = 1):
     """Reference of :func:`articu_ops.masked_mean` with per-camera support weights."""
+    if num_rigs > 1:
+        per = num_cameras // num_rigs
+        return torch.stack([masked_mean(loss, valid, group_camera - r * per, per, min_count)
+                            for r in range(num_rigs)]).mean()
     means, weights = [], []
     for c in range(num_cameras):
         sel = group_camera == c
@@ -503,4 +508,4 @@ def masked_mean(loss: Tensor, valid: Tensor, group_camera: Tensor, num_cameras: 
     if not means:
         return loss.new_zeros(())
     w = torch.tensor(weights, dtype=loss.dtype)
-    return (torch.stack(means) * w).sum() / w.sum()
+    return (torch.stack(means) * w).sum() / len(means)

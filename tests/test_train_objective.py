@@ -236,3 +236,34 @@ def test_configs_saved_by_older_versions_still_load():
     d["objective"]["no_such_key"] = 1               # anything else is still an error naming the key
     with pytest.raises(KeyError, match="objective.no_such_key"):
         Config.from_dict(d)
+
+
+def test_a_batch_gives_the_mean_of_its_rigs_terms(batch):
+    """Every term is reduced per rig, then over rigs: a rig's value does not depend on the other
+    rigs of the batch (what makes a data-parallel run equal one process on the global batch)."""
+    ds, b = batch
+    obj = objective(ds.rig)
+    disp, depth, T = exact_outputs(b)
+    _, both, _ = obj(b, disp, depth, T)
+    n = ds.rig.n_cams
+    singles = []
+    for r in range(2):
+        br = {k: v[r:r + 1] if torch.is_tensor(v) and v.shape[:1] == (2,) else v for k, v in b.items()}
+        singles.append(obj(br, {0: disp[0][r * n:(r + 1) * n]}, {0: depth[0][r * n:(r + 1) * n]}, T[r:r + 1])[1])
+    for k in both:
+        torch.testing.assert_close(both[k], (singles[0][k] + singles[1][k]) / 2, rtol=2e-5, atol=1e-7)
+
+
+def test_masked_mean_per_rig_against_reference():
+    from articu_ops import reference
+    g = torch.Generator().manual_seed(3)
+    loss = torch.rand(6, 1, 5, 4, generator=g, dtype=torch.float64)
+    valid = torch.rand(6, 1, 5, 4, generator=g) > 0.5
+    valid[1] = False                       # a camera of rig 0 without valid pixels
+    cam = torch.tensor([0, 1, 2, 3, 4, 5])
+    import articu_ops
+    for min_count in (0.0, 8.0):
+        got = articu_ops.masked_mean(loss, valid, cam, 6, min_count, num_rigs=2)
+        torch.testing.assert_close(got, reference.masked_mean(loss, valid, cam, 6, min_count, num_rigs=2))
+        one = [articu_ops.masked_mean(loss[3 * r:3 * r + 3], valid[3 * r:3 * r + 3], cam[:3], 3, min_count) for r in range(2)]
+        torch.testing.assert_close(got, (one[0] + one[1]) / 2)

@@ -321,10 +321,10 @@ class Objective:
         if self._nc_ch_fused:
             nc, nc_valid, ch, ch_valid = self.ops.normal_terms(st.normals, st.prior_normals_t, st.tmask, D0,
                                                                  st.K_inv, st.ground, self._heights(st))
-            values["ch"] = articu_ops.masked_mean(ch, ch_valid, cams, st.n_targets, self._ch_support(st))
+            values["ch"] = articu_ops.masked_mean(ch, ch_valid, cams, st.n_targets, self._ch_support(st), st.B)
         else:
             nc, nc_valid = self.ops.target_normal_consistency(st.normals, st.prior_normals_t, st.tmask)
-        values["nc"] = articu_ops.masked_mean(nc, nc_valid, cams, st.n_targets)
+        values["nc"] = articu_ops.masked_mean(nc, nc_valid, cams, st.n_targets, num_rigs=st.B)
 
     def _depth_consistency(self, st: Step, values, aux) -> None:
         if not self.enabled("sdc"):
@@ -361,7 +361,7 @@ class Objective:
                 D0, D0, st.pseudo_t, st.pseudo_t, plan.contexts, src_T_tgt, K_src, K_tgt_inv)
             if st.tmask is not None:
                 valid = valid & (st.tmask[plan.contexts[:, 0]] != 0)
-            values["snc"] = articu_ops.masked_mean(loss, valid, plan.contexts[:, 0], st.n_targets)
+            values["snc"] = articu_ops.masked_mean(loss, valid, plan.contexts[:, 0], st.n_targets, num_rigs=st.B)
 
     def _prior_normal_consistency(self, st: Step, values, aux) -> None:
         if not self._enabled("prior_normal_consistency"):
@@ -381,7 +381,7 @@ class Objective:
             n_h = st.normals if self.cfg.ch_normals == "estimated" else st.prior_normals_t
             ch, ch_valid = self.ops.camera_height_loss(st.depth[0], st.K_inv, n_h, st.ground, self._heights(st))
             cams = torch.arange(st.n_targets, device=ch.device)
-            values["ch"] = articu_ops.masked_mean(ch, ch_valid, cams, st.n_targets, self._ch_support(st))
+            values["ch"] = articu_ops.masked_mean(ch, ch_valid, cams, st.n_targets, self._ch_support(st), st.B)
         aux["ground"] = st.ground
 
     def _vpc(self, st: Step, values, aux) -> None:
