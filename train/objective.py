@@ -309,7 +309,15 @@ class Objective:
                 st.prior_normals_t = st.prior_normals.view(B, S, n, 3, H, W)[:, self.slot_t].flatten(0, 1)
             aux["prior_normals"] = st.prior_normals_t
         if self.enabled("ch"):
-            if self.cfg.ch_mask == "prior":
+            if self.cfg.ch_mask == "prior" and fit and self.cfg.ch_normals == "estimated":
+                # The paper's M_g^DA from the prior's own (zero-shift) normals: the fitted shift follows the
+                # predicted depth, which early in training is nearly flat, and then tilts the ground out of it
+                # (an untrained network left 6 of 10 cameras without ground). With h from the prior's fitted
+                # normals (ch_normals=prior) the mask comes from those same normals, which keeps that form unbiased.
+                with torch.no_grad():
+                    pseudo0 = pointwise.pseudo_depth_from_prior(st.prior_t)
+                    st.ground = self._ground(self.ops.depth_to_normals(pseudo0, st.K_inv), pseudo0, st.K_inv)
+            elif self.cfg.ch_mask == "prior":
                 st.ground = self._ground(st.prior_normals_t, st.pseudo_t, st.K_inv)
             else:
                 st.ground = self._ground(st.normals.detach(), D0.detach(), st.K_inv)
