@@ -128,7 +128,6 @@ def photometric_loss(target_images, target_depth, source_images, contexts, src_T
                      target_mask=None, source_mask=None, eps: float = 1e-3):
     """Reference of :func:`articu_ops.photometric_loss`: whole-image warps, then the
     monodepth2 SSIM module, then the per-group reductions, one group at a time."""
-    G = groups.shape[0]
     _, _, H, W = target_images.shape
     contexts, mvrc, groups = contexts.tolist(), mvrc.tolist(), groups.tolist()
     warps = {}

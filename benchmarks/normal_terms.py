@@ -5,7 +5,6 @@ scale (10 cameras, 384x640), against the eager references (articu_ops.reference)
 ``torch.compile`` of them. Inputs from benchmarks/pointwise.py (``geometry_inputs``): normals of a depth and of
 the prior's pseudo depth, the prior's ground mask, a 1.6 m camera height.
 """
-import torch
 
 import articu_ops
 from articu_ops import reference

@@ -234,7 +234,6 @@ def copy_bandwidth(device, budget) -> dict:
     x = torch.empty(n, device=device).uniform_()
     y = torch.empty_like(x)
     t = harness.time_fn(lambda: y.copy_(x), device, budget)
-    del x, y
     return {"bytes": 2**30, "median_ms": t["median_ms"], "gbps": 2 * 2**30 / (t["median_ms"] * 1e-3) / 1e9}
 
 

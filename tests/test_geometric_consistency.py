@@ -9,7 +9,7 @@ import torch
 import articu_ops
 from articu_ops import reference
 from geometry_cases import rotation
-from photometric_cases import ring_scene, smooth_field, stack_rigs
+from photometric_cases import ring_scene, smooth_field
 
 OPTIONS = {
     "min+mean": dict(mvrc=False),

@@ -3,9 +3,7 @@ make of a dataset gives an error naming the file and what was expected; NaN LiDA
 dropped with a count (readers and ICP); evaluation refuses a NaN model or missing ground truth;
 ``python -m train.data.check`` reports every problem of a dataset at once."""
 import json
-import math
 import shutil
-import warnings
 
 import numpy as np
 import pytest

@@ -1,4 +1,6 @@
-"""The C++/CUDA sources follow .clang-format (clang-format --dry-run --Werror over csrc/ and tests/cpp/)."""
+"""Style: the C++/CUDA sources follow .clang-format (clang-format --dry-run --Werror over csrc/ and
+tests/cpp/); the Python tree passes ruff with the settings of pyproject.toml."""
+import sys
 import pathlib
 import re
 import shutil
@@ -38,3 +40,12 @@ def test_sources_are_clang_formatted():
                            *map(str, files)], capture_output=True, text=True, check=False, cwd=ROOT)
     assert proc.returncode == 0, ("clang-format --dry-run --Werror found unformatted lines; run "
                                   f"'clang-format -i' on them:\n{proc.stderr[-4000:]}")
+
+
+def test_python_tree_passes_ruff():
+    proc = subprocess.run([sys.executable, "-m", "ruff", "--version"], capture_output=True, text=True, check=False)
+    if proc.returncode != 0:
+        pytest.skip("ruff is not installed (requirements.txt); Python style not checked")
+    proc = subprocess.run([sys.executable, "-m", "ruff", "check", "--no-cache", "."], capture_output=True, text=True,
+                          check=False, cwd=ROOT)
+    assert proc.returncode == 0, f"ruff check (pyproject.toml [tool.ruff]) found problems:\n{proc.stdout[-4000:]}"

@@ -3,7 +3,6 @@ same global batch of 2 rigs (losses step for step, final weights).
 
 GroupNorm networks (``model.norm=group``): batch-norm statistics are per process by design
 (SyncBN needs a GPU), so the exact equality only holds for per-sample normalisation."""
-import os
 import warnings
 
 import torch

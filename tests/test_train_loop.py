@@ -8,10 +8,8 @@ import sys
 import warnings
 from pathlib import Path
 
-import pytest
 import torch
 
-from train.config import Config
 from train.train import epoch_batches, train
 from train_fixtures import cached_dataset, small_config
 

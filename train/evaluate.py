@@ -17,7 +17,6 @@ and data settings of a dataset (and its ``--dataset-factory``) over the checkpoi
 from __future__ import annotations
 
 import argparse
-import math
 import os
 from pathlib import Path
 from typing import Dict, List, Optional

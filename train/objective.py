@@ -20,7 +20,7 @@ A term that the rig cannot have (VPC on a one-body rig) is left out and listed i
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable, Dict, List, Optional, Sequence, Tuple
+from typing import Callable, Dict, List, Optional, Tuple
 
 import torch
 import torch.nn.functional as F

@@ -30,7 +30,7 @@ import torch.nn.functional as F
 
 from train.config import ObjectiveConfig
 from train.data import format as fmt
-from train.data.generate import GeneratorConfig, render_sequence_frame, sequence_name, setup_sequence
+from train.data.generate import GeneratorConfig, render_sequence_frame, setup_sequence
 from train.data.loader import RigDataset
 
 SKY_DEPTH = 120.0   # metres given to pixels without depth (the model's max_depth)

@@ -18,7 +18,6 @@ curves) and ``sweep.md`` (mean and spread over seeds). Plots: :mod:`train.experi
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import math
 import os
