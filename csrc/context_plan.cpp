@@ -49,19 +49,19 @@ ContextPlan build_context_plan(const char* op, const at::Tensor& contexts, const
   std::vector<std::vector<int>> members(G);
   std::vector<int> group_target(G, -1), reduce(G), automask(G), padding(G);
   for (int64_t g = 0; g < G; ++g) {
-    reduce[g] = static_cast<int>(group_rows[3 * g]);
-    automask[g] = static_cast<int>(group_rows[3 * g + 1]);
-    padding[g] = static_cast<int>(group_rows[3 * g + 2]);
-    TORCH_CHECK(reduce[g] == 0 || reduce[g] == 1, op, ": groups[", g, ", 0] (reduce) must be 0 (min) or 1 (mean), got ",
-                reduce[g]);
+    // Checked as read (int64): a flag such as 2^32 + 1 must not pass by wrapping to 1 in an int.
+    const int64_t r = group_rows[3 * g], a = group_rows[3 * g + 1], p = group_rows[3 * g + 2];
+    TORCH_CHECK(r == 0 || r == 1, op, ": groups[", g, ", 0] (reduce) must be 0 (min) or 1 (mean), got ", r);
     if (allow_automask) {
-      TORCH_CHECK(automask[g] == 0 || (automask[g] == 1 && reduce[g] == 0), op, ": groups[", g,
-                  ", 1] (automask) must be 0, or 1 on a min group, got ", automask[g]);
+      TORCH_CHECK(a == 0 || (a == 1 && r == 0), op, ": groups[", g,
+                  ", 1] (automask) must be 0, or 1 on a min group, got ", a);
     } else {
-      TORCH_CHECK(automask[g] == 0, op, ": groups[", g, ", 1] (automask) must be 0: the auto-mask is photometric only");
+      TORCH_CHECK(a == 0, op, ": groups[", g, ", 1] (automask) must be 0: the auto-mask is photometric only");
     }
-    TORCH_CHECK(padding[g] == 0 || padding[g] == 1, op, ": groups[", g,
-                ", 2] (padding) must be 0 (zeros) or 1 (border), got ", padding[g]);
+    TORCH_CHECK(p == 0 || p == 1, op, ": groups[", g, ", 2] (padding) must be 0 (zeros) or 1 (border), got ", p);
+    reduce[g] = static_cast<int>(r);
+    automask[g] = static_cast<int>(a);
+    padding[g] = static_cast<int>(p);
   }
   auto join_group = [&](int64_t g, int member, int64_t target, const char* what, int64_t row) {
     TORCH_CHECK(g >= 0 && g < G, op, ": ", what, "[", row, ", 2] (group) must be in [0, ", G, "), got ", g);

@@ -123,6 +123,14 @@ def test_context_plan_checks_its_rows():
         articu_ops.context_plan(args["contexts"], args["mvrc"], groups, 4, 12, allow_automask=False)
     with pytest.raises(RuntimeError, match="argument 'n_targets' must be >= 0"):
         articu_ops.context_plan(args["contexts"], args["mvrc"], args["groups"], -1, 12)
+    # Flags that an int would wrap to a valid value (2^32 + 1 -> 1) are refused as given.
+    for col, name in ((0, "reduce"), (1, "automask"), (2, "padding")):
+        groups = args["groups"].clone()
+        groups[0, col] = 2**32 + 1
+        with pytest.raises(RuntimeError, match=f"groups\\[0, {col}\\] \\({name}\\) must be .*got 4294967297"):
+            articu_ops.context_plan(args["contexts"], args["mvrc"], groups, 4, 12)
+        with pytest.raises(RuntimeError, match=f"groups\\[0, {col}\\] \\({name}\\)"):
+            articu_ops.photometric_loss(**{**args, "groups": groups})
 
 
 @pytest.mark.parametrize("kind", KINDS)

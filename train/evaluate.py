@@ -248,10 +248,13 @@ def main(argv=None):
         apply_overrides(cfg, args.set)
         cfg.validate()
         ds = load_dataset(cfg, args.split or cfg.data.split_val, factory)
-        check_same_rig(model.rig, ds.rig, args.checkpoint)
-        out = args.out or str(Path(args.checkpoint).parent.parent / "eval")
-        res = evaluate(model, ds, cfg.eval, device, out, save_depth=args.save_depth, progress=not args.quiet)
     except (CheckpointError, ValueError, KeyError, FileNotFoundError) as e:   # DatasetError / ConfigError: ValueError
+        raise SystemExit(f"train.evaluate: error: {e}")
+    check_same_rig(model.rig, ds.rig, args.checkpoint)   # a ValueError naming both rigs
+    out = args.out or str(Path(args.checkpoint).parent.parent / "eval")
+    try:
+        res = evaluate(model, ds, cfg.eval, device, out, save_depth=args.save_depth, progress=not args.quiet)
+    except ValueError as e:   # a NaN model, no ground truth
         raise SystemExit(f"train.evaluate: error: {e}")
     print(markdown(res))
 
