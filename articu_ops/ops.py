@@ -236,6 +236,16 @@ def depth_consistency(
         deterministic, plan)
 
 
+def _unit_where_defined(n: Tensor) -> Tensor:
+    """``n / |n|`` along dim 1 where ``n`` is finite and non-zero; ``n`` itself elsewhere (the op masks
+    those pixels), with finite gradients everywhere."""
+    finite = torch.isfinite(n).all(dim=1, keepdim=True)
+    safe = torch.where(finite, n, torch.zeros_like(n))
+    norm = torch.linalg.vector_norm(safe, dim=1, keepdim=True)
+    ok = norm > 0
+    return torch.where(ok, safe / torch.where(ok, norm, torch.ones_like(norm)), n)
+
+
 def normal_consistency(
     target_normals: Tensor,
     target_depth: Tensor,
@@ -272,15 +282,18 @@ def normal_consistency(
     grad; only the depth and the pose receive gradients.
 
     Args:
-        target_normals: ``(N, 3, H, W)`` unit (or zero) normals of the targets.
+        target_normals: ``(N, 3, H, W)`` normals of the targets; any length: they are normalised
+            here (zero stays zero: undefined), so the loss stays in ``[0, 1]``.
         target_depth: ``(N, 1, H, W)`` depth that projects the target pixels.
-        source_normals: ``(M, 3, H, W)`` pool indexed by ``contexts[:, 1]``.
+        source_normals: ``(M, 3, H, W)`` pool indexed by ``contexts[:, 1]`` (renormalised after sampling).
         Others: as for :func:`photometric_loss` (auto-mask must be 0, padding unused);
         ``deterministic`` and ``plan`` as for :func:`depth_consistency`.
 
     Returns:
         ``loss (G, 1, H, W)``, ``valid`` bool, ``selection`` int32.
     """
+    # 1 - |a . b| is a loss in [0, 1] only for a unit a: a longer target normal would give a negative one.
+    target_normals = _unit_where_defined(target_normals)
     return torch.ops.articu.normal_consistency(
         target_normals, target_depth, source_normals, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask,
         source_mask, eps, deterministic, plan)

@@ -289,8 +289,12 @@ def normal_consistency(target_normals, target_depth, source_normals, contexts, s
     The source normal map is sampled bilinearly at the projection, renormalised and rotated
     into the target camera, ``N~ = R^T S / |S|``; the error is ``1 - |N_tgt . N~|`` (an MVRC
     row: ``1 - |N~_a . N~_b|``). A candidate is invalid where the target normal or a tap of
-    positive weight is undefined (|n|^2 <= 0.25), or where |S|^2 <= 0.25."""
+    positive weight is undefined (|n|^2 <= 0.25), or where |S|^2 <= 0.25. Target normals of any
+    length are normalised first (zero stays zero)."""
     _check_no_automask(groups, "normal_consistency")
+    length = target_normals.norm(dim=1, keepdim=True)
+    defined = torch.isfinite(length) & (length > 0)
+    target_normals = torch.where(defined, target_normals / torch.where(defined, length, 1.0), target_normals)
 
     def sample(k, t, s):
         return sample_normals(*_row_slices(k, t, s, target_depth, source_normals, K_tgt_inv, src_T_tgt, K_src, eps,

@@ -307,3 +307,16 @@ def test_depth_interpolation_normal_reprojection_zero_on_plane_positive_when_bum
     assert loss[valid].mean() > 1e-3
     (g,) = torch.autograd.grad(loss.sum(), bumpy)
     assert torch.isfinite(g).all() and g.abs().sum() > 0
+
+
+def test_normal_consistency_of_non_unit_target_normals_stays_in_range():
+    """Target normals of other lengths give the loss of their directions (in [0, 1]), not 1 - |a.b| < 0."""
+    args = consistency_scene("normal")
+    unit = articu_ops.normal_consistency(**args)
+    longer = dict(args, target_normals=3.0 * args["target_normals"])
+    got = articu_ops.normal_consistency(**longer)
+    torch.testing.assert_close(got[0], unit[0], rtol=1e-5, atol=1e-6)
+    assert torch.equal(got[1], unit[1])
+    assert float(got[0].min()) >= 0 and float(got[0].max()) <= 1
+    ref = reference.normal_consistency(**{k: v for k, v in longer.items() if k not in ("deterministic", "plan")})
+    torch.testing.assert_close(got[0], ref[0], rtol=1e-5, atol=1e-6)
