@@ -237,12 +237,12 @@ def depth_consistency(
 
 
 def _unit_where_defined(n: Tensor) -> Tensor:
-    """``n / |n|`` along dim 1 where ``n`` is finite and non-zero; ``n`` itself elsewhere (the op masks
-    those pixels), with finite gradients everywhere."""
+    """``n / |n|`` along dim 1 where ``n`` is finite, non-zero and not already unit; ``n`` itself
+    elsewhere (unit normals pass bit for bit; the op masks undefined ones), finite gradients everywhere."""
     finite = torch.isfinite(n).all(dim=1, keepdim=True)
     safe = torch.where(finite, n, torch.zeros_like(n))
     norm = torch.linalg.vector_norm(safe, dim=1, keepdim=True)
-    ok = norm > 0
+    ok = (norm > 0) & ((norm - 1).abs() > 1e-4)
     return torch.where(ok, safe / torch.where(ok, norm, torch.ones_like(norm)), n)
 
 

@@ -293,7 +293,7 @@ def normal_consistency(target_normals, target_depth, source_normals, contexts, s
     length are normalised first (zero stays zero)."""
     _check_no_automask(groups, "normal_consistency")
     length = target_normals.norm(dim=1, keepdim=True)
-    defined = torch.isfinite(length) & (length > 0)
+    defined = torch.isfinite(length) & (length > 0) & ((length - 1).abs() > 1e-4)
     target_normals = torch.where(defined, target_normals / torch.where(defined, length, 1.0), target_normals)
 
     def sample(k, t, s):

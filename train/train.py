@@ -99,16 +99,7 @@ class Logger:
         out.mkdir(parents=True, exist_ok=True)
         if resume_step is not None and self.metrics.exists():
             # Drop what a killed run logged after its last checkpoint (and a line cut off by the kill).
-            keep = []
-            for l in self.metrics.read_text().splitlines():
-                try:
-                    if json.loads(l)["step"] <= resume_step:
-                        keep.append(l)
-                except (ValueError, KeyError, TypeError):
-                    pass
-            tmp = self.metrics.with_name(self.metrics.name + f".tmp{os.getpid()}")
-            tmp.write_text("".join(l + "\n" for l in keep))
-            os.replace(tmp, self.metrics)
+            truncate_jsonl(self.metrics, resume_step)
         elif resume_step is None and self.metrics.exists():
             self.metrics.unlink()
         if tensorboard:
@@ -175,6 +166,20 @@ def warped_sources(objective: Objective, batch, depth: Tensor, motion: Tensor) -
         return warped * valid
 
 
+def truncate_jsonl(path: Path, last_step: int) -> None:
+    """Keep the records of ``path`` up to ``last_step`` (a line cut off by a kill is dropped), atomically."""
+    keep = []
+    for line in path.read_text().splitlines():
+        try:
+            if json.loads(line)["step"] <= last_step:
+                keep.append(line)
+        except (ValueError, KeyError, TypeError):
+            pass
+    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+    tmp.write_text("".join(line + "\n" for line in keep))
+    os.replace(tmp, path)
+
+
 class EvalCurve:
     """Held-out metrics during training, one JSON line per evaluation (the learning curve)."""
 
@@ -184,16 +189,7 @@ class EvalCurve:
         n, k = len(dataset), cfg.train.eval_samples
         self.indices = None if not k or k >= n else [round(i * (n - 1) / max(k - 1, 1)) for i in range(k)]
         if d.main and self.path.exists():
-            keep = []
-            for l in self.path.read_text().splitlines() if resume_step is not None else []:
-                try:   # a line cut off by a kill is dropped
-                    if json.loads(l)["step"] <= resume_step:
-                        keep.append(l)
-                except (ValueError, KeyError, TypeError):
-                    pass
-            tmp = self.path.with_name(self.path.name + f".tmp{os.getpid()}")
-            tmp.write_text("".join(l + "\n" for l in keep))
-            os.replace(tmp, self.path)
+            truncate_jsonl(self.path, -1 if resume_step is None else resume_step)
 
     def record(self, step: int, model) -> None:
         if not self.d.main:
