@@ -36,7 +36,8 @@ import torch
 import torch.distributed as dist
 from torch import Tensor
 
-from train.checkpoint import CheckpointError, load_latest, remove_stale_temporaries, save_checkpoint, set_rng_state
+from train.checkpoint import (CheckpointError, load_latest, remove_stale_temporaries, save_checkpoint, set_rng_state,
+                              unwrap)
 from train.config import RESUME_CHANGEABLE, Config, ConfigError, apply_overrides, resume_changes
 from train.datasets import load_dataset
 from train.distributed import Dist, setup_distributed
@@ -195,7 +196,6 @@ class EvalCurve:
         if not self.d.main:
             return
         from train.evaluate import evaluate
-        from train.checkpoint import unwrap
         res = evaluate(unwrap(model), self.dataset, self.cfg.eval, self.d.device, indices=self.indices)
         rec = {"step": step, "samples": res["protocol"]["samples"]}
         for mode in ("metric", "median"):
@@ -268,7 +268,7 @@ def nonfinite_report(step: int, batch: Dict[str, Tensor], loss: float, terms: Di
     if bad_terms or not math.isfinite(loss):
         what = f"loss {loss}; non-finite terms: {', '.join(bad_terms) or 'none (the total only)'}"
     else:
-        names = [n for n, p in unwrap_model(model).named_parameters()
+        names = [n for n, p in unwrap(model).named_parameters()
                  if p.grad is not None and not bool(torch.isfinite(p.grad.norm()))]
         what = (f"finite loss {loss:.6g} but a non-finite gradient in {len(names)} parameter tensor(s): "
                 f"{', '.join(names[:4])}{' ...' if len(names) > 4 else ''}")
@@ -277,10 +277,6 @@ def nonfinite_report(step: int, batch: Dict[str, Tensor], loss: float, terms: Di
     hint = (f"; non-finite inputs in the batch: {', '.join(inputs)} (check the dataset: python -m train.data.check DIR)"
             if inputs else "")
     return f"step {step} ({where}): {what}{hint}"
-
-
-def unwrap_model(model):
-    return model.module if hasattr(model, "module") else model
 
 
 # ---------------------------------------------------------------- the loop
