@@ -13,6 +13,8 @@ and :func:`articu_ops.depth_to_normals`; the two smoothness terms run the fused
 * :func:`target_normal_consistency` ``NC = 1 - |a . b|`` between estimated and pseudo normals;
 * :func:`edge_aware_smoothness` (monodepth2) and :func:`disparity_smoothness_consistency`
   (DSC, after GeoSurDepth, defined here from its aim);
+* :func:`affine_invariant_disparity_loss`: the disparity against the prior, both with scale
+  and shift removed (the prior's shape, distilled);
 * :func:`ground_mask` and :func:`camera_height_loss`, the ground-plane-aware camera height
   regulariser (CH).
 
@@ -475,6 +477,69 @@ def disparity_smoothness_consistency(disp: Tensor, prior_disp: Tensor, edge_scal
     _check_first(fn, "disp", disp, 1)
     _check_map(fn, "prior_disp", prior_disp, 1, disp)
     return smoothness(disp, prior_disp=prior_disp, edge_scale=edge_scale)[1]
+
+
+def affine_invariant_disparity_loss(disp: Tensor, prior_disp: Tensor, mask: Optional[Tensor] = None,
+                                    min_pixels: int = 16) -> Tuple[Tensor, Tensor]:
+    """Distillation of the prior's structure: L1 between the disparity and the prior after
+    removing each one's scale and shift, per image (MiDaS's scale-and-shift-invariant loss)::
+
+        t(x) = (x - median(x)) / mean|x - median(x)|     over the valid pixels of one image
+        L = mean |t(disp) - t(prior)|
+
+    Why: the foundation model's output is disparity up to an unknown affine map per image, so
+    only its affine-free shape carries information; the normal and smoothness terms read that
+    shape through derivatives (local, noisy), this term reads it directly, which gives a
+    from-scratch depth network its structure in a few hundred steps instead of copying image
+    texture into depth. The median and spread are taken with gradient, so ``L(c * disp) =
+    L(disp)``: scale-invariant by nature (it cannot pin the metric scale, the photometric and
+    camera-height terms do); it is exempt from the scale checks of tests/test_physics.py and
+    rises under depth noise. A constant prior (no structure) gives a zero spread: such images
+    are invalid.
+
+    Args:
+        disp: ``(N, 1, H, W)`` disparity, e.g. ``1 / depth`` (differentiable).
+        prior_disp: ``(N, 1, H, W)`` the prior's relative inverse depth (data, no gradient).
+        mask: optional ``(N, 1, H, W)``, nonzero = use the pixel (e.g. self-occlusion).
+        min_pixels: an image with fewer valid pixels is invalid (loss 0).
+
+    Returns:
+        loss ``(N,)`` (0 where invalid) and valid ``(N,)`` bool. Pixels with a non-finite or
+        non-positive disparity or a non-finite prior are left out.
+
+    Example:
+        >>> d = torch.rand(2, 1, 8, 8) + 0.5
+        >>> loss, ok = affine_invariant_disparity_loss(d, 3 * d + 1)
+        >>> bool(loss.abs().max() < 1e-5), ok.tolist()
+        (True, [True, True])
+    """
+    fn = "affine_invariant_disparity_loss"
+    _check_first(fn, "disp", disp, 1)
+    _check_map(fn, "prior_disp", prior_disp, 1, disp)
+    if mask is not None:
+        _check_map(fn, "mask", mask, 1, disp, floating=False)
+    prior = prior_disp.detach()
+    ok = torch.isfinite(disp) & (disp > 0) & torch.isfinite(prior)
+    if mask is not None:
+        ok = ok & (mask != 0)
+    ok = ok.flatten(1)
+    count = ok.sum(1)
+    tiny = torch.finfo(disp.dtype).tiny
+
+    def standard(x: Tensor) -> Tuple[Tensor, Tensor]:
+        flat = x.flatten(1)
+        med = torch.where(ok, flat, float("nan")).nanmedian(1).values
+        med = torch.where(count > 0, med, 0.0)
+        # Left-out pixels take the median's value: finite, and they add nothing to the spread.
+        centred = torch.where(ok, flat - med[:, None], 0.0)
+        spread = centred.abs().sum(1) / count.clamp_min(1)
+        return centred / spread.clamp_min(tiny)[:, None], spread > tiny
+
+    a, ok_a = standard(disp)
+    b, ok_b = standard(prior)
+    valid = (count >= min_pixels) & ok_a & ok_b
+    loss = torch.where(ok, (a - b).abs(), 0.0).sum(1) / count.clamp_min(1)
+    return torch.where(valid, loss, 0.0), valid
 
 
 def ground_mask(normals: Tensor, depth: Tensor, K_inv: Tensor,

@@ -427,6 +427,34 @@ def disparity_smoothness_consistency(disp: Tensor, prior_disp: Tensor, edge_scal
     return _gated_smoothness(disp, edge_x, edge_y, torch.isfinite(disp) & finite)
 
 
+def affine_invariant_disparity_loss(disp: Tensor, prior_disp: Tensor, mask=None, min_pixels: int = 16):
+    """Reference of :func:`articu_ops.pointwise.affine_invariant_disparity_loss`: one image at a
+    time, the median by sorting."""
+    losses, valid = [], []
+    for i in range(disp.shape[0]):
+        d, p = disp[i].reshape(-1), prior_disp[i].detach().reshape(-1)
+        keep = torch.isfinite(d) & (d > 0) & torch.isfinite(p)
+        if mask is not None:
+            keep = keep & (mask[i].reshape(-1) != 0)
+        d, p = d[keep], p[keep]
+        ok = d.numel() >= max(min_pixels, 1)
+
+        def standard(x):
+            if x.numel() == 0:
+                return x, False
+            m = x.sort().values[(x.numel() - 1) // 2]   # the lower median, as torch.median
+            c = x - m
+            s = c.abs().mean()
+            return c / s, bool(s > torch.finfo(x.dtype).tiny)
+
+        a, ok_a = standard(d)
+        b, ok_b = standard(p)
+        ok = ok and ok_a and ok_b
+        losses.append((a - b).abs().mean() if ok else disp[i].sum() * 0)
+        valid.append(ok)
+    return torch.stack(losses), torch.tensor(valid, device=disp.device)
+
+
 def ground_mask(normals: Tensor, depth: Tensor, K_inv: Tensor, s_thr_deg: float = 15.0) -> Tensor:
     """Reference of :func:`articu_ops.pointwise.ground_mask`: the paper's angle by acos."""
     unit, ok = _unit_normals(normals)

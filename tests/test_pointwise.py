@@ -56,6 +56,11 @@ def term_inputs(name, dtype=torch.float64, device="cpu", N=2, H=6, W=7):
     if name == "dsc":
         args = (random_map(N, 1, H, W, dtype, device, 1), random_map(N, 1, H, W, dtype, device, 2))
         return pw.disparity_smoothness_consistency, reference.disparity_smoothness_consistency, args, (0,)
+    if name == "prior_disp":
+        disp = random_map(N, 1, H, W, dtype, device, 1)
+        prior = 2 * disp + 0.3 + 0.1 * random_map(N, 1, H, W, dtype, device, 2)
+        args = (disp, prior, random_map(N, 1, H, W, dtype, device, 3) > 0.2, 4)
+        return pw.affine_invariant_disparity_loss, reference.affine_invariant_disparity_loss, args, (0,)
     if name == "ground_mask":
         return pw.ground_mask, reference.ground_mask, (random_normals(N, H, W, dtype, device, 1), depth, K_inv, 60.0), ()
     if name == "camera_height":
@@ -66,7 +71,7 @@ def term_inputs(name, dtype=torch.float64, device="cpu", N=2, H=6, W=7):
     raise KeyError(name)
 
 
-TERMS = ["pseudo_depth", "target_nc", "smoothness", "dsc", "ground_mask", "camera_height"]
+TERMS = ["pseudo_depth", "target_nc", "smoothness", "dsc", "prior_disp", "ground_mask", "camera_height"]
 DIFFERENTIABLE = [t for t in TERMS if t != "ground_mask"]
 
 
@@ -347,6 +352,45 @@ def test_dsc_follows_prior_edges_not_texture(device):
 
 
 # ---------------------------------------------------------------- degenerate input
+
+def test_prior_disp_is_affine_invariant_and_rises_under_noise(device):
+    depth, _ = geometry(2, 12, 16, device=device)
+    g = torch.Generator().manual_seed(4)
+    prior = 0.7 / depth + 0.2   # an exact prior: affine in the true disparity
+    at_truth, ok = pw.affine_invariant_disparity_loss(1 / depth, prior)
+    assert ok.all() and at_truth.max() < 1e-12
+    for scale in (0.5, 3.0):   # scale-invariant by nature: any metric scale of the depth
+        assert pw.affine_invariant_disparity_loss(1 / (scale * depth), prior)[0].max() < 1e-12
+    last = at_truth
+    for sd in (0.05, 0.1, 0.2):   # smooth multiplicative noise, stronger each time
+        field = torch.nn.functional.interpolate(torch.randn(2, 1, 3, 4, generator=g, dtype=torch.float64),
+                                                size=(12, 16), mode="bicubic").to(device)
+        noisy = pw.affine_invariant_disparity_loss(1 / (depth * torch.exp(sd * field)), prior)[0]
+        assert (noisy > last).all()
+        last = noisy
+
+
+def test_prior_disp_invalid_images_and_pixels(device):
+    disp = torch.rand(3, 1, 5, 6, dtype=torch.float64, device=device) + 0.1
+    prior = torch.rand_like(disp)
+    prior[1] = 0.5                        # a constant prior: no structure to match
+    disp[2, 0, 0, 0] = float("nan")       # one unusable pixel, left out
+    mask = torch.ones_like(disp, dtype=torch.bool)
+    mask[0] = False                       # nothing left of the first image
+    disp.requires_grad_(True)
+    loss, ok = pw.affine_invariant_disparity_loss(disp, prior, mask)
+    assert ok.tolist() == [False, False, True] and loss[:2].eq(0).all() and torch.isfinite(loss).all()
+    ref, ref_ok = reference.affine_invariant_disparity_loss(disp, prior, mask)
+    assert ref_ok.tolist() == ok.tolist()
+    torch.testing.assert_close(loss, ref)
+    (grad,) = torch.autograd.grad(loss.sum(), disp)
+    assert torch.isfinite(grad).all() and grad[:2].eq(0).all() and grad[2, 0, 0, 0] == 0
+    assert (grad[2] != 0).sum() > 20
+    with pytest.raises(ValueError, match=r"affine_invariant_disparity_loss: argument 'prior_disp' must have shape"):
+        pw.affine_invariant_disparity_loss(disp, prior[:, :, 1:])
+    with pytest.raises(ValueError, match=r"argument 'mask'"):
+        pw.affine_invariant_disparity_loss(disp, prior, mask[:2])
+
 
 @pytest.mark.parametrize("bad", [0.0, -1.0, float("nan"), float("inf")])
 def test_degenerate_depth_and_normals(device, bad):

@@ -67,6 +67,8 @@ class ObjectiveConfig:
     w_sdc: float = 1e-3           # CVCDepth spatial_depth_consistency_loss_weight 0.001 (metres)
     w_nc: float = 0.05            # GeoSurDepth L_NC: no public value; ours (~0.1 x photometric at init)
     w_dsc: float = 0.01           # GeoSurDepth L_DSC: no public value; ours
+    w_prior_disp: float = 0.0     # not in the paper: the disparity against the prior, scale and shift removed
+                                  # (articu_ops.pointwise.affine_invariant_disparity_loss), mean over model.scales
     w_snc: float = 0.05           # paper L_SNC: no value given; ours, same as NC
     snc_mode: str = "direct"      # direct: L_SNC (paper); depth: GeoSurDepth's depth-interpolation ~L_NC (ablation)
     w_pnc_t: float = 0.05         # paper L_PNC (T, S, ST, MVRC): no value given; ours, same as NC
@@ -152,6 +154,9 @@ class EvalConfig:
     gt: str = "dense"             # dense | lidar
     median_scaling: bool = False  # metric (paper) vs per-image median-scaled
     mask_dynamic: bool = False
+    mask_self: bool = True        # leave out the rig's own bodies (the samples' self-occlusion masks): the other
+                                  # chassis at 1-3 m is masked out of training and says nothing of the scene
+                                  # (VFDepth / SurroundDepth evaluate DDAD with its self-occlusion masks)
     num_vis: int = 4
 
 
@@ -348,6 +353,7 @@ def validate(cfg: "Config") -> "Config":
     choice("eval.gt", ("dense", "lidar"))
     boolean("eval.median_scaling")
     boolean("eval.mask_dynamic")
+    boolean("eval.mask_self")
     integer("eval.num_vis", 0)
     if errs:
         raise ConfigError("invalid configuration:\n  " + "\n  ".join(errs))

@@ -107,6 +107,7 @@ def evaluate(model, dataset, cfg: EvalConfig = EvalConfig(), device="cpu", out_d
     was_training = model.training
     gt_images = 0   # images with at least one ground-truth pixel in range
     model.eval()
+    slot_t = (model.module if hasattr(model, "module") else model).slots.index(0)
     names = list(dataset.rig.camera_names)
     per = {mode: {c: [] for c in names} for mode in ("metric", "median")}
     vis = []
@@ -121,6 +122,9 @@ def evaluate(model, dataset, cfg: EvalConfig = EvalConfig(), device="cpu", out_d
         bar.update()
         gt = batch[key]
         mask = (1 - batch["dynamic"]) if cfg.mask_dynamic and "dynamic" in batch else None
+        if cfg.mask_self and "mask" in batch:
+            own = batch["mask"][:, slot_t] != 0
+            mask = own if mask is None else own & (mask != 0)
         gt_images += int(((gt > cfg.min_depth) & (gt < cfg.max_depth)).flatten(2).any(-1).sum())
         for b in range(pred.shape[0]):
             for c, name in enumerate(names):
@@ -142,7 +146,8 @@ def evaluate(model, dataset, cfg: EvalConfig = EvalConfig(), device="cpu", out_d
         raise ValueError("evaluate: the predicted depth is NaN/inf wherever there is ground truth")
     results = {mode: aggregate(per[mode]) for mode in per}
     results["protocol"] = {"gt": cfg.gt, "min_depth": cfg.min_depth, "max_depth": cfg.max_depth,
-                           "mask_dynamic": cfg.mask_dynamic, "samples": len(source), "label": label}
+                           "mask_dynamic": cfg.mask_dynamic,
+                           "mask_self": cfg.mask_self, "samples": len(source), "label": label}
     if out_dir:
         from train.data.format import write_json_atomic
         os.makedirs(out_dir, exist_ok=True)

@@ -57,6 +57,8 @@ TERMS: Tuple[Term, ...] = (
     Term("photo_mvrc", "photometric", (MVRC_KIND,), f"spatial vs spatial-temporal warp, min over tau; {_CAM}"),
     Term("smooth", "smoothness", (), "edge-aware, mean-normalised disparity; mean over images, / 2^s over scales"),
     Term("dsc", "smoothness", (), "disparity smoothness consistency with the prior; mean over images", prior=True),
+    Term("prior_disp", "prior_disparity", (), "disparity vs prior, scale and shift removed; mean over images and scales",
+         prior=True),
     Term("nc", "normal_terms", (), f"1 - |N . N_prior| at the target; {_CAM}", prior=True),
     Term("sdc", "depth_consistency", SPATIAL, f"|z moved - z sampled| in metres, WV + CV spatial; {_CAM}"),
     Term("snc", "normal_consistency", SPATIAL, f"estimated normals across spatial contexts; {_CAM}"),
@@ -282,12 +284,22 @@ class Objective:
                 dsc = self.ops.smoothness(d0, None, at(st.prior_t, d0))[1]
             values["dsc"] = dsc.mean()
 
+    def _prior_disparity(self, st: Step, values, aux) -> None:
+        if not self.enabled("prior_disp"):
+            return
+        acc = 0.0
+        for s in sorted(st.depth):
+            loss, valid = pointwise.affine_invariant_disparity_loss(1.0 / st.depth[s].float(), st.prior_t, st.tmask)
+            loss, valid = loss.view(st.B, st.n), valid.view(st.B, st.n)   # per rig, then over rigs
+            acc = acc + (loss.sum(1) / valid.sum(1).clamp_min(1)).mean() / len(st.depth)
+        values["prior_disp"] = acc
+
     def _normal_terms(self, st: Step, values, aux) -> None:
         D0 = st.depth[0]
         st.normals = self.ops.depth_to_normals(D0, st.K_inv)
         aux["normals"] = st.normals.detach()
         fit = self.cfg.prior_affine == "fit"
-        if any(TERM[t].prior for t in self.weights if t != "dsc") or (self.enabled("snc") and self.cfg.snc_mode == "depth") \
+        if any(TERM[t].prior for t in self.weights if t not in ("dsc", "prior_disp")) or (self.enabled("snc") and self.cfg.snc_mode == "depth") \
                 or (self.enabled("sdc") and self.cfg.sdc_prior_far and fit and "prior" in st.batch):
             B, S, n, H, W = st.B, st.S, st.n, st.H, st.W
             with torch.no_grad():
@@ -424,6 +436,7 @@ class Objective:
 CALLS: Dict[str, Callable[[Objective, Step, Dict[str, Tensor], Dict[str, Tensor]], None]] = {
     "photometric": Objective._photometric,
     "smoothness": Objective._smoothness,
+    "prior_disparity": Objective._prior_disparity,
     "normal_terms": Objective._normal_terms,
     "depth_consistency": Objective._depth_consistency,
     "normal_consistency": Objective._normal_consistency,

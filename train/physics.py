@@ -59,6 +59,7 @@ EXEMPT = {
     "nc": "scale-invariant (normals of s*D are those of D)",
     "smooth": "scale-invariant (mean-normalised disparity) and minimised by a constant disparity, not the truth",
     "dsc": "scale-invariant (mean-normalised disparity) and minimised by a constant disparity, not the truth",
+    "prior_disp": "scale-invariant (disparity and prior both with scale and shift removed)",
 }
 # Terms exempt from the noise check, and why (measured: benchmarks/results/training/physics_terms-cpu-intel-xeon-processor-1threads.md).
 NOISE_EXEMPT = {
