@@ -85,3 +85,34 @@ def test_evaluate_checkpoint_writes_metrics_and_pngs(tmp_path):
     assert json.loads((tmp_path / "eval" / "metrics.json").read_text())["metric"]["mean"]["abs_rel"] == res["metric"]["mean"]["abs_rel"]
     assert "| **mean** |" in (tmp_path / "eval" / "metrics.md").read_text()
     assert list((tmp_path / "eval" / "vis").glob("*.png"))
+
+
+def test_evaluation_leaves_out_the_rigs_own_bodies(tmp_path):
+    from train.evaluate import evaluate
+    from train.config import EvalConfig
+    from train.nets import SurroundModel
+    ds = cached_dataset(1, 24, 40, 0)
+    cfg = small_config(tmp_path, train__max_steps=1)
+    model = SurroundModel(ds.rig, cfg.model, cfg.objective.taus)
+    slot_t = model.slots.index(0)
+
+    class OwnBodyAsNoGroundTruth(torch.utils.data.Dataset):
+        def __init__(self, base):
+            self.base, self.rig = base, base.rig
+
+        def __len__(self):
+            return len(self.base)
+
+        def __getitem__(self, i):
+            s = dict(self.base[i])
+            s["depth_gt"] = torch.where(s["mask"][slot_t] != 0, s["depth_gt"], torch.zeros_like(s["depth_gt"]))
+            return s
+
+    assert (ds[0]["mask"][slot_t] == 0).any(), "the fixture's rig must see its own bodies"
+    masked = evaluate(model, ds, EvalConfig(num_vis=0, mask_self=True))
+    by_hand = evaluate(model, OwnBodyAsNoGroundTruth(ds), EvalConfig(num_vis=0, mask_self=False))
+    full = evaluate(model, ds, EvalConfig(num_vis=0, mask_self=False))
+    for mode in ("metric", "median"):
+        assert masked[mode]["mean"]["abs_rel"] == by_hand[mode]["mean"]["abs_rel"]
+    assert masked["metric"]["mean"]["abs_rel"] != full["metric"]["mean"]["abs_rel"]
+    assert masked["protocol"]["mask_self"] is True

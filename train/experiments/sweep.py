@@ -155,6 +155,7 @@ def main(argv=None):
     if a.summarise_only:
         summarise(out, variants, seeds, header)
         return
+    started = time.time()   # the budget covers the dataset's generation too
     if a.generate and not (Path(a.data) / "dataset.json").exists():
         seq, frames, *ss = a.generate.split(",")
         cmd = [sys.executable, "-m", "train.data.generate", "--out", a.data, "--sequences", seq, "--frames", frames,
@@ -166,7 +167,7 @@ def main(argv=None):
         print(f"sweep: dataset generated in {time.time() - t0:.0f} s", flush=True)
     todo = [(n, s) for n in variants for s in seeds
             if not ((out / n / f"s{s}" / "eval" / "metrics.json").exists() and last_step(out / n / f"s{s}") >= a.steps)]
-    deadline = None if a.budget_minutes is None else time.time() + 60 * a.budget_minutes
+    deadline = None if a.budget_minutes is None else started + 60 * a.budget_minutes
     threads = max(1, a.threads // max(1, a.jobs))
     running: List[Tuple[subprocess.Popen, str]] = []
     queue = list(todo)
