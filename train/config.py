@@ -67,15 +67,20 @@ class ObjectiveConfig:
     w_sdc: float = 1e-3           # CVCDepth spatial_depth_consistency_loss_weight 0.001 (metres)
     w_nc: float = 0.05            # GeoSurDepth L_NC: no public value; ours (~0.1 x photometric at init)
     w_dsc: float = 0.01           # GeoSurDepth L_DSC: no public value; ours
-    w_prior_disp: float = 0.0     # not in the paper: the disparity against the prior, scale and shift removed
-                                  # (articu_ops.pointwise.affine_invariant_disparity_loss), mean over model.scales
+    w_prior_disp: float = 1.0     # not in the paper: the disparity against the prior, scale and shift removed
+                                  # (articu_ops.pointwise.affine_invariant_disparity_loss), mean over model.scales.
+                                  # On by default: without it a from-scratch network copies texture into depth
+                                  # (held-out median-scaled Abs Rel 0.76-0.95 with the true motion, 0.17-0.19 with it,
+                                  # benchmarks/results/training/learning-cpu-*.md); 0: the paper's objective
     w_snc: float = 0.05           # paper L_SNC: no value given; ours, same as NC
     snc_mode: str = "direct"      # direct: L_SNC (paper); depth: GeoSurDepth's depth-interpolation ~L_NC (ablation)
     w_pnc_t: float = 0.05         # paper L_PNC (T, S, ST, MVRC): no value given; ours, same as NC
     w_pnc_s: float = 0.05
     w_pnc_st: float = 0.05
     w_pnc_mvrc: float = 0.05
-    w_ch: float = 0.01            # paper L_CH (metres): no value given; ours (L1 in metres is ~1 at init)
+    w_ch: float = 0.1             # paper L_CH (metres): no value given; ours. With prior_disp holding the shape,
+                                  # 0.1 keeps the scale at 0.95-1.12 of the truth; 0.01 let it drift to 3.6x
+                                  # (benchmarks/results/training/learning-cpu-*.md)
     ch_mask: str = "prior"        # prior: ground from the prior's normals (paper); estimated: from the estimated depth (ablation)
     ch_normals: str = "estimated" # normals in h = N . P: estimated (paper) | prior: the prior's normals, so the term
                                   # moves only the depth (the paper form at 10x weight drags depth far too low early on).

@@ -69,12 +69,8 @@ def main_config(args) -> Config:
     cfg.train.max_minutes = args.max_minutes
     cfg.model.pose_scale = 0.5                 # CPU schedule: pose encoder at half resolution
     cfg.train.lr = 3e-4                        # short schedule: 3x the paper's 1e-4 (decayed x0.1 at 80%)
-    # Short schedule: the metric scale must be found in ~2 epochs. CH with the prior's normals
-    # (h = N_prior . P) pulls the ground to its metric depth from the first step. Measured: the
-    # paper form (the net's own normals) lets the depth scale follow the pose drift upward at
-    # w_ch 0.01 and drags it far too low at 0.1 (benchmarks/results/training/tune-*.md).
-    cfg.objective.ch_normals = "prior"
-    cfg.objective.w_ch = 0.03
+    # CH and the prior's disparity at their defaults (w_ch 0.1 with the net's own normals, w_prior_disp 1):
+    # the prior holds the shape, CH the scale, from the first steps (benchmarks/results/training/learning-cpu-*.md).
     cfg.eval.num_vis = 3
     apply_overrides(cfg, args.set)
     return cfg

@@ -13,6 +13,7 @@ already done). Rows (paper tables in brackets):
 * surface normals [Table IV]: w/o PNC; with GeoSurDepth's depth-interpolation ~L_NC instead
   of L_SNC (direct interpolation);
 * camera height [Table V]: w/o CH; CH with the ground mask from the estimated normals;
+* the prior's disparity (ours, not in the paper): w/o it, i.e. the paper's objective;
 * pose [Table VI]: J_f-J_r (joint per body) with / without VPC; C6-C4 (one camera per body)
   with / without VPC;
 * comparison rows [Table II, as the paper adapted the peers to the articulated rig]:
@@ -59,7 +60,7 @@ def _cv(types):
 def _peer(cfg: Config, geosur: bool) -> Config:
     c = copy.deepcopy(cfg)
     c.objective = within_vehicle_only(c.objective)
-    for k in ALL_PNC + ("w_ch", "w_snc", "w_nc", "w_dsc"):
+    for k in ALL_PNC + ("w_ch", "w_snc", "w_nc", "w_dsc", "w_prior_disp"):
         setattr(c.objective, k, 0.0)
     if geosur:
         c.objective.w_nc, c.objective.w_dsc = cfg.objective.w_nc, cfg.objective.w_dsc
@@ -85,6 +86,7 @@ ROWS: Dict[str, tuple] = {
     "no_pnc": ("normals", "w/o L_PNC", lambda c: _obj(c, **{k: 0.0 for k in ALL_PNC})),
     "nc_depth_interp": ("normals", "with ~L_NC (depth interpolation) instead of L_SNC", lambda c: _obj(c, snc_mode="depth")),
     "no_ch": ("height", "w/o L_CH", lambda c: _obj(c, w_ch=0.0)),
+    "no_prior_disp": ("prior", "w/o the prior's disparity (the paper's objective)", lambda c: _obj(c, w_prior_disp=0.0)),
     "ch_estimated_mask": ("height", "L_CH with the ground mask from estimated normals", lambda c: _obj(c, ch_mask="estimated")),
     "no_vpc": ("pose", "J_f-J_r w/o L_VPC", lambda c: _obj(c, w_vpc=0.0)),
     "c6c4": ("pose", "C6-C4 with L_VPC", lambda c: _single(c)),
