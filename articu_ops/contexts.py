@@ -328,6 +328,14 @@ def _index_tensors(graph: ContextGraph, device) -> Dict[str, Tensor]:
     return out
 
 
+def _host_facts(graph: ContextGraph) -> Dict[str, int]:
+    """What compose needs to know of the graph on the host (from its lists, not its device tensors:
+    reading those would wait for the device)."""
+    cam_body = graph.rig.cam_body().tolist()
+    return {"has_cross": any(x.kind != Kind.TEMPORAL and cam_body[x.target] != cam_body[x.source] for x in graph.edges),
+            "n_mvrc_groups": max((m[2] for m in graph.mvrc), default=-1) + 1}
+
+
 def _float_ref(*ts):
     for t in ts:
         if t is not None:
@@ -400,7 +408,7 @@ def compose_contexts(graph: ContextGraph, body_motion: Optional[Tensor] = None, 
     n_pairs = idx["pair_i"].shape[0]
     if n_pairs:
         S = (E_inv[idx["pair_j"]] @ E[idx["pair_i"]]).expand(B, n_pairs, 4, 4)
-        if bool(idx["pair_cross"].any()):
+        if _host_facts(graph)["has_cross"]:
             inv_ref = rigid_inverse(ref_T_body)
             cross = idx["pair_cross"]
             lij = inv_ref[:, idx["pair_bj"][cross]] @ ref_T_body[:, idx["pair_bi"][cross]]   # Lj_T_Li
@@ -413,12 +421,12 @@ def compose_contexts(graph: ContextGraph, body_motion: Optional[Tensor] = None, 
 
     b = torch.arange(B, device=device)[:, None]
     src_T_tgt = M[b, idx["slot"][None], idx["source"][None]] @ S[b, idx["pair"][None]]     # (B, R, 4, 4)
-    K_inv = torch.linalg.inv(K)
+    K_inv = torch.linalg.inv_ex(K).inverse   # no error check: the check would wait for the device
     K_src = K[b, idx["source"][None]]
     K_tgt_inv = K_inv[b, idx["target"][None]]
 
     G = idx["group_kind"].shape[0]
-    n_mvrc_groups = int(idx["mvrc_group"].max()) + 1 if idx["mvrc_group"].numel() else 0
+    n_mvrc_groups = _host_facts(graph)["n_mvrc_groups"]
     off = torch.arange(B, device=device)[:, None]
     return ContextRows(
         target=(off * n_cams + idx["target"]).reshape(-1),

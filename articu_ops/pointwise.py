@@ -99,6 +99,12 @@ def _rays(K_inv: Tensor, H: int, W: int) -> Tensor:
     return c[:, :, 0] * u + c[:, :, 1] * v + c[:, :, 2]
 
 
+def _grid(coords: Tensor, H: int, W: int) -> Tensor:
+    """Pixel coordinates ``(..., 2)`` as grid_sample's ``[-1, 1]`` (align_corners=True), from
+    scalars: no host tensor to copy to the device."""
+    return torch.stack((coords[..., 0] * (2.0 / (W - 1)), coords[..., 1] * (2.0 / (H - 1))), -1) - 1
+
+
 def _finite_mean(x: Tensor, finite: Tensor) -> Tensor:
     """Per-image mean of ``x`` over the ``finite`` pixels, ``(N, 1, 1, 1)`` (0 where none)."""
     x = torch.where(finite, x, 0.0)
@@ -250,7 +256,7 @@ def warped_prior_samples(prior_src: Tensor, depth_tgt: Tensor, K_tgt_inv: Tensor
     with torch.no_grad():
         H, W = depth_tgt.shape[-2:]
         coords, z, valid = torch.ops.articu.reproject(depth_tgt, K_tgt_inv, src_T_tgt, K_src, eps)
-        grid = coords * torch.tensor([2.0 / (W - 1), 2.0 / (H - 1)], dtype=coords.dtype, device=coords.device) - 1
+        grid = _grid(coords, H, W)
         finite = torch.isfinite(prior_src)
         p = torch.nn.functional.grid_sample(torch.where(finite, prior_src, 0.0), grid, mode="bilinear",
                                             padding_mode="zeros", align_corners=True)
@@ -265,7 +271,7 @@ def warped_prior_samples(prior_src: Tensor, depth_tgt: Tensor, K_tgt_inv: Tensor
 
 def pool_prior_affine(prior: Tensor, depth: Tensor, target_pool: Tensor, contexts: Optional[Tensor] = None,
                       src_T_tgt: Optional[Tensor] = None, K_src: Optional[Tensor] = None,
-                      K_tgt_inv: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
+                      K_tgt_inv: Optional[Tensor] = None, source_rows: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
     """The affine map (scale, shift) of every prior of a pool, fitted against a metric depth.
 
     Priors of the target images (``target_pool[i]`` is the pool index of target ``i``) are
@@ -287,10 +293,13 @@ def pool_prior_affine(prior: Tensor, depth: Tensor, target_pool: Tensor, context
         contexts: optional ``(C, >=2)`` rows ``(target, source pool index, ...)``;
             src_T_tgt ``(C, 4, 4)``, K_src ``(C, 3, 3)``, K_tgt_inv ``(C, 3, 3)`` as for
             :func:`articu_ops.reproject`.
+        source_rows: optional int64 indices of the rows whose source is not a target, as
+            :func:`prior_source_rows` gives them; they depend only on ``contexts`` and
+            ``target_pool``, so a caller that reuses those computes them once.
 
     Returns:
-        ``scale (M,)``, ``shift (M,)``: ``prior ~ scale / depth + shift``. Host sync: the rows
-        of non-target sources are selected by a data-dependent index.
+        ``scale (M,)``, ``shift (M,)``: ``prior ~ scale / depth + shift``. Host sync only without
+        ``source_rows`` (they are then selected by a data-dependent index).
     """
     fn = "pool_prior_affine"
     _check_first(fn, "prior", prior, 1)
@@ -305,9 +314,7 @@ def pool_prior_affine(prior: Tensor, depth: Tensor, target_pool: Tensor, context
         vs = [ok]
         gs = [target_pool]
         if contexts is not None and contexts.numel():
-            is_target = torch.zeros(M, dtype=torch.bool, device=prior.device)
-            is_target[target_pool] = True
-            rows = (~is_target[contexts[:, 1]]).nonzero().flatten()
+            rows = prior_source_rows(contexts, target_pool, M) if source_rows is None else source_rows
             if rows.numel():
                 c = contexts[rows]
                 p, x, v = warped_prior_samples(prior[c[:, 1]], d[c[:, 0]], K_tgt_inv[rows], src_T_tgt[rows],
@@ -317,6 +324,15 @@ def pool_prior_affine(prior: Tensor, depth: Tensor, target_pool: Tensor, context
                 vs.append(v)
                 gs.append(c[:, 1])
         return fit_prior_affine(torch.cat(ys), torch.cat(xs), torch.cat(vs), torch.cat(gs), M)
+
+
+def prior_source_rows(contexts: Tensor, target_pool: Tensor, pool_size: int) -> Tensor:
+    """Indices of the context rows whose source (``contexts[:, 1]``) is not one of the targets
+    ``target_pool`` in a pool of ``pool_size`` priors: the rows :func:`pool_prior_affine` warps.
+    One host sync (a data-dependent count)."""
+    is_target = torch.zeros(pool_size, dtype=torch.bool, device=contexts.device)
+    is_target[target_pool.to(contexts.device, torch.int64)] = True
+    return (~is_target[contexts[:, 1]]).nonzero().flatten()
 
 
 def prior_far_mask(prior: Tensor, scale: Tensor, shift: Tensor, far: float) -> Tensor:
@@ -376,7 +392,7 @@ def source_occlusion(target_depth: Tensor, source_depth: Tensor, contexts: Tenso
             at_edge = ~(hi <= (1 + edge) * lo)
             H, W = src.shape[-2:]
             coords, _, _ = torch.ops.articu.reproject(d, K_tgt_inv, src_T_tgt, K_src, eps)
-            grid = coords * torch.tensor([2.0 / (W - 1), 2.0 / (H - 1)], dtype=coords.dtype, device=coords.device) - 1
+            grid = _grid(coords, H, W)
             hit = torch.nn.functional.grid_sample(at_edge.to(src.dtype), grid, mode="bilinear", padding_mode="zeros",
                                                   align_corners=True) > 0
             out = out | (valid & hit)
@@ -631,7 +647,7 @@ def reprojected_depth(target_depth: Tensor, source_depth: Tensor, contexts: Tens
     _check(fn, "source_depth", source_depth, [("M", -1), ("1", 1), ("H", H), ("W", W)], target_depth)
     t, s = contexts[:, 0], contexts[:, 1]
     coords, _, valid = torch.ops.articu.reproject(target_depth[t], K_tgt_inv, src_T_tgt, K_src, eps)
-    grid = coords * torch.tensor([2.0 / (W - 1), 2.0 / (H - 1)], dtype=coords.dtype, device=coords.device) - 1
+    grid = _grid(coords, H, W)
     d_src = source_depth[s]
     usable = _usable(d_src)
     Y = torch.where(usable, d_src, torch.zeros_like(d_src)) * _rays(torch.linalg.inv(K_src), H, W)

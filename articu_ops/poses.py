@@ -18,6 +18,7 @@ from typing import Optional, Tuple
 import torch
 from torch import Tensor
 
+from articu_ops._constants import constant
 from articu_ops.rig import Joint, Rig
 
 
@@ -118,8 +119,8 @@ def ball_joint_transform(angles: Tensor, joint: Joint) -> Tensor:
         raise ValueError("argument 'angles' must be a floating-point tensor of shape (..., 3) [yaw, pitch, roll], got "
                          + (str(tuple(angles.shape)) if isinstance(angles, Tensor) else type(angles).__name__))
     kw = dict(dtype=angles.dtype, device=angles.device)
-    c_p, c_c = torch.tensor(joint.centre_in_parent, **kw), torch.tensor(joint.centre_in_child, **kw)
-    R = rotation_from_ypr(angles) @ torch.tensor(joint.rest_rotation, **kw)
+    c_p, c_c = constant(joint, "c_p", joint.centre_in_parent, **kw), constant(joint, "c_c", joint.centre_in_child, **kw)
+    R = rotation_from_ypr(angles) @ constant(joint, "R", joint.rest_rotation, **kw)
     t = c_p - (R @ c_c[:, None])[..., 0]
     return make_pose(R, t)
 
@@ -161,10 +162,10 @@ def articulation_angles(parent_T_child: Tensor, joint: Joint) -> Tuple[Tensor, T
     """
     _check_pose("parent_T_child", parent_T_child)
     kw = dict(dtype=parent_T_child.dtype, device=parent_T_child.device)
-    R = parent_T_child[..., :3, :3] @ torch.tensor(joint.rest_rotation, **kw).T
-    c_c = torch.tensor(joint.centre_in_child, **kw)
+    R = parent_T_child[..., :3, :3] @ constant(joint, "R", joint.rest_rotation, **kw).T
+    c_c = constant(joint, "c_c", joint.centre_in_child, **kw)
     seen = (parent_T_child[..., :3, :3] @ c_c[:, None])[..., 0] + parent_T_child[..., :3, 3]
-    return ypr_from_rotation(R), (seen - torch.tensor(joint.centre_in_parent, **kw)).norm(dim=-1)
+    return ypr_from_rotation(R), (seen - constant(joint, "c_p", joint.centre_in_parent, **kw)).norm(dim=-1)
 
 
 # ---------------------------------------------------------------- cross-vehicle pose consistency

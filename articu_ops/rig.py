@@ -39,6 +39,8 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 import torch
 from torch import Tensor
 
+from articu_ops._constants import constant
+
 # Shipped inside the package (package data), so installed copies find them too.
 RIG_DIR = Path(__file__).resolve().parent / "rigs"
 
@@ -139,19 +141,19 @@ class Rig:
     # ------------------------------------------------------------ tensors
     def cam_body(self, device=None) -> Tensor:
         """``(n_cams,)`` int64 body index of every camera."""
-        return torch.tensor([self.body_index(c.body) for c in self.cameras], dtype=torch.int64, device=device)
+        return constant(self, "cam_body", [self.body_index(c.body) for c in self.cameras], torch.int64, device)
 
     def K(self, dtype=torch.float64, device=None) -> Tensor:
         """``(n_cams, 3, 3)`` intrinsics at the rig file's image sizes."""
-        return torch.tensor([c.K for c in self.cameras], dtype=dtype, device=device)
+        return constant(self, "K", [c.K for c in self.cameras], dtype, device)
 
     def E(self, dtype=torch.float64, device=None) -> Tensor:
         """``(n_cams, 4, 4)`` extrinsics ``L_T_C`` (camera -> its body's LiDAR)."""
-        return torch.tensor([c.E for c in self.cameras], dtype=dtype, device=device)
+        return constant(self, "E", [c.E for c in self.cameras], dtype, device)
 
     def camera_heights(self, dtype=torch.float64, device=None) -> Tensor:
         """``(n_cams,)`` camera heights above the ground, metres (``h_GT`` of the height loss)."""
-        return torch.tensor([c.height_above_ground for c in self.cameras], dtype=dtype, device=device)
+        return constant(self, "heights", [c.height_above_ground for c in self.cameras], dtype, device)
 
     def intrinsics(self, height: int, width: int, dtype=torch.float64, device=None) -> Tensor:
         """``(n_cams, 3, 3)`` intrinsics for images resized to ``height x width``.

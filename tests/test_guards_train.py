@@ -15,7 +15,7 @@ from train.checkpoint import (CheckpointError, load_latest, prune_step_files, re
                               save_checkpoint, step_files)
 from train.config import Config
 from train.nets import SurroundModel
-from train.train import NonFiniteError, epoch_batches, main, nonfinite_flag, train
+from train.train import NonFiniteError, collate, epoch_batches, main, nonfinite_flag, to_device, train, train_step
 from train_fixtures import cached_dataset, small_config
 
 torch.set_num_threads(1)
@@ -96,6 +96,30 @@ def test_skipped_step_on_the_gpu_leaves_weights_and_adam_state_untouched(tmp_pat
         assert torch.equal(state["model"][k].cpu(), v), k
     for s in state["optimizer"]["state"].values():          # the fused step took its step count back
         assert float(s["step"]) == 0 and not s["exp_avg"].any() and not s["exp_avg_sq"].any()
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA: host syncs are a GPU matter")
+@pytest.mark.parametrize("amp", [False, True])
+def test_a_training_step_on_the_gpu_never_waits_for_the_device(amp):
+    from train.objective import Objective
+    base = cached_dataset(2, H, W, 0)
+    cfg = small_config("unused", data__height=H, data__width=W)
+    torch.manual_seed(0)
+    model = SurroundModel(base.rig, cfg.model, cfg.objective.taus).cuda()
+    opt = torch.optim.Adam(model.parameters(), lr=1e-4, fused=True)
+    objective = Objective(base.rig, cfg.objective)
+    assert {"prior_disp", "ch", "sdc", "pnc_t", "vpc"} <= set(objective.weights)   # the full objective
+    params = [p for p in model.parameters() if p.requires_grad]
+    batch = to_device(collate([base[0], base[1]]), "cuda")
+    train_step(model, objective, opt, params, batch, True, amp)   # builds the plans: their syncs happen once
+    torch.cuda.synchronize()
+    torch.cuda.set_sync_debug_mode("error")
+    try:
+        for _ in range(2):
+            loss, terms, *_ = train_step(model, objective, opt, params, batch, True, amp)
+    finally:
+        torch.cuda.set_sync_debug_mode(0)
+    assert torch.isfinite(loss) and all(torch.isfinite(v) for v in terms.values())
 
 
 def test_nonfinite_flag_sees_a_gradient_with_a_finite_loss_and_drives_the_fused_skip():

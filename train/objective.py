@@ -189,6 +189,7 @@ class Objective:
         self._has_cv = any(e.kind in (Kind.CV_SPATIAL, Kind.CV_SPATIAL_TEMPORAL) for e in self.graph.edges)
         # NC and the paper-form CH both read the estimated normals: one call of normal_terms.
         self._nc_ch_fused = self.enabled("nc") and self.enabled("ch") and cfg.ch_normals == "estimated"
+        self._fit_rows: Dict[tuple, Tensor] = {}
 
     def enabled(self, name: str) -> bool:
         return name in self.weights
@@ -308,8 +309,12 @@ class Objective:
                 if fit:   # the prior's disparity shift tilts its normals: fit the affine map per image
                     plan = self._plan("prior_fit", B, D0.device)
                     src_T_tgt, K_src, K_tgt_inv = plan.select(st.rows)
-                    p_scale, shift = pointwise.pool_prior_affine(prior_pool, D0.detach(), self._pool_targets(st),
-                                                                 plan.contexts, src_T_tgt, K_src, K_tgt_inv)
+                    targets = self._pool_targets(st)
+                    key = (B, D0.device)
+                    if key not in self._fit_rows:   # fixed by the plan: the step's only host sync, once
+                        self._fit_rows[key] = pointwise.prior_source_rows(plan.contexts, targets, prior_pool.shape[0])
+                    p_scale, shift = pointwise.pool_prior_affine(prior_pool, D0.detach(), targets, plan.contexts,
+                                                                 src_T_tgt, K_src, K_tgt_inv, self._fit_rows[key])
                     st.pseudo = pointwise.pseudo_depth_from_prior(prior_pool, shift=shift)
                     if self.cfg.sdc_prior_far:
                         st.prior_far_t = pointwise.prior_far_mask(prior_pool, p_scale, shift, self.cfg.sdc_prior_far) \

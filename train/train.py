@@ -258,21 +258,28 @@ def nonfinite_flag(loss: Tensor, params: List[Tensor]) -> Tensor:
     return bad.float()
 
 
-def nonfinite_report(step: int, batch: Dict[str, Tensor], loss: float, terms: Dict[str, float], model,
+def nonfinite_report(step: int, batch: Optional[Dict[str, Tensor]], loss: float, terms: Dict[str, float], model,
                      d: Dist) -> str:
     """What went non-finite at ``step``: the samples, the terms, else the parameters whose gradient did,
-    and any non-finite input of the batch."""
-    idx = batch["index"].flatten().tolist() if "index" in batch else "?"
-    where = f"samples {idx}" + (f" of rank {d.rank}" if d.world > 1 else "")
+    and any non-finite input of the batch. ``batch`` / ``model`` None: a step found non-finite after
+    later steps ran (values read at the next log line on a GPU), of which only the values are known."""
+    if batch is None:
+        where = "samples not kept: the values were read at a later log line"
+    else:
+        idx = batch["index"].flatten().tolist() if "index" in batch else "?"
+        where = f"samples {idx}"
+    where += f" of rank {d.rank}" if d.world > 1 else ""
     bad_terms = [f"{k}={v}" for k, v in terms.items() if not math.isfinite(v)]
     if bad_terms or not math.isfinite(loss):
         what = f"loss {loss}; non-finite terms: {', '.join(bad_terms) or 'none (the total only)'}"
+    elif model is None:
+        what = f"finite loss {loss:.6g} but a non-finite gradient"
     else:
         names = [n for n, p in unwrap(model).named_parameters()
                  if p.grad is not None and not bool(torch.isfinite(p.grad.norm()))]
         what = (f"finite loss {loss:.6g} but a non-finite gradient in {len(names)} parameter tensor(s): "
                 f"{', '.join(names[:4])}{' ...' if len(names) > 4 else ''}")
-    inputs = [k for k, v in batch.items() if torch.is_tensor(v) and v.is_floating_point()
+    inputs = [k for k, v in (batch or {}).items() if torch.is_tensor(v) and v.is_floating_point()
               and not bool(torch.isfinite(v).all())]
     hint = (f"; non-finite inputs in the batch: {', '.join(inputs)} (check the dataset: python -m train.data.check DIR)"
             if inputs else "")
@@ -280,6 +287,30 @@ def nonfinite_report(step: int, batch: Dict[str, Tensor], loss: float, terms: Di
 
 
 # ---------------------------------------------------------------- the loop
+
+def train_step(model, objective: Objective, opt, params: List[Tensor], batch: Dict[str, Tensor], fused: bool,
+               amp: bool = False, gt_motion: bool = False, distributed: bool = False):
+    """One optimiser step on ``batch`` (on its device): forward, objective, backward, the
+    non-finite flag and the update. On a GPU (``fused``: the fused Adam, whose ``found_inf`` skips
+    a non-finite step on the device) nothing here waits for the device: no host sync.
+    Returns ``(loss, terms, aux, depth, motion, bad)``, all still on the device."""
+    with torch.autocast("cuda", dtype=torch.bfloat16, enabled=amp):
+        disp, depth, motion = model(batch["images_aug"], batch["K"])
+    if gt_motion:
+        motion = batch["gt_body_motion"]
+    loss, terms, aux = objective(batch, disp, depth, motion)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    bad = nonfinite_flag(loss, params)
+    if distributed:   # every rank skips the same steps (a NaN loss may be one rank's alone)
+        dist.all_reduce(bad, op=dist.ReduceOp.MAX)
+    if fused:
+        opt.found_inf = bad          # the fused step leaves weights and state alone when set
+        opt.step()
+    elif not bool(bad):              # CPU: reading the flag costs no device sync
+        opt.step()
+    return loss, terms, aux, depth, motion, bad
+
 
 def train(cfg: Config, dataset, resume: bool = False, stop_after: Optional[int] = None, die_after: Optional[int] = None,
           d: Optional[Dist] = None, log: bool = True, val_dataset=None, overwrite: bool = True) -> List[Dict[str, float]]:
@@ -381,7 +412,8 @@ def train(cfg: Config, dataset, resume: bool = False, stop_after: Optional[int] 
     history = []
     done_here = 0
     t_start = time.time()
-    step_seconds = []   # wall time of each step, data loading included (vals.tolist() syncs every step)
+    step_seconds = []   # wall time of each step, data loading included (on a GPU: launch time between syncs)
+    pending = []        # steps whose logged values are still on the device
     t_step = t_start
     while step < total:
         epoch, k0 = divmod(step, steps_per_epoch)
@@ -394,69 +426,70 @@ def train(cfg: Config, dataset, resume: bool = False, stop_after: Optional[int] 
             batch = to_device(batch, d.device)
             if buffers:
                 torch._foreach_copy_(saved_buffers, buffers)
-            with torch.autocast("cuda", dtype=torch.bfloat16, enabled=amp):
-                disp, depth, motion = model(batch["images_aug"], batch["K"])
-            if t.gt_motion:
-                motion = batch["gt_body_motion"]
-            loss, terms, aux = objective(batch, disp, depth, motion)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            bad = nonfinite_flag(loss, params)
-            if d.world > 1:   # every rank skips the same steps (a NaN loss may be one rank's alone)
-                dist.all_reduce(bad, op=dist.ReduceOp.MAX)
-            if fused:
-                opt.found_inf = bad          # the fused step leaves weights and state alone when set
-                opt.step()
-            elif not bool(bad):              # CPU: reading the flag costs no device sync
-                opt.step()
+            loss, terms, aux, depth, motion, bad = train_step(model, objective, opt, params, batch, fused, amp,
+                                                              t.gt_motion, d.world > 1)
             sched.step()
             step += 1
             done_here += 1
             lr = opt.param_groups[0]["lr"]
-            vals = torch.stack([loss.detach().float()] + [v.detach().float() for v in terms.values()]
-                               + [bad])
-            vals = d.mean(vals).tolist()     # the step's one host sync (logging), the flag read with it
-            went_bad = vals.pop() > 0
-            rec = {"step": step, "loss": vals[0], **dict(zip(terms, vals[1:]))}
-            if went_bad:
-                report = nonfinite_report(step, batch, vals[0], dict(zip(terms, vals[1:])), model, d)
-                if t.on_nonfinite == "stop":
-                    logger.close()
-                    raise NonFiniteError(f"non-finite loss or gradient at {report}. Nothing of this step was "
-                                         f"applied or saved; the last checkpoint is intact. "
-                                         f"(train.on_nonfinite=skip skips such steps instead.)")
-                skipped += 1
-                rec["skipped"] = 1
-                if buffers:
-                    torch._foreach_copy_(buffers, saved_buffers)
-                if d.main and log:
-                    print(f"train: update skipped (non-finite): {report}", file=sys.stderr, flush=True)
-            history.append(rec)
-            logged = dict(zip(terms, vals[1:]))
+            # The step's values stay on the device until the next log line (GPU): no host sync per step.
+            extra = []
             if motion is not None:
                 # Diagnostics: predicted vs true body translation per frame (the temporal terms'
                 # scale follows the pose; a drift here is a depth-scale drift).
-                logged["pose_t"] = float(d.mean(motion.detach()[..., :3, 3].norm(dim=-1).mean()))
+                extra.append(("pose_t", motion.detach()[..., :3, 3].norm(dim=-1).mean()))
                 if "gt_body_motion" in batch:
-                    logged["pose_t_gt"] = float(d.mean(batch["gt_body_motion"][..., :3, 3].norm(dim=-1).mean()))
-                rec.update({k: logged[k] for k in ("pose_t", "pose_t_gt") if k in logged})
+                    extra.append(("pose_t_gt", batch["gt_body_motion"][..., :3, 3].norm(dim=-1).mean()))
+            vals = torch.stack([loss.detach().float()] + [v.detach().float() for v in terms.values()]
+                               + [v.float() for _, v in extra] + [bad])
+            if buffers and fused:   # a skipped step's batch leaves the normalisation statistics alone
+                for b, saved in zip(buffers, saved_buffers):
+                    b.copy_(torch.where(bad > 0, saved, b))
+            pending.append((step, epoch, lr, d.mean(vals), [k for k, _ in extra]))
             now = time.time()
             step_seconds.append(now - t_step)
             t_step = now
-            if went_bad:
-                logged["skipped"] = 1
-            logger.step(step, epoch, vals[0], logged, lr, step % t.log_every == 0 or step == 1 or step == total)
-            if d.main and log and t.image_every and (step % t.image_every == 0 or step == 1):
-                logger.images(step, batch, depth[0].detach(), aux,
-                              warped_sources(objective, batch, depth[0].detach(), motion.detach()) if motion is not None else None)
             out_of_time = t.max_minutes is not None and time.time() - t_start > 60 * t.max_minutes
             if d.world > 1 and t.max_minutes is not None:   # every rank stops at the same step
                 flag = torch.tensor(float(out_of_time), device=d.device)
                 dist.all_reduce(flag, op=dist.ReduceOp.MAX)
                 out_of_time = bool(flag > 0)
+            last = step == total or (stop_after is not None and done_here >= stop_after) or out_of_time
+            if not fused or last or step % t.log_every == 0 or step == 1 or step % t.ckpt_every == 0 \
+                    or (t.image_every and step % t.image_every == 0) or (curve is not None and step % t.eval_every == 0):
+                rows = torch.stack([v for *_, v, _ in pending]).tolist()   # one host sync for all of them
+                for (k, ep, lr_k, _, extra_names), row in zip(pending, rows):
+                    went_bad = row.pop() > 0
+                    n_terms = len(terms)
+                    logged = dict(zip(terms, row[1:1 + n_terms]))
+                    rec = {"step": k, "loss": row[0], **logged}
+                    if went_bad:
+                        report = nonfinite_report(k, batch if k == step else None, row[0], logged,
+                                                  model if k == step else None, d)
+                        if t.on_nonfinite == "stop":
+                            logger.close()
+                            raise NonFiniteError(f"non-finite loss or gradient at {report}. Nothing of that step was "
+                                                 f"applied or saved; the last checkpoint is intact. "
+                                                 f"(train.on_nonfinite=skip skips such steps instead.)")
+                        skipped += 1
+                        rec["skipped"] = 1
+                        if buffers and not fused:
+                            torch._foreach_copy_(buffers, saved_buffers)
+                        if d.main and log:
+                            print(f"train: update skipped (non-finite): {report}", file=sys.stderr, flush=True)
+                    history.append(rec)
+                    pose = dict(zip(extra_names, row[1 + n_terms:]))
+                    rec.update(pose)
+                    logged.update(pose)
+                    if went_bad:
+                        logged["skipped"] = 1
+                    logger.step(k, ep, row[0], logged, lr_k, k % t.log_every == 0 or k == 1 or k == total)
+                pending.clear()
+            if d.main and log and t.image_every and (step % t.image_every == 0 or step == 1):
+                logger.images(step, batch, depth[0].detach(), aux,
+                              warped_sources(objective, batch, depth[0].detach(), motion.detach()) if motion is not None else None)
             if out_of_time and d.main and log:
                 print(f"train: wall-clock cap of {t.max_minutes} min reached at step {step}/{total}", flush=True)
-            last = step == total or (stop_after is not None and done_here >= stop_after) or out_of_time
             if out_of_time:
                 stop_after = done_here
             if d.main and (step % t.ckpt_every == 0 or last):
