@@ -213,7 +213,7 @@ def test_unreadable_image(tmp_path):
     from articu_ops.rig import load_rig
     root = image_folder(tmp_path / "in", CAMS10)
     (root / "C2" / "a.png").write_bytes(b"not a png at all")
-    with pytest.raises(DatasetError, match=r"C2/a.png: unreadable image .*expected an 8-bit RGB PNG or JPEG"):
+    with pytest.raises(DatasetError, match=r"C2/a.png: corrupt or unreadable image .*expected an 8-bit RGB PNG or JPEG"):
         P.predict(root, tmp_path / "out", model=const_depth, rig=load_rig("articulated_10cam"), progress=False)
     assert_nothing_written(tmp_path / "out")
 

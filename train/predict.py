@@ -44,6 +44,7 @@ from torch import Tensor
 
 from articu_ops.rig import Rig, RigError
 from train.data import format as fmt
+from train.data.adapters.base import image_size
 from train.data.format import DatasetError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
@@ -75,24 +76,12 @@ class Source:
 
 # ---------------------------------------------------------------- input
 
-def _image_size(path: Path) -> Tuple[int, int]:
-    """``(H, W)`` of an image from its header; a :class:`DatasetError` naming it if unreadable."""
-    from PIL import Image
-    if not path.is_file():
-        raise DatasetError(f"{path}: missing file")
-    try:
-        with Image.open(path) as im:
-            return im.height, im.width
-    except Exception as e:
-        raise DatasetError(f"{path}: unreadable image ({type(e).__name__}: {e}); expected an 8-bit RGB PNG or JPEG") from e
-
-
 def _check_sizes(frames: Sequence[Frame], expected: Optional[Tuple[int, int]] = None) -> Tuple[int, int]:
     """Every image of every frame has one size (``expected`` if given, else the first image's)."""
     first = None
     for fr in frames:
         for p in fr.images:
-            hw = _image_size(p)
+            hw = image_size(p, "an 8-bit RGB PNG or JPEG")
             if expected is None:
                 expected, first = hw, p
             if hw != expected:

@@ -92,8 +92,9 @@ def rigid(R: Tensor, t) -> Tensor:
     return T
 
 
-def image_size(path: Path) -> Tuple[int, int]:
-    """``(height, width)`` of an image file without decoding it."""
+def image_size(path: Path, expected: str = "") -> Tuple[int, int]:
+    """``(height, width)`` of an image file without decoding it; ``expected`` (what the file
+    should be) is added to the error of an unreadable one."""
     from PIL import Image
     if not path.is_file():
         raise DatasetError(f"{path}: missing file")
@@ -101,7 +102,8 @@ def image_size(path: Path) -> Tuple[int, int]:
         with Image.open(path) as im:
             return im.height, im.width
     except Exception as e:
-        raise DatasetError(f"{path}: corrupt or unreadable image ({type(e).__name__}: {e})") from e
+        raise DatasetError(f"{path}: corrupt or unreadable image ({type(e).__name__}: {e})"
+                           + (f"; expected {expected}" if expected else "")) from e
 
 
 def read_float32_points(path: Path, fields: Sequence[str], what: str) -> Tensor:
