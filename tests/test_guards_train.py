@@ -100,7 +100,7 @@ def test_skipped_step_on_the_gpu_leaves_weights_and_adam_state_untouched(tmp_pat
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA: host syncs are a GPU matter")
 @pytest.mark.parametrize("amp", [False, True])
-def test_a_training_step_on_the_gpu_never_waits_for_the_device(amp):
+def test_a_training_step_never_waits_for_the_device_cuda(amp):
     from train.objective import Objective
     base = cached_dataset(2, H, W, 0)
     cfg = small_config("unused", data__height=H, data__width=W)
