@@ -149,6 +149,12 @@ step_setup() {
     export EIGEN3_INCLUDE_DIR="$PWD/build/device_include/eigen3"
   fi
   echo "   nanoflann: $nano; Eigen: ${EIGEN3_INCLUDE_DIR:-/usr/include/eigen3}"
+  # Python packages the GPU image lacks (kornia for the benchmark), as wheels brought by pack.
+  if compgen -G "build/device_include/wheels/*.whl" > /dev/null; then
+    "$PY" -m pip install -q --no-index --no-deps --target build/pydeps build/device_include/wheels/*.whl > /dev/null 2>&1 \
+      && export PYTHONPATH="$PWD/build/pydeps${PYTHONPATH:+:$PYTHONPATH}" && echo "   wheels: $(cd build/device_include/wheels && ls *.whl | tr '\n' ' ')" \
+      || echo "   wheels in build/device_include/wheels did not install (the kornia benchmark variant will be skipped)"
+  fi
 }
 
 #: build           the extension in place (incremental; every step that needs it builds it when stale)
@@ -257,7 +263,7 @@ step_autograd_floor() {
 }
 
 #: train-bench     the training step at 384x640 (python -m train.experiments.benchmark) for TRAIN_MODES ("fp32 amp") at TRAIN_BATCHES
-#:                 (1,2,4,8,12,16) with the objective TRAIN_OBJECTIVES (articu,eager,compiled); TRAIN_BENCH_TIMEOUT=300
+#:                 (1,2,4,8,12,16) with the objective TRAIN_OBJECTIVES (articu,eager,compiled,kornia); TRAIN_BENCH_TIMEOUT=300
 step_train_bench() {
   ensure_built || return 1
   local mode amp rc=0
@@ -265,7 +271,7 @@ step_train_bench() {
     amp=(); [ "$mode" = amp ] && amp=(--amp)
     run "${TRAIN_BENCH_TIMEOUT:-300}" "$RES/train_step-$mode.log" "$PY" -m train.experiments.benchmark --height 384 --width 640 \
       --batches "${TRAIN_BATCHES:-1,2,4,8,12,16}" --steps 5 --warmup 2 ${amp[@]+"${amp[@]}"} \
-      --objectives "${TRAIN_OBJECTIVES:-articu,eager,compiled}" --out "$RES/train_step-$mode" || rc=1
+      --objectives "${TRAIN_OBJECTIVES:-articu,eager,compiled,kornia}" --out "$RES/train_step-$mode" || rc=1
     show "$RES/train_step-$mode.log" 7
     keep "$RES/train_step-$mode/benchmark.md" "train_step-$(slug)-$mode.md" training
     keep "$RES/train_step-$mode/benchmark.json" "train_step-$(slug)-$mode.json" training
@@ -399,6 +405,10 @@ pack() {   # runs here, not on the device: the headers the GPU image lacks, to c
   local src="${NANOFLANN:-/usr/include/nanoflann.hpp}"
   [ -f "$src" ] || { echo "pack: $src not found (install libnanoflann-dev or set NANOFLANN=path/to/nanoflann.hpp)" >&2; return 1; }
   mkdir -p build/device_include && cp "$src" build/device_include/ && echo "pack: build/device_include/nanoflann.hpp; carry build/device_include"
+  # kornia for the step benchmark's kornia variant, as wheels for the GPU image's Python 3.12 (no network there)
+  "${PACK_PY:-python3}" -m pip download -q kornia==0.9.0 kornia_rs==0.2.0 --only-binary=:all: --python-version 3.12 \
+    --platform manylinux_2_17_x86_64 --no-deps -d build/device_include/wheels \
+    && echo "pack: kornia wheels in build/device_include/wheels" || echo "pack: no kornia wheels (the benchmark skips that variant)"
 }
 
 steps() {   # steps STEP...: the call, printed as it goes

@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from articu_ops.reference import photometric_error, warp_image
-from train.config import ObjectiveConfig, within_vehicle_only
+from articu_ops.rig import load_rig
+from train.config import Config, ObjectiveConfig, within_vehicle_only
 from train.nets import SurroundModel, axis_angle_to_matrix, disp_to_depth
 from train.objective import Objective
 from train.train import collate
@@ -267,3 +268,33 @@ def test_masked_mean_per_rig_against_reference():
         torch.testing.assert_close(got, reference.masked_mean(loss, valid, cam, 6, min_count, num_rigs=2))
         one = [articu_ops.masked_mean(loss[3 * r:3 * r + 3], valid[3 * r:3 * r + 3], cam[:3], 3, min_count) for r in range(2)]
         torch.testing.assert_close(got, (one[0] + one[1]) / 2)
+
+
+def test_kornia_objective_matches_the_reference_warps_and_terms():
+    pytest.importorskip("kornia")
+    import kornia
+    import train.experiments.kornia_objective  # noqa: F401  (registers the backend)
+    from articu_ops import reference
+    from train.experiments.benchmark import synthetic_batch
+    cfg = Config()
+    rig = load_rig(cfg.data.rig)
+    batch = synthetic_batch(rig, 1, 24, 40, cfg.objective.taus)
+    torch.manual_seed(0)
+    depth = 5 + torch.rand(rig.n_cams, 1, 24, 40)
+    motion = batch["gt_body_motion"].float()
+    terms = {}
+    for backend in ("eager", "kornia"):
+        obj = Objective(rig, cfg.objective, backend=backend)
+        terms[backend] = obj(batch, {0: 1 / depth}, {0: depth}, motion)[1]
+    for name in (t for t in terms["eager"] if t.startswith("photo")):
+        # Same warps; kornia's 3x3 SSIM window is Gaussian-weighted, the paper's a box.
+        assert abs(float(terms["kornia"][name]) / float(terms["eager"][name]) - 1) < 0.02, name
+    # kornia's warp convention is the reference's (align_corners=True, target depth, src_T_tgt).
+    K = rig.intrinsics(24, 40).float()[:1]
+    src_T_tgt = torch.eye(4)[None].clone()
+    src_T_tgt[0, :3, 3] = torch.tensor([0.3, 0.0, 0.5])
+    image = torch.rand(1, 3, 24, 40)
+    want, valid = reference.warp_image(image, depth[:1], torch.linalg.inv(K), src_T_tgt, K, "zeros")
+    got = kornia.geometry.depth.warp_frame_depth(image, depth[:1], src_T_tgt, K)
+    assert valid.float().mean() > 0.5
+    torch.testing.assert_close(got * valid, want * valid, atol=1e-5, rtol=0)

@@ -71,6 +71,7 @@ OBJECTIVES = {   # name: (Objective backend, torch.compile it)
     "articu": ("articu", False),     # the fused ops
     "eager": ("eager", False),       # articu_ops.reference: whole-image warps, per-group loops (the peers' way)
     "compiled": ("eager", True),     # torch.compile of the eager objective
+    "kornia": ("kornia", False),     # photometric terms with kornia's warp and SSIM (train.experiments.kornia_objective)
 }
 
 
@@ -79,6 +80,8 @@ def measure(cfg: Config, rig, B: int, device, steps: int, warmup: int, batch=Non
     torch.manual_seed(0)
     model = SurroundModel(rig, cfg.model, cfg.objective.taus).to(device)
     backend, compiled = OBJECTIVES[variant]
+    if backend == "kornia":
+        import train.experiments.kornia_objective  # noqa: F401  (registers the backend)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         objective = Objective(rig, cfg.objective, backend=backend)
@@ -160,6 +163,9 @@ def main(argv=None):
         for B in [int(b) for b in args.batches.split(",")]:
             try:
                 r = measure(cfg, rig, B, device, args.steps, args.warmup, variant=variant)
+            except ImportError as e:   # an optional variant's package (kornia) is missing
+                print(f"benchmark: {variant} skipped: {e}", flush=True)
+                break
             except torch.OutOfMemoryError:
                 print(f"benchmark: {variant} batch {B} does not fit on {name}", flush=True)
                 rows.append({"batch": B, "objective_variant": variant, "oom": True})
@@ -173,7 +179,8 @@ def main(argv=None):
     head = (f"### Training step at {args.height}x{args.width}, {rig.n_cams} cameras, full objective, "
             f"{'bf16 AMP' if args.amp else 'fp32'}, ResNet-{cfg.model.layers}; {name}\n\n"
             "Objective: articu = the fused ops; eager = articu_ops.reference (whole-image warps, per-group loops, "
-            "as the peers write the losses); compiled = torch.compile of eager (compile time apart).\n")
+            "as the peers write the losses); compiled = torch.compile of eager (compile time apart); kornia = eager with "
+            "the photometric terms on kornia's warp_frame_depth and ssim_loss.\n")
     lines = [head, "| objective | batch | step s | samples/s | networks s | objective s | step peak GiB | "
              "networks peak GiB | objective peak GiB |", "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
