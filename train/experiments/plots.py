@@ -92,6 +92,9 @@ def plot(summary: Dict, out: Path, variants: List[str]) -> List[Path]:
             ax.set_xticks(range(len(rows)))
             ax.set_xticklabels([r["variant"] for r in rows], rotation=40, ha="right", fontsize=8)
             ax.set_title(key.replace("_", " ") + " (mean ± std over seeds)")
+            finite = [v[0] for v in vals if v[0] == v[0] and v[0] > 0]
+            if finite and max(finite) > 10 * min(finite):   # a degenerate row (scale lost) would hide the rest
+                ax.set_yscale("log")
             ax.grid(axis="y", alpha=0.3)
         paths.append(out / "bars.png")
         _save(fig, paths[1])
