@@ -262,16 +262,22 @@ step_autograd_floor() {
   keep "$md" "$(basename "$md")" ops; return $rc
 }
 
-#: train-bench     the training step at 384x640 (python -m train.experiments.benchmark) for TRAIN_MODES ("fp32 amp") at TRAIN_BATCHES
-#:                 (1,2,4,8,12,16) with the objective TRAIN_OBJECTIVES (articu,eager,compiled,kornia); TRAIN_BENCH_TIMEOUT=300
+#: train-bench     the training step at 384x640 (python -m train.experiments.benchmark) for TRAIN_MODES ("fp32 amp amp-cl";
+#:                 -cl: channels-last networks) at TRAIN_BATCHES (1,2,4,8,12,16) with the objective TRAIN_OBJECTIVES
+#:                 (articu,graphed,eager,compiled,kornia); TRAIN_BENCH_TIMEOUT=300
 step_train_bench() {
   ensure_built || return 1
   local mode amp rc=0
-  for mode in ${TRAIN_MODES-fp32 amp}; do
-    amp=(); [ "$mode" = amp ] && amp=(--amp)
+  for mode in ${TRAIN_MODES-fp32 amp amp-cl}; do
+    amp=()
+    case "$mode" in   # amp: bf16 networks; -cl: channels-last networks
+      amp) amp=(--amp) ;;
+      amp-cl) amp=(--amp --set train.channels_last=true) ;;
+      fp32-cl) amp=(--set train.channels_last=true) ;;
+    esac
     run "${TRAIN_BENCH_TIMEOUT:-300}" "$RES/train_step-$mode.log" "$PY" -m train.experiments.benchmark --height 384 --width 640 \
       --batches "${TRAIN_BATCHES:-1,2,4,8,12,16}" --steps 5 --warmup 2 ${amp[@]+"${amp[@]}"} \
-      --objectives "${TRAIN_OBJECTIVES:-articu,eager,compiled,kornia}" --out "$RES/train_step-$mode" || rc=1
+      --objectives "${TRAIN_OBJECTIVES:-articu,graphed,eager,compiled,kornia}" --out "$RES/train_step-$mode" || rc=1
     show "$RES/train_step-$mode.log" 7
     keep "$RES/train_step-$mode/benchmark.md" "train_step-$(slug)-$mode.md" training
     keep "$RES/train_step-$mode/benchmark.json" "train_step-$(slug)-$mode.json" training
@@ -381,6 +387,26 @@ step_sweep() {
     tar czf "$RES/sweep-runs.tgz" --exclude='*.pt' --exclude='tb' -C "$(dirname "$out")" "$(basename "$out")"
     keep "$RES/sweep-runs.tgz" "sweep-runs-$(basename "$out")-$(slug).tgz" training
   fi
+  return $rc
+}
+
+#: data-bench      the data pipeline at paper scale (python -m train.experiments.data_bench): generate DATA_BENCH_DATA
+#:                 (build/data_paper: 2 sequences x 10 frames at 384x640 on all cores), then per-sample parts and DataLoader
+#:                 samples/s with DATA_WORKERS (0,4,8,14) at batch 8, against the step time of train-bench's amp run if present
+step_data_bench() {
+  ensure_built || return 1
+  local data="${DATA_BENCH_DATA:-build/data_paper}" rc=0 step_json=()
+  if [ ! -f "$data/dataset.json" ]; then
+    run 300 "$RES/data_paper.log" "$PY" -m train.data.generate --out "$data" --sequences 2 --frames 10 \
+      --height 384 --width 640 --quiet || return 1
+  fi
+  [ -f "$RES/train_step-amp/benchmark.json" ] && step_json=(--step-json "$RES/train_step-amp/benchmark.json")
+  run "${DATA_BENCH_TIMEOUT:-300}" "$RES/data_bench.log" "$PY" -m train.experiments.data_bench --data "$data" \
+    --batch 8 --workers "${DATA_WORKERS:-0,4,8,14}" --batches 6 ${step_json[@]+"${step_json[@]}"} \
+    --out "$RES/data_bench" || rc=1
+  show "$RES/data_bench.log" 24
+  keep "$RES/data_bench/data_bench.md" "data_pipeline-$(slug).md" training
+  keep "$RES/data_bench/data_bench.json" "data_pipeline-$(slug).json" training
   return $rc
 }
 

@@ -180,3 +180,68 @@ def test_one_body_car_rig(tmp_path):
     assert s["images"].shape == (3, 6, 3, H, W) and s["ref_T_body"].shape == (3, 1, 4, 4)
     assert s["articulation"].shape == (3, 0) and s["gt_body_motion"].shape == (2, 1, 4, 4)
     torch.testing.assert_close(s["ref_T_body"][:, 0], torch.eye(4).expand(3, 4, 4))
+
+
+def test_training_samples_leave_out_the_evaluation_targets(dataset_dir, tmp_path):
+    full, train = RigDataset(dataset_dir)[1], RigDataset(dataset_dir, targets=False)[1]
+    targets = {"depth_gt", "depth_lidar", "dynamic"}
+    assert set(full) - set(train) == targets and set(train) <= set(full)
+    for k in train:
+        assert torch.equal(train[k], full[k]), k
+    # The driver's training split reads no targets; its evaluation split (and an explicit ask) does.
+    from train.config import Config
+    from train.datasets import rig_dataset
+    root = tmp_path / "two"
+    root.mkdir()
+    generate(root, 2, FRAMES, CFG, progress=False)
+    cfg = Config()
+    cfg.data.root, cfg.data.height, cfg.data.width = str(root), H, W
+    train_sample = rig_dataset(cfg, "train")[0]
+    assert not targets & set(train_sample) and train_sample["images"].dtype == torch.uint8   # compact
+    for sample in (rig_dataset(cfg, "val")[0], rig_dataset(cfg, "train", training=False)[0]):
+        assert targets <= set(sample) and sample["images"].dtype == torch.float32
+
+
+def test_data_bench_measures_the_parts_and_the_loader(dataset_dir, tmp_path):
+    from train.experiments.data_bench import main as bench
+    bench(["--data", str(dataset_dir), "--batch", "1", "--workers", "0,1", "--batches", "2", "--parts-samples", "2",
+           "--val-sequences", "0", "--step-seconds", "0.5", "--out", str(tmp_path)])
+    r = json.loads((tmp_path / "data_bench.json").read_text())
+    parts = r["parts_ms"]
+    compact, f32, full = parts["training (compact)"], parts["training, float32"], parts["with evaluation targets"]
+    # Every PNG kind is read; the training samples skip the depth PNGs and the LiDAR projection,
+    # the compact ones the jitter's pixel work too.
+    assert compact["image png"] > 0 and compact["prior png"] > 0 and compact["augment"] == 0
+    assert f32["depth png"] == 0 and f32["lidar projection"] == 0 and f32["augment"] > 0
+    assert full["depth png"] > 0 and full["lidar projection"] > 0
+    for p in parts.values():
+        assert sum(v for k, v in p.items() if k not in ("total", "json")) <= p["total"] * 1.05
+    assert [(x["samples"], x["workers"]) for x in r["loader"]] == [("compact", 0), ("compact", 1), ("float32", 1)]
+    assert all(x["samples_per_s"] > 0 for x in r["loader"])
+    assert r["need_samples_per_s"] == pytest.approx(2.0)
+    assert "samples/s" in (tmp_path / "data_bench.md").read_text()
+
+
+def test_compact_samples_expand_to_the_float_samples(dataset_dir):
+    from train.data.loader import COLOUR_KEY, expand_compact
+    for size in ((H, W), (32, 56)):   # stored resolution (exact bytes) and a resize (re-quantised)
+        plain = RigDataset(dataset_dir, *size, augment=ColourAugment(p=1.0), seed=2)
+        compact = RigDataset(dataset_dir, *size, augment=ColourAugment(p=1.0), seed=2, compact=True)
+        a = [plain[i] for i in range(2)]
+        c = [compact[i] for i in range(2)]
+        assert c[0]["images"].dtype == torch.uint8 and c[0]["mask"].dtype == torch.uint8
+        assert "images_aug" not in c[0] and c[0][COLOUR_KEY].shape == (5,)
+        batch = expand_compact(torch.utils.data.default_collate(c))
+        ref = torch.utils.data.default_collate(a)
+        assert set(batch) == set(ref)
+        for k in ref:
+            assert batch[k].dtype == ref[k].dtype, k
+            # Stored size: images bitwise, the jitter within float rounding. Resized: the
+            # re-quantisation's half level, through the jitter's gain (at most 1.2^3 x 1.5).
+            tol = 0 if size == (H, W) or k not in ("images", "images_aug") else 0.5 / 255 + 1e-6
+            if k == "images_aug":
+                tol = 1e-6 if size == (H, W) else 2.6 * 0.5 / 255
+            assert (batch[k] - ref[k]).abs().max() <= tol, (k, size)
+        assert (batch["images_aug"] - batch["images"]).abs().mean() > 1e-3   # the jitter was applied
+    # A batch without the compact key passes through untouched.
+    assert expand_compact(ref) is ref

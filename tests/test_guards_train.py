@@ -99,8 +99,9 @@ def test_skipped_step_on_the_gpu_leaves_weights_and_adam_state_untouched(tmp_pat
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA: host syncs are a GPU matter")
-@pytest.mark.parametrize("amp", [False, True])
-def test_a_training_step_never_waits_for_the_device_cuda(amp):
+@pytest.mark.parametrize("amp,graph", [(False, False), (True, False), (False, True), (True, True)])
+def test_a_training_step_never_waits_for_the_device_cuda(amp, graph):
+    from train.graphs import GraphedObjective
     from train.objective import Objective
     base = cached_dataset(2, H, W, 0)
     cfg = small_config("unused", data__height=H, data__width=W)
@@ -109,9 +110,11 @@ def test_a_training_step_never_waits_for_the_device_cuda(amp):
     opt = torch.optim.Adam(model.parameters(), lr=1e-4, fused=True)
     objective = Objective(base.rig, cfg.objective)
     assert {"prior_disp", "ch", "sdc", "pnc_t", "vpc"} <= set(objective.weights)   # the full objective
+    if graph:
+        objective = GraphedObjective(objective)
     params = [p for p in model.parameters() if p.requires_grad]
     batch = to_device(collate([base[0], base[1]]), "cuda")
-    train_step(model, objective, opt, params, batch, True, amp)   # builds the plans: their syncs happen once
+    train_step(model, objective, opt, params, batch, True, amp)   # builds the plans (and the graphs): syncs once
     torch.cuda.synchronize()
     torch.cuda.set_sync_debug_mode("error")
     try:
@@ -228,3 +231,72 @@ def test_stale_temporaries_of_dead_writers_are_removed(tmp_path):
     removed = sorted(p.name for p in remove_stale_temporaries(tmp_path))
     assert removed == sorted([f"last.pt.tmp{dead}", f".timing.json.tmp-{dead}"])
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["last.pt", f"step_0000002.pt.tmp{alive}"])
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs")
+def test_the_graphed_objective_replays_the_eager_one_on_new_batches_cuda():
+    from train.graphs import GraphedObjective
+    from train.objective import Objective
+    base = cached_dataset(4, H, W, 0)
+    cfg = small_config("unused", data__height=H, data__width=W)
+    torch.manual_seed(0)
+    model = SurroundModel(base.rig, cfg.model, cfg.objective.taus).cuda()
+    eager, graphed = Objective(base.rig, cfg.objective), GraphedObjective(Objective(base.rig, cfg.objective))
+    for i in range(3):   # the first call captures, the others replay with other inputs
+        batch = to_device(collate([base[i], base[i + 1]]), "cuda")
+        with torch.no_grad():
+            disp, depth, motion = model(batch["images_aug"], batch["K"])
+        results = []
+        for objective in (eager, graphed):
+            d = {s: v.clone().requires_grad_() for s, v in disp.items()}
+            z = {s: v.clone().requires_grad_() for s, v in depth.items()}
+            m = motion.clone().requires_grad_()
+            loss, terms, _ = objective(batch, d, z, m)
+            loss.backward()
+            results.append((loss.detach().clone(), {k: v.detach().clone() for k, v in terms.items()},
+                            [d[0].grad, z[0].grad, m.grad]))
+        (l0, t0, g0), (l1, t1, g1) = results
+        torch.testing.assert_close(l1, l0, rtol=1e-5, atol=1e-6)
+        assert t1.keys() == t0.keys()
+        for k in t0:
+            torch.testing.assert_close(t1[k], t0[k], rtol=1e-5, atol=1e-6, msg=k)
+        for a, b in zip(g1, g0):
+            torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-7)
+    with pytest.raises(ValueError, match="differ from those captured"):
+        batch = to_device(collate([base[0]]), "cuda")   # another batch size
+        with torch.no_grad():
+            disp, depth, motion = model(batch["images_aug"], batch["K"])
+        graphed(batch, disp, depth, motion)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs")
+def test_a_run_with_the_graphed_objective_follows_the_eager_run_cuda(tmp_path):
+    base = cached_dataset(4, H, W, 0)
+    losses = {}
+    for graph in (False, True):
+        cfg = small_config(tmp_path / str(graph), data__height=H, data__width=W, train__max_steps=4,
+                           train__batch_size=2, train__device="cuda", train__cuda_graph=graph,
+                           train__cudnn_benchmark=False)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            losses[graph] = [r["loss"] for r in train(cfg, base, log=False)]
+    assert len(losses[True]) == 4
+    for a, b in zip(losses[True], losses[False]):
+        assert math.isclose(a, b, rel_tol=1e-3), losses
+
+
+def test_the_graphed_objective_needs_cuda(tmp_path):
+    from train.graphs import GraphedObjective
+    from train.objective import Objective
+    base = cached_dataset(2, H, W, 0)
+    cfg = small_config(tmp_path, data__height=H, data__width=W, train__max_steps=1, train__cuda_graph=True,
+                       train__device="cpu")
+    with pytest.raises(ValueError, match="train.cuda_graph needs a CUDA device"):
+        train(cfg, base, log=False)
+    batch = collate([base[0]])
+    model = SurroundModel(base.rig, cfg.model, cfg.objective.taus)
+    disp, depth, motion = model(batch["images_aug"], batch["K"])
+    with pytest.raises(ValueError, match="every input must be a CUDA tensor"):
+        GraphedObjective(Objective(base.rig, cfg.objective))(batch, disp, depth, motion)
+    with pytest.raises(ValueError, match="'body_motion' must be a tensor"):
+        GraphedObjective(Objective(base.rig, cfg.objective))(batch, disp, depth, None)

@@ -116,3 +116,32 @@ def test_evaluation_leaves_out_the_rigs_own_bodies(tmp_path):
         assert masked[mode]["mean"]["abs_rel"] == by_hand[mode]["mean"]["abs_rel"]
     assert masked["metric"]["mean"]["abs_rel"] != full["metric"]["mean"]["abs_rel"]
     assert masked["protocol"]["mask_self"] is True
+
+
+def test_channels_last_networks_give_the_same_outputs_and_run(tmp_path):
+    from train.nets import SurroundModel
+    ds = cached_dataset(2, 24, 40, 0)
+    cfg = small_config(tmp_path / "a")
+    torch.manual_seed(0)
+    plain = SurroundModel(ds.rig, cfg.model, cfg.objective.taus)
+    cl = SurroundModel(ds.rig, cfg.model, cfg.objective.taus)
+    cl.load_state_dict(plain.state_dict())
+    cl.channels_last()
+    conv = cl.depth_net.encoder.conv1.weight
+    assert conv.is_contiguous(memory_format=torch.channels_last) and not conv.is_contiguous()
+    batch = torch.utils.data.default_collate([ds[0], ds[1]])
+    (d0, z0, m0), (d1, z1, m1) = (m(batch["images_aug"], batch["K"]) for m in (plain, cl))
+    torch.testing.assert_close(d1[0], d0[0], rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(m1, m0, rtol=1e-4, atol=1e-5)
+    # A run with channels-last networks saves plain state-dict keys and follows the plain run.
+    runs = {}
+    for flag in (False, True):
+        c = small_config(tmp_path / str(flag), train__max_steps=3, train__threads=1, train__channels_last=flag,
+                         train__ckpt_every=3)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            runs[flag] = [r["loss"] for r in train(c, ds, log=False)]
+    for a, b in zip(runs[True], runs[False]):   # rounding differences pass through the objective's minima
+        assert abs(a - b) <= 5e-3 * abs(b), runs
+    state = torch.load(tmp_path / "True" / "checkpoints" / "last.pt", weights_only=False)
+    assert set(state["model"]) == set(plain.state_dict())

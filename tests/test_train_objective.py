@@ -298,3 +298,15 @@ def test_kornia_objective_matches_the_reference_warps_and_terms():
     got = kornia.geometry.depth.warp_frame_depth(image, depth[:1], src_T_tgt, K)
     assert valid.float().mean() > 0.5
     torch.testing.assert_close(got * valid, want * valid, atol=1e-5, rtol=0)
+
+
+def test_step_benchmark_times_and_counts_each_variant(tmp_path):
+    import json
+    from train.experiments.benchmark import main as bench
+    bench(["--device", "cpu", "--threads", "1", "--height", "32", "--width", "56", "--batches", "1", "--steps", "1",
+           "--warmup", "0", "--objectives", "articu,graphed", "--out", str(tmp_path)])
+    rows = json.loads((tmp_path / "benchmark.json").read_text())["rows"]
+    assert [r["objective_variant"] for r in rows] == ["articu"]   # CUDA graphs: GPU only
+    r = rows[0]
+    assert r["step_s"] > r["objective_s"] > 0 and r["step_aten_ops"] > r["objective_aten_ops"] > 0
+    assert "ATen operators" in (tmp_path / "benchmark.md").read_text()

@@ -137,6 +137,10 @@ class TrainConfig:
     lr_step_unit: str = "epoch"   # epoch | step
     lr_gamma: float = 0.1
     amp: bool = False             # bf16/fp16 autocast on GPU for the networks (losses stay float32)
+    channels_last: bool = False   # the networks' weights and inputs in channels-last memory order (GPU tensor cores)
+    cudnn_benchmark: bool = True  # cuDNN autotuning on GPU (the shapes of a run do not change)
+    compile_networks: bool = False   # torch.compile the depth and pose networks (first steps compile)
+    cuda_graph: bool = False      # replay the objective's forward and backward from CUDA graphs (GPU; train.graphs)
     seed: int = 0
     log_every: int = 10
     image_every: int = 200
@@ -223,7 +227,8 @@ REMOVED_KEYS = frozenset({"objective.allow_missing"})
 
 RESUME_CHANGEABLE = ("train.out", "train.epochs", "train.max_steps", "train.max_minutes", "train.log_every",
                      "train.image_every", "train.ckpt_every", "train.keep_checkpoints", "train.on_nonfinite",
-                     "train.eval_every", "train.eval_samples",
+                     "train.eval_every", "train.eval_samples", "train.channels_last", "train.cudnn_benchmark",
+                     "train.compile_networks", "train.cuda_graph",
                      "train.device", "train.threads", "data.num_workers", "eval.")
 
 
@@ -337,6 +342,10 @@ def validate(cfg: "Config") -> "Config":
     choice("train.lr_step_unit", ("epoch", "step"))
     real("train.lr_gamma", 0, lo_open=True)
     boolean("train.amp")
+    boolean("train.channels_last")
+    boolean("train.cudnn_benchmark")
+    boolean("train.compile_networks")
+    boolean("train.cuda_graph")
     integer("train.seed", 0)
     integer("train.log_every", 1)
     integer("train.image_every", 0)

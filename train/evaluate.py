@@ -252,7 +252,7 @@ def main(argv=None):
             factory = factory or preset_factory
         apply_overrides(cfg, args.set)
         cfg.validate()
-        ds = load_dataset(cfg, args.split or cfg.data.split_val, factory)
+        ds = load_dataset(cfg, args.split or cfg.data.split_val, factory, training=False)
     except (CheckpointError, ValueError, KeyError, FileNotFoundError) as e:   # DatasetError / ConfigError: ValueError
         raise SystemExit(f"train.evaluate: error: {e}")
     check_same_rig(model.rig, ds.rig, args.checkpoint)   # a ValueError naming both rigs

@@ -143,6 +143,8 @@ def disp_to_depth(disp: Tensor, min_depth: float, max_depth: float) -> Tensor:
 
 
 class DepthNet(nn.Module):
+    memory_format = torch.contiguous_format   # SurroundModel.channels_last() switches it
+
     def __init__(self, layers: int = 18, scales: Sequence[int] = (0,), norm: str = "batch",
                  weights: Optional[str] = None, min_depth: float = 0.1, max_depth: float = 120.0,
                  focal_scale: float = 300.0, focal_ref_width: int = 640, init_depth: Optional[float] = None):
@@ -162,6 +164,7 @@ class DepthNet(nn.Module):
     def forward(self, images: Tensor) -> Dict[int, Tensor]:
         """``(N, 3, H, W)`` in [0, 1] -> {scale: (N, 1, H / 2^s, W / 2^s) sigmoid disparity}."""
         H, W = images.shape[-2:]
+        images = images.contiguous(memory_format=self.memory_format)
         if H % 32 or W % 32:
             # ResNet strides: pad to a multiple of 32, crop the outputs back.
             Hp, Wp = math.ceil(H / 32) * 32, math.ceil(W / 32) * 32
@@ -213,6 +216,8 @@ class PoseDecoder(nn.Module):
 
 class PoseNet(nn.Module):
     """Body motions ``(B, n_taus, n_bodies, 4, 4)`` from the image pairs (t, tau) of a rig."""
+    memory_format = torch.contiguous_format   # SurroundModel.channels_last() switches it
+
     def __init__(self, rig: Rig, n_taus: int, layers: int = 18, norm: str = "batch", weights: Optional[str] = None,
                  mode: str = "joint", pose_cameras: Sequence[str] = ("C6", "C4"), input_scale: float = 1.0,
                  rot_scale: float = 0.01, trans_scale: float = 0.01):
@@ -230,6 +235,9 @@ class PoseNet(nn.Module):
             # Adaptive joint motion: softmax over each body's cameras of learnable logits.
             self.camera_logits = nn.Parameter(torch.zeros(rig.n_cams))
             self.register_buffer("cams", torch.arange(rig.n_cams), persistent=False)
+            # Each body's cameras as index buffers: selecting them in forward needs no host sync.
+            for b in range(rig.n_bodies):
+                self.register_buffer(f"body_cams_{b}", (cam_body == b).nonzero().flatten(), persistent=False)
         else:
             if len(pose_cameras) != rig.n_bodies:
                 raise ValueError(f"model.pose_cameras must name one camera per body ({rig.n_bodies}), got {tuple(pose_cameras)}")
@@ -247,7 +255,7 @@ class PoseNet(nn.Module):
         n = cams.numel()
         tgt = images[:, slot_t, cams]                                            # (B, n, 3, H, W)
         pairs = torch.stack([torch.cat([tgt, images[:, s, cams]], 2) for s in slots_tau], 1)   # (B, T, n, 6, H, W)
-        x = (pairs.flatten(0, 2) - _MEAN) / _STD
+        x = ((pairs.flatten(0, 2) - _MEAN) / _STD).contiguous(memory_format=self.memory_format)
         if self.input_scale != 1.0:
             x = F.interpolate(x, scale_factor=self.input_scale, mode="bilinear", align_corners=False, antialias=True)
         feat = encode(self.encoder, x)[-1]
@@ -255,9 +263,9 @@ class PoseNet(nn.Module):
         if self.mode == "joint":
             body_feats = []
             for b in range(self.n_bodies):
-                sel = (self.cam_body == b).nonzero().flatten()
-                w = torch.softmax(self.camera_logits[sel], 0).to(feat.dtype)
-                body_feats.append((feat[:, :, sel] * w.view(1, 1, -1, 1, 1, 1)).sum(2))
+                sel = getattr(self, f"body_cams_{b}")
+                w = torch.softmax(self.camera_logits.index_select(0, sel), 0).to(feat.dtype)
+                body_feats.append((feat.index_select(2, sel) * w.view(1, 1, -1, 1, 1, 1)).sum(2))
             T = self.decoder(torch.stack(body_feats, 2).flatten(0, 2).float())
             return T.view(B, self.n_taus, self.n_bodies, 4, 4)
         # single: camera motion -> body (LiDAR) motion, T_L = E T_C E^-1.
@@ -277,6 +285,13 @@ class SurroundModel(nn.Module):
         self.taus = tuple(taus)
         self.pose_net = PoseNet(rig, len(taus), cfg.layers, cfg.norm, cfg.weights, cfg.pose, cfg.pose_cameras,
                                 cfg.pose_scale, cfg.pose_rot_scale, cfg.pose_trans_scale)
+
+    def channels_last(self) -> "SurroundModel":
+        """Weights and network inputs in channels-last memory order (faster convolutions on
+        tensor cores); the outputs are the same up to summation order."""
+        self.to(memory_format=torch.channels_last)
+        self.depth_net.memory_format = self.pose_net.memory_format = torch.channels_last
+        return self
 
     def forward(self, images_aug: Tensor, K: Tensor, with_pose: bool = True):
         """``images_aug (B, n_slots, n_cams, 3, H, W)``, ``K (B, n_cams, 3, 3)`` ->

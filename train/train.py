@@ -41,6 +41,8 @@ from train.checkpoint import (CheckpointError, load_latest, remove_stale_tempora
 from train.config import RESUME_CHANGEABLE, Config, ConfigError, apply_overrides, resume_changes
 from train.datasets import load_dataset
 from train.distributed import Dist, setup_distributed
+from train.data.loader import expand_compact
+from train.graphs import GraphedObjective
 from train.nets import SurroundModel
 from train.objective import Objective
 
@@ -68,6 +70,10 @@ def to_device(batch: Dict[str, Tensor], device) -> Dict[str, Tensor]:
 
 def build(cfg: Config, rig, d: Dist, steps_per_epoch: int):
     model = SurroundModel(rig, cfg.model, cfg.objective.taus).to(d.device)
+    if cfg.train.channels_last:
+        model.channels_last()
+    if d.device.type == "cuda":
+        torch.backends.cudnn.benchmark = cfg.train.cudnn_benchmark
     if cfg.model.norm == "syncbatch" and d.world > 1:
         model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
     # On GPUs the fused Adam skips an update on the device when its found_inf flag is set, so the
@@ -372,6 +378,10 @@ def train(cfg: Config, dataset, resume: bool = False, stop_after: Optional[int] 
     np.random.seed(t.seed)
     model, opt, sched = build(cfg, rig, d, steps_per_epoch)
     objective = Objective(rig, cfg.objective)
+    if t.cuda_graph:
+        if d.device.type != "cuda":
+            raise ValueError(f"train.cuda_graph needs a CUDA device; this run is on {d.device}")
+        objective = GraphedObjective(objective)
     step = 0
     skipped = 0     # updates skipped for a non-finite loss or gradient (train.on_nonfinite=skip)
     if state is not None:
@@ -398,6 +408,9 @@ def train(cfg: Config, dataset, resume: bool = False, stop_after: Optional[int] 
     # are copied before each forward (one fused copy) and put back when the step is skipped.
     buffers = list(model.buffers()) if t.on_nonfinite == "skip" else []
     saved_buffers = [b.clone() for b in buffers]
+    if t.compile_networks:   # in place: the state-dict keys stay those of the plain networks
+        model.depth_net.compile()
+        model.pose_net.compile()
     if d.world > 1:
         kw = {"device_ids": [d.local_rank]} if d.device.type == "cuda" else {}
         model = torch.nn.parallel.DistributedDataParallel(model, **kw)
@@ -423,7 +436,7 @@ def train(cfg: Config, dataset, resume: bool = False, stop_after: Optional[int] 
                                              # own generator: creating the iterator must not draw from the global RNG
                                              generator=torch.Generator().manual_seed(t.seed * 7919 + epoch))
         for batch in loader:
-            batch = to_device(batch, d.device)
+            batch = expand_compact(to_device(batch, d.device))
             if buffers:
                 torch._foreach_copy_(saved_buffers, buffers)
             loss, terms, aux, depth, motion, bad = train_step(model, objective, opt, params, batch, fused, amp,

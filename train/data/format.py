@@ -20,6 +20,12 @@ import torch
 from PIL import Image
 from torch import Tensor
 
+try:   # OpenCV's PNG decoder is faster than PIL's (train.experiments.data_bench); PIL stays the fallback
+    import cv2
+    cv2.setNumThreads(1)
+except ImportError:   # pragma: no cover - opencv-python is in requirements.txt
+    cv2 = None
+
 FORMAT_NAME = "articu-rig-dataset"
 FORMAT_VERSION = 1
 DEPTH_SCALE = 256.0          # 16-bit depth PNG: value = round(depth_m * 256), 0 = no depth
@@ -174,17 +180,44 @@ def _read_png(path: Path, modes) -> np.ndarray:
         raise DatasetError(f"{path}: corrupt or unreadable image ({type(e).__name__}: {e})") from e
 
 
-def read_image(path: PathLike) -> Tensor:
-    """``(3, H, W)`` float32 in [0, 1] from an 8-bit RGB (or grey) PNG / JPEG."""
-    a = _read_png(Path(path), ("RGB", "L", "RGBA"))
+def _read_cv2(path: Path, dtype, channels) -> Optional[np.ndarray]:
+    """``path`` decoded by OpenCV if it is a ``dtype`` image with one of ``channels`` (RGB order);
+    None for anything else (unreadable, other depth or layout): PIL then reads it or names the error."""
+    if cv2 is None:
+        return None
+    a = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)   # UNCHANGED: no EXIF rotation, no conversion
+    if a is None or a.dtype != dtype or (a.shape[2] if a.ndim == 3 else 1) not in channels:
+        return None
+    if a.ndim == 3:
+        a = a[..., 2::-1] if a.shape[2] == 3 else a[..., [2, 1, 0]]   # BGR(A) -> RGB
+    return a
+
+
+def read_image_u8(path: PathLike) -> Tensor:
+    """``(3, H, W)`` uint8 from an 8-bit RGB (or grey) PNG / JPEG."""
+    path = Path(path)
+    a = _read_cv2(path, np.uint8, (1, 3, 4)) if path.is_file() else None
+    if a is None:
+        a = _read_png(path, ("RGB", "L", "RGBA"))
     if a.ndim == 2:
         a = np.repeat(a[..., None], 3, -1)
-    return torch.from_numpy(a[..., :3].copy()).permute(2, 0, 1).float() / 255.0
+    return torch.from_numpy(a[..., :3].copy()).permute(2, 0, 1)
+
+
+def read_image(path: PathLike) -> Tensor:
+    """``(3, H, W)`` float32 in [0, 1] from an 8-bit RGB (or grey) PNG / JPEG."""
+    return read_image_u8(path).float() / 255.0
+
+
+def _read_u16(path: PathLike) -> np.ndarray:
+    path = Path(path)
+    a = _read_cv2(path, np.uint16, (1,)) if path.is_file() else None
+    return a if a is not None else _read_png(path, ("I;16", "I;16B", "I", "I;16L"))
 
 
 def read_depth(path: PathLike, scale: float = DEPTH_SCALE) -> Tensor:
     """``(1, H, W)`` float32 metres from a 16-bit depth PNG (0 = no depth)."""
-    a = _read_png(Path(path), ("I;16", "I;16B", "I", "I;16L"))
+    a = _read_u16(path)
     return torch.from_numpy(a.astype(np.float32))[None] / float(scale)
 
 
@@ -194,7 +227,7 @@ def read_label(path: PathLike) -> Tensor:
 
 
 def read_prior(path: PathLike, prior_max: float) -> Tensor:
-    a = _read_png(Path(path), ("I;16", "I;16B", "I", "I;16L"))
+    a = _read_u16(path)
     return torch.from_numpy(a.astype(np.float32))[None] * float(prior_max / PRIOR_LEVELS)
 
 

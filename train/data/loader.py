@@ -92,38 +92,85 @@ def resize_depth(depth: Tensor, height: int, width: int, step_ratio: float = 2.0
     return out.to(depth.dtype)
 
 
+_GREY = (0.299, 0.587, 0.114)
+_YIQ = ((0.299, 0.587, 0.114), (0.596, -0.274, -0.322), (0.211, -0.523, 0.312))
+
+
 @dataclass(frozen=True)
 class ColourAugment:
     """Colour jitter of the network input (``images_aug`` only), one draw per sample shared by
     all its slots and cameras (so a pair stays photometrically consistent): brightness,
     contrast and saturation factors ``U(1 - x, 1 + x)``, hue rotation ``U(-hue, hue)`` turns,
-    applied with probability ``p``."""
+    applied with probability ``p``.
+
+    The whole jitter is one affine colour map per image: brightness ``b x``, contrast about the
+    image's mean grey ``m``, saturation about the pixel's grey and the hue rotation in YIQ give
+    ``clamp(A x + (1 - c) m A' 1)`` with ``A = M S c b``, so :meth:`apply` reads each image twice
+    (mean, map) and runs on the device for a whole batch (:func:`expand_compact`)."""
     brightness: float = 0.2
     contrast: float = 0.2
     saturation: float = 0.2
     hue: float = 0.05
     p: float = 0.5
 
-    def __call__(self, images: Tensor, g: torch.Generator) -> Tensor:
+    def draw(self, g: torch.Generator) -> Tensor:
+        """``(5,)`` float64 jitter of one sample: (applied 0/1, brightness, contrast, saturation,
+        hue angle in radians)."""
         r = torch.rand(5, generator=g, dtype=torch.float64).tolist()
         if r[0] >= self.p:
+            return torch.tensor([0.0, 1.0, 1.0, 1.0, 0.0], dtype=torch.float64)
+        return torch.tensor([1.0, 1 + self.brightness * (2 * r[1] - 1), 1 + self.contrast * (2 * r[2] - 1),
+                             1 + self.saturation * (2 * r[3] - 1), self.hue * (2 * r[4] - 1) * 2 * math.pi],
+                            dtype=torch.float64)
+
+    @staticmethod
+    def apply(images: Tensor, params: Tensor) -> Tensor:
+        """``images (B, ..., 3, H, W)`` in [0, 1] jittered by ``params (B, 5)`` (:meth:`draw`);
+        a sample whose ``params[:, 0]`` is 0 is returned unchanged."""
+        B, H, W = images.shape[0], images.shape[-2], images.shape[-1]
+        x = images.reshape(B, -1, 3, H * W)
+        p = params.to(device=images.device, dtype=torch.float64)
+        on, b, c, s, h = p.unbind(-1)
+        w = torch.tensor(_GREY, dtype=torch.float64, device=images.device)
+        eye = torch.eye(3, dtype=torch.float64, device=images.device)
+        yiq = torch.tensor(_YIQ, dtype=torch.float64, device=images.device)
+        cos, sin, zero, one = torch.cos(h), torch.sin(h), torch.zeros_like(h), torch.ones_like(h)
+        rot = torch.stack([one, zero, zero, zero, cos, -sin, zero, sin, cos], -1).view(B, 3, 3)
+        M = torch.linalg.inv(yiq) @ rot @ yiq                                         # hue
+        S = s.view(B, 1, 1) * eye + (1 - s).view(B, 1, 1) * w.view(1, 1, 3)           # saturation: s x + (1-s) grey
+        MS = M @ S
+        A = MS * (c * b).view(B, 1, 1)
+        mean_grey = b.view(B, 1) * (x.mean(-1).to(torch.float64) @ w)                # (B, images), after brightness
+        offset = (1 - c).view(B, 1, 1) * mean_grey[..., None] * MS.sum(-1)[:, None]   # (B, images, 3)
+        n = x.shape[1]
+        out = torch.baddbmm(offset.to(x.dtype).reshape(B * n, 3, 1), A.to(x.dtype).repeat_interleave(n, 0),
+                            x.reshape(B * n, 3, H * W)).clamp_(0, 1).view(x.shape)
+        keep = (on == 0).view(B, 1, 1, 1)
+        return torch.where(keep, x, out).view(images.shape)
+
+    def __call__(self, images: Tensor, g: torch.Generator) -> Tensor:
+        params = self.draw(g)
+        if params[0] == 0:
             return images.clone()
-        b = 1 + self.brightness * (2 * r[1] - 1)
-        c = 1 + self.contrast * (2 * r[2] - 1)
-        s = 1 + self.saturation * (2 * r[3] - 1)
-        h = self.hue * (2 * r[4] - 1) * 2 * math.pi
-        x = images * b
-        grey = (0.299 * x[..., 0:1, :, :] + 0.587 * x[..., 1:2, :, :] + 0.114 * x[..., 2:3, :, :])
-        x = (x - grey.mean((-1, -2), keepdim=True)) * c + grey.mean((-1, -2), keepdim=True)
-        grey = (0.299 * x[..., 0:1, :, :] + 0.587 * x[..., 1:2, :, :] + 0.114 * x[..., 2:3, :, :])
-        x = grey + (x - grey) * s
-        # Hue: rotate the chroma plane of YIQ.
-        yiq = torch.tensor([[0.299, 0.587, 0.114], [0.596, -0.274, -0.322], [0.211, -0.523, 0.312]],
-                           dtype=x.dtype)
-        rot = torch.tensor([[1, 0, 0], [0, math.cos(h), -math.sin(h)], [0, math.sin(h), math.cos(h)]], dtype=x.dtype)
-        M = torch.linalg.inv(yiq) @ rot @ yiq
-        x = torch.einsum("ij,...jhw->...ihw", M, x)
-        return x.clamp(0, 1)
+        return self.apply(images[None], params[None])[0]
+
+
+#: The key of a compact sample's colour jitter (:meth:`ColourAugment.draw`), replaced by ``images_aug``.
+COLOUR_KEY = "colour_jitter"
+
+
+def expand_compact(batch: Dict[str, Tensor]) -> Dict[str, Tensor]:
+    """A batch of compact samples (``RigDataset(compact=True)``: 8-bit images and masks, the
+    colour jitter's parameters instead of ``images_aug``), best already on its device, as the
+    float32 SAMPLE_SPEC batch the networks and the objective read. Other batches pass unchanged."""
+    if COLOUR_KEY not in batch:
+        return batch
+    out = {k: v for k, v in batch.items() if k != COLOUR_KEY}
+    images = batch["images"]
+    out["images"] = images.float() / 255.0 if images.dtype == torch.uint8 else images.float()
+    out["images_aug"] = ColourAugment.apply(out["images"], batch[COLOUR_KEY])
+    out["mask"] = batch["mask"].float()
+    return out
 
 
 class RigDataset(Dataset):
@@ -146,13 +193,23 @@ class RigDataset(Dataset):
         sequences: names of the sequences to use (default: all listed in ``dataset.json``).
         seed: augmentation seed; sample ``i`` draws from ``seed * 1000003 + i`` (reproducible
             with any number of workers).
+        targets: also read the evaluation targets ``depth_gt``, ``depth_lidar`` and ``dynamic``
+            (default). Training does not use them: without them a sample reads 10 fewer PNGs
+            and projects no LiDAR sweep (``train.experiments.data_bench``).
+        compact: samples as a training loop moves them best: ``images`` and ``mask`` as uint8
+            and the colour jitter's parameters (``colour_jitter``, :meth:`ColourAugment.draw`)
+            instead of ``images_aug``: a quarter of the bytes through worker processes, pinned
+            memory and the bus, and no jitter on the CPU. :func:`expand_compact` (on the device)
+            turns a batch of them into the float32 batch of the other samples (equal images
+            and masks, ``images_aug`` within float rounding).
     """
 
     def __init__(self, root: Union[str, Path], height: Optional[int] = None, width: Optional[int] = None,
                  taus: Sequence[int] = (-1, 1), pose_source: str = "angle", mask_source: str = "label",
                  augment: Optional[ColourAugment] = None, sequences: Optional[Sequence[str]] = None,
-                 seed: int = 0):
+                 seed: int = 0, targets: bool = True, compact: bool = False):
         self.root = Path(root)
+        self.targets, self.compact = bool(targets), bool(compact)
         if pose_source not in ("angle", "icp"):
             raise ValueError(f"RigDataset: argument 'pose_source' must be 'angle' or 'icp', got {pose_source!r}")
         if mask_source not in ("label", "boxes"):
@@ -275,6 +332,32 @@ class RigDataset(Dataset):
         ypr, _ = articulation_angles(T, self.rig.joints[0])
         return torch.stack([poses[0], T]), ypr[:1]
 
+    def _targets(self, si: int, t: int, meta_t: Dict, labels_t: Dict[str, Tensor], W_T_b: Tensor) -> Dict[str, Tensor]:
+        """The evaluation targets at ``t``: dense depth, dynamic flags and the LiDAR sweeps' depth."""
+        rig, H, W = self.rig, self.height, self.width
+        scale = self.sequences[si]["depth_scale"]
+        depth, dynamic = [], []
+        for c in rig.camera_names:
+            p = self._cam_file(si, t, meta_t, c, "depth")
+            depth.append(self._read(fmt.read_depth, p, scale) if p is not None else torch.zeros(1, *self.stored_size))
+            lp = self._cam_file(si, t, meta_t, c, "label")
+            lab = labels_t.get(c) if c in labels_t else (self._read(fmt.read_label, lp) if lp is not None else None)
+            dynamic.append((lab == LABEL_DYNAMIC).float() if lab is not None else torch.zeros(1, *self.stored_size))
+        depth_gt = resize_depth(torch.stack(depth), H, W)   # exact on planes (nearest breaks normals)
+        # Sparse LiDAR depth: both bodies' sweeps in every camera (ground-truth body poses at t).
+        lid = self._lidar(si, t, meta_t)
+        E, cam_body, K64 = rig.E(), rig.cam_body(), self.K.to(torch.float64)
+        depth_lidar = []
+        for ci in range(rig.n_cams):
+            cam_W = rigid_inverse(W_T_b[cam_body[ci]] @ E[ci])
+            d = torch.zeros(1, H, W)
+            for bi, b in enumerate(rig.bodies):
+                di = points_to_camera_depth(lid[b.name], cam_W @ W_T_b[bi], K64[ci], H, W)
+                d = torch.where((di > 0) & ((d == 0) | (di < d)), di, d)
+            depth_lidar.append(d)
+        return {"depth_gt": depth_gt.float(), "depth_lidar": torch.stack(depth_lidar).float(),
+                "dynamic": self._resize(torch.stack(dynamic), "nearest").float()}
+
     # ------------------------------------------------------------ sample
     def __getitem__(self, index: int) -> Dict[str, Tensor]:
         if not 0 <= index < len(self):
@@ -287,7 +370,8 @@ class RigDataset(Dataset):
         labels_t: Dict[str, Tensor] = {}  # stored-size labels at t, reused for 'dynamic'
         for o, meta in zip(self.slot_offsets, metas):
             k = t + o
-            images.append(torch.stack([self._read(fmt.read_image, self._cam_file(si, k, meta, c, "image")) for c in names]))
+            images.append(torch.stack([self._read(fmt.read_image_u8, self._cam_file(si, k, meta, c, "image"))
+                                       for c in names]))
             pr = []
             for c in names:
                 p = self._cam_file(si, k, meta, c, "prior")
@@ -314,50 +398,35 @@ class RigDataset(Dataset):
                 masks.append(self_occlusion_masks(rig, T[None], H, W, self.K.to(torch.float64))[0].float())
         slot_t = self.slot_offsets.index(0)
         meta_t = metas[slot_t]
-        images = self._resize(torch.stack(images).flatten(0, 1), "bilinear").reshape(len(metas), rig.n_cams, 3, H, W)
+        images = torch.stack(images)                      # uint8 as stored
+        if tuple(images.shape[-2:]) != (H, W):
+            images = self._resize(images.flatten(0, 1).float() / 255.0, "bilinear").reshape(len(metas), rig.n_cams, 3, H, W)
+            if self.compact:   # re-quantised at the training resolution
+                images = images.mul(255).round_().clamp_(0, 255).to(torch.uint8)
+        elif not self.compact:
+            images = images.float() / 255.0
         priors = self._resize(torch.stack(priors).flatten(0, 1), "bilinear").reshape(len(metas), rig.n_cams, 1, H, W)
-        # Dense depth, dynamic flags at t.
-        scale = self.sequences[si]["depth_scale"]
-        depth, dynamic = [], []
-        for c in names:
-            p = self._cam_file(si, t, meta_t, c, "depth")
-            depth.append(self._read(fmt.read_depth, p, scale) if p is not None else torch.zeros(1, *self.stored_size))
-            lp = self._cam_file(si, t, meta_t, c, "label")
-            lab = labels_t.get(c) if c in labels_t else (self._read(fmt.read_label, lp) if lp is not None else None)
-            dynamic.append((lab == LABEL_DYNAMIC).float() if lab is not None else torch.zeros(1, *self.stored_size))
-        depth_gt = resize_depth(torch.stack(depth), H, W)   # exact on planes (nearest breaks normals)
-        dynamic = self._resize(torch.stack(dynamic), "nearest")
-        # Sparse LiDAR depth at t: both bodies' sweeps in every camera (ground-truth body poses at t).
-        lid = self._lidar(si, t, meta_t)
-        W_T_b = world[slot_t]
-        E = rig.E()
-        cam_body = rig.cam_body()
-        K64 = self.K.to(torch.float64)
-        depth_lidar = []
-        for ci in range(rig.n_cams):
-            cam_W = rigid_inverse(W_T_b[cam_body[ci]] @ E[ci])
-            d = torch.zeros(1, H, W)
-            for bi, b in enumerate(rig.bodies):
-                di = points_to_camera_depth(lid[b.name], cam_W @ W_T_b[bi], K64[ci], H, W)
-                d = torch.where((di > 0) & ((d == 0) | (di < d)), di, d)
-            depth_lidar.append(d)
+        targets = self._targets(si, t, meta_t, labels_t, world[slot_t]) if self.targets else {}
         # Ground-truth motion of each body's LiDAR frame, t -> t + tau.
+        W_T_b = world[slot_t]
         gt_motion = torch.stack([rigid_inverse(world[self.slot_offsets.index(tau)]) @ W_T_b for tau in self.taus])
         g = torch.Generator().manual_seed(self.seed * 1000003 + index)
-        images_aug = self.augment(images, g) if self.augment is not None else images.clone()
+        if self.compact:
+            jitter = self.augment.draw(g) if self.augment is not None else ColourAugment(p=0).draw(g)
+            pixels = {"images": images.contiguous(), COLOUR_KEY: jitter, "mask": torch.stack(masks).to(torch.uint8)}
+        else:
+            images_aug = self.augment(images, g) if self.augment is not None else images.clone()
+            pixels = {"images": images.float().contiguous(), "images_aug": images_aug.float().contiguous(),
+                      "mask": torch.stack(masks).float()}
         return {
-            "images": images.float().contiguous(),
-            "images_aug": images_aug.float().contiguous(),
+            **pixels,
             "K": self.K.clone(),
             "E": rig.E(torch.float32),
             "ref_T_body": torch.stack(ref).float(),
             "articulation": torch.stack(angles).float(),
             "gt_body_motion": gt_motion.float(),
-            "mask": torch.stack(masks).float(),
             "prior": priors.float().contiguous(),
-            "depth_gt": depth_gt.float(),
-            "depth_lidar": torch.stack(depth_lidar).float(),
-            "dynamic": dynamic.float(),
             "camera_height": rig.camera_heights(torch.float32),
             "index": torch.tensor(index, dtype=torch.int64),
+            **targets,
         }

@@ -28,6 +28,7 @@ from articu_ops.poses import body_poses, make_pose, rotation_from_ypr
 from articu_ops.rig import load_rig
 from train.config import Config, apply_overrides
 from train.nets import SurroundModel
+from train.graphs import GraphedObjective
 from train.objective import Objective
 
 
@@ -67,25 +68,62 @@ def _time(fn, steps, warmup, cuda):
     return statistics.median(times)
 
 
-OBJECTIVES = {   # name: (Objective backend, torch.compile it)
-    "articu": ("articu", False),     # the fused ops
-    "eager": ("eager", False),       # articu_ops.reference: whole-image warps, per-group loops (the peers' way)
-    "compiled": ("eager", True),     # torch.compile of the eager objective
-    "kornia": ("kornia", False),     # photometric terms with kornia's warp and SSIM (train.experiments.kornia_objective)
+OBJECTIVES = {   # name: (Objective backend, how it is called: None | "compile" | "graph")
+    "articu": ("articu", None),      # the fused ops
+    "graphed": ("articu", "graph"),  # the fused ops replayed from CUDA graphs (train.graphs; GPU only)
+    "eager": ("eager", None),        # articu_ops.reference: whole-image warps, per-group loops (the peers' way)
+    "compiled": ("eager", "compile"),   # torch.compile of the eager objective
+    "kornia": ("kornia", None),      # photometric terms with kornia's warp and SSIM (train.experiments.kornia_objective)
 }
 
 
-def measure(cfg: Config, rig, B: int, device, steps: int, warmup: int, batch=None, variant: str = "articu"):
+#: Host-side runtime calls that put work on the GPU (what a CUDA graph replaces by one cudaGraphLaunch).
+LAUNCH_CALLS = ("cudaLaunchKernel", "cudaLaunchKernelExC", "cuLaunchKernel", "cuLaunchKernelEx", "cudaGraphLaunch",
+                "cudaMemcpyAsync", "cudaMemsetAsync")
+
+
+def count_launches(fn, cuda: bool) -> dict:
+    """One call of ``fn`` under the profiler: on a GPU the host's launch calls (kernels, copies,
+    memsets, graph launches) and the device's kernels; on a CPU the ATen operators dispatched."""
+    from torch.profiler import ProfilerActivity, profile
+    acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
+    with profile(activities=acts) as prof:
+        fn()
+        if cuda:
+            torch.cuda.synchronize()
+    events = prof.events()
+    if not cuda:
+        return {"aten_ops": sum(1 for e in events if e.name.startswith("aten::"))}
+    return {"launch_calls": sum(1 for e in events if e.name in LAUNCH_CALLS),
+            "kernels": sum(1 for e in events if e.device_type == torch.autograd.DeviceType.CUDA
+                           and not e.name.startswith("Memcpy") and not e.name.startswith("Memset"))}
+
+
+def measure(cfg: Config, rig, B: int, device, steps: int, warmup: int, batch=None, variant: str = "articu",
+            launches: bool = True):
     cuda = device.type == "cuda"
     torch.manual_seed(0)
     model = SurroundModel(rig, cfg.model, cfg.objective.taus).to(device)
-    backend, compiled = OBJECTIVES[variant]
+    if cfg.train.channels_last:
+        model.channels_last()
+    if cuda:
+        torch.backends.cudnn.benchmark = cfg.train.cudnn_benchmark
+    if cfg.train.compile_networks:
+        model.depth_net.compile()
+        model.pose_net.compile()
+    backend, wrap = OBJECTIVES[variant]
+    if wrap == "graph" and not cuda:
+        raise ValueError("benchmark: the 'graphed' objective needs a CUDA device")
     if backend == "kornia":
         import train.experiments.kornia_objective  # noqa: F401  (registers the backend)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         objective = Objective(rig, cfg.objective, backend=backend)
-    call = torch.compile(objective) if compiled else objective
+    call_obj = call_step = objective
+    if wrap == "compile":
+        call_obj = call_step = torch.compile(objective)
+    elif wrap == "graph":   # one capture per caller: the objective part gets float leaves, the step bf16 ones
+        call_obj, call_step = GraphedObjective(objective), GraphedObjective(objective)
     opt = torch.optim.Adam(model.parameters(), lr=1e-4)
     batch = batch or synthetic_batch(rig, B, cfg.data.height, cfg.data.width, cfg.objective.taus, device)
     amp = cfg.train.amp and cuda
@@ -106,20 +144,20 @@ def measure(cfg: Config, rig, B: int, device, steps: int, warmup: int, batch=Non
     del disp, depth, motion
 
     def obj():
-        loss, _, _ = call(batch, dd, dp, mo)
+        loss, _, _ = call_obj(batch, dd, dp, mo)
         loss.backward()
 
     def step():
         disp, depth, motion = forward()
-        loss, _, _ = call(batch, disp, depth, motion)
+        loss, _, _ = call_step(batch, disp, depth, motion)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
 
-    if compiled:   # the first call compiles: timed apart from the steady state
+    if wrap:   # the first call compiles or captures: timed apart from the steady state
         t0 = time.perf_counter()
         obj()
-        out["compile_s"] = time.perf_counter() - t0
+        out[f"{wrap}_s"] = time.perf_counter() - t0
     for name, fn in (("networks", nets), ("objective", obj), ("step", step)):
         if cuda:
             torch.cuda.empty_cache()
@@ -127,6 +165,10 @@ def measure(cfg: Config, rig, B: int, device, steps: int, warmup: int, batch=Non
         out[f"{name}_s"] = _time(fn, steps, warmup, cuda)
         if cuda:
             out[f"{name}_peak_gib"] = torch.cuda.max_memory_allocated() / 2 ** 30
+        model.zero_grad(set_to_none=True)
+    if launches:
+        for name, fn in (("objective", obj), ("step", step)):
+            out.update({f"{name}_{k}": v for k, v in count_launches(fn, cuda).items()})
         model.zero_grad(set_to_none=True)
     out["dropped_terms"] = sorted(objective.dropped)
     out["samples_per_s"] = B / out["step_s"]
@@ -160,6 +202,9 @@ def main(argv=None):
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU, {args.threads} threads"
     rows = []
     for variant in variants:
+        if OBJECTIVES[variant][1] == "graph" and device.type != "cuda":
+            print(f"benchmark: {variant} skipped: CUDA graphs need a CUDA device", flush=True)
+            continue
         for B in [int(b) for b in args.batches.split(",")]:
             try:
                 r = measure(cfg, rig, B, device, args.steps, args.warmup, variant=variant)
@@ -180,7 +225,8 @@ def main(argv=None):
             f"{'bf16 AMP' if args.amp else 'fp32'}, ResNet-{cfg.model.layers}; {name}\n\n"
             "Objective: articu = the fused ops; eager = articu_ops.reference (whole-image warps, per-group loops, "
             "as the peers write the losses); compiled = torch.compile of eager (compile time apart); kornia = eager with "
-            "the photometric terms on kornia's warp_frame_depth and ssim_loss.\n")
+            "the photometric terms on kornia's warp_frame_depth and ssim_loss; graphed = articu replayed from CUDA "
+            "graphs (capture time apart).\n")
     lines = [head, "| objective | batch | step s | samples/s | networks s | objective s | step peak GiB | "
              "networks peak GiB | objective peak GiB |", "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
@@ -200,9 +246,23 @@ def main(argv=None):
             card = f"{max(r['batch'] for r in ok)}" if ok else "none"
             lines.append(f"- {v}: 24 GB: {fit24}; this card: {card}" + (f" (batch {oom[0]} out of memory)" if oom else
                                                                           " (no batch tried ran out of memory)"))
+    counted = [r for r in rows if "step_launch_calls" in r or "step_aten_ops" in r]
+    if counted:
+        what = "launch calls (host) / kernels (device)" if device.type == "cuda" else "ATen operators"
+        lines += ["", f"Per call, {what}:", "", "| objective | batch | objective fwd+bwd | whole step |", "|---|---|---|---|"]
+        for r in counted:
+            if device.type == "cuda":
+                lines.append(f"| {r['objective_variant']} | {r['batch']} | {r['objective_launch_calls']} / "
+                             f"{r['objective_kernels']} | {r['step_launch_calls']} / {r['step_kernels']} |")
+            else:
+                lines.append(f"| {r['objective_variant']} | {r['batch']} | {r['objective_aten_ops']} | "
+                             f"{r['step_aten_ops']} |")
     if any("compile_s" in r for r in rows):
         lines.append("\nCompile time of the first compiled call (s): " + ", ".join(
             f"batch {r['batch']} {r['compile_s']:.0f}" for r in rows if "compile_s" in r))
+    if any("graph_s" in r for r in rows):
+        lines.append("\nCUDA-graph capture of the first graphed call (s): " + ", ".join(
+            f"batch {r['batch']} {r['graph_s']:.1f}" for r in rows if "graph_s" in r))
     text = "\n".join(lines) + "\n"
     print(text)
     if args.out:

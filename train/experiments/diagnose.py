@@ -128,7 +128,7 @@ def main(argv=None):
     cfg.data.root, cfg.data.height, cfg.data.width = a.data, a.height, a.width
     cfg.data.augment = False
     apply_overrides(cfg, a.set)
-    ds = load_dataset(cfg, cfg.data.split_train)
+    ds = load_dataset(cfg, cfg.data.split_train, training=False)
     batch = collate([ds[int(i)] for i in a.samples.split(",")])
     t0 = time.time()
     res = run_free_depth(cfg, ds.rig, batch, a.terms.split(","), a.init, a.iters, a.lr, a.pyramid, a.log_every)
