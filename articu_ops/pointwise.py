@@ -650,7 +650,7 @@ def reprojected_depth(target_depth: Tensor, source_depth: Tensor, contexts: Tens
     grid = _grid(coords, H, W)
     d_src = source_depth[s]
     usable = _usable(d_src)
-    Y = torch.where(usable, d_src, torch.zeros_like(d_src)) * _rays(torch.linalg.inv(K_src), H, W)
+    Y = torch.where(usable, d_src, torch.zeros_like(d_src)) * _rays(torch.linalg.inv_ex(K_src).inverse, H, W)
     R, tr = src_T_tgt[:, :3, :3], src_T_tgt[:, :3, 3]
     z_map = torch.einsum("ci,cihw->chw", R[:, :, 2], Y - tr[:, :, None, None])[:, None]
     sample = lambda m: torch.nn.functional.grid_sample(m, grid, mode="bilinear", padding_mode="zeros",  # noqa: E731

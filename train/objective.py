@@ -226,7 +226,7 @@ class Objective:
         ref_t = batch["ref_T_body"][:, self.slot_t].float() if self._has_cv else None
         rows = self.graph.compose(body_motion=motion, ref_T_body=ref_t, K=K)
         st = Step(batch, disp, depth, body_motion, images[:, self.slot_t].flatten(0, 1), images.flatten(0, 2), K,
-                  torch.linalg.inv(K).flatten(0, 1), tmask, smask, rows, B, S, n, H, W)
+                  torch.linalg.inv_ex(K).inverse.flatten(0, 1), tmask, smask, rows, B, S, n, H, W)
         values: Dict[str, Tensor] = {}
         aux: Dict[str, Tensor] = {}
         for call in CALLS:
@@ -304,7 +304,7 @@ class Objective:
                 or (self.enabled("sdc") and self.cfg.sdc_prior_far and fit and "prior" in st.batch):
             B, S, n, H, W = st.B, st.S, st.n, st.H, st.W
             with torch.no_grad():
-                K_pool_inv = torch.linalg.inv(st.K)[:, None].expand(B, S, n, 3, 3).flatten(0, 2)
+                K_pool_inv = torch.linalg.inv_ex(st.K).inverse[:, None].expand(B, S, n, 3, 3).flatten(0, 2)
                 prior_pool = st.batch["prior"].flatten(0, 2).float()
                 if fit:   # the prior's disparity shift tilts its normals: fit the affine map per image
                     plan = self._plan("prior_fit", B, D0.device)
