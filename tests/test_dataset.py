@@ -245,3 +245,21 @@ def test_compact_samples_expand_to_the_float_samples(dataset_dir):
         assert (batch["images_aug"] - batch["images"]).abs().mean() > 1e-3   # the jitter was applied
     # A batch without the compact key passes through untouched.
     assert expand_compact(ref) is ref
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA: host syncs are a GPU matter")
+def test_compact_batches_expand_on_the_gpu_without_waiting_for_it_cuda(dataset_dir):
+    from train.data.loader import expand_compact
+    ds = RigDataset(dataset_dir, augment=ColourAugment(p=1.0), seed=3, compact=True)
+    batch = torch.utils.data.default_collate([ds[0], ds[1]])
+    on_cpu = expand_compact(batch)
+    gpu = {k: v.pin_memory().cuda(non_blocking=True) for k, v in batch.items()}
+    expand_compact(gpu)   # the constants are made here, once
+    torch.cuda.synchronize()
+    torch.cuda.set_sync_debug_mode("error")
+    try:
+        out = expand_compact(gpu)
+    finally:
+        torch.cuda.set_sync_debug_mode(0)
+    for k in on_cpu:
+        torch.testing.assert_close(out[k].cpu(), on_cpu[k], rtol=0, atol=1e-6)

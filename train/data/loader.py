@@ -21,6 +21,7 @@ import torch.nn.functional as F
 from torch import Tensor
 from torch.utils.data import Dataset
 
+from articu_ops._constants import constant
 from articu_ops.occlusion import self_occlusion_masks
 from articu_ops import icp_multiscale
 from articu_ops.poses import articulation_angles, body_poses, rigid_inverse
@@ -94,6 +95,7 @@ def resize_depth(depth: Tensor, height: int, width: int, step_ratio: float = 2.0
 
 _GREY = (0.299, 0.587, 0.114)
 _YIQ = ((0.299, 0.587, 0.114), (0.596, -0.274, -0.322), (0.211, -0.523, 0.312))
+_YIQ_INV = torch.linalg.inv(torch.tensor(_YIQ, dtype=torch.float64)).tolist()
 
 
 @dataclass(frozen=True)
@@ -131,12 +133,14 @@ class ColourAugment:
         x = images.reshape(B, -1, 3, H * W)
         p = params.to(device=images.device, dtype=torch.float64)
         on, b, c, s, h = p.unbind(-1)
-        w = torch.tensor(_GREY, dtype=torch.float64, device=images.device)
+        # Constants made once per device: building them from host lists each step would wait for the device.
+        w = constant(ColourAugment, "grey", _GREY, torch.float64, images.device)
+        yiq = constant(ColourAugment, "yiq", _YIQ, torch.float64, images.device)
+        yiq_inv = constant(ColourAugment, "yiq_inv", _YIQ_INV, torch.float64, images.device)
         eye = torch.eye(3, dtype=torch.float64, device=images.device)
-        yiq = torch.tensor(_YIQ, dtype=torch.float64, device=images.device)
         cos, sin, zero, one = torch.cos(h), torch.sin(h), torch.zeros_like(h), torch.ones_like(h)
         rot = torch.stack([one, zero, zero, zero, cos, -sin, zero, sin, cos], -1).view(B, 3, 3)
-        M = torch.linalg.inv(yiq) @ rot @ yiq                                         # hue
+        M = yiq_inv @ rot @ yiq                                                        # hue
         S = s.view(B, 1, 1) * eye + (1 - s).view(B, 1, 1) * w.view(1, 1, 3)           # saturation: s x + (1-s) grey
         MS = M @ S
         A = MS * (c * b).view(B, 1, 1)
