@@ -68,14 +68,24 @@ def to_device(batch: Dict[str, Tensor], device) -> Dict[str, Tensor]:
 
 # ---------------------------------------------------------------- model / optimiser
 
+def configure_networks(model: SurroundModel, t, device) -> SurroundModel:
+    """The ``train.*`` speed options of the networks: channels-last memory order, cuDNN
+    autotuning (GPU) and ``torch.compile`` in place (the state-dict keys stay the plain ones)."""
+    if t.channels_last:
+        model.channels_last()
+    if torch.device(device).type == "cuda":
+        torch.backends.cudnn.benchmark = t.cudnn_benchmark
+    if t.compile_networks:
+        model.depth_net.compile()
+        model.pose_net.compile()
+    return model
+
+
 def build(cfg: Config, rig, d: Dist, steps_per_epoch: int):
     model = SurroundModel(rig, cfg.model, cfg.objective.taus).to(d.device)
-    if cfg.train.channels_last:
-        model.channels_last()
-    if d.device.type == "cuda":
-        torch.backends.cudnn.benchmark = cfg.train.cudnn_benchmark
     if cfg.model.norm == "syncbatch" and d.world > 1:
         model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
+    configure_networks(model, cfg.train, d.device)
     # On GPUs the fused Adam skips an update on the device when its found_inf flag is set, so the
     # non-finite guard needs no device-to-host sync of its own.
     opt = torch.optim.Adam(model.parameters(), lr=cfg.train.lr, betas=tuple(cfg.train.betas),
@@ -408,9 +418,6 @@ def train(cfg: Config, dataset, resume: bool = False, stop_after: Optional[int] 
     # are copied before each forward (one fused copy) and put back when the step is skipped.
     buffers = list(model.buffers()) if t.on_nonfinite == "skip" else []
     saved_buffers = [b.clone() for b in buffers]
-    if t.compile_networks:   # in place: the state-dict keys stay those of the plain networks
-        model.depth_net.compile()
-        model.pose_net.compile()
     if d.world > 1:
         kw = {"device_ids": [d.local_rank]} if d.device.type == "cuda" else {}
         model = torch.nn.parallel.DistributedDataParallel(model, **kw)

@@ -397,9 +397,9 @@ class RigDataset(Dataset):
                 if o == 0:
                     labels_t = dict(zip(names, raw))
                 lab = self._resize(torch.stack(raw).float(), "nearest")
-                masks.append((lab != LABEL_OWN_VEHICLE).float())
+                masks.append(lab != LABEL_OWN_VEHICLE)   # bool: made float or uint8 once, below
             else:
-                masks.append(self_occlusion_masks(rig, T[None], H, W, self.K.to(torch.float64))[0].float())
+                masks.append(self_occlusion_masks(rig, T[None], H, W, self.K.to(torch.float64))[0])
         slot_t = self.slot_offsets.index(0)
         meta_t = metas[slot_t]
         images = torch.stack(images)                      # uint8 as stored
@@ -410,9 +410,9 @@ class RigDataset(Dataset):
         elif not self.compact:
             images = images.float() / 255.0
         priors = self._resize(torch.stack(priors).flatten(0, 1), "bilinear").reshape(len(metas), rig.n_cams, 1, H, W)
-        targets = self._targets(si, t, meta_t, labels_t, world[slot_t]) if self.targets else {}
-        # Ground-truth motion of each body's LiDAR frame, t -> t + tau.
         W_T_b = world[slot_t]
+        targets = self._targets(si, t, meta_t, labels_t, W_T_b) if self.targets else {}
+        # Ground-truth motion of each body's LiDAR frame, t -> t + tau.
         gt_motion = torch.stack([rigid_inverse(world[self.slot_offsets.index(tau)]) @ W_T_b for tau in self.taus])
         g = torch.Generator().manual_seed(self.seed * 1000003 + index)
         if self.compact:

@@ -30,6 +30,7 @@ from train.config import Config, apply_overrides
 from train.nets import SurroundModel
 from train.graphs import GraphedObjective
 from train.objective import Objective
+from train.train import configure_networks
 
 
 def synthetic_batch(rig, B: int, H: int, W: int, taus=(-1, 1), device="cpu", seed=0):
@@ -103,14 +104,7 @@ def measure(cfg: Config, rig, B: int, device, steps: int, warmup: int, batch=Non
             launches: bool = True):
     cuda = device.type == "cuda"
     torch.manual_seed(0)
-    model = SurroundModel(rig, cfg.model, cfg.objective.taus).to(device)
-    if cfg.train.channels_last:
-        model.channels_last()
-    if cuda:
-        torch.backends.cudnn.benchmark = cfg.train.cudnn_benchmark
-    if cfg.train.compile_networks:
-        model.depth_net.compile()
-        model.pose_net.compile()
+    model = configure_networks(SurroundModel(rig, cfg.model, cfg.objective.taus).to(device), cfg.train, device)
     backend, wrap = OBJECTIVES[variant]
     if wrap == "graph" and not cuda:
         raise ValueError("benchmark: the 'graphed' objective needs a CUDA device")
