@@ -24,3 +24,14 @@ DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.i
 @pytest.fixture(params=DEVICES)
 def device(request):
     return request.param
+
+
+@pytest.fixture(autouse=True)
+def _keep_thread_count():
+    """A training run inside a test sets torch's thread count for the whole process; later tests
+    would then run oversubscribed (many-fold slower on a loaded 2-core machine): restore it."""
+    n = torch.get_num_threads()
+    yield
+    if torch.get_num_threads() != n:
+        torch.set_num_threads(n)
+

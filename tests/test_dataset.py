@@ -216,10 +216,48 @@ def test_data_bench_measures_the_parts_and_the_loader(dataset_dir, tmp_path):
     assert full["depth png"] > 0 and full["lidar projection"] > 0
     for p in parts.values():
         assert sum(v for k, v in p.items() if k not in ("total", "json")) <= p["total"] * 1.05
-    assert [(x["samples"], x["workers"]) for x in r["loader"]] == [("compact", 0), ("compact", 1), ("float32", 1)]
+    assert [(x["samples"], x["workers"]) for x in r["loader"]] == [
+        ("compact", 0), ("compact", 1), ("float32", 1), ("compact, cached", 0), ("compact, cached", 1)]
     assert all(x["samples_per_s"] > 0 for x in r["loader"])
+    # Through the filled cache no PNG is decoded: every frame is read back raw.
+    cached = parts["compact, decoded-frame cache"]
+    assert cached["image png"] == cached["prior png"] == cached["label png"] == 0
+    assert cached["decoded-frame read"] > 0 and compact["decoded-frame read"] == 0
+    assert r["cache_frames"] == FRAMES and r["cache_fill_s"] > 0
     assert r["need_samples_per_s"] == pytest.approx(2.0)
     assert "samples/s" in (tmp_path / "data_bench.md").read_text()
+
+
+def test_decode_cache_gives_the_same_samples_and_follows_changed_files(dataset_dir, tmp_path):
+    root = tmp_path / "data"
+    shutil.copytree(dataset_dir, root)
+    cache = tmp_path / "cache"
+    for kw in (dict(compact=True, targets=False), dict()):
+        plain, cached = RigDataset(root, **kw), RigDataset(root, decode_cache=cache, **kw)
+        for i in range(len(plain)):
+            want = plain[i]
+            for _ in range(2):   # the first read decodes and writes the frame, the second reads it back
+                got = cached[i]
+                assert set(got) == set(want)
+                for k in want:
+                    assert torch.equal(got[k], want[k]), (kw, i, k)
+    files = sorted(p.name for p in (cache / "seq_0000").iterdir())
+    assert files == [f"{fmt.frame_name(k)}.frame" for k in range(FRAMES)]   # no temporary file left
+    # A file rewritten after caching is decoded again (its size and time are the cache's key) ...
+    frame = root / "seq_0000" / fmt.frame_name(1)
+    meta = json.loads((frame / "frame.json").read_text())
+    img = frame / meta["cameras"]["C0"]["image"]
+    inverted = 255 - fmt.read_image_u8(img)
+    from PIL import Image
+    Image.fromarray(inverted.permute(1, 2, 0).numpy()).save(img)
+    ds = RigDataset(root, compact=True, targets=False, decode_cache=cache)
+    assert torch.equal(ds[0]["images"][1, 0], inverted)   # sample 0: slots t-1, t, t+1 = frames 0, 1, 2
+    assert torch.equal(ds[0]["images"], RigDataset(root, compact=True, targets=False)[0]["images"])
+    # ... and a damaged cache file is decoded again, not trusted.
+    damaged = cache / "seq_0000" / f"{fmt.frame_name(2)}.frame"
+    damaged.write_bytes(damaged.read_bytes()[:1000])
+    assert torch.equal(ds[0]["prior"], RigDataset(root, compact=True, targets=False)[0]["prior"])
+    assert damaged.stat().st_size > 1000
 
 
 def test_compact_samples_expand_to_the_float_samples(dataset_dir):

@@ -122,6 +122,7 @@ class DataConfig:
     augment: bool = True          # colour augmentation of the network input (train split only)
     mask_source: str = "label"    # label (stored self-occlusion labels) | boxes (ray-cast body boxes)
     ref_pose_source: str = "angle"   # angle (ball joint) | icp: T_LiLj source of the dataset
+    decode_cache: Optional[str] = None   # folder of decoded frames (RigDataset's decode_cache): PNGs decoded once
 
 
 @dataclass
@@ -229,7 +230,7 @@ RESUME_CHANGEABLE = ("train.out", "train.epochs", "train.max_steps", "train.max_
                      "train.image_every", "train.ckpt_every", "train.keep_checkpoints", "train.on_nonfinite",
                      "train.eval_every", "train.eval_samples", "train.channels_last", "train.cudnn_benchmark",
                      "train.compile_networks", "train.cuda_graph",
-                     "train.device", "train.threads", "data.num_workers", "eval.")
+                     "train.device", "train.threads", "data.num_workers", "data.decode_cache", "eval.")
 
 
 def _is_int(v) -> bool:
@@ -327,6 +328,8 @@ def validate(cfg: "Config") -> "Config":
     boolean("data.augment")
     choice("data.mask_source", ("label", "boxes"))
     choice("data.ref_pose_source", ("angle", "icp"))
+    need(cfg.data.decode_cache is None or (isinstance(cfg.data.decode_cache, str) and cfg.data.decode_cache != ""),
+         "data.decode_cache", "a folder or null", cfg.data.decode_cache)
     # train
     t = cfg.train
     need(isinstance(t.out, str) and t.out != "", "train.out", "a run folder", t.out)

@@ -42,4 +42,4 @@ def rig_dataset(cfg: Config, split: str, training: Optional[bool] = None):
                       pose_source=cfg.data.ref_pose_source, mask_source=cfg.data.mask_source,
                       augment=ColourAugment() if is_train and cfg.data.augment else None,
                       sequences=seqs[:-n_val] if is_train else seqs[-n_val:], seed=cfg.train.seed,
-                      targets=not training, compact=training)
+                      targets=not training, compact=training, decode_cache=cfg.data.decode_cache)

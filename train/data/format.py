@@ -223,12 +223,28 @@ def read_depth(path: PathLike, scale: float = DEPTH_SCALE) -> Tensor:
 
 def read_label(path: PathLike) -> Tensor:
     """``(1, H, W)`` uint8 labels."""
-    return torch.from_numpy(_read_png(Path(path), ("L", "P")).copy())[None]
+    path = Path(path)
+    a = _read_cv2(path, np.uint8, (1,)) if path.is_file() else None   # a palette PNG goes to PIL
+    return torch.from_numpy((a if a is not None else _read_png(path, ("L", "P"))).copy())[None]
+
+
+def read_prior_levels(path: PathLike) -> np.ndarray:
+    """``(H, W)`` the 16-bit prior PNG's integer levels, as stored."""
+    return _read_u16(path)
+
+
+def prior_from_levels(levels: np.ndarray, prior_max) -> Tensor:
+    """Float32 prior from its stored levels (:func:`read_prior_levels`): ``(H, W)`` levels and
+    one ``prior_max`` give ``(1, H, W)``; ``(N, H, W)`` levels and N of them ``(N, 1, H, W)``."""
+    scale = torch.tensor(prior_max, dtype=torch.float64) / PRIOR_LEVELS
+    x = torch.from_numpy(levels.astype(np.float32))
+    if levels.ndim == 2:
+        return x[None] * scale.to(torch.float32)
+    return (x * scale.to(torch.float32).view(-1, 1, 1))[:, None]
 
 
 def read_prior(path: PathLike, prior_max: float) -> Tensor:
-    a = _read_u16(path)
-    return torch.from_numpy(a.astype(np.float32))[None] * float(prior_max / PRIOR_LEVELS)
+    return prior_from_levels(read_prior_levels(path), prior_max)
 
 
 # Points dropped by the LiDAR readers (NaN / inf coordinates: "no return" in many exports), per file.

@@ -11,11 +11,14 @@ nearest tap across discontinuities); LiDAR depth is projected straight at the tr
 """
 from __future__ import annotations
 
+import json
 import math
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple, Union
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor
@@ -177,6 +180,58 @@ def expand_compact(batch: Dict[str, Tensor]) -> Dict[str, Tensor]:
     return out
 
 
+def _files_key(paths: Sequence[Path]) -> str:
+    """What a cached frame was decoded from: each file's name, size and modification time."""
+    parts = []
+    for p in paths:
+        st = os.stat(p)
+        parts.append(f"{p.name}:{st.st_size}:{st.st_mtime_ns}")
+    return "|".join(parts)
+
+
+_CACHE_MAGIC = b"articu-frame-1\n"
+
+
+def _read_cached_frame(path: Path, key: str, size: Tuple[int, int], with_labels: bool):
+    """The decoded frame at ``path`` if it was made from the files of ``key``; None otherwise
+    (missing, stale or unreadable: the caller decodes again and rewrites it). The file: a magic
+    line, a JSON header line (key, arrays' dtypes and shapes), then the arrays' raw bytes."""
+    try:
+        with open(path, "rb") as f:
+            if f.readline() != _CACHE_MAGIC:
+                return None
+            head = json.loads(f.readline())
+            if head.get("key") != key or ("labels" in head["arrays"]) != with_labels:
+                return None
+            out = {}
+            for name, (dtype, shape) in head["arrays"].items():
+                a = np.empty(shape, dtype=np.dtype(dtype))
+                if f.readinto(memoryview(a).cast("B")) != a.nbytes:
+                    return None
+                out[name] = a
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    images, levels = out["images"], out["levels"]
+    if tuple(images.shape[-2:]) != tuple(size) or tuple(levels.shape[-2:]) != tuple(size):
+        return None
+    return torch.from_numpy(images), levels, (torch.from_numpy(out["labels"]) if with_labels else None)
+
+
+def _write_cached_frame(path: Path, key: str, images: Tensor, levels: np.ndarray, labels: Optional[Tensor]) -> None:
+    """Atomically (a temporary file renamed over ``path``): workers may write the same frame."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    arrays = {"images": np.ascontiguousarray(images.numpy()), "levels": np.ascontiguousarray(levels)}
+    if labels is not None:
+        arrays["labels"] = np.ascontiguousarray(labels.numpy())
+    head = {"key": key, "arrays": {k: [a.dtype.str, list(a.shape)] for k, a in arrays.items()}}
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    with open(tmp, "wb") as f:
+        f.write(_CACHE_MAGIC + json.dumps(head).encode() + b"\n")
+        for a in arrays.values():
+            f.write(memoryview(a).cast("B"))
+    os.replace(tmp, path)
+
+
 class RigDataset(Dataset):
     """Samples of a rig dataset (``generate.py`` output or a converted real recording).
 
@@ -206,13 +261,21 @@ class RigDataset(Dataset):
             memory and the bus, and no jitter on the CPU. :func:`expand_compact` (on the device)
             turns a batch of them into the float32 batch of the other samples (equal images
             and masks, ``images_aug`` within float rounding).
+        decode_cache: a folder for each frame's decoded images, prior levels and labels (one
+            raw file per frame, about 2.2 MB a frame of 10 cameras at 128x224, 20 MB
+            at 384x640): the first read of a frame decodes its PNGs and writes it, later reads
+            (later epochs, the neighbouring samples that share the frame) copy it back. A frame
+            is decoded again when its files' sizes or times change. Samples are identical with
+            and without it.
     """
 
     def __init__(self, root: Union[str, Path], height: Optional[int] = None, width: Optional[int] = None,
                  taus: Sequence[int] = (-1, 1), pose_source: str = "angle", mask_source: str = "label",
                  augment: Optional[ColourAugment] = None, sequences: Optional[Sequence[str]] = None,
-                 seed: int = 0, targets: bool = True, compact: bool = False):
+                 seed: int = 0, targets: bool = True, compact: bool = False,
+                 decode_cache: Optional[Union[str, Path]] = None):
         self.root = Path(root)
+        self.decode_cache = Path(decode_cache) if decode_cache else None
         self.targets, self.compact = bool(targets), bool(compact)
         if pose_source not in ("angle", "icp"):
             raise ValueError(f"RigDataset: argument 'pose_source' must be 'angle' or 'icp', got {pose_source!r}")
@@ -312,6 +375,38 @@ class RigDataset(Dataset):
         name = entry.get(kind)
         return None if name is None else self._frame_dir(si, k) / name
 
+    @staticmethod
+    def _prior_max(meta: Dict, cam: str) -> float:
+        pmax = fmt.field(meta["cameras"][cam], "prior_max", meta["_path"])
+        if not isinstance(pmax, (int, float)) or not math.isfinite(pmax) or pmax <= 0:
+            raise DatasetError(f"{meta['_path']}: cameras.{cam}.prior_max must be a finite number > 0, got {pmax!r}")
+        return float(pmax)
+
+    def _frame_pixels(self, si: int, k: int, meta: Dict) -> Tuple[Tensor, np.ndarray, Optional[Tensor]]:
+        """Frame ``k``'s pixels at the stored size: images ``(n, 3, h, w)`` uint8, the priors'
+        16-bit levels ``(n, h, w)`` and labels ``(n, 1, h, w)`` uint8 (None unless every camera
+        has a label file). With ``decode_cache`` they are decoded once and read back raw."""
+        names = self.rig.camera_names
+        files = {kind: [self._cam_file(si, k, meta, c, kind) for c in names] for kind in ("image", "prior", "label")}
+        for c, p in zip(names, files["prior"]):
+            if p is None:
+                raise DatasetError(f"{meta['_path']}: camera '{c}' has no 'prior' file")
+        with_labels = all(p is not None for p in files["label"])
+        cached = key = None
+        if self.decode_cache is not None:
+            used = files["image"] + files["prior"] + (files["label"] if with_labels else [])
+            cached = self.decode_cache / self.sequences[si]["name"] / f"{fmt.frame_name(k)}.frame"
+            key = _files_key(used)
+            hit = _read_cached_frame(cached, key, self.stored_size, with_labels)
+            if hit is not None:
+                return hit
+        images = torch.stack([self._read(fmt.read_image_u8, p) for p in files["image"]])
+        levels = np.stack([self._sized(fmt.read_prior_levels(p), p) for p in files["prior"]])
+        labels = torch.stack([self._read(fmt.read_label, p) for p in files["label"]]) if with_labels else None
+        if cached is not None:
+            _write_cached_frame(cached, key, images, levels, labels)
+        return images, levels, labels
+
     def _resize(self, x: Tensor, mode: str) -> Tensor:
         return resize(x, self.height, self.width, mode)
 
@@ -374,29 +469,17 @@ class RigDataset(Dataset):
         labels_t: Dict[str, Tensor] = {}  # stored-size labels at t, reused for 'dynamic'
         for o, meta in zip(self.slot_offsets, metas):
             k = t + o
-            images.append(torch.stack([self._read(fmt.read_image_u8, self._cam_file(si, k, meta, c, "image"))
-                                       for c in names]))
-            pr = []
-            for c in names:
-                p = self._cam_file(si, k, meta, c, "prior")
-                if p is None:
-                    raise DatasetError(f"{meta['_path']}: camera '{c}' has no 'prior' file")
-                pmax = fmt.field(meta["cameras"][c], "prior_max", meta["_path"])
-                if not isinstance(pmax, (int, float)) or not math.isfinite(pmax) or pmax <= 0:
-                    raise DatasetError(f"{meta['_path']}: cameras.{c}.prior_max must be a finite number > 0, "
-                                       f"got {pmax!r}")
-                pr.append(self._read(fmt.read_prior, p, float(pmax)))
-            priors.append(torch.stack(pr))
+            img, levels, raw = self._frame_pixels(si, k, meta)
+            images.append(img)
+            priors.append(fmt.prior_from_levels(levels, [self._prior_max(meta, c) for c in names]))
             T, a = self._ref_T_body(si, k, meta)
             ref.append(T)
             angles.append(a)
             world.append(self._world_T_body(meta))
-            labels = [self._cam_file(si, k, meta, c, "label") for c in names]
-            if self.mask_source == "label" and all(p is not None for p in labels):
-                raw = [self._read(fmt.read_label, p) for p in labels]
+            if self.mask_source == "label" and raw is not None:
                 if o == 0:
                     labels_t = dict(zip(names, raw))
-                lab = self._resize(torch.stack(raw).float(), "nearest")
+                lab = raw if tuple(raw.shape[-2:]) == (H, W) else self._resize(raw.float(), "nearest")
                 masks.append(lab != LABEL_OWN_VEHICLE)   # bool: made float or uint8 once, below
             else:
                 masks.append(self_occlusion_masks(rig, T[None], H, W, self.K.to(torch.float64))[0])

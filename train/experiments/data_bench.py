@@ -12,6 +12,8 @@ Three measurements of the training split of ``DIR`` (a generated or converted ri
 * ``loader``: samples/s of compact samples through ``torch.utils.data.DataLoader`` with each
   ``--workers`` count (persistent workers, ``--prefetch`` batches each, pinned memory on a GPU),
   after one batch of warm-up, over ``--batches`` batches; float32 samples at the last count;
+  the same compact samples read through a filled decoded-frame cache (``RigDataset``'s
+  ``decode_cache``, ``data.decode_cache``; filled once first, its time reported);
   on a GPU also the time of :func:`train.data.loader.expand_compact` per batch;
 * ``need``: the samples/s the training step consumes at ``--batch``: ``batch / step seconds``
   from ``--step-seconds`` or the ``step`` row of a ``train.experiments.benchmark`` JSON; the
@@ -27,6 +29,7 @@ import json
 import os
 import platform
 import pstats
+import sys
 import time
 from pathlib import Path
 from typing import Dict, List, Optional
@@ -42,7 +45,7 @@ from train.data import render as render_mod
 PARTS = {
     "json": (fmt, "read_json"),
     "image png": (fmt, "read_image_u8"),
-    "prior png": (fmt, "read_prior"),
+    "prior png": (fmt, "read_prior_levels"),
     "label png": (fmt, "read_label"),
     "depth png": (fmt, "read_depth"),
     "lidar npy": (fmt, "read_lidar"),
@@ -50,6 +53,7 @@ PARTS = {
     "resize depth": (loader_mod, "resize_depth"),
     "lidar projection": (render_mod, "points_to_camera_depth"),
     "augment": (loader_mod.ColourAugment, "__call__"),
+    "decoded-frame read": (loader_mod, "_read_cached_frame"),
 }
 
 
@@ -131,6 +135,7 @@ def main(argv=None):
     p.add_argument("--step-json", default=None, help="a train.experiments.benchmark JSON to read the step time from")
     p.add_argument("--threads", type=int, default=1, help="torch threads of this process (workers use 1)")
     p.add_argument("--out", default="runs/data_bench")
+    p.add_argument("--decode-cache", default=None, help="decoded-frame cache folder (default: OUT/decode_cache)")
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
     root = Path(a.data)
@@ -138,13 +143,22 @@ def main(argv=None):
     train_seqs = seqs[:-a.val_sequences] if 0 < a.val_sequences < len(seqs) else seqs
     pin = torch.cuda.is_available()
 
-    def dataset(targets: bool, compact: bool):
+    out = Path(a.out)
+    cache = Path(a.decode_cache) if a.decode_cache else out / "decode_cache"
+
+    def dataset(targets: bool, compact: bool, cached: bool = False):
         return loader_mod.RigDataset(root, a.height, a.width, augment=loader_mod.ColourAugment(),
-                                     sequences=train_seqs, targets=targets, compact=compact)
+                                     sequences=train_seqs, targets=targets, compact=compact,
+                                     decode_cache=cache if cached else None)
 
     kinds = {"training (compact)": (False, True), "training, float32": (False, False),
-             "with evaluation targets": (True, False)}
+             "with evaluation targets": (True, False), "compact, decoded-frame cache": (False, True, True)}
     ds = dataset(False, True)
+    cached = dataset(False, True, True)
+    t0 = time.perf_counter()
+    for i in range(len(cached)):   # fills the cache: every frame of the split decoded once
+        cached[i]
+    fill_s = time.perf_counter() - t0
     n_parts = min(a.parts_samples, len(ds))
     idx = [round(i * (len(ds) - 1) / max(1, n_parts - 1)) for i in range(n_parts)]
     dataset(True, False)[idx[0]], ds[idx[0]]     # warm the file cache and lazy imports
@@ -153,6 +167,8 @@ def main(argv=None):
     rates = [dict(loader_rate(ds, a.batch, w, a.batches, a.prefetch, pin), samples="compact") for w in workers]
     rates.append(dict(loader_rate(dataset(False, False), a.batch, workers[-1], a.batches, a.prefetch, pin),
                       samples="float32"))
+    rates += [dict(loader_rate(cached, a.batch, w, a.batches, a.prefetch, pin), samples="compact, cached")
+              for w in workers]
     expand_ms = None
     if torch.cuda.is_available():   # the compact batch's expansion on the device, per batch
         batch = next(iter(DataLoader(ds, batch_size=a.batch, pin_memory=True)))
@@ -171,10 +187,11 @@ def main(argv=None):
     need = a.batch / step_s if step_s else None
     result = {"data": str(root), "height": ds.height, "width": ds.width, "cameras": ds.rig.n_cams,
               "slots": len(ds.slot_offsets), "samples": len(ds), "batch": a.batch, "parts_ms": parts,
-              "loader": rates, "expand_on_device_ms": expand_ms, "step_seconds": step_s, "need_samples_per_s": need,
+              "loader": rates, "cache_fill_s": fill_s, "cache_frames": sum(s["n_frames"] for s in ds.sequences),
+              "expand_on_device_ms": expand_ms, "step_seconds": step_s, "need_samples_per_s": need,
               "cpus": os.cpu_count(), "host": platform.processor() or platform.machine(),
-              "torch": torch.__version__, "command": "python -m train.experiments.data_bench " + " ".join(argv or [])}
-    out = Path(a.out)
+              "torch": torch.__version__, "command": "python -m train.experiments.data_bench "
+              + " ".join(sys.argv[1:] if argv is None else argv)}
     out.mkdir(parents=True, exist_ok=True)
     write_atomic(out / "data_bench.json", json.dumps(result, indent=1))
     lines = [f"# Data pipeline: {ds.rig.n_cams} cameras x {len(ds.slot_offsets)} slots at {ds.height}x{ds.width}, "
@@ -186,12 +203,16 @@ def main(argv=None):
     lines += ["", "| samples | DataLoader workers | samples/s | first batch (s) |", "|---|---|---|---|"]
     for r in rates:
         lines.append(f"| {r['samples']} | {r['workers']} | {r['samples_per_s']:.2f} | {r['first_batch_s']:.2f} |")
+    lines += ["", f"Filling the decoded-frame cache (one pass over the {len(ds)} samples, "
+                  f"{result['cache_frames']} frames): {fill_s:.1f} s."]
     if expand_ms is not None:
         lines += ["", f"Expanding a compact batch on the GPU (uint8 -> float32, colour jitter): {expand_ms:.2f} ms."]
     if need:
-        best = max(r["samples_per_s"] for r in rates if r["samples"] == "compact")
-        lines += ["", f"The step consumes {need:.1f} samples/s ({step_s:.3f} s per step at batch {a.batch}); "
-                      f"the best loader delivers {best:.1f} samples/s = {best / need:.2f}x that (target >= 2x)."]
+        for kind in ("compact", "compact, cached"):
+            best = max(r["samples_per_s"] for r in rates if r["samples"] == kind)
+            lines += ["", f"The step consumes {need:.1f} samples/s ({step_s:.3f} s per step at batch {a.batch}); "
+                          f"the best loader of {kind} samples delivers {best:.1f} samples/s = {best / need:.2f}x that "
+                          "(target >= 2x)."]
     write_atomic(out / "data_bench.md", "\n".join(lines) + "\n")
     print("\n".join(lines))
 
