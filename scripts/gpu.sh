@@ -413,14 +413,15 @@ step_data_bench() {
 #: recipe          the GPU training recipe: generate RECIPE_DATA (RECIPE_GENERATE 8,60,2: 8 sequences x 60 frames,
 #:                 supersampled x2, one held out) at RECIPE_SIZE (128x224), train the full objective (defaults +
 #:                 RECIPE_SET) for RECIPE_STEPS (4000) x batch 4, lr 2e-4, AMP, seeds RECIPE_SEEDS (0,1) at once, held-out
-#:                 curves every 250 steps, then evaluate; resumable in RECIPE_OUT (build/recipe): repeat the call
+#:                 curves every 250 steps, then evaluate (frames decoded once, into RECIPE_DATA-decoded); resumable in
+#:                 RECIPE_OUT (build/recipe): repeat the call
 step_recipe() {
   local size="${RECIPE_SIZE:-128x224}"
   SWEEP_OUT="${RECIPE_OUT:-build/recipe}" SWEEP_ARGS="--data ${RECIPE_DATA:-build/data_recipe} \
 --generate ${RECIPE_GENERATE:-8,60,2} --height ${size%x*} --width ${size#*x} --steps ${RECIPE_STEPS:-4000} \
 --seeds ${RECIPE_SEEDS:-0,1} --jobs 2 --variant recipe${RECIPE_SET:+:$RECIPE_SET} --set train.batch_size=4 \
---set train.amp=true --set train.lr=2e-4 --set data.num_workers=4 --set train.eval_every=250 --set train.eval_samples=24 \
---set eval.num_vis=3" step_sweep
+--set train.amp=true --set train.lr=2e-4 --set data.num_workers=4 --set data.decode_cache=${RECIPE_DATA:-build/data_recipe}-decoded \
+--set train.eval_every=250 --set train.eval_samples=24 --set eval.num_vis=3" step_sweep
 }
 
 # ------------------------------------------------------------------------------ the call
