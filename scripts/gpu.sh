@@ -381,13 +381,16 @@ step_sweep() {
   run "${SWEEP_TIMEOUT:-600}" "$RES/sweep.log" "$PY" -m train.experiments.sweep --out "$out" \
     --budget-minutes "$(minutes_left 40 1)" ${SWEEP_ARGS:-}
   rc=$?; show "$RES/sweep.log" 30
-  keep "$out/sweep.json" "sweep-$(basename "$out")-$(slug).json" training
-  keep "$out/sweep.md" "sweep-$(basename "$out")-$(slug).md" training
-  if [ -z "$DRY" ] && [ -d "$out" ]; then   # configs, logs, curves, metrics and a few PNGs of every run
-    tar czf "$RES/sweep-runs.tgz" --exclude='*.pt' --exclude='tb' -C "$(dirname "$out")" "$(basename "$out")"
-    keep "$RES/sweep-runs.tgz" "sweep-runs-$(basename "$out")-$(slug).tgz" training
+  keep_sweep "$out"; return $rc
+}
+
+keep_sweep() {   # keep_sweep OUT: a sweep's table, JSON and (as a .tgz) configs, logs, curves, metrics, a few PNGs
+  keep "$1/sweep.json" "sweep-$(basename "$1")-$(slug).json" training
+  keep "$1/sweep.md" "sweep-$(basename "$1")-$(slug).md" training
+  if [ -z "$DRY" ] && [ -d "$1" ]; then
+    tar czf "$RES/sweep-runs.tgz" --exclude='*.pt' --exclude='tb' -C "$(dirname "$1")" "$(basename "$1")"
+    keep "$RES/sweep-runs.tgz" "sweep-runs-$(basename "$1")-$(slug).tgz" training
   fi
-  return $rc
 }
 
 #: data-bench      the data pipeline at paper scale (python -m train.experiments.data_bench): generate DATA_BENCH_DATA
@@ -422,6 +425,34 @@ step_recipe() {
 --seeds ${RECIPE_SEEDS:-0,1} --jobs 2 --variant recipe${RECIPE_SET:+:$RECIPE_SET} --set train.batch_size=4 \
 --set train.amp=true --set train.lr=2e-4 --set data.num_workers=4 --set data.decode_cache=${RECIPE_DATA:-build/data_recipe}-decoded \
 --set train.eval_every=250 --set train.eval_samples=24 --set eval.num_vis=3" step_sweep
+}
+
+RECIPE_BG_LOG=build/recipe-bg.log
+#: recipe-bg       the recipe started detached (its own session: it outlives this call and runs on while the machine
+#:                 stays warm, so the steps after it and the next calls share the GPU with it), within RECIPE_BG_S
+#:                 (1500) s of its own; its summary: build/recipe-bg.log. Then e.g. test sanitize recipe-wait
+step_recipe_bg() {
+  ensure_built || return 1
+  local out="${RECIPE_OUT:-build/recipe}" s="${RECIPE_BG_S:-1500}"
+  if [ -n "$DRY" ]; then echo "   would start detached: BUDGET=$s GPU_RES=build/gpu-recipe bash scripts/gpu.sh recipe"; return 0; fi
+  if pgrep -f "train.experiments.sweep --out $out " > /dev/null; then echo "   a recipe is running already"; return 0; fi
+  BUDGET="$s" SWEEP_TIMEOUT="$s" GPU_RES=build/gpu-recipe OUT=build/gpu-recipe-out \
+    setsid nohup bash "${BASH_SOURCE[0]}" recipe > "$RECIPE_BG_LOG" 2>&1 < /dev/null &
+  echo "   started (pid $!), summary in $RECIPE_BG_LOG"
+}
+
+#: recipe-wait     wait, within this call's time, for the detached recipe; keep what it has written (a call that
+#:                 ends first leaves it running: call recipe-wait again on the warm machine)
+step_recipe_wait() {
+  ensure_built || return 1   # up to date after recipe-bg; on a bare machine it has nothing to wait for
+  local out="${RECIPE_OUT:-build/recipe}"
+  if [ -z "$DRY" ]; then
+    while pgrep -f "train.experiments.sweep --out $out " > /dev/null && [ $((BUDGET - SECONDS)) -gt 45 ]; do sleep 5; done
+    pgrep -f "train.experiments.sweep --out $out " > /dev/null && echo "   still running: call recipe-wait again"
+    show "$RECIPE_BG_LOG" 12
+    [ -f build/gpu-recipe/sweep.log ] && cp build/gpu-recipe/sweep.log "$RES/recipe-sweep.log"
+  fi
+  keep_sweep "$out"
 }
 
 # ------------------------------------------------------------------------------ the call
