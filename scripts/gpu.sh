@@ -428,14 +428,15 @@ step_recipe() {
 }
 
 RECIPE_BG_LOG=build/recipe-bg.log
+recipe_running() { pgrep -f "train.experiments.sweep --out ${RECIPE_OUT:-build/recipe} " > /dev/null; }
 #: recipe-bg       the recipe started detached (its own session: it outlives this call and runs on while the machine
 #:                 stays warm, so the steps after it and the next calls share the GPU with it), within RECIPE_BG_S
 #:                 (1500) s of its own; its summary: build/recipe-bg.log. Then e.g. test sanitize recipe-wait
 step_recipe_bg() {
   ensure_built || return 1
-  local out="${RECIPE_OUT:-build/recipe}" s="${RECIPE_BG_S:-1500}"
+  local s="${RECIPE_BG_S:-1500}"
   if [ -n "$DRY" ]; then echo "   would start detached: BUDGET=$s GPU_RES=build/gpu-recipe bash scripts/gpu.sh recipe"; return 0; fi
-  if pgrep -f "train.experiments.sweep --out $out " > /dev/null; then echo "   a recipe is running already"; return 0; fi
+  if recipe_running; then echo "   a recipe is running already"; return 0; fi
   BUDGET="$s" SWEEP_TIMEOUT="$s" GPU_RES=build/gpu-recipe OUT=build/gpu-recipe-out \
     setsid nohup bash "${BASH_SOURCE[0]}" recipe > "$RECIPE_BG_LOG" 2>&1 < /dev/null &
   echo "   started (pid $!), summary in $RECIPE_BG_LOG"
@@ -447,8 +448,8 @@ step_recipe_wait() {
   ensure_built || return 1   # up to date after recipe-bg; on a bare machine it has nothing to wait for
   local out="${RECIPE_OUT:-build/recipe}"
   if [ -z "$DRY" ]; then
-    while pgrep -f "train.experiments.sweep --out $out " > /dev/null && [ $((BUDGET - SECONDS)) -gt 45 ]; do sleep 5; done
-    pgrep -f "train.experiments.sweep --out $out " > /dev/null && echo "   still running: call recipe-wait again"
+    while recipe_running && [ $((BUDGET - SECONDS)) -gt 45 ]; do sleep 5; done
+    recipe_running && echo "   still running: call recipe-wait again"
     show "$RECIPE_BG_LOG" 12
     [ -f build/gpu-recipe/sweep.log ] && cp build/gpu-recipe/sweep.log "$RES/recipe-sweep.log"
   fi

@@ -232,7 +232,7 @@ def test_decode_cache_gives_the_same_samples_and_follows_changed_files(dataset_d
     root = tmp_path / "data"
     shutil.copytree(dataset_dir, root)
     cache = tmp_path / "cache"
-    for kw in (dict(compact=True, targets=False), dict()):
+    for kw in (dict(compact=True, targets=False), dict(), dict(mask_source="boxes")):
         plain, cached = RigDataset(root, **kw), RigDataset(root, decode_cache=cache, **kw)
         for i in range(len(plain)):
             want = plain[i]

@@ -385,13 +385,16 @@ class RigDataset(Dataset):
     def _frame_pixels(self, si: int, k: int, meta: Dict) -> Tuple[Tensor, np.ndarray, Optional[Tensor]]:
         """Frame ``k``'s pixels at the stored size: images ``(n, 3, h, w)`` uint8, the priors'
         16-bit levels ``(n, h, w)`` and labels ``(n, 1, h, w)`` uint8 (None unless every camera
-        has a label file). With ``decode_cache`` they are decoded once and read back raw."""
+        has a label file and they are used). With ``decode_cache`` they are decoded once and read
+        back raw."""
         names = self.rig.camera_names
         files = {kind: [self._cam_file(si, k, meta, c, kind) for c in names] for kind in ("image", "prior", "label")}
         for c, p in zip(names, files["prior"]):
             if p is None:
                 raise DatasetError(f"{meta['_path']}: camera '{c}' has no 'prior' file")
-        with_labels = all(p is not None for p in files["label"])
+        # Labels feed the masks with mask_source "label"; a cached frame keeps them whatever the source.
+        with_labels = all(p is not None for p in files["label"]) and (
+            self.mask_source == "label" or self.decode_cache is not None)
         cached = key = None
         if self.decode_cache is not None:
             used = files["image"] + files["prior"] + (files["label"] if with_labels else [])
@@ -476,9 +479,9 @@ class RigDataset(Dataset):
             ref.append(T)
             angles.append(a)
             world.append(self._world_T_body(meta))
+            if raw is not None and o == 0:
+                labels_t = dict(zip(names, raw))
             if self.mask_source == "label" and raw is not None:
-                if o == 0:
-                    labels_t = dict(zip(names, raw))
                 lab = raw if tuple(raw.shape[-2:]) == (H, W) else self._resize(raw.float(), "nearest")
                 masks.append(lab != LABEL_OWN_VEHICLE)   # bool: made float or uint8 once, below
             else:
