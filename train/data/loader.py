@@ -262,7 +262,7 @@ class RigDataset(Dataset):
             turns a batch of them into the float32 batch of the other samples (equal images
             and masks, ``images_aug`` within float rounding).
         decode_cache: a folder for each frame's decoded images, prior levels and labels (one
-            raw file per frame, about 2.2 MB a frame of 10 cameras at 128x224, 20 MB
+            raw file per frame, 1.7 MB a frame of 10 cameras at 128x224, 14.7 MB
             at 384x640): the first read of a frame decodes its PNGs and writes it, later reads
             (later epochs, the neighbouring samples that share the frame) copy it back. A frame
             is decoded again when its files' sizes or times change. Samples are identical with
