@@ -512,8 +512,9 @@ class ContextPlan:
     def reduce(self, loss: Tensor, valid: Tensor, min_count: float = 0.0) -> Dict[str, Tensor]:
         """Each term's masked mean of its groups' maps: per target camera, then over cameras
         (``min_count``: :func:`articu_ops.masked_mean`'s support weighting)."""
-        from articu_ops.losses import masked_mean
-        out = {name: masked_mean(loss.index_select(0, g), valid.index_select(0, g), cam, self.n_targets, min_count,
+        from articu_ops.losses import camera_mean, group_sums
+        num, den = group_sums(loss, valid)   # the maps read once for all terms
+        out = {name: camera_mean(num.index_select(0, g), den.index_select(0, g), cam, self.n_targets, min_count,
                                  self.batch_size)
                for name, (g, cam) in self.term_groups.items()}
         for name in self.empty_terms:

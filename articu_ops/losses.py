@@ -1,5 +1,5 @@
 """Reductions of the per-pixel loss maps that the fused ops return."""
-from typing import Optional
+from typing import Optional, Tuple
 
 import torch
 from torch import Tensor
@@ -36,11 +36,27 @@ def masked_mean(loss: Tensor, valid: Tensor, group_camera: Optional[Tensor] = No
     mask = valid.to(loss.dtype)
     if group_camera is None:
         return (loss * mask).sum() / mask.sum().clamp_min(1)
-    group_camera = group_camera.to(loss.device, torch.int64)
+    num, den = group_sums(loss, valid)
+    return camera_mean(num, den, group_camera, num_cameras, min_count, num_rigs)
+
+
+def group_sums(loss: Tensor, valid: Tensor) -> Tuple[Tensor, Tensor]:
+    """Per group ``(sum(loss * valid), sum(valid))``, each ``(G,)``: what :func:`camera_mean` reduces.
+
+    Several terms that share one op call reduce their groups from these two vectors, so the
+    ``(G, 1, H, W)`` maps are read once, not once per term."""
+    mask = valid.to(loss.dtype)
+    return (loss * mask).flatten(1).sum(1), mask.flatten(1).sum(1)
+
+
+def camera_mean(num: Tensor, den: Tensor, group_camera: Tensor, num_cameras: Optional[int] = None,
+                min_count: float = 0.0, num_rigs: Optional[int] = None) -> Tensor:
+    """:func:`masked_mean` from per-group sums ``num, den (G,)`` (:func:`group_sums`)."""
+    group_camera = group_camera.to(num.device, torch.int64)
     if num_cameras is None:
         num_cameras = int(group_camera.max()) + 1 if group_camera.numel() else 0
-    num = loss.new_zeros(num_cameras).index_add(0, group_camera, (loss * mask).flatten(1).sum(1))
-    den = loss.new_zeros(num_cameras).index_add(0, group_camera, mask.flatten(1).sum(1))
+    num = num.new_zeros(num_cameras).index_add(0, group_camera, num)
+    den = den.new_zeros(num_cameras).index_add(0, group_camera, den)
     seen = den > 0
     per_camera = torch.where(seen, num / den.clamp_min(1), torch.zeros_like(num))
     if min_count > 0:

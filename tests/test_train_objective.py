@@ -310,3 +310,8 @@ def test_step_benchmark_times_and_counts_each_variant(tmp_path):
     r = rows[0]
     assert r["step_s"] > r["objective_s"] > 0 and r["step_aten_ops"] > r["objective_aten_ops"] > 0
     assert "ATen operators" in (tmp_path / "benchmark.md").read_text()
+    # the most dispatched operators: a count each, the largest first, and together no more than all
+    counts = [c for _, c, _ in r["objective_top"]]
+    assert counts == sorted(counts, reverse=True) and 0 < sum(counts) <= r["objective_aten_ops"]
+    assert all(n.startswith("aten::") for n, _, _ in r["objective_top"])
+    assert "most dispatched ATen operators" in (tmp_path / "benchmark.md").read_text()

@@ -94,10 +94,25 @@ def count_launches(fn, cuda: bool) -> dict:
             torch.cuda.synchronize()
     events = prof.events()
     if not cuda:
-        return {"aten_ops": sum(1 for e in events if e.name.startswith("aten::"))}
-    return {"launch_calls": sum(1 for e in events if e.name in LAUNCH_CALLS),
-            "kernels": sum(1 for e in events if e.device_type == torch.autograd.DeviceType.CUDA
-                           and not e.name.startswith("Memcpy") and not e.name.startswith("Memset"))}
+        aten = [e for e in events if e.name.startswith("aten::")]
+        return {"aten_ops": len(aten), "top": _top([(e.name, 0.0) for e in aten], by_time=False)}
+    kernels = [e for e in events if e.device_type == torch.autograd.DeviceType.CUDA
+               and not e.name.startswith("Memcpy") and not e.name.startswith("Memset")]
+    return {"launch_calls": sum(1 for e in events if e.name in LAUNCH_CALLS), "kernels": len(kernels),
+            "kernel_ms": sum(e.time_range.elapsed_us() for e in kernels) / 1e3,
+            "top": _top([(e.name, e.time_range.elapsed_us() / 1e3) for e in kernels], by_time=True)}
+
+
+def _top(items, by_time: bool, k: int = 12) -> list:
+    """The ``k`` largest ``[name, calls, ms]`` of (name, ms) items, by total time or by count: where the
+    objective's GPU time goes, or which ATen operators it dispatches most."""
+    agg: dict = {}
+    for name, ms in items:
+        name = name if len(name) <= 90 else name[:87] + "..."
+        calls, total = agg.get(name, (0, 0.0))
+        agg[name] = (calls + 1, total + ms)
+    rows = sorted(agg.items(), key=lambda kv: -(kv[1][1] if by_time else kv[1][0]))[:k]
+    return [[name, calls, round(total, 4)] for name, (calls, total) in rows]
 
 
 def measure(cfg: Config, rig, B: int, device, steps: int, warmup: int, batch=None, variant: str = "articu",
@@ -251,6 +266,18 @@ def main(argv=None):
             else:
                 lines.append(f"| {r['objective_variant']} | {r['batch']} | {r['objective_aten_ops']} | "
                              f"{r['step_aten_ops']} |")
+    tops = [r for r in rows if "objective_top" in r]
+    if tops:
+        r = max(tops, key=lambda r: r["batch"])   # the largest batch: where the per-sample time goes
+        if device.type == "cuda":
+            lines += ["", f"The objective's kernels by device time, {r['objective_variant']} at batch {r['batch']} "
+                      f"(fwd+bwd: {r['objective_kernels']} kernels, {r['objective_kernel_ms']:.2f} ms of kernel time):",
+                      "", "| kernel | calls | ms |", "|---|---|---|"]
+            lines += [f"| `{n}` | {c} | {t:.3f} |" for n, c, t in r["objective_top"]]
+        else:
+            lines += ["", f"The objective's most dispatched ATen operators, {r['objective_variant']} at batch "
+                      f"{r['batch']}:", "", "| operator | calls |", "|---|---|"]
+            lines += [f"| `{n}` | {c} |" for n, c, _ in r["objective_top"]]
     if any("compile_s" in r for r in rows):
         lines.append("\nCompile time of the first compiled call (s): " + ", ".join(
             f"batch {r['batch']} {r['compile_s']:.0f}" for r in rows if "compile_s" in r))
