@@ -497,6 +497,12 @@ class ContextPlan:
     batch_size: int = 1     # B: reductions are per rig, then over rigs
     op_plan: Optional[Tensor] = None   # articu_ops.context_plan of the index rows: pass as ``plan=`` to the op
 
+    def __post_init__(self):
+        # Every term's groups in one index, and each one's term * n_targets + target: reduce() does all terms at once.
+        if self.term_groups:
+            self._term_slots = (torch.cat([g for g, _ in self.term_groups.values()]),
+                                torch.cat([t * self.n_targets + cam for t, (_, cam) in enumerate(self.term_groups.values())]))
+
     @property
     def n_groups(self) -> int:
         return self.groups.shape[0]
@@ -513,10 +519,13 @@ class ContextPlan:
         """Each term's masked mean of its groups' maps: per target camera, then over cameras
         (``min_count``: :func:`articu_ops.masked_mean`'s support weighting)."""
         from articu_ops.losses import camera_mean, group_sums
-        num, den = group_sums(loss, valid)   # the maps read once for all terms
-        out = {name: camera_mean(num.index_select(0, g), den.index_select(0, g), cam, self.n_targets, min_count,
-                                 self.batch_size)
-               for name, (g, cam) in self.term_groups.items()}
+        out = {}
+        if self.term_groups:   # the maps read once, the terms reduced together
+            num, den = group_sums(loss, valid)
+            g, slot = self._term_slots
+            values = camera_mean(num.index_select(0, g), den.index_select(0, g), slot, self.n_targets, min_count,
+                                 self.batch_size, len(self.term_groups))
+            out = dict(zip(self.term_groups, values.unbind()))
         for name in self.empty_terms:
             out[name] = loss.new_zeros(())
         return out

@@ -50,13 +50,18 @@ def group_sums(loss: Tensor, valid: Tensor) -> Tuple[Tensor, Tensor]:
 
 
 def camera_mean(num: Tensor, den: Tensor, group_camera: Tensor, num_cameras: Optional[int] = None,
-                min_count: float = 0.0, num_rigs: Optional[int] = None) -> Tensor:
-    """:func:`masked_mean` from per-group sums ``num, den (G,)`` (:func:`group_sums`)."""
+                min_count: float = 0.0, num_rigs: Optional[int] = None, num_terms: Optional[int] = None) -> Tensor:
+    """:func:`masked_mean` from per-group sums ``num, den (G,)`` (:func:`group_sums`).
+
+    With ``num_terms`` the groups belong to that many terms, ``group_camera`` being
+    ``term * num_cameras + camera``: the terms reduce together and the result is ``(num_terms,)``,
+    each the value a call on that term's groups alone would give."""
     group_camera = group_camera.to(num.device, torch.int64)
     if num_cameras is None:
         num_cameras = int(group_camera.max()) + 1 if group_camera.numel() else 0
-    num = num.new_zeros(num_cameras).index_add(0, group_camera, num)
-    den = den.new_zeros(num_cameras).index_add(0, group_camera, den)
+    T = 1 if num_terms is None else num_terms
+    num = num.new_zeros(T * num_cameras).index_add(0, group_camera, num).view(T, num_cameras)
+    den = den.new_zeros(T * num_cameras).index_add(0, group_camera, den).view(T, num_cameras)
     seen = den > 0
     per_camera = torch.where(seen, num / den.clamp_min(1), torch.zeros_like(num))
     if min_count > 0:
@@ -65,9 +70,11 @@ def camera_mean(num: Tensor, den: Tensor, group_camera: Tensor, num_cameras: Opt
         per_camera = per_camera * (den / min_count).clamp(max=1)
     if num_rigs is not None and num_rigs > 1:
         # Per rig, then over rigs: a rig's value does not depend on the other rigs of the batch.
-        per_rig = per_camera.view(num_rigs, -1).sum(1) / seen.view(num_rigs, -1).sum(1).clamp_min(1)
-        return per_rig.mean()
-    return per_camera.sum() / seen.sum().clamp_min(1)
+        per_rig = per_camera.view(T, num_rigs, -1).sum(2) / seen.view(T, num_rigs, -1).sum(2).clamp_min(1)
+        out = per_rig.mean(1)
+    else:
+        out = per_camera.sum(1) / seen.sum(1).clamp_min(1)
+    return out if num_terms is not None else out[0]
 
 
 def trimmed_valid(loss: Tensor, valid: Tensor, keep: float) -> Tensor:
