@@ -388,8 +388,8 @@ keep_sweep() {   # keep_sweep OUT: a sweep's table, JSON and (as a .tgz) configs
   keep "$1/sweep.json" "sweep-$(basename "$1")-$(slug).json" training
   keep "$1/sweep.md" "sweep-$(basename "$1")-$(slug).md" training
   if [ -z "$DRY" ] && [ -d "$1" ]; then
-    tar czf "$RES/sweep-runs.tgz" --exclude='*.pt' --exclude='tb' -C "$(dirname "$1")" "$(basename "$1")"
-    keep "$RES/sweep-runs.tgz" "sweep-runs-$(basename "$1")-$(slug).tgz" training
+    tar czf "$RES/sweep-runs-$(basename "$1").tgz" --exclude='*.pt' --exclude='tb' -C "$(dirname "$1")" "$(basename "$1")"
+    keep "$RES/sweep-runs-$(basename "$1").tgz" "sweep-runs-$(basename "$1")-$(slug).tgz" training
   fi
 }
 
@@ -425,6 +425,21 @@ step_recipe() {
 --seeds ${RECIPE_SEEDS:-0,1} --jobs 2 --variant recipe${RECIPE_SET:+:$RECIPE_SET} --set train.batch_size=4 \
 --set train.amp=true --set train.lr=2e-4 --set data.num_workers=4 --set data.decode_cache=${RECIPE_DATA:-build/data_recipe}-decoded \
 --set train.eval_every=250 --set train.eval_samples=24 --set eval.num_vis=3" step_sweep
+}
+
+#: findings        the paper's findings at the CPU recipe's schedule (64x112, FINDINGS_STEPS (1200) x batch 1, lr 3e-4,
+#:                 fp32, seeds 0,1) on FINDINGS_DATA (generated 8,60,2 at 64x112 here): full objective, WV-only, the
+#:                 peer presets, CV none / S1+S2, no PNC, no CH, ~L_NC, C6-C4; FINDINGS_JOBS (6) runs at once,
+#:                 resumable in FINDINGS_OUT (build/findings): repeat the call
+step_findings() {
+  SWEEP_OUT="${FINDINGS_OUT:-build/findings}" SWEEP_ARGS="--data ${FINDINGS_DATA:-build/data_findings} --generate 8,60,2 \
+--height 64 --width 112 --steps ${FINDINGS_STEPS:-1200} --seeds 0,1 --jobs ${FINDINGS_JOBS:-6} --threads 2 --variant full \
+--variant wv_only:objective.cv_spatial=;objective.cv_spatial_temporal=;objective.w_photo_cv_s=0;objective.w_photo_cv_st=0;objective.w_vpc=0 \
+--variant row:cvcdepth --variant row:geosurdepth --variant row:cv_none \
+--variant cv_s1s2:objective.cv_spatial=1,2;objective.cv_spatial_temporal=1,2 --variant row:no_pnc --variant row:no_ch \
+--variant row:nc_depth_interp --variant row:c6c4 --set train.batch_size=1 --set train.lr=3e-4 --set train.amp=false \
+--set data.num_workers=1 --set data.decode_cache=${FINDINGS_DATA:-build/data_findings}-decoded --set train.eval_every=300 \
+--set train.eval_samples=24 --set eval.num_vis=1" step_sweep
 }
 
 RECIPE_BG_LOG=build/recipe-bg.log
