@@ -83,3 +83,30 @@ def test_png_writer_without_pillow_round_trips(tmp_path, C):
     arr = torch.randint(0, 256, (5, 7, C), dtype=torch.uint8)
     write_png_zlib(str(tmp_path / "x.png"), arr)
     assert torch.equal(_read_png(str(tmp_path / "x.png")), arr)
+
+
+def test_error_breakdown_pools_every_pixel_and_finds_a_scale_bias(monkeypatch):
+    from types import SimpleNamespace
+    import train.evaluate
+    from train.config import Config
+    from train.experiments.errors import BINS, breakdown
+    from train_fixtures import cached_dataset
+    ds = cached_dataset(2, 24, 40, 1)
+    cfg = Config()
+    near = 8.0   # nearer than this the fake network is 20% long, beyond it 10% short: two depth-bin biases
+
+    def fake_predict(model, batch):
+        gt = batch["depth_gt"].float()
+        return torch.where(gt < near, 1.2 * gt, 0.9 * gt)
+    monkeypatch.setattr(train.evaluate, "predict_depth", fake_predict)
+    r = breakdown(SimpleNamespace(slots=ds.slots, eval=lambda: None), ds, cfg)
+    for key in ("depth", "surface", "camera"):   # each grouping partitions the pixels and the error
+        groups = [s for s in r[key].values() if s["pixels"]]
+        assert sum(s["pixels"] for s in groups) == r["all"]["pixels"]
+        assert abs(sum(s["error_share"] for s in groups) - 1) < 1e-9
+    assert abs(r["depth"]["0-5 m"]["abs_rel"] - 0.2) < 1e-5 and abs(r["depth"]["0-5 m"]["median_ratio"] - 1.2) < 1e-5
+    assert r["depth"]["0-5 m"]["abs_rel_debiased"] < 1e-5
+    far = [s for name, s in r["depth"].items() if s["pixels"] and float(name.split("-")[0]) >= 10]
+    assert far and all(abs(s["abs_rel"] - 0.1) < 1e-5 and abs(s["median_ratio"] - 0.9) < 1e-5 for s in far)
+    assert r["abs_rel_per_bin_debiased"] < r["all"]["abs_rel"]
+    assert len(BINS) - 1 == len(r["depth"])

@@ -1,0 +1,148 @@
+"""Where a trained network's depth error sits: held-out error by true depth, surface, camera.
+
+    python -m train.experiments.errors --checkpoint RUN/checkpoints/last.pt [--checkpoint ...] --out DIR
+
+For each checkpoint, on its held-out split and with the evaluation's protocol (dense ground truth
+within ``eval.min_depth``-``eval.max_depth``, the rig's own bodies left out), every valid pixel's
+relative error ``|D - D*| / D*`` (no scaling, the paper's protocol) is pooled by group:
+
+* true depth bins (0-5, 5-10, 10-20, 20-40, 40-100 m);
+* surface: ground (the true depth's normal within 15 degrees of the camera's y-axis, below it),
+  other static surfaces, moving objects (the label ``dynamic``);
+* camera.
+
+Per group: share of the pixels, mean relative error, share of the summed error, the median of
+``D / D*`` (a scale bias of the group) and the mean relative error once that bias is divided out
+(what is left is shape noise, not scale). The pooled pixel mean differs from the table's Abs Rel,
+a mean over cameras of per-image means. Writes ``errors.json`` and ``errors.md`` under ``--out``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Dict, List
+
+import torch
+
+BINS = (0.0, 5.0, 10.0, 20.0, 40.0, 100.0)
+GROUND_DEG = 15.0
+
+
+def _summary(err: torch.Tensor, ratio: torch.Tensor, total_pixels: int, total_err: float) -> Dict[str, float]:
+    if err.numel() == 0:
+        return {"pixels": 0}
+    bias = float(ratio.median())
+    debiased = (ratio / bias - 1).abs()
+    return {"pixels": int(err.numel()), "pixel_share": err.numel() / total_pixels, "abs_rel": float(err.mean()),
+            "error_share": float(err.sum()) / total_err, "median_ratio": bias, "abs_rel_debiased": float(debiased.mean()),
+            "a1": float((torch.maximum(ratio, 1 / ratio) < 1.25).double().mean())}
+
+
+@torch.no_grad()
+def breakdown(model, dataset, cfg, device="cpu") -> Dict:
+    """Pooled per-pixel errors of ``model`` on ``dataset`` by depth bin, surface and camera."""
+    from articu_ops import depth_to_normals
+    from articu_ops.pointwise import ground_mask
+    from train.evaluate import predict_depth
+    model.eval()
+    slot_t = (model.module if hasattr(model, "module") else model).slots.index(0)
+    names = list(dataset.rig.camera_names)
+    cols: Dict[str, List[torch.Tensor]] = {k: [] for k in ("err", "ratio", "gt", "surface", "camera")}
+    loader = torch.utils.data.DataLoader(dataset, batch_size=1, shuffle=False,
+                                         collate_fn=torch.utils.data.default_collate)
+    for batch in loader:
+        batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
+        pred = predict_depth(model, batch)[0].double()      # (n, 1, H, W)
+        gt = batch["depth_gt"][0].double()
+        valid = (gt > cfg.eval.min_depth) & (gt < cfg.eval.max_depth) & torch.isfinite(pred)
+        if cfg.eval.mask_self and "mask" in batch:
+            valid &= batch["mask"][0, slot_t] != 0
+        K_inv = torch.linalg.inv(batch["K"][0].double())
+        ground = ground_mask(depth_to_normals(torch.where(valid, gt, torch.zeros_like(gt)), K_inv), gt, K_inv,
+                             GROUND_DEG)
+        surface = torch.where(ground, 0, 1)
+        if "dynamic" in batch:
+            surface = torch.where(batch["dynamic"][0] != 0, 2, surface)
+        p = pred.clamp(cfg.eval.min_depth, cfg.eval.max_depth)
+        cam = torch.arange(len(names), device=gt.device).view(-1, 1, 1, 1).expand_as(gt)
+        cols["err"].append(((p - gt).abs() / gt)[valid])
+        cols["ratio"].append((p / gt)[valid])
+        cols["gt"].append(gt[valid])
+        cols["surface"].append(surface[valid])
+        cols["camera"].append(cam[valid])
+    c = {k: torch.cat(v).cpu() for k, v in cols.items()}
+    n, total = c["err"].numel(), float(c["err"].sum())
+    out = {"all": _summary(c["err"], c["ratio"], n, total), "depth": {}, "surface": {}, "camera": {}}
+    for lo, hi in zip(BINS[:-1], BINS[1:]):
+        m = (c["gt"] >= lo) & (c["gt"] < hi)
+        out["depth"][f"{lo:g}-{hi:g} m"] = _summary(c["err"][m], c["ratio"][m], n, total)
+    for code, name in ((0, "ground"), (1, "other static"), (2, "moving objects")):
+        m = c["surface"] == code
+        out["surface"][name] = _summary(c["err"][m], c["ratio"][m], n, total)
+    for i, name in enumerate(names):
+        m = c["camera"] == i
+        out["camera"][name] = _summary(c["err"][m], c["ratio"][m], n, total)
+    # Counterfactual: each depth bin's scale bias removed (the error a per-distance recalibration leaves).
+    fixed = torch.empty_like(c["err"])
+    for lo, hi in zip(BINS[:-1], BINS[1:]):
+        m = (c["gt"] >= lo) & (c["gt"] < hi)
+        if m.any():
+            fixed[m] = (c["ratio"][m] / c["ratio"][m].median() - 1).abs()
+    out["abs_rel_per_bin_debiased"] = float(fixed.mean())
+    return out
+
+
+def markdown(label: str, r: Dict) -> str:
+    a = r["all"]
+    lines = [f"### {label}", "",
+             f"{a['pixels']} held-out pixels; pooled Abs Rel {a['abs_rel']:.3f} (d<1.25 {a['a1']:.3f}), median "
+             f"D/D* {a['median_ratio']:.3f}; with each depth bin's own scale bias divided out: "
+             f"{r['abs_rel_per_bin_debiased']:.3f}.", ""]
+    for key, title in (("depth", "true depth"), ("surface", "surface"), ("camera", "camera")):
+        lines += [f"| {title} | pixels % | Abs Rel | share of error % | median D/D* | Abs Rel, bias out | d<1.25 |",
+                  "|---|---|---|---|---|---|---|"]
+        for name, s in r[key].items():
+            if not s["pixels"]:
+                lines.append(f"| {name} | 0 | - | - | - | - | - |")
+                continue
+            lines.append(f"| {name} | {100 * s['pixel_share']:.1f} | {s['abs_rel']:.3f} | {100 * s['error_share']:.1f} | "
+                         f"{s['median_ratio']:.3f} | {s['abs_rel_debiased']:.3f} | {s['a1']:.3f} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="python -m train.experiments.errors", description=__doc__.split("\n\n")[0])
+    p.add_argument("--checkpoint", action="append", required=True, help="LABEL=PATH or PATH; repeat for several")
+    p.add_argument("--out", required=True)
+    p.add_argument("--set", action="append", default=[], help="config overrides (data.*, eval.*)")
+    p.add_argument("--threads", type=int, default=1)
+    args = p.parse_args(argv)
+    from train.checkpoint import load_model
+    from train.config import apply_overrides
+    from train.data.format import write_json_atomic
+    from train.datasets import load_dataset
+    torch.set_num_threads(args.threads)
+    results, text = {}, [f"# Held-out depth error by true depth, surface and camera\n\nCommand: "
+                         f"`python -m train.experiments.errors {' '.join(argv if argv is not None else __import__('sys').argv[1:])}`\n"]
+    for spec in args.checkpoint:
+        label, _, path = spec.rpartition("=")
+        label = label or Path(path).parent.parent.name
+        model, cfg = load_model(path)
+        apply_overrides(cfg, args.set)
+        ds = load_dataset(cfg, cfg.data.split_val, None, training=False)
+        results[label] = breakdown(model, ds, cfg)
+        results[label]["checkpoint"] = path
+        text.append(markdown(label, results[label]))
+        print(text[-1], flush=True)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(out / "errors.json", results)
+    tmp = out / ".errors.md.tmp"
+    tmp.write_text("\n".join(text))
+    tmp.replace(out / "errors.md")
+
+
+if __name__ == "__main__":
+    main()
