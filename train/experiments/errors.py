@@ -19,7 +19,6 @@ a mean over cameras of per-image means. Writes ``errors.json`` and ``errors.md``
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 from typing import Dict, List
 
