@@ -9,7 +9,7 @@ relative error ``|D - D*| / D*`` (no scaling, the paper's protocol) is pooled by
 * true depth bins (0-5, 5-10, 10-20, 20-40, 40-100 m);
 * surface: ground (the true depth's normal within 15 degrees of the camera's y-axis, below it),
   other static surfaces, moving objects (the label ``dynamic``);
-* camera.
+* camera (with how much of what it sees is non-ground structure, and how much of that is within 5 m).
 
 Per group: share of the pixels, mean relative error, share of the summed error, the median of
 ``D / D*`` (a scale bias of the group) and the mean relative error once that bias is divided out
@@ -82,6 +82,11 @@ def breakdown(model, dataset, cfg, device="cpu") -> Dict:
     for i, name in enumerate(names):
         m = c["camera"] == i
         out["camera"][name] = _summary(c["err"][m], c["ratio"][m], n, total)
+        if m.any():   # what the camera sees: how much non-ground structure, and how near
+            structure = m & (c["surface"] != 0)
+            out["camera"][name]["structure_share"] = float(structure.sum()) / float(m.sum())
+            out["camera"][name]["structure_near_share"] = float((structure & (c["gt"] < BINS[1])).sum()) / max(
+                1.0, float(structure.sum()))
     # Counterfactual: each depth bin's scale bias removed (the error a per-distance recalibration leaves).
     fixed = torch.empty_like(c["err"])
     for lo, hi in zip(BINS[:-1], BINS[1:]):
@@ -99,14 +104,17 @@ def markdown(label: str, r: Dict) -> str:
              f"D/D* {a['median_ratio']:.3f}; with each depth bin's own scale bias divided out: "
              f"{r['abs_rel_per_bin_debiased']:.3f}.", ""]
     for key, title in (("depth", "true depth"), ("surface", "surface"), ("camera", "camera")):
-        lines += [f"| {title} | pixels % | Abs Rel | share of error % | median D/D* | Abs Rel, bias out | d<1.25 |",
-                  "|---|---|---|---|---|---|---|"]
+        cam = key == "camera"
+        extra = " non-ground % of its pixels | of which < 5 m % |" if cam else ""
+        lines += [f"| {title} | pixels % | Abs Rel | share of error % | median D/D* | Abs Rel, bias out | d<1.25 |{extra}",
+                  "|---|---|---|---|---|---|---|" + ("---|---|" if cam else "")]
         for name, s in r[key].items():
             if not s["pixels"]:
-                lines.append(f"| {name} | 0 | - | - | - | - | - |")
+                lines.append(f"| {name} | 0 | - | - | - | - | - |" + (" - | - |" if cam else ""))
                 continue
+            more = f" {100 * s['structure_share']:.0f} | {100 * s['structure_near_share']:.0f} |" if cam else ""
             lines.append(f"| {name} | {100 * s['pixel_share']:.1f} | {s['abs_rel']:.3f} | {100 * s['error_share']:.1f} | "
-                         f"{s['median_ratio']:.3f} | {s['abs_rel_debiased']:.3f} | {s['a1']:.3f} |")
+                         f"{s['median_ratio']:.3f} | {s['abs_rel_debiased']:.3f} | {s['a1']:.3f} |{more}")
         lines.append("")
     return "\n".join(lines)
 
