@@ -110,3 +110,17 @@ def test_error_breakdown_pools_every_pixel_and_finds_a_scale_bias(monkeypatch):
     assert far and all(abs(s["abs_rel"] - 0.1) < 1e-5 and abs(s["median_ratio"] - 0.9) < 1e-5 for s in far)
     assert r["abs_rel_per_bin_debiased"] < r["all"]["abs_rel"]
     assert len(BINS) - 1 == len(r["depth"])
+
+
+def test_prior_oracle_recovers_the_depth_of_an_exactly_affine_prior():
+    from train.experiments.errors import prior_oracle_depth
+    from train_fixtures import cached_dataset
+    ds = cached_dataset(2, 24, 40, 1)
+    batch = torch.utils.data.default_collate([ds[0]])
+    slot_t = list(ds.slots).index(0)
+    gt = batch["depth_gt"][0].double()
+    ok = (gt > 0.1) & (gt < 100)
+    got = prior_oracle_depth(batch, slot_t, 0.1, 100.0)[0]
+    assert got.shape == gt.shape and bool(ok.any())
+    # the fixture's prior is a / depth + b per image (float32): the fit undoes it
+    assert float(((got - gt).abs() / gt)[ok].max()) < 1e-4

@@ -13,8 +13,10 @@ relative error ``|D - D*| / D*`` (no scaling, the paper's protocol) is pooled by
 
 Per group: share of the pixels, mean relative error, share of the summed error, the median of
 ``D / D*`` (a scale bias of the group) and the mean relative error once that bias is divided out
-(what is left is shape noise, not scale). The pooled pixel mean differs from the table's Abs Rel,
-a mean over cameras of per-image means. Writes ``errors.json`` and ``errors.md`` under ``--out``.
+(what is left is shape noise, not scale). ``--prior-oracle`` adds the same for the prior at t with its
+affine map fitted per image to the true disparity: the error of following the prior's shape exactly
+(the photometric terms can do better, the prior's disparity term pulls towards it). The pooled pixel
+mean differs from the table's Abs Rel, a mean over cameras of per-image means. Writes ``errors.json`` and ``errors.md`` under ``--out``.
 """
 from __future__ import annotations
 
@@ -38,9 +40,24 @@ def _summary(err: torch.Tensor, ratio: torch.Tensor, total_pixels: int, total_er
             "a1": float((torch.maximum(ratio, 1 / ratio) < 1.25).double().mean())}
 
 
+def prior_oracle_depth(batch: Dict[str, torch.Tensor], slot_t: int, min_depth: float, max_depth: float) -> torch.Tensor:
+    """``(1, n, 1, H, W)`` depth of the prior at t with its affine map fitted per image to the *true*
+    disparity (robust least squares): the depth of the prior's shape at the best scale and shift."""
+    from articu_ops.pointwise import fit_prior_affine
+    prior = batch["prior"][0, slot_t].double()
+    gt = batch["depth_gt"][0].double()
+    ok = (gt > min_depth) & (gt < max_depth)
+    scale, shift = fit_prior_affine(prior, torch.where(ok, 1 / gt.clamp_min(1e-6), torch.zeros_like(gt)), ok)
+    disp = (prior - shift.view(-1, 1, 1, 1)) / scale.view(-1, 1, 1, 1)
+    return torch.where(disp > 1 / max_depth, 1 / disp.clamp_min(1e-12), torch.full_like(disp, max_depth))[None]
+
+
 @torch.no_grad()
-def breakdown(model, dataset, cfg, device="cpu") -> Dict:
-    """Pooled per-pixel errors of ``model`` on ``dataset`` by depth bin, surface and camera."""
+def breakdown(model, dataset, cfg, device="cpu", source: str = "network") -> Dict:
+    """Pooled per-pixel errors of ``model`` on ``dataset`` by depth bin, surface and camera
+    (``source="prior"``: of the prior with its affine map fitted to the truth instead)."""
+    if source not in ("network", "prior"):
+        raise ValueError(f"breakdown: 'source' must be 'network' or 'prior', got {source!r}")
     from articu_ops import depth_to_normals
     from articu_ops.pointwise import ground_mask
     from train.evaluate import predict_depth
@@ -52,7 +69,10 @@ def breakdown(model, dataset, cfg, device="cpu") -> Dict:
                                          collate_fn=torch.utils.data.default_collate)
     for batch in loader:
         batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
-        pred = predict_depth(model, batch)[0].double()      # (n, 1, H, W)
+        if source == "network":
+            pred = predict_depth(model, batch)[0].double()      # (n, 1, H, W)
+        else:
+            pred = prior_oracle_depth(batch, slot_t, cfg.eval.min_depth, cfg.eval.max_depth)[0]
         gt = batch["depth_gt"][0].double()
         valid = (gt > cfg.eval.min_depth) & (gt < cfg.eval.max_depth) & torch.isfinite(pred)
         if cfg.eval.mask_self and "mask" in batch:
@@ -125,6 +145,8 @@ def main(argv=None):
     p.add_argument("--out", required=True)
     p.add_argument("--set", action="append", default=[], help="config overrides (data.*, eval.*)")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--prior-oracle", action="store_true",
+                   help="also the first checkpoint's data with the prior's depth, its affine map fitted to the truth")
     args = p.parse_args(argv)
     from train.checkpoint import load_model
     from train.config import apply_overrides
@@ -143,6 +165,11 @@ def main(argv=None):
         results[label]["checkpoint"] = path
         text.append(markdown(label, results[label]))
         print(text[-1], flush=True)
+        if args.prior_oracle and "prior oracle" not in results:
+            results["prior oracle"] = breakdown(model, ds, cfg, source="prior")
+            text.append(markdown("prior oracle: the prior, affine map fitted to the true disparity per image",
+                                 results["prior oracle"]))
+            print(text[-1], flush=True)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "errors.json", results)
