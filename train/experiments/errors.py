@@ -15,7 +15,10 @@ Per group: share of the pixels, mean relative error, share of the summed error, 
 ``D / D*`` (a scale bias of the group) and the mean relative error once that bias is divided out
 (what is left is shape noise, not scale). ``--prior-oracle`` adds the same for the prior at t with its
 affine map fitted per image to the true disparity: the error of following the prior's shape exactly
-(the photometric terms can do better, the prior's disparity term pulls towards it). The pooled pixel
+(the photometric terms can do better, the prior's disparity term pulls towards it). Per surface, the
+mean distance of the prediction and of the truth from the prior in the prior term's own space (each
+disparity minus its median, over its mean absolute deviation, per image): a prediction much farther
+from the prior than the truth is has not taken up the prior's shape. The pooled pixel
 mean differs from the table's Abs Rel, a mean over cameras of per-image means. Writes ``errors.json`` and ``errors.md`` under ``--out``.
 """
 from __future__ import annotations
@@ -28,6 +31,15 @@ import torch
 
 BINS = (0.0, 5.0, 10.0, 20.0, 40.0, 100.0)
 GROUND_DEG = 15.0
+
+
+def _standardised(x: torch.Tensor, ok: torch.Tensor) -> torch.Tensor:
+    """Per image ``(x - median) / mean|x - median|`` over ``ok``: the prior's disparity term's normalisation."""
+    flat, okf = x.flatten(1), ok.flatten(1)
+    med = torch.where(okf, flat, float("nan")).nanmedian(1).values.nan_to_num(0.0)
+    centred = torch.where(okf, flat - med[:, None], 0.0)
+    spread = centred.abs().sum(1) / okf.sum(1).clamp_min(1)
+    return (centred / spread.clamp_min(1e-12)[:, None]).view_as(x)
 
 
 def _summary(err: torch.Tensor, ratio: torch.Tensor, total_pixels: int, total_err: float) -> Dict[str, float]:
@@ -64,7 +76,8 @@ def breakdown(model, dataset, cfg, device="cpu", source: str = "network") -> Dic
     model.eval()
     slot_t = (model.module if hasattr(model, "module") else model).slots.index(0)
     names = list(dataset.rig.camera_names)
-    cols: Dict[str, List[torch.Tensor]] = {k: [] for k in ("err", "ratio", "gt", "surface", "camera")}
+    cols: Dict[str, List[torch.Tensor]] = {k: [] for k in ("err", "ratio", "gt", "surface", "camera", "prior_net",
+                                                             "prior_truth")}
     loader = torch.utils.data.DataLoader(dataset, batch_size=1, shuffle=False,
                                          collate_fn=torch.utils.data.default_collate)
     for batch in loader:
@@ -90,7 +103,14 @@ def breakdown(model, dataset, cfg, device="cpu", source: str = "network") -> Dic
         cols["gt"].append(gt[valid])
         cols["surface"].append(surface[valid])
         cols["camera"].append(cam[valid])
-    c = {k: torch.cat(v).cpu() for k, v in cols.items()}
+        if "prior" in batch:   # how far the prediction and the truth are from the prior's shape (the term's space)
+            own = batch["mask"][0, slot_t] != 0 if "mask" in batch else torch.ones_like(valid)
+            t_prior = _standardised(batch["prior"][0, slot_t].double(), own)
+            t_pred = _standardised(1 / p, own)
+            t_true = _standardised(torch.where(gt > 0, 1 / gt.clamp_min(cfg.eval.min_depth), torch.zeros_like(gt)), own)
+            cols["prior_net"].append((t_pred - t_prior).abs()[valid])
+            cols["prior_truth"].append((t_true - t_prior).abs()[valid])
+    c = {k: torch.cat(v).cpu() for k, v in cols.items() if v}
     n, total = c["err"].numel(), float(c["err"].sum())
     out = {"all": _summary(c["err"], c["ratio"], n, total), "depth": {}, "surface": {}, "camera": {}}
     for lo, hi in zip(BINS[:-1], BINS[1:]):
@@ -99,6 +119,9 @@ def breakdown(model, dataset, cfg, device="cpu", source: str = "network") -> Dic
     for code, name in ((0, "ground"), (1, "other static"), (2, "moving objects")):
         m = c["surface"] == code
         out["surface"][name] = _summary(c["err"][m], c["ratio"][m], n, total)
+        if "prior_net" in c and m.any():
+            out["surface"][name]["prior_residual"] = float(c["prior_net"][m].mean())
+            out["surface"][name]["prior_residual_truth"] = float(c["prior_truth"][m].mean())
     for i, name in enumerate(names):
         m = c["camera"] == i
         out["camera"][name] = _summary(c["err"][m], c["ratio"][m], n, total)
@@ -125,14 +148,18 @@ def markdown(label: str, r: Dict) -> str:
              f"{r['abs_rel_per_bin_debiased']:.3f}.", ""]
     for key, title in (("depth", "true depth"), ("surface", "surface"), ("camera", "camera")):
         cam = key == "camera"
-        extra = " non-ground % of its pixels | of which < 5 m % |" if cam else ""
+        res = key == "surface" and any("prior_residual" in s for s in r[key].values())
+        extra = (" non-ground % of its pixels | of which < 5 m % |" if cam else
+                 " prior's shape vs prediction | vs truth |" if res else "")
         lines += [f"| {title} | pixels % | Abs Rel | share of error % | median D/D* | Abs Rel, bias out | d<1.25 |{extra}",
-                  "|---|---|---|---|---|---|---|" + ("---|---|" if cam else "")]
+                  "|---|---|---|---|---|---|---|" + ("---|---|" if cam or res else "")]
         for name, s in r[key].items():
             if not s["pixels"]:
-                lines.append(f"| {name} | 0 | - | - | - | - | - |" + (" - | - |" if cam else ""))
+                lines.append(f"| {name} | 0 | - | - | - | - | - |" + (" - | - |" if cam or res else ""))
                 continue
             more = f" {100 * s['structure_share']:.0f} | {100 * s['structure_near_share']:.0f} |" if cam else ""
+            if res:
+                more = f" {s.get('prior_residual', float('nan')):.3f} | {s.get('prior_residual_truth', float('nan')):.3f} |"
             lines.append(f"| {name} | {100 * s['pixel_share']:.1f} | {s['abs_rel']:.3f} | {100 * s['error_share']:.1f} | "
                          f"{s['median_ratio']:.3f} | {s['abs_rel_debiased']:.3f} | {s['a1']:.3f} |{more}")
         lines.append("")
