@@ -149,13 +149,10 @@ def evaluate(model, dataset, cfg: EvalConfig = EvalConfig(), device="cpu", out_d
                            "mask_dynamic": cfg.mask_dynamic,
                            "mask_self": cfg.mask_self, "samples": len(source), "label": label}
     if out_dir:
-        from train.data.format import write_json_atomic
+        from train.data.format import write_json_atomic, write_text_atomic
         os.makedirs(out_dir, exist_ok=True)
         write_json_atomic(os.path.join(out_dir, "metrics.json"), results)
-        md = Path(out_dir) / "metrics.md"
-        tmp = md.with_name(f".{md.name}.tmp-{os.getpid()}")
-        tmp.write_text(markdown(results, label))
-        os.replace(tmp, md)
+        write_text_atomic(Path(out_dir) / "metrics.md", markdown(results, label))
         write_visualisations(vis, os.path.join(out_dir, "vis"), key, m_slot=None)
     return results
 

@@ -51,12 +51,17 @@ def frame_name(index: int) -> str:
 
 # ---------------------------------------------------------------- writing
 
-def write_json_atomic(path: PathLike, data: Dict[str, Any]) -> None:
+def write_text_atomic(path: PathLike, text: str) -> None:
+    """Written to a temporary file and renamed: a reader sees the old file or the new one."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    # allow_nan=False: a NaN or inf would write non-standard JSON that other readers reject
-    tmp.write_text(json.dumps(data, indent=1, allow_nan=False))
+    tmp.write_text(text)
     os.replace(tmp, path)
+
+
+def write_json_atomic(path: PathLike, data: Dict[str, Any]) -> None:
+    # allow_nan=False: a NaN or inf would write non-standard JSON that other readers reject
+    write_text_atomic(path, json.dumps(data, indent=1, allow_nan=False))
 
 
 def _png(path: Path, array: np.ndarray) -> None:

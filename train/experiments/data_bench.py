@@ -114,12 +114,6 @@ def step_seconds_from(path: Path, batch: int) -> Optional[float]:
     return None
 
 
-def write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", required=True, help="rig dataset folder")
@@ -193,7 +187,7 @@ def main(argv=None):
               "torch": torch.__version__, "command": "python -m train.experiments.data_bench "
               + " ".join(sys.argv[1:] if argv is None else argv)}
     out.mkdir(parents=True, exist_ok=True)
-    write_atomic(out / "data_bench.json", json.dumps(result, indent=1))
+    fmt.write_text_atomic(out / "data_bench.json", json.dumps(result, indent=1))
     lines = [f"# Data pipeline: {ds.rig.n_cams} cameras x {len(ds.slot_offsets)} slots at {ds.height}x{ds.width}, "
              f"batch {a.batch}, {os.cpu_count()} CPUs", "",
              "Milliseconds per sample (cProfile, cumulative, one process):", "",
@@ -213,7 +207,7 @@ def main(argv=None):
             lines += ["", f"The step consumes {need:.1f} samples/s ({step_s:.3f} s per step at batch {a.batch}); "
                           f"the best loader of {kind} samples delivers {best:.1f} samples/s = {best / need:.2f}x that "
                           "(target >= 2x)."]
-    write_atomic(out / "data_bench.md", "\n".join(lines) + "\n")
+    fmt.write_text_atomic(out / "data_bench.md", "\n".join(lines) + "\n")
     print("\n".join(lines))
 
 

@@ -112,11 +112,9 @@ def summarise(out: Path, variants: Dict[str, List[str]], seeds: List[int], heade
                      f"{cell('median_abs_rel')} | {cell('median_a1')} | {cell('metric_scale')} | `{sets}` |")
     lines += ["", "Mean ± population standard deviation over the seeds; metric = no scaling (the paper's protocol)."]
     summary = {"header": header, "seeds": seeds, "variants": variants, "runs": runs, "table": rows}
-    from train.data.format import write_json_atomic
+    from train.data.format import write_json_atomic, write_text_atomic
     write_json_atomic(out / "sweep.json", summary)
-    tmp = out / "sweep.md.tmp"
-    tmp.write_text("\n".join(lines) + "\n")
-    os.replace(tmp, out / "sweep.md")
+    write_text_atomic(out / "sweep.md", "\n".join(lines) + "\n")
     return summary
 
 
