@@ -33,8 +33,8 @@ def masked_mean(loss: Tensor, valid: Tensor, group_camera: Optional[Tensor] = No
         A scalar: the (weighted) mean over cameras that have at least one valid pixel of
         ``sum(loss * valid) / sum(valid)`` over that camera's groups (0 if none).
     """
-    mask = valid.to(loss.dtype)
     if group_camera is None:
+        mask = valid.to(loss.dtype)
         return (loss * mask).sum() / mask.sum().clamp_min(1)
     num, den = group_sums(loss, valid)
     return camera_mean(num, den, group_camera, num_cameras, min_count, num_rigs)

@@ -495,6 +495,32 @@ def disparity_smoothness_consistency(disp: Tensor, prior_disp: Tensor, edge_scal
     return smoothness(disp, prior_disp=prior_disp, edge_scale=edge_scale)[1]
 
 
+def standardised_disparity(x: Tensor, ok: Tensor, count: Optional[Tensor] = None,
+                           tiny: Optional[float] = None) -> Tuple[Tensor, Tensor]:
+    """Per image ``(x - median(x)) / mean|x - median(x)|`` over the pixels ``ok``: the affine-free
+    shape :func:`affine_invariant_disparity_loss` compares.
+
+    Args:
+        x: ``(N, ...)`` disparity (or prior) per image.
+        ok: ``(N, P)`` bool, the pixels of each image (``P`` = the pixels of one ``x[i]``).
+        count: ``ok.sum(1)`` if the caller has it; tiny: the smallest usable spread
+            (default: the smallest normal number of ``x``'s dtype).
+
+    Returns:
+        ``(N, P)`` standardised values (0 at the pixels left out) and ``(N,)`` bool: the image
+        has a spread.
+    """
+    count = ok.sum(1) if count is None else count
+    tiny = torch.finfo(x.dtype).tiny if tiny is None else tiny
+    flat = x.flatten(1)
+    med = torch.where(ok, flat, float("nan")).nanmedian(1).values
+    med = torch.where(count > 0, med, 0.0)
+    # Left-out pixels take the median's value: finite, and they add nothing to the spread.
+    centred = torch.where(ok, flat - med[:, None], 0.0)
+    spread = centred.abs().sum(1) / count.clamp_min(1)
+    return centred / spread.clamp_min(tiny)[:, None], spread > tiny
+
+
 def affine_invariant_disparity_loss(disp: Tensor, prior_disp: Tensor, mask: Optional[Tensor] = None,
                                     min_pixels: int = 16) -> Tuple[Tensor, Tensor]:
     """Distillation of the prior's structure: L1 between the disparity and the prior after
@@ -541,18 +567,8 @@ def affine_invariant_disparity_loss(disp: Tensor, prior_disp: Tensor, mask: Opti
     ok = ok.flatten(1)
     count = ok.sum(1)
     tiny = torch.finfo(disp.dtype).tiny
-
-    def standard(x: Tensor) -> Tuple[Tensor, Tensor]:
-        flat = x.flatten(1)
-        med = torch.where(ok, flat, float("nan")).nanmedian(1).values
-        med = torch.where(count > 0, med, 0.0)
-        # Left-out pixels take the median's value: finite, and they add nothing to the spread.
-        centred = torch.where(ok, flat - med[:, None], 0.0)
-        spread = centred.abs().sum(1) / count.clamp_min(1)
-        return centred / spread.clamp_min(tiny)[:, None], spread > tiny
-
-    a, ok_a = standard(disp)
-    b, ok_b = standard(prior)
+    a, ok_a = standardised_disparity(disp, ok, count, tiny)
+    b, ok_b = standardised_disparity(prior, ok, count, tiny)
     valid = (count >= min_pixels) & ok_a & ok_b
     loss = torch.where(ok, (a - b).abs(), 0.0).sum(1) / count.clamp_min(1)
     return torch.where(valid, loss, 0.0), valid

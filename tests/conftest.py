@@ -34,4 +34,3 @@ def _keep_thread_count():
     yield
     if torch.get_num_threads() != n:
         torch.set_num_threads(n)
-

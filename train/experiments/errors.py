@@ -24,6 +24,7 @@ mean differs from the table's Abs Rel, a mean over cameras of per-image means. W
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 from typing import Dict, List
 
@@ -34,12 +35,9 @@ GROUND_DEG = 15.0
 
 
 def _standardised(x: torch.Tensor, ok: torch.Tensor) -> torch.Tensor:
-    """Per image ``(x - median) / mean|x - median|`` over ``ok``: the prior's disparity term's normalisation."""
-    flat, okf = x.flatten(1), ok.flatten(1)
-    med = torch.where(okf, flat, float("nan")).nanmedian(1).values.nan_to_num(0.0)
-    centred = torch.where(okf, flat - med[:, None], 0.0)
-    spread = centred.abs().sum(1) / okf.sum(1).clamp_min(1)
-    return (centred / spread.clamp_min(1e-12)[:, None]).view_as(x)
+    """``x (n, 1, H, W)`` in the prior's disparity term's own normalisation, over the pixels ``ok``."""
+    from articu_ops.pointwise import standardised_disparity
+    return standardised_disparity(x, ok.flatten(1))[0].view_as(x)
 
 
 def _summary(err: torch.Tensor, ratio: torch.Tensor, total_pixels: int, total_err: float) -> Dict[str, float]:
@@ -113,9 +111,14 @@ def breakdown(model, dataset, cfg, device="cpu", source: str = "network") -> Dic
     c = {k: torch.cat(v).cpu() for k, v in cols.items() if v}
     n, total = c["err"].numel(), float(c["err"].sum())
     out = {"all": _summary(c["err"], c["ratio"], n, total), "depth": {}, "surface": {}, "camera": {}}
+    # Per bin, and the counterfactual of each bin's scale bias removed (what a per-distance recalibration leaves).
+    fixed = torch.empty_like(c["err"])
     for lo, hi in zip(BINS[:-1], BINS[1:]):
         m = (c["gt"] >= lo) & (c["gt"] < hi)
         out["depth"][f"{lo:g}-{hi:g} m"] = _summary(c["err"][m], c["ratio"][m], n, total)
+        if m.any():
+            fixed[m] = (c["ratio"][m] / c["ratio"][m].median() - 1).abs()
+    out["abs_rel_per_bin_debiased"] = float(fixed.mean())
     for code, name in ((0, "ground"), (1, "other static"), (2, "moving objects")):
         m = c["surface"] == code
         out["surface"][name] = _summary(c["err"][m], c["ratio"][m], n, total)
@@ -130,13 +133,6 @@ def breakdown(model, dataset, cfg, device="cpu", source: str = "network") -> Dic
             out["camera"][name]["structure_share"] = float(structure.sum()) / float(m.sum())
             out["camera"][name]["structure_near_share"] = float((structure & (c["gt"] < BINS[1])).sum()) / max(
                 1.0, float(structure.sum()))
-    # Counterfactual: each depth bin's scale bias removed (the error a per-distance recalibration leaves).
-    fixed = torch.empty_like(c["err"])
-    for lo, hi in zip(BINS[:-1], BINS[1:]):
-        m = (c["gt"] >= lo) & (c["gt"] < hi)
-        if m.any():
-            fixed[m] = (c["ratio"][m] / c["ratio"][m].median() - 1).abs()
-    out["abs_rel_per_bin_debiased"] = float(fixed.mean())
     return out
 
 
@@ -177,11 +173,11 @@ def main(argv=None):
     args = p.parse_args(argv)
     from train.checkpoint import load_model
     from train.config import apply_overrides
-    from train.data.format import write_json_atomic
+    from train.data.format import write_json_atomic, write_text_atomic
     from train.datasets import load_dataset
     torch.set_num_threads(args.threads)
     results, text = {}, [f"# Held-out depth error by true depth, surface and camera\n\nCommand: "
-                         f"`python -m train.experiments.errors {' '.join(argv if argv is not None else __import__('sys').argv[1:])}`\n"]
+                         f"`python -m train.experiments.errors {' '.join(sys.argv[1:] if argv is None else argv)}`\n"]
     for spec in args.checkpoint:
         label, _, path = spec.rpartition("=")
         label = label or Path(path).parent.parent.name
@@ -200,9 +196,7 @@ def main(argv=None):
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "errors.json", results)
-    tmp = out / ".errors.md.tmp"
-    tmp.write_text("\n".join(text))
-    tmp.replace(out / "errors.md")
+    write_text_atomic(out / "errors.md", "\n".join(text))
 
 
 if __name__ == "__main__":
