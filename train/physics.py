@@ -380,10 +380,7 @@ def _write(out: Optional[str], text: str) -> None:
     if not out:
         print(text)
         return
-    tmp = f"{out}.tmp{os.getpid()}"
-    with open(tmp, "w") as f:
-        f.write(text)
-    os.replace(tmp, out)
+    fmt.write_text_atomic(out, text)
 
 
 if __name__ == "__main__":
