@@ -315,3 +315,9 @@ def test_step_benchmark_times_and_counts_each_variant(tmp_path):
     assert counts == sorted(counts, reverse=True) and 0 < sum(counts) <= r["objective_aten_ops"]
     assert all(n.startswith("aten::") for n, _, _ in r["objective_top"])
     assert "most dispatched ATen operators" in (tmp_path / "benchmark.md").read_text()
+    # time by call: every forward call of the objective and the backward nodes, largest first
+    parts = dict(r["objective_by_call"])
+    assert {"fwd photometric", "fwd depth_consistency", "fwd prior_normal_consistency"} <= set(parts)
+    assert any(k.startswith("bwd ") for k in parts) and all(v > 0 for v in parts.values())
+    assert list(parts.values()) == sorted(parts.values(), reverse=True)
+    assert "fwd+bwd by call" in (tmp_path / "benchmark.md").read_text()

@@ -230,7 +230,8 @@ class Objective:
         values: Dict[str, Tensor] = {}
         aux: Dict[str, Tensor] = {}
         for call in CALLS:
-            CALLS[call](self, st, values, aux)
+            with torch.profiler.record_function(CALL_RANGE + call):   # lets a profile attribute time to each call
+                CALLS[call](self, st, values, aux)
         terms = {t.name: values[t.name] for t in TERMS if t.name in self.weights}
         total = sum(self.weights[k] * v for k, v in terms.items())
         if not torch.is_tensor(total):
@@ -436,6 +437,9 @@ class Objective:
             return pointwise.ground_mask(normals, depth, K_inv)
         return pointwise.ground_mask(normals, depth, K_inv, self.cfg.ground_thr_deg)
 
+
+#: Prefix of the profiler range around each call of the objective's forward.
+CALL_RANGE = "objective."
 
 # The calls in the order they run (and so the order of their ops on the autograd tape).
 CALLS: Dict[str, Callable[[Objective, Step, Dict[str, Tensor], Dict[str, Tensor]], None]] = {
