@@ -1,6 +1,8 @@
 """Reductions of the per-pixel loss maps that the fused ops return."""
 from typing import Optional, Tuple
 
+import math
+
 import torch
 from torch import Tensor
 
@@ -97,9 +99,12 @@ def trimmed_valid(loss: Tensor, valid: Tensor, keep: float) -> Tensor:
         return valid
     with torch.no_grad():
         G = loss.shape[0]
-        flat = torch.where(valid, loss, torch.full_like(loss, float("inf"))).reshape(G, -1)
-        srt = flat.sort(dim=1).values
+        P = loss[0].numel()
         n = valid.reshape(G, -1).sum(1)
-        k = (torch.ceil(keep * n.to(loss.dtype)).long() - 1).clamp(min=0, max=srt.shape[1] - 1)
-        thr = srt.gather(1, k[:, None]).view(G, 1, 1, 1)
+        k = (torch.ceil(keep * n.to(loss.dtype)).long() - 1).clamp(min=0, max=P - 1)   # ascending rank of the threshold
+        # The threshold is the (n-1-k)-th largest valid loss, and n-1-k <= (1-keep) n: a top-k
+        # of that static size (no host sync) reads far less than a sort of the whole map.
+        top = torch.where(valid, loss, torch.full_like(loss, float("-inf"))).reshape(G, -1)
+        top = top.topk(min(P, math.ceil((1 - keep) * P) + 1), dim=1, sorted=True).values
+        thr = top.gather(1, (n - 1 - k).clamp(min=0)[:, None]).view(G, 1, 1, 1)
         return valid & (loss <= thr)

@@ -250,6 +250,13 @@ def test_trimmed_valid_against_reference():
         out = losses.trimmed_valid(loss, valid, keep)
         assert torch.equal(out, reference.trimmed_valid(loss, valid, keep))
         assert bool((out <= valid).all())
+    # ties, empty and full groups, every shape up to 8 x 8: the threshold is the reference's order statistic
+    for trial in range(60):
+        G, H, W = (int(torch.randint(1, hi, (1,), generator=g)) for hi in (5, 9, 9))
+        loss = torch.randint(0, 5, (G, 1, H, W), generator=g).double()
+        valid = torch.rand(G, 1, H, W, generator=g) < float(torch.rand(1, generator=g))
+        for keep in (0.05, 0.7, 0.9, 0.99):
+            assert torch.equal(losses.trimmed_valid(loss, valid, keep), reference.trimmed_valid(loss, valid, keep))
     with pytest.raises(ValueError, match="'keep'"):
         losses.trimmed_valid(loss, valid, 0.0)
 
