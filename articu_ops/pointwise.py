@@ -242,7 +242,8 @@ def warped_prior_samples(prior_src: Tensor, depth_tgt: Tensor, K_tgt_inv: Tensor
 
     Args:
         prior_src: ``(C, 1, H, W)`` source prior of each row.
-        depth_tgt: ``(C, 1, H, W)`` target depth of each row.
+        depth_tgt: ``(C, 1, h, w)`` target depth of each row (``h, w`` may differ from ``H, W``:
+            a subsampled target grid, with ``K_tgt_inv`` of that grid).
         K_tgt_inv, src_T_tgt, K_src: ``(C, 3, 3)``, ``(C, 4, 4)``, ``(C, 3, 3)`` as for reproject.
         valid_tgt: optional ``(C, 1, H, W)`` bool of target pixels to use.
 
@@ -252,10 +253,13 @@ def warped_prior_samples(prior_src: Tensor, depth_tgt: Tensor, K_tgt_inv: Tensor
     """
     fn = "warped_prior_samples"
     _check_first(fn, "prior_src", prior_src, 1)
-    _check_map(fn, "depth_tgt", depth_tgt, 1, prior_src)
+    _check(fn, "depth_tgt", depth_tgt, [("C", prior_src.shape[0]), ("1", 1), ("h", -1), ("w", -1)], prior_src)
     with torch.no_grad():
-        H, W = depth_tgt.shape[-2:]
+        H, W = prior_src.shape[-2:]   # the target may be a subsampled grid (K_tgt_inv of that grid)
         coords, z, valid = torch.ops.articu.reproject(depth_tgt, K_tgt_inv, src_T_tgt, K_src, eps)
+        if depth_tgt.shape[-2:] != prior_src.shape[-2:]:   # reproject bounds p' by the target's size
+            u, v = coords[..., 0].unsqueeze(1), coords[..., 1].unsqueeze(1)   # -1 where p' is undefined
+            valid = (u >= 0) & (v >= 0) & (u <= W - 1) & (v <= H - 1)
         grid = _grid(coords, H, W)
         finite = torch.isfinite(prior_src)
         p = torch.nn.functional.grid_sample(torch.where(finite, prior_src, 0.0), grid, mode="bilinear",
@@ -271,7 +275,8 @@ def warped_prior_samples(prior_src: Tensor, depth_tgt: Tensor, K_tgt_inv: Tensor
 
 def pool_prior_affine(prior: Tensor, depth: Tensor, target_pool: Tensor, contexts: Optional[Tensor] = None,
                       src_T_tgt: Optional[Tensor] = None, K_src: Optional[Tensor] = None,
-                      K_tgt_inv: Optional[Tensor] = None, source_rows: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
+                      K_tgt_inv: Optional[Tensor] = None, source_rows: Optional[Tensor] = None,
+                      stride: int = 1) -> Tuple[Tensor, Tensor]:
     """The affine map (scale, shift) of every prior of a pool, fitted against a metric depth.
 
     Priors of the target images (``target_pool[i]`` is the pool index of target ``i``) are
@@ -296,6 +301,9 @@ def pool_prior_affine(prior: Tensor, depth: Tensor, target_pool: Tensor, context
         source_rows: optional int64 indices of the rows whose source is not a target, as
             :func:`prior_source_rows` gives them; they depend only on ``contexts`` and
             ``target_pool``, so a caller that reuses those computes them once.
+        stride: fit on every ``stride``-th target pixel in both directions (1: all). Two
+            parameters per image need far fewer samples than a full map holds; the
+            subsampled targets are still warped into full-resolution source priors.
 
     Returns:
         ``scale (M,)``, ``shift (M,)``: ``prior ~ scale / depth + shift``. Host sync only without
@@ -304,12 +312,14 @@ def pool_prior_affine(prior: Tensor, depth: Tensor, target_pool: Tensor, context
     fn = "pool_prior_affine"
     _check_first(fn, "prior", prior, 1)
     _check(fn, "depth", depth, [("N", -1), ("1", 1), ("H", prior.shape[2]), ("W", prior.shape[3])], prior)
+    if not (isinstance(stride, int) and stride >= 1):
+        raise ValueError(f"{fn}: 'stride' must be an int >= 1, got {stride!r}")
     M = prior.shape[0]
     with torch.no_grad():
         target_pool = target_pool.to(prior.device, torch.int64)
-        d = depth.detach()
+        d = depth.detach()[..., ::stride, ::stride]
         ok = _usable(d)
-        ys = [prior[target_pool]]
+        ys = [prior[target_pool][..., ::stride, ::stride]]
         xs = [torch.where(ok, 1.0 / torch.where(ok, d, 1.0), 0.0)]
         vs = [ok]
         gs = [target_pool]
@@ -317,8 +327,10 @@ def pool_prior_affine(prior: Tensor, depth: Tensor, target_pool: Tensor, context
             rows = prior_source_rows(contexts, target_pool, M) if source_rows is None else source_rows
             if rows.numel():
                 c = contexts[rows]
-                p, x, v = warped_prior_samples(prior[c[:, 1]], d[c[:, 0]], K_tgt_inv[rows], src_T_tgt[rows],
-                                               K_src[rows])
+                K_inv = K_tgt_inv[rows]
+                if stride > 1:   # pixel (i, j) of the subsampled grid is (stride i, stride j) of the full one
+                    K_inv = K_inv * K_inv.new_tensor([stride, stride, 1.0])
+                p, x, v = warped_prior_samples(prior[c[:, 1]], d[c[:, 0]], K_inv, src_T_tgt[rows], K_src[rows])
                 ys.append(p)
                 xs.append(x)
                 vs.append(v)

@@ -203,13 +203,15 @@ def test_pool_prior_affine_of_generated_priors(cases):
     src_T_tgt, K_src, K_tgt_inv = plan.select(rows)
     n = case.rig.n_cams
     prior = b["prior"].flatten(0, 2).float()
-    _, shift = pointwise.pool_prior_affine(prior, physics.gt_depth(b), torch.arange(n) + n, plan.contexts,
-                                           src_T_tgt, K_src, K_tgt_inv)
     true = physics.hidden_prior_shifts(case)                         # (3 slots * n,)
-    err = (shift - true).abs()
-    # The prior's 8% low-frequency error leaves ~0.01 (a few per cent of the shift range).
-    assert float(err.mean()) < 0.02 and float(err.max()) < 0.07, (shift, true)
-    assert float(err.mean()) < 0.15 * float(true.abs().mean())
+    for stride in (1, 2, 4):   # a subsampled fit finds the same shifts
+        _, shift = pointwise.pool_prior_affine(prior, physics.gt_depth(b), torch.arange(n) + n, plan.contexts,
+                                               src_T_tgt, K_src, K_tgt_inv, stride=stride)
+        err = (shift - true).abs()
+        # The prior's 8% low-frequency error leaves ~0.01 (a few per cent of the shift range).
+        assert float(err.mean()) < 0.02 and float(err.max()) < 0.07, (stride, shift, true)
+        assert float(err.mean()) < 0.15 * float(true.abs().mean())
+        print(stride, float(err.mean()), float(err.max()))
     # Zero shift is what the paper's pseudo depth assumes; the generator's shifts reach 0.3.
     assert float(true.abs().max()) > 0.1
 

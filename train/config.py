@@ -93,6 +93,8 @@ class ObjectiveConfig:
     prior_affine: str = "fit"     # fit: the prior's disparity shift fitted per image to the detached predicted depth
                                   # before its normals are taken (unbiased prior normals: CH, NC, PNC); zero_shift:
                                   # GeoSurDepth's pseudo depth mean/prior (tilted normals, CH 15-20% too near)
+    prior_fit_stride: int = 4     # that fit reads every 4th pixel each way: two parameters per image need far fewer
+                                  # samples than a map holds (same shifts as the full fit on the physics cases)
     sdc_occlusion: Optional[float] = 0.05   # SDC skips target pixels the source sees a surface >5% nearer in front of
                                             # (occluded there); None: CVCDepth's form (every valid pixel)
     sdc_prior_far: Optional[float] = 100.0  # SDC skips pixels the fitted prior puts beyond 100 m (sky: a made-up
@@ -316,6 +318,8 @@ def validate(cfg: "Config") -> "Config":
     choice("objective.snc_mode", ("direct", "depth"))
     choice("objective.ch_mask", ("prior", "estimated"))
     choice("objective.ch_normals", ("estimated", "prior"))
+    choice("objective.prior_affine", ("fit", "zero_shift"))
+    integer("objective.prior_fit_stride", 1)
     real("objective.ground_thr_deg", 0, 90, lo_open=True, hi_open=True, optional=True)
     real("objective.vpc_lambda_r", 0)
     real("objective.vpc_lambda_t", 0)

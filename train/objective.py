@@ -315,7 +315,8 @@ class Objective:
                     if key not in self._fit_rows:   # fixed by the plan: the step's only host sync, once
                         self._fit_rows[key] = pointwise.prior_source_rows(plan.contexts, targets, prior_pool.shape[0])
                     p_scale, shift = pointwise.pool_prior_affine(prior_pool, D0.detach(), targets, plan.contexts,
-                                                                 src_T_tgt, K_src, K_tgt_inv, self._fit_rows[key])
+                                                                 src_T_tgt, K_src, K_tgt_inv, self._fit_rows[key],
+                                                                 self.cfg.prior_fit_stride)
                     st.pseudo = pointwise.pseudo_depth_from_prior(prior_pool, shift=shift)
                     if self.cfg.sdc_prior_far:
                         st.prior_far_t = pointwise.prior_far_mask(prior_pool, p_scale, shift, self.cfg.sdc_prior_far) \
