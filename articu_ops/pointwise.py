@@ -391,23 +391,21 @@ def source_occlusion(target_depth: Tensor, source_depth: Tensor, contexts: Tenso
     if edge is not None and not (edge > 0):
         raise ValueError(f"source_occlusion: 'edge' must be > 0 or None, got {edge}")
     with torch.no_grad():
-        z, valid = reprojected_depth(target_depth, source_depth, contexts, src_T_tgt, K_src, K_tgt_inv, eps)
-        d = target_depth[contexts[:, 0]]
-        out = valid & (z < (1 - rel) * d)
-        if far_rel is not None:
-            out = out | (valid & (z > (1 + far_rel) * d))
+        at_edge = None
         if edge is not None:
             src = source_depth[contexts[:, 1]]
             ok = _usable(src)
             hi = torch.nn.functional.max_pool2d(torch.where(ok, src, torch.inf), 3, 1, 1)
             lo = -torch.nn.functional.max_pool2d(torch.where(ok, -src, -torch.inf), 3, 1, 1)
             at_edge = ~(hi <= (1 + edge) * lo)
-            H, W = src.shape[-2:]
-            coords, _, _ = torch.ops.articu.reproject(d, K_tgt_inv, src_T_tgt, K_src, eps)
-            grid = _grid(coords, H, W)
-            hit = torch.nn.functional.grid_sample(at_edge.to(src.dtype), grid, mode="bilinear", padding_mode="zeros",
-                                                  align_corners=True) > 0
-            out = out | (valid & hit)
+        z, valid, hit = _sample_reprojected_depth(target_depth, source_depth, contexts, src_T_tgt, K_src, K_tgt_inv,
+                                                  eps, at_edge)
+        d = target_depth[contexts[:, 0]]
+        out = valid & (z < (1 - rel) * d)
+        if far_rel is not None:
+            out = out | (valid & (z > (1 + far_rel) * d))
+        if hit is not None:
+            out = out | (valid & (hit > 0))
         return out
 
 
@@ -673,6 +671,16 @@ def reprojected_depth(target_depth: Tensor, source_depth: Tensor, contexts: Tens
     _check_first(fn, "target_depth", target_depth, 1)
     H, W = target_depth.shape[-2:]
     _check(fn, "source_depth", source_depth, [("M", -1), ("1", 1), ("H", H), ("W", W)], target_depth)
+    z, valid, _ = _sample_reprojected_depth(target_depth, source_depth, contexts, src_T_tgt, K_src, K_tgt_inv, eps)
+    return z, valid
+
+
+def _sample_reprojected_depth(target_depth: Tensor, source_depth: Tensor, contexts: Tensor, src_T_tgt: Tensor,
+                              K_src: Tensor, K_tgt_inv: Tensor, eps: float, extra: Optional[Tensor] = None
+                              ) -> Tuple[Tensor, Tensor, Optional[Tensor]]:
+    """:func:`reprojected_depth`, and the per-row source maps ``extra (C, k, H, W)`` sampled at
+    the same ``p'``: one warp and one bilinear sampling of all the channels."""
+    H, W = target_depth.shape[-2:]
     t, s = contexts[:, 0], contexts[:, 1]
     coords, _, valid = torch.ops.articu.reproject(target_depth[t], K_tgt_inv, src_T_tgt, K_src, eps)
     grid = _grid(coords, H, W)
@@ -681,11 +689,12 @@ def reprojected_depth(target_depth: Tensor, source_depth: Tensor, contexts: Tens
     Y = torch.where(usable, d_src, torch.zeros_like(d_src)) * _rays(torch.linalg.inv_ex(K_src).inverse, H, W)
     R, tr = src_T_tgt[:, :3, :3], src_T_tgt[:, :3, 3]
     z_map = torch.einsum("ci,cihw->chw", R[:, :, 2], Y - tr[:, :, None, None])[:, None]
-    sample = lambda m: torch.nn.functional.grid_sample(m, grid, mode="bilinear", padding_mode="zeros",  # noqa: E731
-                                                       align_corners=True)
-    valid = valid & ~(sample((~usable).to(z_map.dtype)) > 0)
-    z = sample(z_map)
-    return torch.where(valid, z, torch.zeros_like(z)), valid
+    maps = [z_map, (~usable).to(z_map.dtype)] + ([extra.to(z_map.dtype)] if extra is not None else [])
+    sampled = torch.nn.functional.grid_sample(torch.cat(maps, 1), grid, mode="bilinear", padding_mode="zeros",
+                                              align_corners=True)
+    valid = valid & ~(sampled[:, 1:2] > 0)
+    z = sampled[:, :1]
+    return torch.where(valid, z, torch.zeros_like(z)), valid, (sampled[:, 2:] if extra is not None else None)
 
 
 def depth_interpolation_normal_consistency(target_depth: Tensor, source_depth: Tensor, prior_target_depth: Tensor,
