@@ -241,9 +241,10 @@ def _unit_where_defined(n: Tensor) -> Tensor:
     elsewhere (unit normals pass bit for bit; the op masks undefined ones), finite gradients everywhere."""
     finite = torch.isfinite(n).all(dim=1, keepdim=True)
     safe = torch.where(finite, n, torch.zeros_like(n))
-    norm = torch.linalg.vector_norm(safe, dim=1, keepdim=True)
-    ok = (norm > 0) & ((norm - 1).abs() > 1e-4)
-    return torch.where(ok, safe / torch.where(ok, norm, torch.ones_like(norm)), n)
+    sq = torch.linalg.vecdot(safe, safe, dim=1).unsqueeze(1)   # vector_norm over dim 1 is slow on CPU
+    norm = torch.where(sq > 0, sq, torch.ones_like(sq)).sqrt()   # no sqrt'(0) in the gradient
+    ok = (sq > 0) & ((norm - 1).abs() > 1e-4)
+    return torch.where(ok, safe / norm, n)
 
 
 def normal_consistency(

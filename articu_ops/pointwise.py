@@ -392,12 +392,11 @@ def source_occlusion(target_depth: Tensor, source_depth: Tensor, contexts: Tenso
         raise ValueError(f"source_occlusion: 'edge' must be > 0 or None, got {edge}")
     with torch.no_grad():
         at_edge = None
-        if edge is not None:
-            src = source_depth[contexts[:, 1]]
-            ok = _usable(src)
-            hi = torch.nn.functional.max_pool2d(torch.where(ok, src, torch.inf), 3, 1, 1)
-            lo = -torch.nn.functional.max_pool2d(torch.where(ok, -src, -torch.inf), 3, 1, 1)
-            at_edge = ~(hi <= (1 + edge) * lo)
+        if edge is not None:   # a property of each source image: once per image, not per row
+            ok = _usable(source_depth)
+            hi = torch.nn.functional.max_pool2d(torch.where(ok, source_depth, torch.inf), 3, 1, 1)
+            lo = -torch.nn.functional.max_pool2d(torch.where(ok, -source_depth, -torch.inf), 3, 1, 1)
+            at_edge = (~(hi <= (1 + edge) * lo))[contexts[:, 1]]
         z, valid, hit = _sample_reprojected_depth(target_depth, source_depth, contexts, src_T_tgt, K_src, K_tgt_inv,
                                                   eps, at_edge)
         d = target_depth[contexts[:, 0]]
