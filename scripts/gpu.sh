@@ -263,15 +263,17 @@ step_autograd_floor() {
 }
 
 #: train-bench     the training step at 384x640 (python -m train.experiments.benchmark) for TRAIN_MODES ("fp32 amp amp-cl";
-#:                 -cl: channels-last networks) at TRAIN_BATCHES (1,2,4,8,12,16) with the objective TRAIN_OBJECTIVES
-#:                 (articu,graphed,eager,compiled,kornia); TRAIN_BENCH_TIMEOUT=300
+#:                 -cl: channels-last networks; amp-fit1: amp with the prior fit on every pixel) at TRAIN_BATCHES
+#:                 (1,2,4,8,12,16) with the objective TRAIN_OBJECTIVES (articu,graphed,eager,compiled,kornia);
+#:                 TRAIN_BENCH_TIMEOUT=300
 step_train_bench() {
   ensure_built || return 1
   local mode amp rc=0
   for mode in ${TRAIN_MODES-fp32 amp amp-cl}; do
     amp=()
-    case "$mode" in   # amp: bf16 networks; -cl: channels-last networks
+    case "$mode" in   # amp: bf16 networks; -cl: channels-last networks; -fit1: the prior fit on every pixel
       amp) amp=(--amp) ;;
+      amp-fit1) amp=(--amp --set objective.prior_fit_stride=1) ;;
       amp-cl) amp=(--amp --set train.channels_last=true) ;;
       fp32-cl) amp=(--set train.channels_last=true) ;;
     esac
