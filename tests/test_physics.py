@@ -290,3 +290,23 @@ def test_prior_far_mask_and_bad_inputs():
     with pytest.raises(ValueError, match="'rel'"):
         pointwise.source_occlusion(prior, prior, torch.zeros(1, 3, dtype=torch.long), torch.eye(4)[None],
                                    torch.eye(3)[None], torch.eye(3)[None], rel=-1)
+
+
+def test_warped_prior_samples_on_a_subsampled_target_grid():
+    """A target grid of every s-th pixel (with K^-1 of that grid) samples the source prior at the
+    same points as the full grid does at those pixels, bounded by the source's size."""
+    g = torch.Generator().manual_seed(5)
+    C, H, W, s = 3, 24, 40, 4
+    prior = torch.rand(C, 1, H, W, generator=g, dtype=torch.float64)
+    depth = 2 + 3 * torch.rand(C, 1, H, W, generator=g, dtype=torch.float64)
+    K = torch.tensor([[30.0, 0, 20], [0, 30, 12], [0, 0, 1]], dtype=torch.float64).expand(C, 3, 3).contiguous()
+    T = torch.eye(4, dtype=torch.float64).repeat(C, 1, 1)
+    T[:, :3, 3] = torch.tensor([[0.4, 0.0, 0.1], [-0.3, 0.1, 0.0], [0.0, 0.0, 0.5]], dtype=torch.float64)
+    K_inv = torch.linalg.inv(K)
+    full = pointwise.warped_prior_samples(prior, depth, K_inv, T, K)
+    sub = pointwise.warped_prior_samples(prior, depth[..., ::s, ::s], K_inv * K_inv.new_tensor([s, s, 1.0]), T, K)
+    for a, b in zip(full, sub):
+        assert b.shape[-2:] == (H // s, W // s)
+        torch.testing.assert_close(b, a[..., ::s, ::s], rtol=0, atol=1e-12)
+    # p' beyond the small grid but inside the source stays valid
+    assert bool(sub[2][..., :, -1].any())
