@@ -14,7 +14,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
@@ -200,10 +199,8 @@ class Config:
 
     def save(self, path: str) -> None:
         """Written to a temporary file and renamed: a reader sees the old file or the new one."""
-        tmp = f"{path}.tmp{os.getpid()}"
-        with open(tmp, "w") as f:
-            json.dump(self.to_dict(), f, indent=2)
-        os.replace(tmp, path)
+        from train.data.format import write_text_atomic
+        write_text_atomic(path, json.dumps(self.to_dict(), indent=2))
 
     @staticmethod
     def load(path: str) -> "Config":

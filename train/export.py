@@ -86,7 +86,7 @@ def export(checkpoint: str, out: str, height: Optional[int] = None, width: Optio
            onnx: bool = True, check: bool = True, dynamo: bool = True) -> Dict[str, Any]:
     """Write the files listed in the module docstring; returns what ``export.json`` holds."""
     from train.checkpoint import load_model
-    from train.data.format import write_json_atomic
+    from train.data.format import write_json_atomic, write_text_atomic
     model, cfg = load_model(checkpoint, device="cpu")
     rig = model.rig
     H, W = int(height or cfg.data.height), int(width or cfg.data.width)
@@ -108,9 +108,7 @@ def export(checkpoint: str, out: str, height: Optional[int] = None, width: Optio
                             "inputs": {"images": "(N, 3, H, W) float32 RGB in [0, 1]", "K": "(N, 3, 3) float32"},
                             "output": {"depth": "(N, 1, H, W) float32 metres"}, "intrinsics": "intrinsics.txt"}
     lines = [f"{name} {H} {W} " + " ".join(f"{float(v):.9g}" for v in K[c].flatten()) for c, name in enumerate(rig.camera_names)]
-    tmp = _atomic_path(outdir / "intrinsics.txt")
-    tmp.write_text("\n".join(lines) + "\n")
-    os.replace(tmp, outdir / "intrinsics.txt")
+    write_text_atomic(outdir / "intrinsics.txt", "\n".join(lines) + "\n")
     if onnx:
         export_onnx(module, example, outdir / "depth.onnx", dynamo=dynamo)
         info["onnx"] = "depth.onnx"
