@@ -319,7 +319,7 @@ def pool_prior_affine(prior: Tensor, depth: Tensor, target_pool: Tensor, context
         target_pool = target_pool.to(prior.device, torch.int64)
         d = depth.detach()[..., ::stride, ::stride]
         ok = _usable(d)
-        ys = [prior[target_pool][..., ::stride, ::stride]]
+        ys = [prior[..., ::stride, ::stride][target_pool]]   # the gather copies only the samples
         xs = [torch.where(ok, 1.0 / torch.where(ok, d, 1.0), 0.0)]
         vs = [ok]
         gs = [target_pool]
