@@ -30,6 +30,8 @@ def _errors(*overrides):
     ("train.on_nonfinite=ignore", "'train.on_nonfinite' must be one of 'stop', 'skip'"),
     ("objective.taus=0,1", "'objective.taus' must be distinct non-zero frame offsets"),
     ("eval.gt=sparse", "'eval.gt' must be one of 'dense', 'lidar'"),
+    ("objective.prior_fit_stride=0", "'objective.prior_fit_stride' must be an integer >= 1, got 0"),
+    ("objective.prior_affine=median", "'objective.prior_affine' must be one of 'fit', 'zero_shift'"),
 ])
 def test_bad_value_is_named_with_its_range(override, expected):
     assert expected in _errors(override)

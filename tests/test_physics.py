@@ -211,7 +211,8 @@ def test_pool_prior_affine_of_generated_priors(cases):
         # The prior's 8% low-frequency error leaves ~0.01 (a few per cent of the shift range).
         assert float(err.mean()) < 0.02 and float(err.max()) < 0.07, (stride, shift, true)
         assert float(err.mean()) < 0.15 * float(true.abs().mean())
-        print(stride, float(err.mean()), float(err.max()))
+    with pytest.raises(ValueError, match="'stride' must be an int >= 1"):
+        pointwise.pool_prior_affine(prior, physics.gt_depth(b), torch.arange(n) + n, stride=0)
     # Zero shift is what the paper's pseudo depth assumes; the generator's shifts reach 0.3.
     assert float(true.abs().max()) > 0.1
 
