@@ -28,8 +28,13 @@ VENV_PY="$VENV/bin/python"
 stamp="$VENV/.articu-requirements"
 if ! cmp -s requirements.txt "$stamp"; then
   echo "setup: installing requirements.txt into .venv"
-  "$VENV_PY" -m pip install -q --upgrade pip
-  if ! "$VENV_PY" -m pip install -q -r requirements.txt; then
+  # The venv takes about 7 GB (torch's CUDA libraries); pip's wheel cache would double that.
+  free_kb=$(df -Pk "$ROOT" | awk 'NR==2 {print $4}')
+  if [ "${free_kb:-0}" -lt $((9 * 1024 * 1024)) ]; then
+    echo "setup: warning: $((free_kb / 1024)) MB free under $ROOT; the venv needs about 7 GB" >&2
+  fi
+  "$VENV_PY" -m pip install -q --no-cache-dir --upgrade pip
+  if ! "$VENV_PY" -m pip install -q --no-cache-dir -r requirements.txt; then
     echo "setup: BLOCKED: could not install the pinned torch/requirements from PyPI (see the error above)." >&2
     exit 1
   fi
