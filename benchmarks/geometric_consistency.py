@@ -152,8 +152,8 @@ def main(argv=None):
             f"10 cams {H}x{W}\n\n" + determinism_cost(args.device, H, W) + "\n")
     print(text)
     os.makedirs(args.out, exist_ok=True)
-    with open(harness.result_stem(args.out, "geometric_consistency", args.device, "determinism") + ".md", "w") as f:
-        f.write(text)
+    harness.write_text_atomic(harness.result_stem(args.out, "geometric_consistency", args.device, "determinism") + ".md",
+                              text)
 
 
 if __name__ == "__main__":

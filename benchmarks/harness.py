@@ -18,6 +18,8 @@ from typing import Callable, Dict, List, Optional, Sequence
 
 import torch
 
+from train.data.format import write_text_atomic
+
 IMPLS = ("articu", "eager", "compiled")
 PASSES = ("forward", "forward+backward")
 
@@ -310,10 +312,8 @@ def small_motion(B: int, device: str, seed: int = 1) -> torch.Tensor:
 def write_results(stem: str, payload: dict, markdown: str, wall_s: float) -> None:
     """Writes stem.json and stem.md and prints the table: the one place results are saved."""
     os.makedirs(os.path.dirname(stem) or ".", exist_ok=True)
-    with open(stem + ".json", "w") as f:
-        json.dump(payload, f, indent=1)
-    with open(stem + ".md", "w") as f:
-        f.write(markdown)
+    write_text_atomic(stem + ".json", json.dumps(payload, indent=1))
+    write_text_atomic(stem + ".md", markdown)
     print(markdown)
     print(f"wrote {stem}.json, {stem}.md ({wall_s:.1f}s)")
 

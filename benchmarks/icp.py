@@ -236,11 +236,9 @@ def accuracy(draws=50, out_dir=None):
            "loadavg_start": load0, "loadavg_end": os.getloadavg(), "command": "python -m benchmarks.icp --accuracy"}
     env["note"] = (f"Seconds: wall time on a shared {os.cpu_count()}-core box (load average {load0[0]:.1f} at the start, "
                    f"{env['loadavg_end'][0]:.1f} at the end), so only their ratios mean much. " + BEFORE)
-    with open(stem + ".json", "w") as f:
-        json.dump({"env": env, "rows": rows}, f, indent=1)
+    harness.write_text_atomic(stem + ".json", json.dumps({"env": env, "rows": rows}, indent=1))
     text = accuracy_markdown(env, rows)
-    with open(stem + ".md", "w") as f:
-        f.write(text)
+    harness.write_text_atomic(stem + ".md", text)
     print(text[text.index("noise 0.0 m, single"):])
 
 

@@ -33,10 +33,11 @@ def smooth_field(n, channels, H, W, generator, low=0.0, high=1.0, cells=6):
 
 
 def ring_scene(n_cams=4, H=12, W=16, dtype=torch.float64, seed=0, automask=True, padding=0, mvrc=True,
-               with_masks=False):
+               with_masks=False, mvrc_padding=None):
     """Targets: n_cams cameras at t. Pool: cameras at t-1, t, t+1 (index slot * n_cams + cam).
     Groups per camera: temporal min (t-1, t+1), spatial mean (ring neighbours at t),
-    spatial-temporal min (left neighbour at t-1, t+1), MVRC min (spatial vs spatial-temporal)."""
+    spatial-temporal min (left neighbour at t-1, t+1), MVRC min (spatial vs spatial-temporal).
+    `mvrc_padding` gives the MVRC groups their own padding (default `padding`)."""
     g = torch.Generator().manual_seed(seed)
     K = ring_intrinsics(n_cams, H, W)
     rig_T_cam = ring_extrinsics(n_cams)
@@ -79,7 +80,7 @@ def ring_scene(n_cams=4, H=12, W=16, dtype=torch.float64, seed=0, automask=True,
             poses.append(src_T_tgt(i, j, slot))
         if mvrc:
             gm = len(groups)
-            groups.append([0, 0, padding])
+            groups.append([0, 0, padding if mvrc_padding is None else mvrc_padding])
             for k in st:
                 mvrc_rows.append([spatial[j], k, gm])
     C = len(contexts)

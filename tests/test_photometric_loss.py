@@ -16,6 +16,8 @@ OPTIONS = {
     "border": dict(padding=1),
     "masks": dict(with_masks=True),
     "mvrc": dict(automask=False, mvrc=True),
+    # MVRC rows warp contexts of zeros-padded groups with their own border padding.
+    "mvrc border": dict(mvrc=True, mvrc_padding=1),
 }
 
 
@@ -72,6 +74,19 @@ def test_float32_realistic_rig_matches_reference(device):
     for a, b in zip(g32, g64):
         # Compared in norm: single pixels near a border may switch validity.
         assert (a.double() - b).norm() <= 2e-2 * b.norm()
+
+
+@pytest.mark.parametrize("mvrc_padding", [0, 1])
+def test_several_tiles_and_targets_match_reference(device, mvrc_padding):
+    # Larger than one tile of either backend, so tiles of one target and targets of one
+    # thread follow each other with their warps computed anew.
+    args = with_grad(ring_scene(n_cams=3, H=40, W=70, seed=5, mvrc_padding=mvrc_padding), device=device)
+    got, want = call(op, args), call(reference.photometric_loss, args)
+    torch.testing.assert_close(got[0], want[0], atol=1e-12, rtol=0)
+    assert torch.equal(got[1], want[1]) and torch.equal(got[2], want[2])
+    w = torch.randn_like(got[0])
+    for a, b in zip(grads(op, args, w), grads(reference.photometric_loss, args, w)):
+        torch.testing.assert_close(a, b, atol=1e-11, rtol=1e-9)
 
 
 def test_known_answer_identity_warp(device):

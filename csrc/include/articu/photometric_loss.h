@@ -243,12 +243,81 @@ ARTICU_HD PixelSample<acc_t> sample_member(const Data<scalar_t>& d, const contex
   return s;
 }
 
+// One context's warp at one region entry.
+template <typename acc_t>
+struct WarpSample {
+  acc_t a[3];
+  bool valid;
+};
+
+// Warps of contexts over one tile's halo region, each computed on first use: an MVRC row
+// compares two warps that rows of other groups of the same target also make, so without
+// it most warps of a tile are made twice. slot[2k + padding] is the slot of context k
+// warped with that padding (-1: not cached), keys[slot] = 2k + padding; filled[slot] says
+// whether it is computed. With `grads` (backward), dL/d(warped colour) of every slot is
+// summed over the tile's groups and chained through each warp once.
+template <typename acc_t>
+struct WarpCache {
+  const int* slot;
+  const int* keys;
+  int num_slots;
+  unsigned char* filled;
+  WarpSample<acc_t>* warps;  // (num_slots, tile.size(halo))
+  int halo;
+  acc_t* grads;  // (num_slots, tile.TH * tile.TW, 3) or null
+};
+
+// The slot of context k with `padding`, filled over the tile if it was not yet.
+ARTICU_EXEC_TEMPLATE
+template <typename scalar_t, typename acc_t, typename Exec>
+ARTICU_HD const WarpSample<acc_t>* cached_warp(const Exec& ex, const Data<scalar_t>& d, const context::Plan& plan,
+                                               const Tile& tile, const WarpCache<acc_t>& cache, int k, int padding) {
+  const int s = cache.slot[2 * k + padding];
+  WarpSample<acc_t>* w = cache.warps + static_cast<long>(s) * tile.size(cache.halo);
+  if (!cache.filled[s]) {
+    ex.for_each(tile.size(cache.halo), [&](int i) {
+      int y, x;
+      tile.pixel(cache.halo, i, y, x);
+      warp_context<scalar_t, acc_t>(d, plan, k, padding, reflect_index(x, d.W), reflect_index(y, d.H), w[i].a,
+                                    w[i].valid);
+    });
+    ex.sync();
+    if (ex.thread_rank() == 0) cache.filled[s] = 1;
+    ex.sync();
+  }
+  return w;
+}
+
 // Samples group member `member` over the tile and its halo into `region`; every
-// entry holds the value at the reflected image pixel (see Tile).
+// entry holds the value at the reflected image pixel (see Tile). With a cache (of the
+// same halo), warps come from it; the values are the same.
 ARTICU_EXEC_TEMPLATE
 template <typename scalar_t, typename acc_t, typename Exec>
 ARTICU_HD void fill_region(const Exec& ex, const Data<scalar_t>& d, const context::Plan& plan, const Tile& tile,
-                           int halo, int member, int padding, bool identity, PixelSample<acc_t>* region) {
+                           int halo, int member, int padding, bool identity, PixelSample<acc_t>* region,
+                           const WarpCache<acc_t>* cache = nullptr) {
+  if (cache && !identity) {
+    const bool mvrc = member < 0;
+    const WarpSample<acc_t>* wa =
+        cached_warp<scalar_t, acc_t>(ex, d, plan, tile, *cache, mvrc ? plan.mvrc_a[-(member + 1)] : member, padding);
+    const WarpSample<acc_t>* wb =
+        mvrc ? cached_warp<scalar_t, acc_t>(ex, d, plan, tile, *cache, plan.mvrc_b[-(member + 1)], padding) : nullptr;
+    const int n = mvrc ? 0 : plan.ctx_target[member];
+    ex.for_each(tile.size(halo), [&](int i) {
+      PixelSample<acc_t>& r = region[i];
+      for (int c = 0; c < 3; ++c) r.a[c] = wa[i].a[c];
+      r.valid = wa[i].valid;
+      if (mvrc) {
+        for (int c = 0; c < 3; ++c) r.b[c] = wb[i].a[c];
+        r.valid = r.valid && wb[i].valid;
+      } else {
+        int y, x;
+        tile.pixel(halo, i, y, x);
+        target_colour(d, n, reflect_index(x, d.W), reflect_index(y, d.H), r.b);
+      }
+    });
+    return;
+  }
   ex.for_each(tile.size(halo), [&](int i) {
     int y, x;
     tile.pixel(halo, i, y, x);
@@ -308,7 +377,8 @@ ARTICU_HD long forward_scratch_bytes(int TH, int TW) {
 ARTICU_EXEC_TEMPLATE
 template <typename scalar_t, typename acc_t, typename Exec>
 ARTICU_HD void forward_tile(const Exec& ex, const Data<scalar_t>& d, const context::Plan& plan, int g, Tile tile,
-                            void* scratch, scalar_t* loss, bool* valid_out, int* selection) {
+                            void* scratch, scalar_t* loss, bool* valid_out, int* selection,
+                            const WarpCache<acc_t>* cache = nullptr) {
   PixelSample<acc_t>* region = static_cast<PixelSample<acc_t>*>(scratch);
   Reduction<acc_t>* state = reinterpret_cast<Reduction<acc_t>*>(region + tile.size(1));
   const int H = d.H, W = d.W, cols = tile.cols(1);
@@ -323,7 +393,7 @@ ARTICU_HD void forward_tile(const Exec& ex, const Data<scalar_t>& d, const conte
       const int member = plan.group_members[j];
       if (identity && member < 0) continue;  // MVRC rows have no unwarped competitor
       ex.sync();
-      fill_region<scalar_t, acc_t>(ex, d, plan, tile, 1, member, padding, identity, region);
+      fill_region<scalar_t, acc_t>(ex, d, plan, tile, 1, member, padding, identity, region, cache);
       ex.sync();
       ex.for_each(tile.TH * tile.TW, [&](int i) {
         const int ty = i / tile.TW, tx = i % tile.TW;
@@ -410,12 +480,16 @@ template <typename scalar_t, typename acc_t, typename Exec, typename ReducePose>
 ARTICU_HD void backward_tile(const Exec& ex, const ReducePose& reduce_pose, const Data<scalar_t>& d,
                              const context::Plan& plan, int n, Tile tile, int tile_id, int num_tiles, void* scratch,
                              const scalar_t* grad_loss, const int* selection, acc_t* grad_depth_tile,
-                             scalar_t* grad_depth, acc_t* pose_partials) {
+                             scalar_t* grad_depth, acc_t* pose_partials, const WarpCache<acc_t>* cache = nullptr) {
   PixelSample<acc_t>* region = static_cast<PixelSample<acc_t>*>(scratch);
   Coeffs<acc_t>* coeffs = reinterpret_cast<Coeffs<acc_t>*>(region + tile.size(2));
   int* active = reinterpret_cast<int*>(coeffs + tile.size(1));
   const int H = d.H, W = d.W, cols2 = tile.cols(2), cols1 = tile.cols(1);
   ex.for_each(tile.TH * tile.TW, [&](int i) { grad_depth_tile[i] = acc_t(0); });
+  // Warp gradients summed per cached warp and chained once at the end (the chain is linear).
+  const bool deferred = cache && cache->grads;
+  const int pixels = tile.TH * tile.TW;
+  if (deferred) ex.for_each(cache->num_slots * pixels * 3, [&](int i) { cache->grads[i] = acc_t(0); });
   for (int gi = plan.target_offsets[n]; gi < plan.target_offsets[n + 1]; ++gi) {
     const int g = plan.target_groups[gi];
     const int reduce = plan.group_reduce[g], padding = plan.group_padding[g];
@@ -436,7 +510,7 @@ ARTICU_HD void backward_tile(const Exec& ex, const ReducePose& reduce_pose, cons
       });
       ex.sync();
       if (*active == 0) continue;  // uniform across the block: every thread read the same flag
-      fill_region<scalar_t, acc_t>(ex, d, plan, tile, 2, member, padding, false, region);
+      fill_region<scalar_t, acc_t>(ex, d, plan, tile, 2, member, padding, false, region, cache);
       ex.sync();
       // Coefficients at every pixel p whose window can reach the tile.
       ex.for_each(tile.size(1), [&](int i) {
@@ -474,6 +548,8 @@ ARTICU_HD void backward_tile(const Exec& ex, const ReducePose& reduce_pose, cons
         if (y >= H || x >= W) return;
         const PixelSample<acc_t>& q = region[(ty + 2) * cols2 + tx + 2];
         acc_t grad_a[3] = {0, 0, 0}, grad_b[3] = {0, 0, 0};
+        int mx[3];
+        for (int dx = -1; dx <= 1; ++dx) mx[dx + 1] = x + dx < 0 || x + dx >= W ? 0 : window_multiplicity(x + dx, x, W);
         for (int dy = -1; dy <= 1; ++dy) {
           const int py = y + dy;
           if (py < 0 || py >= H) continue;
@@ -481,7 +557,7 @@ ARTICU_HD void backward_tile(const Exec& ex, const ReducePose& reduce_pose, cons
           for (int dx = -1; dx <= 1; ++dx) {
             const int px = x + dx;
             if (px < 0 || px >= W) continue;
-            const acc_t m = acc_t(my * window_multiplicity(px, x, W));
+            const acc_t m = acc_t(my * mx[dx + 1]);
             if (m == acc_t(0)) continue;
             const Coeffs<acc_t>& k = coeffs[(ty + 1 + dy) * cols1 + tx + 1 + dx];
             for (int c = 0; c < 3; ++c) {
@@ -495,14 +571,37 @@ ARTICU_HD void backward_tile(const Exec& ex, const ReducePose& reduce_pose, cons
           grad_a[c] += own.l1[c];
           grad_b[c] -= own.l1[c];
         }
+        if (deferred) {
+          acc_t* ga = cache->grads + (static_cast<long>(cache->slot[2 * ctx_a + padding]) * pixels + i) * 3;
+          for (int c = 0; c < 3; ++c) ga[c] += grad_a[c];
+          if (ctx_b >= 0) {
+            acc_t* gb = cache->grads + (static_cast<long>(cache->slot[2 * ctx_b + padding]) * pixels + i) * 3;
+            for (int c = 0; c < 3; ++c) gb[c] += grad_b[c];
+          }
+          return;
+        }
         acc_t gd = warp_backward<scalar_t, acc_t>(d, plan, ctx_a, padding, x, y, grad_a, pose_a);
         if (ctx_b >= 0) gd += warp_backward<scalar_t, acc_t>(d, plan, ctx_b, padding, x, y, grad_b, pose_b);
         grad_depth_tile[i] += gd;
       });
+      if (deferred) continue;
       reduce_pose(pose_a, pose_partials + (static_cast<long>(ctx_a) * num_tiles + tile_id) * kPoseGrads);
       if (ctx_b >= 0)
         reduce_pose(pose_b, pose_partials + (static_cast<long>(ctx_b) * num_tiles + tile_id) * kPoseGrads);
     }
+  }
+  ex.sync();
+  for (int s = 0; deferred && s < cache->num_slots; ++s) {
+    const int k = cache->keys[s] / 2, padding = cache->keys[s] % 2;
+    acc_t pose[kPoseGrads];
+    for (int i = 0; i < kPoseGrads; ++i) pose[i] = 0;
+    ex.for_each(pixels, [&](int i) {
+      const int y = tile.y0 + i / tile.TW, x = tile.x0 + i % tile.TW;
+      if (y >= H || x >= W) return;
+      grad_depth_tile[i] += warp_backward<scalar_t, acc_t>(
+          d, plan, k, padding, x, y, cache->grads + (static_cast<long>(s) * pixels + i) * 3, pose);
+    });
+    reduce_pose(pose, pose_partials + (static_cast<long>(k) * num_tiles + tile_id) * kPoseGrads);
   }
   ex.sync();
   ex.for_each(tile.TH * tile.TW, [&](int i) {

@@ -1,0 +1,166 @@
+"""The photometric op in two builds of the extension, timed in alternating processes.
+
+A kernel change is measured against the build before it on the same machine in one run: each
+round starts one process per build (order A B, then B A, ...), so load from other work on a
+shared host falls on both. Every process also hashes its outputs and gradients; the table says
+whether the two builds computed the same bits.
+
+    python -m benchmarks.ab_builds --snapshot /tmp/base     # before the change: keep this build
+    # ... change the kernels, rebuild ...
+    python -m benchmarks.ab_builds --a /tmp/base --b . --label warp_cache --size 64x112 --size 128x224
+    # -> benchmarks/results/ops/photometric_loss-<device>-<N>threads-ab-<label>.{md,json}
+
+A build is a folder holding an ``articu_ops`` package with its compiled ``_C*.so``.
+"""
+import argparse
+import glob
+import hashlib
+import json
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import time
+
+import torch
+
+from benchmarks import harness
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def snapshot(dest: str) -> None:
+    """Copies the importable articu_ops package, binary included, to dest/articu_ops."""
+    import articu_ops
+
+    src = os.path.dirname(articu_ops.__file__)
+    if not glob.glob(os.path.join(src, "_C*.so")):
+        raise SystemExit(f"{src} has no compiled _C*.so: build the extension first")
+    target = os.path.join(dest, "articu_ops")
+    if os.path.exists(target):
+        raise SystemExit(f"--snapshot: {target} exists; give an empty folder")
+    shutil.copytree(src, target, ignore=shutil.ignore_patterns("__pycache__"))
+    print(f"snapshot of {src} in {target}")
+
+
+def worker(H: int, W: int, dtype: str, reps: int, threads: int) -> dict:
+    import articu_ops
+    from benchmarks.photometric_loss import paper_workload
+
+    torch.set_num_threads(threads)
+    dt = {"float32": torch.float32, "float64": torch.float64}[dtype]
+    a = paper_workload(H, W, "cpu", dt)
+    a["target_depth"].requires_grad_()
+    a["src_T_tgt"].requires_grad_()
+
+    def forward():
+        return articu_ops.photometric_loss(*a.values())
+
+    def forward_backward():
+        loss = forward()[0]
+        # Uneven weights, so that every pixel's gradient path is exercised.
+        w = torch.linspace(0.5, 1.5, loss.numel(), dtype=loss.dtype).view_as(loss)
+        return torch.autograd.grad((loss * w).sum(), (a["target_depth"], a["src_T_tgt"]))
+
+    digest = hashlib.sha256()
+    for t in (*forward(), *forward_backward()):
+        digest.update(t.detach().contiguous().numpy().tobytes())
+    times = {"forward": [], "forward+backward": []}
+    for _ in range(reps):
+        for name, fn in (("forward", forward), ("forward+backward", forward_backward)):
+            t0 = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - t0)
+    return {"module": articu_ops.__file__, "sha256": digest.hexdigest(), "min_s": {k: min(v) for k, v in times.items()},
+            "groups": int(a["groups"].shape[0]), "contexts": int(a["contexts"].shape[0]), "mvrc": int(a["mvrc"].shape[0])}
+
+
+def run_worker(build: str, H: int, W: int, dtype: str, reps: int, threads: int) -> dict:
+    env = {**os.environ, "PYTHONPATH": os.path.abspath(build) + os.pathsep + ROOT}
+    cmd = [sys.executable, "-m", "benchmarks.ab_builds", "--worker", f"{H}x{W}", "--dtype", dtype,
+           "--reps", str(reps), "--threads", str(threads)]
+    # cwd is the build: `python -m` puts it first on sys.path.
+    out = subprocess.run(cmd, env=env, cwd=os.path.abspath(build), capture_output=True, text=True)
+    if out.returncode != 0:
+        raise SystemExit(f"worker for {build} failed:\n{out.stderr[-3000:]}")
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    want = os.path.realpath(os.path.join(build, "articu_ops"))
+    if os.path.dirname(os.path.realpath(res["module"])) != want:
+        raise SystemExit(f"worker for {build} imported {res['module']}, not the build's own package")
+    return res
+
+
+def render(res: dict) -> str:
+    e = res["env"]
+    lines = [f"# photometric_loss: build A vs build B ({res['label']}), {e['device_name']}, {e['threads']} thread(s)",
+             "", f"A: `{res['a']}`; B: `{res['b']}`. Paper workload (`benchmarks.photometric_loss.paper_workload`: "
+             "10 cameras, every context type, MVRC), batch 1, CPU. Seconds: the median over rounds of each "
+             f"process's best of {res['reps']} calls; rounds alternate the order of A and B.", "",
+             "| size | dtype | groups / rows / MVRC | pass | A (s) | B (s) | B / A | A spread | B spread | same bits |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in res["rows"]:
+        lines.append(f"| {r['size']} | {r['dtype']} | {r['groups']} / {r['contexts']} / {r['mvrc']} | {r['pass']} | "
+                     f"{r['a_s']:.3f} | {r['b_s']:.3f} | {r['b_s'] / r['a_s']:.2f} | "
+                     f"{r['a_min_s']:.3f}-{r['a_max_s']:.3f} | {r['b_min_s']:.3f}-{r['b_max_s']:.3f} | "
+                     f"{'yes' if r['same'] else 'NO'} |")
+    lines += ["", f"Load average at the start {e['loadavg_start'][0]:.2f}, at the end {res['loadavg_end'][0]:.2f} "
+              f"({os.cpu_count()} cores). Command: `{res['command']}`.", ""]
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--snapshot", metavar="DIR", help="copy the current build into DIR and stop")
+    p.add_argument("--a", help="the build before the change (a folder holding articu_ops)")
+    p.add_argument("--b", default=ROOT, help="the build after it (default: this tree)")
+    p.add_argument("--label", default="", help="what changed, for the result's name")
+    p.add_argument("--size", action="append", help="HxW (repeatable; default 64x112)")
+    p.add_argument("--dtype", action="append", choices=("float32", "float64"), help="default float32")
+    p.add_argument("--rounds", type=int, default=4)
+    p.add_argument("--reps", type=int, default=3)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--out", default=harness.OPS_RESULTS)
+    p.add_argument("--worker", metavar="HxW", help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.snapshot:
+        return snapshot(args.snapshot)
+    if args.worker:
+        H, W = (int(v) for v in args.worker.split("x"))
+        print(json.dumps(worker(H, W, (args.dtype or ["float32"])[0], args.reps, args.threads)))
+        return None
+    if not args.a:
+        p.error("--a (the build to compare against) is required")
+    if args.rounds < 1 or args.reps < 1:
+        p.error("--rounds and --reps must be at least 1")
+    sizes = [tuple(int(v) for v in s.split("x")) for s in (args.size or ["64x112"])]
+    torch.set_num_threads(args.threads)
+    env = harness.env_header("cpu")
+    start = time.perf_counter()
+    rows = []
+    for H, W in sizes:
+        for dtype in args.dtype or ["float32"]:
+            runs = {"a": [], "b": []}
+            for r in range(args.rounds):
+                for which in ("ab" if r % 2 == 0 else "ba"):
+                    runs[which].append(run_worker(getattr(args, which), H, W, dtype, args.reps, args.threads))
+            same = len({x["sha256"] for x in runs["a"] + runs["b"]}) == 1
+            for pass_ in ("forward", "forward+backward"):
+                ta = [x["min_s"][pass_] for x in runs["a"]]
+                tb = [x["min_s"][pass_] for x in runs["b"]]
+                rows.append({"size": f"{H}x{W}", "dtype": dtype, "pass": pass_, "a_s": statistics.median(ta),
+                             "b_s": statistics.median(tb), "a_min_s": min(ta), "a_max_s": max(ta),
+                             "b_min_s": min(tb), "b_max_s": max(tb), "a_all_s": ta, "b_all_s": tb, "same": same,
+                             **{k: runs["a"][0][k] for k in ("groups", "contexts", "mvrc")}})
+            print(f"{H}x{W} {dtype}: " + ", ".join(f"{r['pass']} {r['a_s']:.3f} -> {r['b_s']:.3f} s"
+                                                   for r in rows[-2:]) + f", same bits: {same}", flush=True)
+    res = {"env": env, "label": args.label, "a": args.a, "b": args.b, "rounds": args.rounds, "reps": args.reps,
+           "rows": rows, "loadavg_end": os.getloadavg(),
+           "command": "python -m benchmarks.ab_builds " + " ".join(argv if argv is not None else sys.argv[1:])}
+    stem = harness.result_stem(args.out, "photometric_loss", "cpu", "ab", args.label, threads=args.threads)
+    harness.write_results(stem, res, render(res), time.perf_counter() - start)
+    return res
+
+
+if __name__ == "__main__":
+    main()
