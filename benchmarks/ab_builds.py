@@ -21,6 +21,7 @@ import shutil
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 
 import torch
@@ -44,7 +45,7 @@ def snapshot(dest: str) -> None:
     print(f"snapshot of {src} in {target}")
 
 
-def worker(H: int, W: int, dtype: str, reps: int, threads: int) -> dict:
+def worker(H: int, W: int, dtype: str, reps: int, threads: int, save: str = "") -> dict:
     import articu_ops
     from benchmarks.photometric_loss import paper_workload
 
@@ -63,23 +64,47 @@ def worker(H: int, W: int, dtype: str, reps: int, threads: int) -> dict:
         w = torch.linspace(0.5, 1.5, loss.numel(), dtype=loss.dtype).view_as(loss)
         return torch.autograd.grad((loss * w).sum(), (a["target_depth"], a["src_T_tgt"]))
 
-    digest = hashlib.sha256()
-    for t in (*forward(), *forward_backward()):
-        digest.update(t.detach().contiguous().numpy().tobytes())
+    outputs = {"forward": forward(), "gradients": forward_backward()}
+    if save:
+        torch.save(outputs, save)
+    digests = {}
+    for name, ts in outputs.items():
+        digest = hashlib.sha256()
+        for t in ts:
+            digest.update(t.detach().contiguous().numpy().tobytes())
+        digests[name] = digest.hexdigest()
+    # CPU seconds of this process (one thread): other work on a shared host delays a call but
+    # does not add to them; wall seconds too.
     times = {"forward": [], "forward+backward": []}
+    wall = {"forward": [], "forward+backward": []}
     for _ in range(reps):
         for name, fn in (("forward", forward), ("forward+backward", forward_backward)):
-            t0 = time.perf_counter()
+            t0, w0 = time.process_time(), time.perf_counter()
             fn()
-            times[name].append(time.perf_counter() - t0)
-    return {"module": articu_ops.__file__, "sha256": digest.hexdigest(), "min_s": {k: min(v) for k, v in times.items()},
-            "groups": int(a["groups"].shape[0]), "contexts": int(a["contexts"].shape[0]), "mvrc": int(a["mvrc"].shape[0])}
+            times[name].append(time.process_time() - t0)
+            wall[name].append(time.perf_counter() - w0)
+    return {"module": articu_ops.__file__, "sha256": digests, "min_s": {k: min(v) for k, v in times.items()},
+            "min_wall_s": {k: min(v) for k, v in wall.items()}, "groups": int(a["groups"].shape[0]),
+            "contexts": int(a["contexts"].shape[0]), "mvrc": int(a["mvrc"].shape[0])}
 
 
-def run_worker(build: str, H: int, W: int, dtype: str, reps: int, threads: int) -> dict:
+def max_rel_difference(path_a: str, path_b: str) -> dict:
+    """Largest |B - A| / max|A| of each output of the two builds' first calls."""
+    a, b = torch.load(path_a), torch.load(path_b)
+    names = {"forward": ("loss", "valid", "selection"), "gradients": ("grad_depth", "grad_pose")}
+    out = {}
+    for group, labels in names.items():
+        for label, x, y in zip(labels, a[group], b[group]):
+            x, y = x.detach().double(), y.detach().double()
+            scale = x.abs().max().clamp_min(1e-300)
+            out[label] = float((y - x).abs().max() / scale) if x.numel() else 0.0
+    return out
+
+
+def run_worker(build: str, H: int, W: int, dtype: str, reps: int, threads: int, save: str = "") -> dict:
     env = {**os.environ, "PYTHONPATH": os.path.abspath(build) + os.pathsep + ROOT}
     cmd = [sys.executable, "-m", "benchmarks.ab_builds", "--worker", f"{H}x{W}", "--dtype", dtype,
-           "--reps", str(reps), "--threads", str(threads)]
+           "--reps", str(reps), "--threads", str(threads)] + (["--save", save] if save else [])
     # cwd is the build: `python -m` puts it first on sys.path.
     out = subprocess.run(cmd, env=env, cwd=os.path.abspath(build), capture_output=True, text=True)
     if out.returncode != 0:
@@ -95,15 +120,20 @@ def render(res: dict) -> str:
     e = res["env"]
     lines = [f"# photometric_loss: build A vs build B ({res['label']}), {e['device_name']}, {e['threads']} thread(s)",
              "", f"A: `{res['a']}`; B: `{res['b']}`. Paper workload (`benchmarks.photometric_loss.paper_workload`: "
-             "10 cameras, every context type, MVRC), batch 1, CPU. Seconds: the median over rounds of each "
-             f"process's best of {res['reps']} calls; rounds alternate the order of A and B.", "",
-             "| size | dtype | groups / rows / MVRC | pass | A (s) | B (s) | B / A | A spread | B spread | same bits |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "10 cameras, every context type, MVRC), batch 1, CPU. Seconds: CPU seconds of the process, the median "
+             f"over rounds of each process's best of {res['reps']} calls; rounds alternate the order of A and B. "
+             "Wall: the same for wall-clock seconds. Same bits: whether every process computed the same outputs "
+             "(forward: loss, valid, selection) and gradients (depth, pose); where not, the largest difference of "
+             "B from A relative to A's largest value.", "",
+             "| size | dtype | groups / rows / MVRC | pass | A (s) | B (s) | B / A | A spread | B spread | "
+             "wall A / B (s) | same bits |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in res["rows"]:
+        same = "yes" if r["same"] else "no: " + ", ".join(f"{k} {v:.1e}" for k, v in r["max_rel_diff"].items())
         lines.append(f"| {r['size']} | {r['dtype']} | {r['groups']} / {r['contexts']} / {r['mvrc']} | {r['pass']} | "
                      f"{r['a_s']:.3f} | {r['b_s']:.3f} | {r['b_s'] / r['a_s']:.2f} | "
                      f"{r['a_min_s']:.3f}-{r['a_max_s']:.3f} | {r['b_min_s']:.3f}-{r['b_max_s']:.3f} | "
-                     f"{'yes' if r['same'] else 'NO'} |")
+                     f"{r['a_wall_s']:.3f} / {r['b_wall_s']:.3f} | {same} |")
     lines += ["", f"Load average at the start {e['loadavg_start'][0]:.2f}, at the end {res['loadavg_end'][0]:.2f} "
               f"({os.cpu_count()} cores). Command: `{res['command']}`.", ""]
     return "\n".join(lines)
@@ -122,12 +152,13 @@ def main(argv=None):
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", default=harness.OPS_RESULTS)
     p.add_argument("--worker", metavar="HxW", help=argparse.SUPPRESS)
+    p.add_argument("--save", default="", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.snapshot:
         return snapshot(args.snapshot)
     if args.worker:
         H, W = (int(v) for v in args.worker.split("x"))
-        print(json.dumps(worker(H, W, (args.dtype or ["float32"])[0], args.reps, args.threads)))
+        print(json.dumps(worker(H, W, (args.dtype or ["float32"])[0], args.reps, args.threads, args.save)))
         return None
     if not args.a:
         p.error("--a (the build to compare against) is required")
@@ -141,16 +172,24 @@ def main(argv=None):
     for H, W in sizes:
         for dtype in args.dtype or ["float32"]:
             runs = {"a": [], "b": []}
-            for r in range(args.rounds):
-                for which in ("ab" if r % 2 == 0 else "ba"):
-                    runs[which].append(run_worker(getattr(args, which), H, W, dtype, args.reps, args.threads))
-            same = len({x["sha256"] for x in runs["a"] + runs["b"]}) == 1
-            for pass_ in ("forward", "forward+backward"):
+            with tempfile.TemporaryDirectory() as tmp:
+                saved = {w: os.path.join(tmp, f"{w}.pt") for w in "ab"}
+                for r in range(args.rounds):
+                    for which in ("ab" if r % 2 == 0 else "ba"):
+                        runs[which].append(run_worker(getattr(args, which), H, W, dtype, args.reps, args.threads,
+                                                      saved[which] if r == 0 else ""))
+                diff = max_rel_difference(saved["a"], saved["b"])
+            for pass_, part in (("forward", ("forward",)), ("forward+backward", ("forward", "gradients"))):
+                same = all(len({x["sha256"][p] for x in runs["a"] + runs["b"]}) == 1 for p in part)
                 ta = [x["min_s"][pass_] for x in runs["a"]]
                 tb = [x["min_s"][pass_] for x in runs["b"]]
                 rows.append({"size": f"{H}x{W}", "dtype": dtype, "pass": pass_, "a_s": statistics.median(ta),
                              "b_s": statistics.median(tb), "a_min_s": min(ta), "a_max_s": max(ta),
-                             "b_min_s": min(tb), "b_max_s": max(tb), "a_all_s": ta, "b_all_s": tb, "same": same,
+                             "b_min_s": min(tb), "b_max_s": max(tb), "a_all_s": ta, "b_all_s": tb,
+                             "a_wall_s": statistics.median(x["min_wall_s"][pass_] for x in runs["a"]),
+                             "b_wall_s": statistics.median(x["min_wall_s"][pass_] for x in runs["b"]), "same": same,
+                             "max_rel_diff": {k: v for k, v in diff.items()
+                                              if pass_ == "forward+backward" or k in ("loss", "valid", "selection")},
                              **{k: runs["a"][0][k] for k in ("groups", "contexts", "mvrc")}})
             print(f"{H}x{W} {dtype}: " + ", ".join(f"{r['pass']} {r['a_s']:.3f} -> {r['b_s']:.3f} s"
                                                    for r in rows[-2:]) + f", same bits: {same}", flush=True)

@@ -15,5 +15,6 @@ def test_two_builds_timed_and_compared(tmp_path):
     # The same binary in both folders: the same bits, each process importing its own copy.
     assert [r["pass"] for r in res["rows"]] == ["forward", "forward+backward"]
     assert all(r["same"] and r["a_s"] > 0 and r["b_s"] > 0 for r in res["rows"])
+    assert all(v == 0 for r in res["rows"] for v in r["max_rel_diff"].values())
     written = list((tmp_path / "out").glob("photometric_loss-*-ab-same.json"))
     assert len(written) == 1 and json.loads(written[0].read_text())["rows"][0]["groups"] == res["rows"][0]["groups"]
