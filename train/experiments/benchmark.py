@@ -14,10 +14,13 @@ size that runs out of memory ends the sweep (the previous one is the largest tha
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
 import os
 import re
 import statistics
+import subprocess
+import sys
 import time
 import warnings
 from pathlib import Path
@@ -28,6 +31,7 @@ import torch.nn.functional as F
 from articu_ops.poses import body_poses, make_pose, rotation_from_ypr
 from articu_ops.rig import load_rig
 from train.config import Config, apply_overrides
+from train.data.format import write_text_atomic
 from train.nets import SurroundModel
 from train.graphs import GraphedObjective
 from train.objective import CALL_RANGE, Objective
@@ -234,6 +238,7 @@ def main(argv=None):
     if unknown:
         raise SystemExit(f"benchmark: unknown objectives {unknown}; known: {', '.join(OBJECTIVES)}")
     torch.set_num_threads(args.threads)
+    load_start = os.getloadavg()
     cfg = Config()
     cfg.data.height, cfg.data.width, cfg.train.amp = args.height, args.width, args.amp
     apply_overrides(cfg, args.set)
@@ -326,8 +331,24 @@ def main(argv=None):
     print(text)
     if args.out:
         Path(args.out).mkdir(parents=True, exist_ok=True)
-        (Path(args.out) / "benchmark.json").write_text(json.dumps({"device": name, "rows": rows}, indent=2))
-        (Path(args.out) / "benchmark.md").write_text(text)
+        env = {"device": name, "command": "python -m train.experiments.benchmark " + " ".join(
+                   argv if argv is not None else sys.argv[1:]),
+               "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+               "torch": torch.__version__, "git_commit": _tree_commit(), "loadavg_start": load_start,
+               "loadavg_end": os.getloadavg()}
+        write_text_atomic(Path(args.out) / "benchmark.json", json.dumps({**env, "rows": rows}, indent=2))
+        write_text_atomic(Path(args.out) / "benchmark.md", text)
+
+
+def _tree_commit():
+    """The checkout's commit (with -dirty for uncommitted changes), or None outside a git checkout."""
+    root = Path(__file__).resolve().parents[2]
+    try:
+        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True)
+        dirty = subprocess.run(["git", "status", "--porcelain", "-uno"], cwd=root, capture_output=True, text=True)
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return sha.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
 
 
 if __name__ == "__main__":
