@@ -9,6 +9,7 @@ whether the two builds computed the same bits.
     # ... change the kernels, rebuild ...
     python -m benchmarks.ab_builds --a /tmp/base --b . --label warp_cache --size 64x112 --size 128x224
     # -> benchmarks/results/ops/photometric_loss-<device>-<N>threads-ab-<label>.{md,json}
+    # --device cuda: the same on the GPU (wall seconds after synchronising; no thread count in the name)
 
 A build is a folder holding an ``articu_ops`` package with its compiled ``_C*.so``.
 """
@@ -45,13 +46,13 @@ def snapshot(dest: str) -> None:
     print(f"snapshot of {src} in {target}")
 
 
-def worker(H: int, W: int, dtype: str, reps: int, threads: int, save: str = "") -> dict:
+def worker(H: int, W: int, dtype: str, reps: int, threads: int, save: str = "", device: str = "cpu") -> dict:
     import articu_ops
     from benchmarks.photometric_loss import paper_workload
 
     torch.set_num_threads(threads)
     dt = {"float32": torch.float32, "float64": torch.float64}[dtype]
-    a = paper_workload(H, W, "cpu", dt)
+    a = paper_workload(H, W, device, dt)
     a["target_depth"].requires_grad_()
     a["src_T_tgt"].requires_grad_()
 
@@ -64,7 +65,7 @@ def worker(H: int, W: int, dtype: str, reps: int, threads: int, save: str = "") 
         w = torch.linspace(0.5, 1.5, loss.numel(), dtype=loss.dtype).view_as(loss)
         return torch.autograd.grad((loss * w).sum(), (a["target_depth"], a["src_T_tgt"]))
 
-    outputs = {"forward": forward(), "gradients": forward_backward()}
+    outputs = {k: [t.detach().cpu() for t in v] for k, v in (("forward", forward()), ("gradients", forward_backward()))}
     if save:
         torch.save(outputs, save)
     digests = {}
@@ -73,16 +74,19 @@ def worker(H: int, W: int, dtype: str, reps: int, threads: int, save: str = "") 
         for t in ts:
             digest.update(t.detach().contiguous().numpy().tobytes())
         digests[name] = digest.hexdigest()
-    # CPU seconds of this process (one thread): other work on a shared host delays a call but
-    # does not add to them; wall seconds too.
+    # On the CPU, CPU seconds of this process (one thread): other work on a shared host delays a
+    # call but does not add to them. On a GPU, wall seconds to the end of the call's kernels.
     times = {"forward": [], "forward+backward": []}
     wall = {"forward": [], "forward+backward": []}
+    sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
     for _ in range(reps):
         for name, fn in (("forward", forward), ("forward+backward", forward_backward)):
+            sync()
             t0, w0 = time.process_time(), time.perf_counter()
             fn()
-            times[name].append(time.process_time() - t0)
+            sync()
             wall[name].append(time.perf_counter() - w0)
+            times[name].append(wall[name][-1] if device == "cuda" else time.process_time() - t0)
     return {"module": articu_ops.__file__, "sha256": digests, "min_s": {k: min(v) for k, v in times.items()},
             "min_wall_s": {k: min(v) for k, v in wall.items()}, "groups": int(a["groups"].shape[0]),
             "contexts": int(a["contexts"].shape[0]), "mvrc": int(a["mvrc"].shape[0])}
@@ -101,10 +105,11 @@ def max_rel_difference(path_a: str, path_b: str) -> dict:
     return out
 
 
-def run_worker(build: str, H: int, W: int, dtype: str, reps: int, threads: int, save: str = "") -> dict:
+def run_worker(build: str, H: int, W: int, dtype: str, reps: int, threads: int, save: str = "",
+               device: str = "cpu") -> dict:
     env = {**os.environ, "PYTHONPATH": os.path.abspath(build) + os.pathsep + ROOT}
     cmd = [sys.executable, "-m", "benchmarks.ab_builds", "--worker", f"{H}x{W}", "--dtype", dtype,
-           "--reps", str(reps), "--threads", str(threads)] + (["--save", save] if save else [])
+           "--reps", str(reps), "--threads", str(threads), "--device", device] + (["--save", save] if save else [])
     # cwd is the build: `python -m` puts it first on sys.path.
     out = subprocess.run(cmd, env=env, cwd=os.path.abspath(build), capture_output=True, text=True)
     if out.returncode != 0:
@@ -120,7 +125,9 @@ def render(res: dict) -> str:
     e = res["env"]
     lines = [f"# photometric_loss: build A vs build B ({res['label']}), {e['device_name']}, {e['threads']} thread(s)",
              "", f"A: `{res['a']}`; B: `{res['b']}`. Paper workload (`benchmarks.photometric_loss.paper_workload`: "
-             "10 cameras, every context type, MVRC), batch 1, CPU. Seconds: CPU seconds of the process, the median "
+             f"10 cameras, every context type, MVRC), batch 1, {res['device']}. Seconds: "
+             + ("wall seconds to the end of the call's kernels" if res["device"] == "cuda" else
+                "CPU seconds of the process") + ", the median "
              f"over rounds of each process's best of {res['reps']} calls; rounds alternate the order of A and B. "
              "Wall: the same for wall-clock seconds. Same bits: whether every process computed the same outputs "
              "(forward: loss, valid, selection) and gradients (depth, pose); where not, the largest difference of "
@@ -150,6 +157,7 @@ def main(argv=None):
     p.add_argument("--rounds", type=int, default=4)
     p.add_argument("--reps", type=int, default=3)
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     p.add_argument("--out", default=harness.OPS_RESULTS)
     p.add_argument("--worker", metavar="HxW", help=argparse.SUPPRESS)
     p.add_argument("--save", default="", help=argparse.SUPPRESS)
@@ -158,7 +166,8 @@ def main(argv=None):
         return snapshot(args.snapshot)
     if args.worker:
         H, W = (int(v) for v in args.worker.split("x"))
-        print(json.dumps(worker(H, W, (args.dtype or ["float32"])[0], args.reps, args.threads, args.save)))
+        print(json.dumps(worker(H, W, (args.dtype or ["float32"])[0], args.reps, args.threads, args.save,
+                                args.device)))
         return None
     if not args.a:
         p.error("--a (the build to compare against) is required")
@@ -166,7 +175,7 @@ def main(argv=None):
         p.error("--rounds and --reps must be at least 1")
     sizes = [tuple(int(v) for v in s.split("x")) for s in (args.size or ["64x112"])]
     torch.set_num_threads(args.threads)
-    env = harness.env_header("cpu")
+    env = harness.env_header(args.device)
     start = time.perf_counter()
     rows = []
     for H, W in sizes:
@@ -177,7 +186,7 @@ def main(argv=None):
                 for r in range(args.rounds):
                     for which in ("ab" if r % 2 == 0 else "ba"):
                         runs[which].append(run_worker(getattr(args, which), H, W, dtype, args.reps, args.threads,
-                                                      saved[which] if r == 0 else ""))
+                                                      saved[which] if r == 0 else "", args.device))
                 diff = max_rel_difference(saved["a"], saved["b"])
             for pass_, part in (("forward", ("forward",)), ("forward+backward", ("forward", "gradients"))):
                 same = all(len({x["sha256"][p] for x in runs["a"] + runs["b"]}) == 1 for p in part)
@@ -193,10 +202,10 @@ def main(argv=None):
                              **{k: runs["a"][0][k] for k in ("groups", "contexts", "mvrc")}})
             print(f"{H}x{W} {dtype}: " + ", ".join(f"{r['pass']} {r['a_s']:.3f} -> {r['b_s']:.3f} s"
                                                    for r in rows[-2:]) + f", same bits: {same}", flush=True)
-    res = {"env": env, "label": args.label, "a": args.a, "b": args.b, "rounds": args.rounds, "reps": args.reps,
+    res = {"env": env, "device": args.device, "label": args.label, "a": args.a, "b": args.b, "rounds": args.rounds, "reps": args.reps,
            "rows": rows, "loadavg_end": os.getloadavg(),
            "command": "python -m benchmarks.ab_builds " + " ".join(argv if argv is not None else sys.argv[1:])}
-    stem = harness.result_stem(args.out, "photometric_loss", "cpu", "ab", args.label, threads=args.threads)
+    stem = harness.result_stem(args.out, "photometric_loss", args.device, "ab", args.label, threads=args.threads)
     harness.write_results(stem, res, render(res), time.perf_counter() - start)
     return res
 
