@@ -11,7 +11,9 @@ whether the two builds computed the same bits.
     # -> benchmarks/results/ops/photometric_loss-<device>-<N>threads-ab-<label>.{md,json}
     # --device cuda: the same on the GPU (wall seconds after synchronising; no thread count in the name)
 
-A build is a folder holding an ``articu_ops`` package with its compiled ``_C*.so``.
+A build is a folder holding an ``articu_ops`` package with its compiled ``_C*.so``. A snapshot
+drops the binary's debug info; a snapshot under the tree's ignored ``build/`` can travel to the
+GPU machine with the device call's ``carry``.
 """
 import argparse
 import glob
@@ -43,6 +45,10 @@ def snapshot(dest: str) -> None:
     if os.path.exists(target):
         raise SystemExit(f"--snapshot: {target} exists; give an empty folder")
     shutil.copytree(src, target, ignore=shutil.ignore_patterns("__pycache__"))
+    # Without debug info the binary is ~8 MB instead of ~70: small enough to carry to a GPU machine.
+    if shutil.which("strip"):
+        for so in glob.glob(os.path.join(target, "_C*.so")):
+            subprocess.run(["strip", "--strip-debug", so], check=True)
     print(f"snapshot of {src} in {target}")
 
 
