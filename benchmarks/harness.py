@@ -10,7 +10,6 @@ import os
 import platform
 import re
 import statistics
-import subprocess
 import time
 import traceback
 from dataclasses import dataclass, field
@@ -19,6 +18,7 @@ from typing import Callable, Dict, List, Optional, Sequence
 import torch
 
 from train.data.format import write_text_atomic
+from train.experiments import tree_commit
 
 IMPLS = ("articu", "eager", "compiled")
 PASSES = ("forward", "forward+backward")
@@ -76,16 +76,6 @@ def result_stem(out_dir: str, what: str, device: str, *variants: str, threads: O
     return os.path.join(out_dir, name)
 
 
-def _git_commit() -> Optional[str]:
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    try:
-        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True)
-        dirty = subprocess.run(["git", "status", "--porcelain", "-uno"], cwd=root, capture_output=True, text=True)
-        return sha.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
-    except (OSError, subprocess.CalledProcessError):
-        return None
-
-
 def _so_mtime() -> Optional[str]:
     import glob
 
@@ -112,7 +102,7 @@ def env_header(device: str) -> dict:
         "python": platform.python_version(),
         "threads": torch.get_num_threads(),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "git_commit": _git_commit(),
+        "git_commit": tree_commit(),
         # Other work on a shared host skews CPU timings; the load average makes that visible.
         "loadavg_start": os.getloadavg(),
         "peak_memory_note": (

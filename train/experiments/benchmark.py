@@ -19,7 +19,6 @@ import json
 import os
 import re
 import statistics
-import subprocess
 import sys
 import time
 import warnings
@@ -32,6 +31,7 @@ from articu_ops.poses import body_poses, make_pose, rotation_from_ypr
 from articu_ops.rig import load_rig
 from train.config import Config, apply_overrides
 from train.data.format import write_text_atomic
+from train.experiments import tree_commit
 from train.nets import SurroundModel
 from train.graphs import GraphedObjective
 from train.objective import CALL_RANGE, Objective
@@ -334,21 +334,10 @@ def main(argv=None):
         env = {"device": name, "command": "python -m train.experiments.benchmark " + " ".join(
                    argv if argv is not None else sys.argv[1:]),
                "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-               "torch": torch.__version__, "git_commit": _tree_commit(), "loadavg_start": load_start,
+               "torch": torch.__version__, "git_commit": tree_commit(), "loadavg_start": load_start,
                "loadavg_end": os.getloadavg()}
         write_text_atomic(Path(args.out) / "benchmark.json", json.dumps({**env, "rows": rows}, indent=2))
         write_text_atomic(Path(args.out) / "benchmark.md", text)
-
-
-def _tree_commit():
-    """The checkout's commit (with -dirty for uncommitted changes), or None outside a git checkout."""
-    root = Path(__file__).resolve().parents[2]
-    try:
-        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True)
-        dirty = subprocess.run(["git", "status", "--porcelain", "-uno"], cwd=root, capture_output=True, text=True)
-    except (OSError, subprocess.CalledProcessError):
-        return None
-    return sha.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
 
 
 if __name__ == "__main__":
