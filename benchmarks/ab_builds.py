@@ -65,11 +65,12 @@ def worker(H: int, W: int, dtype: str, reps: int, threads: int, save: str = "", 
     def forward():
         return articu_ops.photometric_loss(*a.values())
 
+    # Uneven weights, so that every pixel's gradient path is exercised; made once, on the loss's device.
+    shape = forward()[0].shape
+    w = torch.linspace(0.5, 1.5, shape.numel(), dtype=dt, device=device).view(shape)
+
     def forward_backward():
-        loss = forward()[0]
-        # Uneven weights, so that every pixel's gradient path is exercised.
-        w = torch.linspace(0.5, 1.5, loss.numel(), dtype=loss.dtype).view_as(loss)
-        return torch.autograd.grad((loss * w).sum(), (a["target_depth"], a["src_T_tgt"]))
+        return torch.autograd.grad((forward()[0] * w).sum(), (a["target_depth"], a["src_T_tgt"]))
 
     outputs = {k: [t.detach().cpu() for t in v] for k, v in (("forward", forward()), ("gradients", forward_backward()))}
     if save:
