@@ -177,7 +177,7 @@ class ContextGraph:
     edges: List[Edge]
     mvrc: List[Tuple[int, int, int]]        # (edge a, edge b, mvrc group) within one instance
     slots: Tuple[int, ...]                  # sorted time offsets of the pool's slots
-    _index: Dict[str, Tensor] = field(default_factory=dict, repr=False)
+    _index: Dict[str, dict] = field(default_factory=dict, repr=False)
     _plans: Dict[tuple, "ContextPlan"] = field(default_factory=dict, repr=False)
 
     @property
@@ -312,7 +312,8 @@ def _index_tensors(graph: ContextGraph, device) -> Dict[str, Tensor]:
         "pair_j": torch.tensor([p[1] for p in pairs], **long),
         "pair_bi": torch.tensor([cam_body[p[0]] for p in pairs], **long),
         "pair_bj": torch.tensor([cam_body[p[1]] for p in pairs], **long),
-        "pair_cross": torch.tensor([cam_body[p[0]] != cam_body[p[1]] for p in pairs], dtype=torch.bool, device=device),
+        # Integer positions, not a bool mask: indexing with a device mask waits for the device (nonzero).
+        "pair_cross": torch.tensor([k for k, p in enumerate(pairs) if cam_body[p[0]] != cam_body[p[1]]], **long),
         "mvrc_a": torch.tensor([m[0] for m in graph.mvrc], **long),
         "mvrc_b": torch.tensor([m[1] for m in graph.mvrc], **long),
         "mvrc_group": torch.tensor([m[2] for m in graph.mvrc], **long),
@@ -331,9 +332,12 @@ def _index_tensors(graph: ContextGraph, device) -> Dict[str, Tensor]:
 def _host_facts(graph: ContextGraph) -> Dict[str, int]:
     """What compose needs to know of the graph on the host (from its lists, not its device tensors:
     reading those would wait for the device)."""
-    cam_body = graph.rig.cam_body().tolist()
-    return {"has_cross": any(x.kind != Kind.TEMPORAL and cam_body[x.target] != cam_body[x.source] for x in graph.edges),
+    if "host" not in graph._index:   # once per graph: compose runs every step
+        cam_body = graph.rig.cam_body().tolist()
+        graph._index["host"] = {
+            "has_cross": any(x.kind != Kind.TEMPORAL and cam_body[x.target] != cam_body[x.source] for x in graph.edges),
             "n_mvrc_groups": max((m[2] for m in graph.mvrc), default=-1) + 1}
+    return graph._index["host"]
 
 
 def _float_ref(*ts):
@@ -413,8 +417,7 @@ def compose_contexts(graph: ContextGraph, body_motion: Optional[Tensor] = None, 
             cross = idx["pair_cross"]
             lij = inv_ref[:, idx["pair_bj"][cross]] @ ref_T_body[:, idx["pair_bi"][cross]]   # Lj_T_Li
             S_cross = E_inv[idx["pair_j"][cross]] @ lij @ E[idx["pair_i"][cross]]
-            S = S.clone()
-            S[:, cross] = S_cross
+            S = S.index_copy(1, cross, S_cross)
         S = torch.cat([eye.expand(B, 1, 4, 4), S], 1)
     else:
         S = eye.expand(B, 1, 4, 4)

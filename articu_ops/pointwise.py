@@ -329,7 +329,7 @@ def pool_prior_affine(prior: Tensor, depth: Tensor, target_pool: Tensor, context
                 c = contexts[rows]
                 K_inv = K_tgt_inv[rows]
                 if stride > 1:   # pixel (i, j) of the subsampled grid is (stride i, stride j) of the full one
-                    K_inv = K_inv * K_inv.new_tensor([stride, stride, 1.0])
+                    K_inv = torch.cat([K_inv[..., :2] * stride, K_inv[..., 2:]], -1)   # no host tensor: no copy to wait for
                 p, x, v = warped_prior_samples(prior[c[:, 1]], d[c[:, 0]], K_inv, src_T_tgt[rows], K_src[rows])
                 ys.append(p)
                 xs.append(x)

@@ -41,6 +41,8 @@ def outputs_and_grads(kind, args, weights):
 @pytest.mark.parametrize("mvrc", [False, True])
 def test_a_prebuilt_plan_gives_bitwise_the_same_results_and_gradients(device, kind, mvrc):
     args, plan = scene(kind, device, mvrc=mvrc)
+    if kind != "photometric":   # bitwise needs the fixed-point scatter: float atomics add in any order on CUDA
+        args["deterministic"] = True
     assert plan.dtype == torch.int32 and plan.dim() == 1 and plan.device == args["contexts"].device
     w = torch.randn(args["groups"].shape[0], 1, 10, 14, dtype=torch.float64, device=device)
     want, want_grads = outputs_and_grads(kind, args, w)
@@ -182,7 +184,10 @@ def test_cuda_step_with_a_prebuilt_plan_never_synchronises(kind, deterministic):
         torch.cuda.set_sync_debug_mode("default")
     want, want_grads = outputs_and_grads(kind, args, w)
     for a, b in zip((*out, *grads), (*want, *want_grads)):
-        assert torch.equal(a, b)
+        if deterministic or kind == "photometric" or not a.is_floating_point():
+            assert torch.equal(a, b)
+        else:   # float atomics: the scattered source gradient may differ in the last bits
+            torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
 
 
 def test_the_docstring_example_runs():

@@ -11,6 +11,7 @@ import warnings
 import pytest
 import torch
 
+from articu_ops._constants import constant
 from train.checkpoint import (CheckpointError, load_latest, prune_step_files, remove_stale_temporaries,
                               save_checkpoint, step_files)
 from train.config import Config
@@ -123,6 +124,50 @@ def test_a_training_step_never_waits_for_the_device_cuda(amp, graph):
     finally:
         torch.cuda.set_sync_debug_mode(0)
     assert torch.isfinite(loss) and all(torch.isfinite(v) for v in terms.values())
+
+
+class HostWaitSpy(torch.overrides.TorchFunctionMode):
+    """Python-level calls that wait for the device when the tensors live on a GPU: reading values
+    to the host, indexing with a bool mask (nonzero), a one-argument where, and tensors built from
+    host data (a copy from pageable memory). On the CPU nothing waits, so this is how a CPU run
+    finds what the GPU's set_sync_debug_mode("error") would stop."""
+    READS = {"item", "tolist", "nonzero", "argwhere", "masked_select", "unique", "unique_consecutive", "bincount",
+             "repeat_interleave", "cpu", "numpy", "__bool__", "__int__", "__float__", "__index__"}
+    BUILDS = {"tensor", "new_tensor", "as_tensor", "from_numpy"}
+
+    def __init__(self):
+        super().__init__()
+        self.seen = []
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        name = getattr(func, "__name__", str(func))
+        hit = name in self.READS or (name == "where" and len(args) == 1)
+        if name in self.BUILDS:   # articu_ops._constants.constant builds once per accelerator, fresh only on the CPU
+            hit = sys._getframe(1).f_code is not constant.__code__
+        if name in ("__getitem__", "__setitem__") and len(args) > 1:
+            idx = args[1] if isinstance(args[1], tuple) else (args[1],)
+            hit = any(isinstance(i, torch.Tensor) and i.dtype == torch.bool for i in idx)
+        if hit:
+            import traceback
+            self.seen.append(name + "\n" + "".join(traceback.format_stack(limit=7)[:-1]))
+        return func(*args, **(kwargs or {}))
+
+
+def test_a_training_step_has_no_call_that_would_wait_for_the_device():
+    from train.objective import Objective
+    base = cached_dataset(2, H, W, 0)
+    cfg = small_config("unused", data__height=H, data__width=W)
+    torch.manual_seed(0)
+    model = SurroundModel(base.rig, cfg.model, cfg.objective.taus)
+    objective = Objective(base.rig, cfg.objective)
+    assert {"prior_disp", "ch", "sdc", "pnc_t", "vpc", "photo_cv_s"} <= set(objective.weights)   # the full objective
+    batch = collate([base[0], base[1]])
+    objective(batch, *model(batch["images_aug"], batch["K"]))   # the first call builds the plans (host work, once)
+    spy = HostWaitSpy()
+    with spy:
+        loss, terms, _ = objective(batch, *model(batch["images_aug"], batch["K"]))
+    assert not spy.seen, "\n".join(spy.seen)
+    assert torch.isfinite(loss)
 
 
 def test_nonfinite_flag_sees_a_gradient_with_a_finite_loss_and_drives_the_fused_skip():
