@@ -315,6 +315,17 @@ def test_the_graphed_objective_replays_the_eager_one_on_new_batches_cuda():
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs")
+def test_the_graph_capture_survives_the_loaders_pin_memory_workers_cuda(tmp_path):
+    # The first step is captured while the pin-memory thread stages the next batches.
+    cfg = small_config(tmp_path, data__height=H, data__width=W, train__max_steps=4, train__batch_size=1,
+                       train__device="cuda", train__cuda_graph=True, data__num_workers=2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        hist = train(cfg, cached_dataset(4, H, W, 0), log=False)
+    assert len(hist) == 4 and all(math.isfinite(r["loss"]) for r in hist)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs")
 def test_a_run_with_the_graphed_objective_follows_the_eager_run_cuda(tmp_path):
     base = cached_dataset(4, H, W, 0)
     losses = {}

@@ -7,6 +7,7 @@ graph per step. The networks stay eager (cuDNN picks its own algorithms per shap
 """
 from __future__ import annotations
 
+import contextlib
 from typing import Dict, Optional, Tuple
 
 import torch
@@ -17,6 +18,28 @@ from torch.utils._pytree import tree_flatten, tree_map
 def _signature(args) -> Tuple:
     leaves, spec = tree_flatten(args)
     return str(spec), tuple((tuple(x.shape), x.dtype, x.device, x.requires_grad) for x in leaves)
+
+
+@contextlib.contextmanager
+def _thread_local_capture():
+    """``make_graphed_callables`` captures in the "global" mode, where a CUDA call from any
+    other thread breaks the capture; the DataLoader's pin-memory thread makes such calls
+    (pinned allocations, event queries) while the first step is captured. It offers no
+    switch, so its ``torch.cuda.graph`` is given "thread_local" for the capture: only the
+    capturing thread is restricted, and the pin thread never touches the captured stream."""
+    base = torch.cuda.graph
+
+    class graph(base):
+        def __init__(self, cuda_graph, *args, **kwargs):
+            if len(args) < 3:   # (pool, stream, capture_error_mode) may come by position
+                kwargs.setdefault("capture_error_mode", "thread_local")
+            super().__init__(cuda_graph, *args, **kwargs)
+
+    torch.cuda.graph = graph
+    try:
+        yield
+    finally:
+        torch.cuda.graph = base
 
 
 class GraphedObjective:
@@ -55,7 +78,8 @@ class GraphedObjective:
                 raise ValueError("GraphedObjective: every input must be a CUDA tensor")
             # Captured on copies: the graph's inputs must not belong to the first step's autograd graph.
             sample = tree_map(lambda x: x.detach().clone().requires_grad_(x.requires_grad), args)
-            self._graphed = torch.cuda.make_graphed_callables(self._call, sample, allow_unused_input=True)
+            with _thread_local_capture():
+                self._graphed = torch.cuda.make_graphed_callables(self._call, sample, allow_unused_input=True)
             self._signature = sig
         elif sig != self._signature:
             raise ValueError("GraphedObjective: the inputs differ from those captured (keys, shapes, dtypes or "
