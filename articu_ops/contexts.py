@@ -177,7 +177,8 @@ class ContextGraph:
     edges: List[Edge]
     mvrc: List[Tuple[int, int, int]]        # (edge a, edge b, mvrc group) within one instance
     slots: Tuple[int, ...]                  # sorted time offsets of the pool's slots
-    _index: Dict[str, dict] = field(default_factory=dict, repr=False)
+    _index: Dict[str, Dict[str, Tensor]] = field(default_factory=dict, repr=False)
+    _host: Dict[str, int] = field(default_factory=dict, repr=False)
     _plans: Dict[tuple, "ContextPlan"] = field(default_factory=dict, repr=False)
 
     @property
@@ -332,12 +333,12 @@ def _index_tensors(graph: ContextGraph, device) -> Dict[str, Tensor]:
 def _host_facts(graph: ContextGraph) -> Dict[str, int]:
     """What compose needs to know of the graph on the host (from its lists, not its device tensors:
     reading those would wait for the device)."""
-    if "host" not in graph._index:   # once per graph: compose runs every step
+    if not graph._host:   # once per graph: compose runs every step
         cam_body = graph.rig.cam_body().tolist()
-        graph._index["host"] = {
-            "has_cross": any(x.kind != Kind.TEMPORAL and cam_body[x.target] != cam_body[x.source] for x in graph.edges),
-            "n_mvrc_groups": max((m[2] for m in graph.mvrc), default=-1) + 1}
-    return graph._index["host"]
+        graph._host.update(
+            has_cross=any(x.kind != Kind.TEMPORAL and cam_body[x.target] != cam_body[x.source] for x in graph.edges),
+            n_mvrc_groups=max((m[2] for m in graph.mvrc), default=-1) + 1)
+    return graph._host
 
 
 def _float_ref(*ts):

@@ -6,6 +6,7 @@ import math
 import os
 import subprocess
 import sys
+import traceback
 import warnings
 
 import pytest
@@ -148,7 +149,6 @@ class HostWaitSpy(torch.overrides.TorchFunctionMode):
             idx = args[1] if isinstance(args[1], tuple) else (args[1],)
             hit = any(isinstance(i, torch.Tensor) and i.dtype == torch.bool for i in idx)
         if hit:
-            import traceback
             self.seen.append(name + "\n" + "".join(traceback.format_stack(limit=7)[:-1]))
         return func(*args, **(kwargs or {}))
 
