@@ -96,7 +96,8 @@ def _photometric_loss_backward_fake(grad_loss, selection, target_images, target_
 
 @torch.library.register_fake("articu::depth_consistency")
 def _depth_consistency_fake(target_depth, source_depth, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups,
-                            target_mask=None, source_mask=None, eps=1e-3, deterministic=False, plan=None):
+                            target_mask=None, source_mask=None, eps=1e-3, deterministic=False, plan=None,
+                            taps_mask=None, occluded_rel=None, seen_through_rel=None):
     op = "articu::depth_consistency"
     torch._check(target_depth.dim() == 4 and target_depth.size(1) == 1, lambda: f"{op}: 'target_depth' must be (N, 1, H, W)")
     return _group_maps(op, target_depth, groups)
@@ -105,7 +106,7 @@ def _depth_consistency_fake(target_depth, source_depth, contexts, src_T_tgt, K_s
 @torch.library.register_fake("articu::_depth_consistency_backward")
 def _depth_consistency_backward_fake(grad_loss, selection, target_depth, source_depth, contexts, src_T_tgt, K_src,
                                      K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic,
-                                     source_grad, plan=None):
+                                     source_grad, plan=None, taps_mask=None, occluded_rel=None, seen_through_rel=None):
     return (
         torch.empty_like(target_depth, memory_format=torch.contiguous_format),
         (torch.empty_like(source_depth, memory_format=torch.contiguous_format) if source_grad

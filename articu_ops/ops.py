@@ -198,6 +198,9 @@ def depth_consistency(
     deterministic: bool = False,
     mvrc: Optional[Tensor] = None,
     plan: Optional[Tensor] = None,
+    taps_mask: Optional[Tensor] = None,
+    occluded_rel: Optional[float] = None,
+    seen_through_rel: Optional[float] = None,
 ) -> Tuple[Tensor, Tensor, Tensor]:
     """Spatial depth consistency (SDC, CVCDepth's "pre" form) of every context row in one call.
 
@@ -224,6 +227,15 @@ def depth_consistency(
         mvrc: optional ``(R, 3)`` rows ``(context_a, context_b, group)``.
         plan: optional :func:`context_plan` of the rows (``allow_automask=False``), as for
             :func:`photometric_loss`.
+        taps_mask: optional ``(M, 1, H, W)`` over the source pool, nonzero = usable: a
+            candidate whose bilinear sample has a tap of positive weight cleared here is
+            invalid (e.g. :func:`articu_ops.pointwise.source_depth_edges`: a sample there
+            blends two surfaces). ``source_mask`` only reads the nearest pixel.
+        occluded_rel, seen_through_rel: optional bounds ``>= 0`` of the source's visibility of
+            the target point, for the context rows (not the MVRC rows): a candidate is invalid
+            where ``D~ < (1 - occluded_rel) D_tgt`` (the source sees a surface in front of it)
+            or ``D~ > (1 + seen_through_rel) D_tgt`` (it sees past it); None: off. The same
+            test as :func:`articu_ops.pointwise.source_occlusion`, in the op's one sampling.
 
     Returns:
         ``loss (G, 1, H, W)``, ``valid`` bool, ``selection`` int32 (as :func:`photometric_loss`).
@@ -233,7 +245,7 @@ def depth_consistency(
         mvrc = contexts.new_zeros((0, 3))
     return torch.ops.articu.depth_consistency(
         target_depth, source_depth, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask, eps,
-        deterministic, plan)
+        deterministic, plan, taps_mask, occluded_rel, seen_through_rel)
 
 
 def _unit_where_defined(n: Tensor) -> Tensor:

@@ -8,8 +8,9 @@ and :func:`articu_ops.depth_to_normals`; the two smoothness terms run the fused
   a depth map that gives its surface normals ("pseudo normals"), after removing the prior's
   disparity shift fitted by :func:`fit_prior_affine` / :func:`pool_prior_affine` (the shift
   tilts every plane's normal; the fit against a metric depth does not depend on its scale);
-* :func:`prior_far_mask` (sky by the fitted prior) and :func:`source_occlusion` (occluded,
-  seen-through and source-edge pixels): the pixels a metric depth comparison cannot judge;
+* :func:`prior_far_mask` (sky by the fitted prior), :func:`source_occlusion` (occluded,
+  seen-through and source-edge pixels) and :func:`source_depth_edges`: the pixels a metric
+  depth comparison cannot judge;
 * :func:`target_normal_consistency` ``NC = 1 - |a . b|`` between estimated and pseudo normals;
 * :func:`edge_aware_smoothness` (monodepth2) and :func:`disparity_smoothness_consistency`
   (DSC, after GeoSurDepth, defined here from its aim);
@@ -365,6 +366,21 @@ def prior_far_mask(prior: Tensor, scale: Tensor, shift: Tensor, far: float) -> T
         return ~(q >= scale.view(-1, 1, 1, 1) / far)
 
 
+def source_depth_edges(depth: Tensor, edge: float = 0.1) -> Tensor:
+    """Pixels of each depth map whose 3 x 3 neighbourhood spans more than a factor ``1 + edge``
+    or holds an unusable depth, bool ``(M, 1, H, W)``: a bilinear sample with a tap there
+    blends two surfaces into a point on neither. A property of each image, the same for any
+    ``s * D``. Pass ``~edges`` as ``taps_mask`` of :func:`articu_ops.depth_consistency`."""
+    _check_first("source_depth_edges", "depth", depth, 1)
+    if not (edge > 0):
+        raise ValueError(f"source_depth_edges: 'edge' must be > 0, got {edge}")
+    with torch.no_grad():
+        ok = _usable(depth)
+        hi = torch.nn.functional.max_pool2d(torch.where(ok, depth, torch.inf), 3, 1, 1)
+        lo = -torch.nn.functional.max_pool2d(torch.where(ok, -depth, -torch.inf), 3, 1, 1)
+        return ~(hi <= (1 + edge) * lo)
+
+
 def source_occlusion(target_depth: Tensor, source_depth: Tensor, contexts: Tensor, src_T_tgt: Tensor, K_src: Tensor,
                      K_tgt_inv: Tensor, rel: float = 0.05, far_rel: Optional[float] = 1.0, edge: Optional[float] = 0.1,
                      eps: float = 1e-3) -> Tensor:
@@ -385,7 +401,9 @@ def source_occlusion(target_depth: Tensor, source_depth: Tensor, contexts: Tenso
     Both are properties of the scene, not of the depth scale: the source edges are the same
     for any ``s * D``, and at a wrong scale the errors of all other pixels still grow (an
     error of ``(s - 1)`` times the baseline, the metric signal). False where the warp is
-    invalid. No gradient (a mask)."""
+    invalid. No gradient (a mask). :func:`articu_ops.depth_consistency` applies the same
+    tests in its own sampling (``occluded_rel``, ``seen_through_rel`` and ``taps_mask`` =
+    ``~source_depth_edges``), without a second warp."""
     if not (rel >= 0):
         raise ValueError(f"source_occlusion: 'rel' must be >= 0, got {rel}")
     if edge is not None and not (edge > 0):
@@ -393,10 +411,7 @@ def source_occlusion(target_depth: Tensor, source_depth: Tensor, contexts: Tenso
     with torch.no_grad():
         at_edge = None
         if edge is not None:   # a property of each source image: once per image, not per row
-            ok = _usable(source_depth)
-            hi = torch.nn.functional.max_pool2d(torch.where(ok, source_depth, torch.inf), 3, 1, 1)
-            lo = -torch.nn.functional.max_pool2d(torch.where(ok, -source_depth, -torch.inf), 3, 1, 1)
-            at_edge = (~(hi <= (1 + edge) * lo))[contexts[:, 1]]
+            at_edge = source_depth_edges(source_depth, edge)[contexts[:, 1]]
         z, valid, hit = _sample_reprojected_depth(target_depth, source_depth, contexts, src_T_tgt, K_src, K_tgt_inv,
                                                   eps, at_edge)
         d = target_depth[contexts[:, 0]]

@@ -221,15 +221,17 @@ def _context_lookup(target_depth, K_tgt_inv, src_T_tgt, K_src, eps, source_mask)
     return grid, valid
 
 
-def sample_depth(target_depth, source_depth, K_tgt_inv, src_T_tgt, K_src, eps, source_mask=None):
+def sample_depth(target_depth, source_depth, K_tgt_inv, src_T_tgt, K_src, eps, source_mask=None, taps_mask=None):
     """One SDC context (all (1, ...) slices): the lifted source depth's target-frame z
-    sampled at the projections, and its validity."""
+    sampled at the projections, and its validity (no tap of positive weight unusable or
+    cleared in ``taps_mask``)."""
     grid, valid = _context_lookup(target_depth, K_tgt_inv, src_T_tgt, K_src, eps, source_mask)
     usable = usable_depth(source_depth)
     Y = backproject(torch.where(usable, source_depth, torch.zeros_like(source_depth)), torch.linalg.inv(K_src))
     R, tr = src_T_tgt[0, :3, :3], src_T_tgt[0, :3, 3]
     z_map = torch.einsum("i,bihw->bhw", R[:, 2], Y - tr[None, :, None, None])[:, None]
-    valid = valid & ~(_bilinear((~usable).to(z_map.dtype), grid) > 0)
+    bad = ~usable if taps_mask is None else ~usable | (taps_mask == 0)
+    valid = valid & ~(_bilinear(bad.to(z_map.dtype), grid) > 0)
     return _bilinear(z_map, grid), valid
 
 
@@ -259,19 +261,29 @@ def _check_no_automask(groups, op):
 
 
 def depth_consistency(target_depth, source_depth, contexts, src_T_tgt, K_src, K_tgt_inv, groups, target_mask=None,
-                      source_mask=None, eps: float = 1e-3, mvrc=None):
+                      source_mask=None, eps: float = 1e-3, mvrc=None, taps_mask=None, occluded_rel=None,
+                      seen_through_rel=None):
     """Reference of :func:`articu_ops.depth_consistency` (SDC, CVCDepth's 'pre' form).
 
     The source depth is lifted with ``K_src^-1``, moved into the target camera by
     ``tgt_T_src = src_T_tgt^-1`` and its z kept as a map over source pixels; that map is
     sampled bilinearly at the target pixel's projection and compared with the target depth,
     ``|D_tgt - D~|`` (an MVRC row: ``|D~_a - D~_b|``). A candidate is also invalid where a tap
-    of positive weight has an unusable source depth."""
+    of positive weight has an unusable source depth or is cleared in ``taps_mask``, and a
+    context row where ``D~ < (1 - occluded_rel) D_tgt`` or ``D~ > (1 + seen_through_rel) D_tgt``."""
     _check_no_automask(groups, "depth_consistency")
 
     def sample(k, t, s):
         return sample_depth(*_row_slices(k, t, s, target_depth, source_depth, K_tgt_inv, src_T_tgt, K_src, eps,
-                                         source_mask))
+                                         source_mask), None if taps_mask is None else taps_mask[s:s + 1])
+
+    def visible(z, d):
+        ok = torch.ones_like(z, dtype=torch.bool)
+        if occluded_rel is not None:
+            ok = ok & ~(z < (1 - occluded_rel) * d)
+        if seen_through_rel is not None:
+            ok = ok & ~(z > (1 + seen_through_rel) * d)
+        return ok
 
     def target_value(t):
         d = target_depth[t:t + 1]
@@ -279,7 +291,7 @@ def depth_consistency(target_depth, source_depth, contexts, src_T_tgt, K_src, K_
         return torch.where(ok, d, torch.zeros_like(d)), ok
 
     return _consistency_groups(sample, target_value, lambda a, b: (b - a).abs(), contexts, mvrc, groups,
-                               target_mask, target_depth)
+                               target_mask, target_depth, visible)
 
 
 def normal_consistency(target_normals, target_depth, source_normals, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc,
@@ -309,10 +321,11 @@ def normal_consistency(target_normals, target_depth, source_normals, contexts, s
                                mvrc, groups, target_mask, target_depth)
 
 
-def _consistency_groups(sample, target_value, error, contexts, mvrc, groups, target_mask, like):
+def _consistency_groups(sample, target_value, error, contexts, mvrc, groups, target_mask, like, visible=None):
     """The group loop of the consistency references: candidates are (sampled, target)
     pairs for context rows and (sampled a, sampled b) pairs for MVRC rows; ``sample(k, t, s)``
-    and ``target_value(t)`` return ``(value, valid)``."""
+    and ``target_value(t)`` return ``(value, valid)``; ``visible(sampled, target)`` (optional)
+    further masks the context rows' pairs."""
     contexts = contexts.tolist()
     mvrc = [] if mvrc is None else mvrc.tolist()
     cache = {}
@@ -322,8 +335,10 @@ def _consistency_groups(sample, target_value, error, contexts, mvrc, groups, tar
             cache[k] = sample(k, *contexts[k][:2])
         return cache[k]
 
-    def candidate(a, va, b, vb):
+    def candidate(a, va, b, vb, against_target=False):
         valid = va & vb
+        if against_target and visible is not None:
+            valid = valid & visible(a, b)
         err = error(a, b)
         return torch.where(valid, err, torch.zeros_like(err)), valid
 
@@ -333,7 +348,7 @@ def _consistency_groups(sample, target_value, error, contexts, mvrc, groups, tar
         for k, (t, _, group) in enumerate(contexts):
             if group == g:
                 target = t
-                err, valid = candidate(*sampled(k), *target_value(t))
+                err, valid = candidate(*sampled(k), *target_value(t), against_target=True)
                 errors.append(err)
                 masks.append(valid)
         for a, b, group in mvrc:

@@ -16,6 +16,8 @@
 #include <torch/autograd.h>
 #include <torch/library.h>
 
+#include <cmath>
+
 namespace articu {
 namespace {
 
@@ -27,15 +29,18 @@ Outputs call_forward(int64_t kind, const at::Tensor& target_depth, const OptTens
                      const at::Tensor& source_field, const at::Tensor& contexts, const at::Tensor& src_T_tgt,
                      const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
                      const at::Tensor& groups, const OptTensor& target_mask, const OptTensor& source_mask, double eps,
-                     bool deterministic, const OptTensor& plan) {
+                     bool deterministic, const OptTensor& plan, const detail::DepthOcclusion& occlusion) {
   if (kind == consistency::kDepth) {
-    static auto op = c10::Dispatcher::singleton()
-                         .findSchemaOrThrow("articu::depth_consistency", "")
-                         .typed<Outputs(const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
-                                        const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
-                                        const OptTensor&, const OptTensor&, double, bool, const OptTensor&)>();
+    static auto op =
+        c10::Dispatcher::singleton()
+            .findSchemaOrThrow("articu::depth_consistency", "")
+            .typed<Outputs(const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                           const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&, const OptTensor&,
+                           const OptTensor&, double, bool, const OptTensor&, const OptTensor&, std::optional<double>,
+                           std::optional<double>)>();
     return op.call(target_depth, source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask,
-                   source_mask, eps, deterministic, plan);
+                   source_mask, eps, deterministic, plan, occlusion.taps_mask, occlusion.occluded_rel,
+                   occlusion.seen_through_rel);
   }
   static auto op =
       c10::Dispatcher::singleton()
@@ -53,7 +58,8 @@ Grads call_backward(int64_t kind, const at::Tensor& grad_loss, const at::Tensor&
                     const at::Tensor& contexts, const at::Tensor& src_T_tgt, const at::Tensor& K_src,
                     const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups,
                     const OptTensor& target_mask, const OptTensor& source_mask, double eps, bool deterministic,
-                    bool normals_grad, bool source_grad, const OptTensor& plan) {
+                    bool normals_grad, bool source_grad, const OptTensor& plan,
+                    const detail::DepthOcclusion& occlusion) {
   if (kind == consistency::kDepth) {
     static auto op =
         c10::Dispatcher::singleton()
@@ -61,10 +67,12 @@ Grads call_backward(int64_t kind, const at::Tensor& grad_loss, const at::Tensor&
             .typed<std::tuple<at::Tensor, at::Tensor, at::Tensor>(
                 const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
                 const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
-                const OptTensor&, const OptTensor&, double, bool, bool, const OptTensor&)>();
+                const OptTensor&, const OptTensor&, double, bool, bool, const OptTensor&, const OptTensor&,
+                std::optional<double>, std::optional<double>)>();
     auto [grad_depth, grad_source, grad_pose] =
         op.call(grad_loss, selection, target_depth, source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups,
-                target_mask, source_mask, eps, deterministic, source_grad, plan);
+                target_mask, source_mask, eps, deterministic, source_grad, plan, occlusion.taps_mask,
+                occlusion.occluded_rel, occlusion.seen_through_rel);
     return {grad_depth, at::Tensor(), grad_source, grad_pose};
   }
   static auto op = c10::Dispatcher::singleton()
@@ -89,15 +97,18 @@ class ConsistencyFunction : public torch::autograd::Function<ConsistencyFunction
                                                 const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
                                                 const at::Tensor& groups, const OptTensor& target_mask,
                                                 const OptTensor& source_mask, double eps, bool deterministic,
-                                                const OptTensor& plan) {
+                                                const OptTensor& plan, const OptTensor& taps_mask,
+                                                std::optional<double> occluded_rel,
+                                                std::optional<double> seen_through_rel) {
     for (const auto& [name, t] :
          {std::pair<const char*, const at::Tensor*>{"K_src", &K_src}, {"K_tgt_inv", &K_tgt_inv}})
       TORCH_CHECK(!t->requires_grad(), detail::consistency_op_name(kind), ": argument '", name,
                   "' requires grad, but intrinsics are data here; pass it detached");
     at::AutoDispatchBelowADInplaceOrView guard;
+    const detail::DepthOcclusion occlusion{taps_mask, occluded_rel, seen_through_rel};
     auto [loss, valid, selection] =
         call_forward(kind, target_depth, target_normals, source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc,
-                     groups, target_mask, source_mask, eps, deterministic, plan);
+                     groups, target_mask, source_mask, eps, deterministic, plan, occlusion);
     ctx->save_for_backward(
         {target_depth, source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups, selection});
     ctx->saved_data["target_normals"] = target_normals;
@@ -108,13 +119,16 @@ class ConsistencyFunction : public torch::autograd::Function<ConsistencyFunction
     ctx->saved_data["deterministic"] = deterministic;
     // The backward takes the same plan: it never reads the rows either.
     ctx->saved_data["plan"] = plan;
+    ctx->saved_data["taps_mask"] = taps_mask;
+    ctx->saved_data["occluded_rel"] = occluded_rel;
+    ctx->saved_data["seen_through_rel"] = seen_through_rel;
     ctx->mark_non_differentiable({valid, selection});
     return {loss, valid, selection};
   }
 
   static torch::autograd::variable_list backward(torch::autograd::AutogradContext* ctx,
                                                  torch::autograd::variable_list grads) {
-    torch::autograd::variable_list out(15);  // one per argument of forward
+    torch::autograd::variable_list out(18);  // one per argument of forward
     if (!grads[0].defined()) return out;
     const auto s = ctx->get_saved_variables();
     const auto normals = ctx->saved_data["target_normals"].toOptional<at::Tensor>();
@@ -127,7 +141,10 @@ class ConsistencyFunction : public torch::autograd::Function<ConsistencyFunction
                       s[6], s[7], ctx->saved_data["target_mask"].toOptional<at::Tensor>(),
                       ctx->saved_data["source_mask"].toOptional<at::Tensor>(), ctx->saved_data["eps"].toDouble(),
                       ctx->saved_data["deterministic"].toBool(), need_normals, need_source,
-                      ctx->saved_data["plan"].toOptional<at::Tensor>());
+                      ctx->saved_data["plan"].toOptional<at::Tensor>(),
+                      detail::DepthOcclusion{ctx->saved_data["taps_mask"].toOptional<at::Tensor>(),
+                                             ctx->saved_data["occluded_rel"].toOptional<double>(),
+                                             ctx->saved_data["seen_through_rel"].toOptional<double>()});
     if (ctx->needs_input_grad(0)) out[1] = grad_depth;
     if (need_normals) out[2] = grad_normals;
     if (need_source) out[3] = grad_source;
@@ -140,10 +157,11 @@ Outputs depth_consistency_autograd(const at::Tensor& target_depth, const at::Ten
                                    const at::Tensor& contexts, const at::Tensor& src_T_tgt, const at::Tensor& K_src,
                                    const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups,
                                    const OptTensor& target_mask, const OptTensor& source_mask, double eps,
-                                   bool deterministic, const OptTensor& plan) {
+                                   bool deterministic, const OptTensor& plan, const OptTensor& taps_mask,
+                                   std::optional<double> occluded_rel, std::optional<double> seen_through_rel) {
   auto out = ConsistencyFunction::apply(int64_t(consistency::kDepth), target_depth, OptTensor(), source_depth, contexts,
                                         src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask, eps,
-                                        deterministic, plan);
+                                        deterministic, plan, taps_mask, occluded_rel, seen_through_rel);
   return {out[0], out[1], out[2]};
 }
 
@@ -155,7 +173,8 @@ Outputs normal_consistency_autograd(const at::Tensor& target_normals, const at::
                                     const OptTensor& plan) {
   auto out = ConsistencyFunction::apply(int64_t(consistency::kNormal), target_depth, OptTensor(target_normals),
                                         source_normals, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups,
-                                        target_mask, source_mask, eps, deterministic, plan);
+                                        target_mask, source_mask, eps, deterministic, plan, OptTensor(),
+                                        std::optional<double>(), std::optional<double>());
   return {out[0], out[1], out[2]};
 }
 
@@ -167,7 +186,8 @@ ConsistencyInputs consistency_inputs(int64_t kind, const at::Tensor& target_dept
                                      const at::Tensor& source_field, const at::Tensor& contexts,
                                      const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv,
                                      const at::Tensor& mvrc, const at::Tensor& groups, const OptTensor& target_mask,
-                                     const OptTensor& source_mask, double eps, const OptTensor& plan) {
+                                     const OptTensor& source_mask, double eps, const OptTensor& plan,
+                                     const DepthOcclusion& occlusion) {
   TORCH_CHECK(kind == consistency::kDepth || kind == consistency::kNormal,
               "articu consistency ops: argument 'kind' must be 0 (depth) or 1 (normal), got ", kind);
   const char* const kOp = consistency_op_name(kind);
@@ -215,6 +235,18 @@ ConsistencyInputs consistency_inputs(int64_t kind, const at::Tensor& target_dept
   in.K_tgt_inv = K_tgt_inv.contiguous();
   in.target_mask = to_mask(target_mask, "target_mask", N, "N", "target_depth");
   in.source_mask = to_mask(source_mask, "source_mask", M, "M", normal ? "source_normals" : "source_depth");
+  if (!normal) {
+    in.taps_mask = to_mask(occlusion.taps_mask, "taps_mask", M, "M", "source_depth");
+    for (const auto& [name, bound, field] :
+         {std::tuple<const char*, std::optional<double>, double*>{"occluded_rel", occlusion.occluded_rel,
+                                                                  &in.occluded_rel},
+          {"seen_through_rel", occlusion.seen_through_rel, &in.seen_through_rel}}) {
+      if (!bound.has_value()) continue;
+      TORCH_CHECK(*bound >= 0 && std::isfinite(*bound), kOp, ": argument '", name,
+                  "' must be a finite number >= 0 (or None: off), got ", *bound);
+      *field = *bound;
+    }
+  }
   in.N = N;
   in.M = M;
   in.H = H;
@@ -229,9 +261,10 @@ ConsistencyInputs consistency_backward_inputs(int64_t kind, const at::Tensor& gr
                                               const at::Tensor& src_T_tgt, const at::Tensor& K_src,
                                               const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
                                               const at::Tensor& groups, const OptTensor& target_mask,
-                                              const OptTensor& source_mask, double eps, const OptTensor& plan) {
+                                              const OptTensor& source_mask, double eps, const OptTensor& plan,
+                                              const DepthOcclusion& occlusion) {
   auto in = consistency_inputs(kind, target_depth, target_normals, source_field, contexts, src_T_tgt, K_src, K_tgt_inv,
-                               mvrc, groups, target_mask, source_mask, eps, plan);
+                               mvrc, groups, target_mask, source_mask, eps, plan, occlusion);
   const int64_t G = in.plan.G;
   const char* const kOp = consistency_op_name(kind);
   TORCH_CHECK(grad_loss.sizes() == at::IntArrayRef({G, 1, in.H, in.W}), kOp,
@@ -273,9 +306,12 @@ at::Tensor consistency_scatter_bound(const ConsistencyInputs& in) {
 Outputs depth_consistency(const at::Tensor& target_depth, const at::Tensor& source_depth, const at::Tensor& contexts,
                           const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv,
                           const at::Tensor& mvrc, const at::Tensor& groups, const OptTensor& target_mask,
-                          const OptTensor& source_mask, double eps, bool deterministic, const OptTensor& plan) {
+                          const OptTensor& source_mask, double eps, bool deterministic, const OptTensor& plan,
+                          const OptTensor& taps_mask, std::optional<double> occluded_rel,
+                          std::optional<double> seen_through_rel) {
   return call_forward(consistency::kDepth, target_depth, std::nullopt, source_depth, contexts, src_T_tgt, K_src,
-                      K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic, plan);
+                      K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic, plan,
+                      detail::DepthOcclusion{taps_mask, occluded_rel, seen_through_rel});
 }
 
 Outputs normal_consistency(const at::Tensor& target_normals, const at::Tensor& target_depth,
@@ -284,7 +320,8 @@ Outputs normal_consistency(const at::Tensor& target_normals, const at::Tensor& t
                            const at::Tensor& groups, const OptTensor& target_mask, const OptTensor& source_mask,
                            double eps, bool deterministic, const OptTensor& plan) {
   return call_forward(consistency::kNormal, target_depth, target_normals, source_normals, contexts, src_T_tgt, K_src,
-                      K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic, plan);
+                      K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic, plan,
+                      detail::DepthOcclusion{});
 }
 
 }  // namespace articu
@@ -294,11 +331,13 @@ TORCH_LIBRARY_FRAGMENT(articu, m) {
   m.def(
       "depth_consistency(Tensor target_depth, Tensor source_depth, Tensor contexts, Tensor src_T_tgt, Tensor K_src, "
       "Tensor K_tgt_inv, Tensor mvrc, Tensor groups, Tensor? target_mask=None, Tensor? source_mask=None, "
-      "float eps=1e-3, bool deterministic=False, Tensor? plan=None) -> (Tensor loss, Tensor valid, Tensor selection)");
+      "float eps=1e-3, bool deterministic=False, Tensor? plan=None, Tensor? taps_mask=None, float? occluded_rel=None, "
+      "float? seen_through_rel=None) -> (Tensor loss, Tensor valid, Tensor selection)");
   m.def(
       "_depth_consistency_backward(Tensor grad_loss, Tensor selection, Tensor target_depth, Tensor source_depth, "
       "Tensor contexts, Tensor src_T_tgt, Tensor K_src, Tensor K_tgt_inv, Tensor mvrc, Tensor groups, "
-      "Tensor? target_mask, Tensor? source_mask, float eps, bool deterministic, bool source_grad, Tensor? plan=None) "
+      "Tensor? target_mask, Tensor? source_mask, float eps, bool deterministic, bool source_grad, Tensor? plan=None, "
+      "Tensor? taps_mask=None, float? occluded_rel=None, float? seen_through_rel=None) "
       "-> (Tensor grad_target_depth, Tensor grad_source_depth, Tensor grad_src_T_tgt)");
   m.def(
       "normal_consistency(Tensor target_normals, Tensor target_depth, Tensor source_normals, Tensor contexts, "

@@ -15,12 +15,18 @@ OPTIONS = {
     "min+mean": dict(mvrc=False),
     "mvrc": dict(mvrc=True),
     "masks": dict(mvrc=True, with_masks=True),
+    "visibility": dict(mvrc=True, with_masks=True, visibility=True),   # depth only
 }
+# The source-visibility options are the depth kind's.
+CASES = [(k, o) for k in ("depth", "normal") for o in OPTIONS if not (k == "normal" and "visibility" in o)]
+VISIBILITY = dict(occluded_rel=0.05, seen_through_rel=0.3)
 
 
-def consistency_scene(kind, n_cams=4, H=10, W=14, seed=0, dtype=torch.float64, device="cpu", grad=True, **opts):
+def consistency_scene(kind, n_cams=4, H=10, W=14, seed=0, dtype=torch.float64, device="cpu", grad=True,
+                      visibility=False, **opts):
     """The photometric ring scene with depth and normal maps for every pool image: the
-    targets' depth at t, smooth random depths for the other slots."""
+    targets' depth at t, smooth random depths for the other slots; ``visibility`` (depth): a
+    random taps mask and the occluded / seen-through bounds of VISIBILITY."""
     args = ring_scene(n_cams=n_cams, H=H, W=W, seed=seed, automask=False, **opts)
     g = torch.Generator().manual_seed(seed + 100)
     M = args["source_images"].shape[0]
@@ -34,6 +40,8 @@ def consistency_scene(kind, n_cams=4, H=10, W=14, seed=0, dtype=torch.float64, d
     if kind == "depth":
         out["source_depth"] = pool_depth
         out["mvrc"] = args["mvrc"]
+        if visibility:
+            out["taps_mask"] = torch.rand(M, 1, H, W, generator=g) > 0.1
     else:
         out["source_normals"] = reference.depth_to_normals(pool_depth, K_inv)
         out["target_normals"] = reference.depth_to_normals(args["target_depth"], K_inv[:n_cams])
@@ -45,7 +53,7 @@ def consistency_scene(kind, n_cams=4, H=10, W=14, seed=0, dtype=torch.float64, d
         if grad and k in ("target_depth", "src_T_tgt", "source_depth", "source_normals", "target_normals"):
             v = v.clone().requires_grad_()
         out[k] = v
-    return out
+    return {**out, **(VISIBILITY if visibility and kind == "depth" else {})}
 
 
 def run(kind, fn_module, args):
@@ -62,8 +70,7 @@ def grads(kind, fn_module, args, weights):
     return torch.autograd.grad((loss * weights).sum(), [args[k] for k in DIFF[kind]])
 
 
-@pytest.mark.parametrize("kind", ["depth", "normal"])
-@pytest.mark.parametrize("option", list(OPTIONS))
+@pytest.mark.parametrize("kind,option", CASES)
 def test_matches_reference_float64(device, kind, option):
     args = consistency_scene(kind, device=device, **OPTIONS[option])
     got, want = run(kind, articu_ops, args), run(kind, reference, args)
@@ -76,8 +83,7 @@ def test_matches_reference_float64(device, kind, option):
         torch.testing.assert_close(a, b, atol=1e-10, rtol=1e-8, msg=lambda m: f"{name}: {m}")
 
 
-@pytest.mark.parametrize("kind", ["depth", "normal"])
-@pytest.mark.parametrize("option", list(OPTIONS))
+@pytest.mark.parametrize("kind,option", CASES)
 def test_gradcheck(device, kind, option):
     scenes = [consistency_scene(kind, n_cams=3, H=5, W=7, seed=s, device=device, grad=False, **OPTIONS[option])
               for s in (0, 1)]
@@ -87,7 +93,9 @@ def test_gradcheck(device, kind, option):
                   a["contexts"].shape[0], a["groups"].shape[0])
     args = {}
     for k in a:
-        if k == "contexts":
+        if not torch.is_tensor(a[k]):
+            args[k] = a[k]
+        elif k == "contexts":
             args[k] = torch.cat([a[k], b[k] + torch.tensor([n, m, g], device=device)])
         elif k == "mvrc":
             args[k] = torch.cat([a[k], b[k] + torch.tensor([c, c, g], device=device)])
@@ -142,6 +150,51 @@ def two_view_plane(normal, offset, H=24, W=32):
     rows = dict(contexts=torch.tensor([[0, 0, 0]]), src_T_tgt=src_T_tgt[None], K_src=K[None],
                 K_tgt_inv=torch.linalg.inv(K)[None], groups=torch.tensor([[0, 0, 0]]))
     return K, d_tgt, d_src, rows
+
+
+def test_visibility_options_mask_what_they_say(device):
+    """Each option alone only removes candidates: a group pixel it changes loses validity or
+    moves to a larger loss (another candidate wins the min); the bounds leave the MVRC groups."""
+    args = consistency_scene("depth", device=device, grad=False, mvrc=True, with_masks=True, visibility=True)
+    plain = {k: v for k, v in args.items() if k not in ("taps_mask", "occluded_rel", "seen_through_rel")}
+    base = articu_ops.depth_consistency(**plain)
+    mvrc_groups = args["mvrc"][:, 2].unique()
+    for extra in (dict(occluded_rel=0.05), dict(seen_through_rel=0.3), dict(taps_mask=args["taps_mask"])):
+        got = articu_ops.depth_consistency(**plain, **extra)
+        dropped = base[1] & ~got[1]
+        assert dropped.any(), extra.keys()
+        assert not (got[1] & ~base[1]).any()
+        both = got[1] & base[1]
+        assert (got[0][both] >= base[0][both]).all()
+        if "taps_mask" not in extra:   # the bounds are against the target; a taps mask holds for every sample
+            assert torch.equal(got[1][mvrc_groups], base[1][mvrc_groups])
+            torch.testing.assert_close(got[0][mvrc_groups], base[0][mvrc_groups], atol=0, rtol=0)
+    with pytest.raises(RuntimeError, match="argument 'occluded_rel' must be a finite number >= 0"):
+        articu_ops.depth_consistency(**plain, occluded_rel=-0.1)
+    with pytest.raises(RuntimeError, match="argument 'seen_through_rel' must be a finite number >= 0"):
+        articu_ops.depth_consistency(**plain, seen_through_rel=float("inf"))
+    with pytest.raises(RuntimeError, match="'taps_mask'"):
+        articu_ops.depth_consistency(**plain, taps_mask=args["taps_mask"][1:])
+
+
+def test_visibility_equals_source_occlusion_masking(device):
+    """The op's own visibility tests give what the separate pass of
+    pointwise.source_occlusion (a second warp) removes, row by row: one group per row."""
+    from articu_ops import pointwise
+    args = consistency_scene("depth", H=30, W=42, device=device, grad=False, mvrc=False)
+    C = args["contexts"].shape[0]
+    one_row = dict(args, contexts=torch.cat([args["contexts"][:, :2], torch.arange(C, device=device)[:, None]], 1),
+                   groups=torch.zeros(C, 3, dtype=torch.int64, device=device))
+    loss, valid, _ = articu_ops.depth_consistency(**one_row)
+    occ = pointwise.source_occlusion(args["target_depth"], args["source_depth"], args["contexts"], args["src_T_tgt"],
+                                     args["K_src"], args["K_tgt_inv"], rel=0.05, far_rel=0.3, edge=0.3)
+    edges = pointwise.source_depth_edges(args["source_depth"], 0.3)
+    got, got_valid, _ = articu_ops.depth_consistency(**one_row, taps_mask=~edges, occluded_rel=0.05,
+                                                     seen_through_rel=0.3)
+    want_valid = valid & ~occ
+    assert (valid & occ).any() and want_valid.any()
+    assert torch.equal(got_valid, want_valid)
+    torch.testing.assert_close(got[got_valid], loss[got_valid], atol=0, rtol=0)
 
 
 def test_sdc_zero_on_true_plane_and_positive_when_perturbed():
@@ -276,6 +329,9 @@ def test_opcheck(device, kind):
     rows = (args["contexts"], args["src_T_tgt"], args["K_src"], args["K_tgt_inv"], args["mvrc"], args["groups"])
     if kind == "depth":
         torch.library.opcheck(torch.ops.articu.depth_consistency.default, (args["target_depth"], args[field], *rows))
+        visible = consistency_scene(kind, n_cams=3, H=6, W=8, device=device, mvrc=True, visibility=True)
+        torch.library.opcheck(torch.ops.articu.depth_consistency.default, (args["target_depth"], args[field], *rows),
+                              dict(taps_mask=visible["taps_mask"], **VISIBILITY))
     else:
         torch.library.opcheck(torch.ops.articu.normal_consistency.default,
                               (args["target_normals"], args["target_depth"], args[field], *rows))

@@ -96,6 +96,10 @@ class ObjectiveConfig:
                                   # samples than a map holds (same shifts as the full fit on the physics cases)
     sdc_occlusion: Optional[float] = 0.05   # SDC skips target pixels the source sees a surface >5% nearer in front of
                                             # (occluded there); None: CVCDepth's form (every valid pixel)
+    sdc_seen_through: Optional[float] = 1.0 # with sdc_occlusion: also where the source sees past the target point
+                                            # (>2x farther: aliasing at thin or grazing surfaces); None: keep them
+    sdc_edge: Optional[float] = 0.1         # with sdc_occlusion: also where a bilinear tap sits on a source depth edge
+                                            # (3x3 span >10%: the sample blends two surfaces); None: keep them
     sdc_prior_far: Optional[float] = 100.0  # SDC skips pixels the fitted prior puts beyond 100 m (sky: a made-up
                                             # depth, tens of metres of "error" at the truth); None: keep them
     sdc_min_support: float = 0.01 # as ch_min_support, for a camera's SDC pixels (a few aliased pixels of a small overlap)
@@ -318,6 +322,9 @@ def validate(cfg: "Config") -> "Config":
     choice("objective.prior_affine", ("fit", "zero_shift"))
     integer("objective.prior_fit_stride", 1)
     real("objective.ground_thr_deg", 0, 90, lo_open=True, hi_open=True, optional=True)
+    real("objective.sdc_occlusion", 0, optional=True)
+    real("objective.sdc_seen_through", 0, optional=True)
+    real("objective.sdc_edge", 0, lo_open=True, optional=True)
     real("objective.vpc_lambda_r", 0)
     real("objective.vpc_lambda_t", 0)
     # data

@@ -359,15 +359,16 @@ class Objective:
         D0 = st.depth[0]
         plan = self._plan("depth_consistency", st.B, D0.device)
         src_T_tgt, K_src, K_tgt_inv = plan.select(st.rows)
+        visibility = {}
+        if self.cfg.sdc_occlusion is not None:   # the source sees another surface: the error says nothing about the depth
+            visibility = dict(occluded_rel=self.cfg.sdc_occlusion, seen_through_rel=self.cfg.sdc_seen_through)
+            if self.cfg.sdc_edge is not None:
+                visibility["taps_mask"] = ~pointwise.source_depth_edges(D0.detach(), self.cfg.sdc_edge)
         loss, valid, _ = self.ops.depth_consistency(D0, D0, plan.contexts, src_T_tgt, K_src, K_tgt_inv, plan.groups,
-                                                      st.tmask, st.tmask, plan=plan.op_plan)
-        # Spatial groups hold one row each, so a group's row is its target's context.
-        row_of_group = plan.contexts[:, 2].argsort()
-        if self.cfg.sdc_occlusion is not None:   # occluded in the source: the error says nothing about the depth
-            occ = pointwise.source_occlusion(D0.detach(), D0.detach(), plan.contexts, src_T_tgt, K_src, K_tgt_inv,
-                                             self.cfg.sdc_occlusion)
-            valid = valid & ~occ[row_of_group]
+                                                      st.tmask, st.tmask, plan=plan.op_plan, **visibility)
         if st.prior_far_t is not None:   # sky / far background by the fitted prior: no metric information
+            # Spatial groups hold one row each, so a group's row is its target's context.
+            row_of_group = plan.contexts[:, 2].argsort()
             valid = valid & ~st.prior_far_t[plan.contexts[row_of_group, 0]]
         valid = articu_ops.losses.trimmed_valid(loss, valid, self.cfg.sdc_keep)   # edge blends: a robust mean
         values["sdc"] = plan.reduce(loss, valid, self.cfg.sdc_min_support * st.H * st.W)["spatial"]

@@ -102,7 +102,7 @@ ARTICU_CPU_FLATTEN void forward_target(const cs::Data<scalar_t>& d, const contex
         const bool mvrc = member < 0;
         const cs::Value<scalar_t>& a = values[tr.slot[mvrc ? plan.mvrc_a[-(member + 1)] : member]];
         const cs::Value<scalar_t>& b = mvrc ? values[tr.slot[plan.mvrc_b[-(member + 1)]]] : target;
-        if (a.valid && b.valid) group.add(cs::pair_error(d.kind, a.v, b.v), j - first);
+        if (cs::comparable(d, a, b, !mvrc)) group.add(cs::pair_error(d.kind, a.v, b.v), j - first);
       }
       group.write(d, g, n, i, loss, valid, selection);
     }
@@ -206,7 +206,7 @@ ARTICU_CPU_FLATTEN void backward_pixels(const Scatter& scatter, const cs::Data<s
           if (!have_target) target = cs::target_value<scalar_t, scalar_t>(d, n, x, y), have_target = true;
           b = target;
         }
-        if (!a.value.valid || !b.valid) continue;  // mean groups: this candidate did not count
+        if (!cs::comparable(d, a.value, b, ctx_b < 0)) continue;  // mean groups: this candidate did not count
         Vec3<scalar_t> ga, gb;
         cs::pair_error_vjp(d.kind, a.value.v, b.v, G, ga, gb);
         sc.grads[tr.slot[ctx_a]] = sc.grads[tr.slot[ctx_a]] + ga;
@@ -241,10 +241,11 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> consistency_cpu(
     const at::Tensor& source_field, const at::Tensor& contexts, const at::Tensor& src_T_tgt, const at::Tensor& K_src,
     const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups,
     const std::optional<at::Tensor>& target_mask, const std::optional<at::Tensor>& source_mask, double eps,
-    bool /*deterministic: always on the CPU*/, const std::optional<at::Tensor>& prebuilt_plan) {
+    bool /*deterministic: always on the CPU*/, const std::optional<at::Tensor>& prebuilt_plan,
+    const detail::DepthOcclusion& occlusion) {
   const auto in =
       detail::consistency_inputs(kind, target_depth, target_normals, source_field, contexts, src_T_tgt, K_src,
-                                 K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, prebuilt_plan);
+                                 K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, prebuilt_plan, occlusion);
   auto [loss, valid, selection] = detail::empty_consistency_outputs(in);
   if (loss.numel() == 0) return {loss, valid, selection};
   const auto plan = detail::plan_view(in.plan);
@@ -281,10 +282,11 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> consistency_backward_
     const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
     const at::Tensor& groups, const std::optional<at::Tensor>& target_mask,
     const std::optional<at::Tensor>& source_mask, double eps, bool /*deterministic*/, bool normals_grad,
-    bool source_grad, const std::optional<at::Tensor>& prebuilt_plan) {
+    bool source_grad, const std::optional<at::Tensor>& prebuilt_plan,
+    const detail::DepthOcclusion& occlusion) {
   const auto in = detail::consistency_backward_inputs(kind, grad_loss, selection, target_depth, target_normals,
                                                       source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups,
-                                                      target_mask, source_mask, eps, prebuilt_plan);
+                                                      target_mask, source_mask, eps, prebuilt_plan, occlusion);
   const int64_t pixels = in.H * in.W, tiles = (pixels + kTile - 1) / kTile;
   detail::ConsistencyGrads grads(in, tiles, normals_grad, source_grad, /*fixed_point=*/true);
   const auto scale = detail::fixed_point_scale(detail::consistency_scatter_bound(in));

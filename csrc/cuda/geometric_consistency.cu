@@ -80,11 +80,12 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> consistency_cuda(
     const at::Tensor& source_field, const at::Tensor& contexts, const at::Tensor& src_T_tgt, const at::Tensor& K_src,
     const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups,
     const std::optional<at::Tensor>& target_mask, const std::optional<at::Tensor>& source_mask, double eps,
-    bool /*deterministic: the forward always is*/, const std::optional<at::Tensor>& prebuilt_plan) {
+    bool /*deterministic: the forward always is*/, const std::optional<at::Tensor>& prebuilt_plan,
+    const detail::DepthOcclusion& occlusion) {
   const c10::cuda::CUDAGuard guard(target_depth.device());
   const auto in =
       detail::consistency_inputs(kind, target_depth, target_normals, source_field, contexts, src_T_tgt, K_src,
-                                 K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, prebuilt_plan);
+                                 K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, prebuilt_plan, occlusion);
   auto [loss, valid, selection] = detail::empty_consistency_outputs(in);
   if (loss.numel() == 0) return {loss, valid, selection};
   TORCH_CHECK(in.plan.G <= 65535, detail::consistency_op_name(kind), ": at most 65535 groups per call on CUDA, got ",
@@ -107,11 +108,11 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> consistency_backward_
     const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
     const at::Tensor& groups, const std::optional<at::Tensor>& target_mask,
     const std::optional<at::Tensor>& source_mask, double eps, bool deterministic, bool normals_grad, bool source_grad,
-    const std::optional<at::Tensor>& prebuilt_plan) {
+    const std::optional<at::Tensor>& prebuilt_plan, const detail::DepthOcclusion& occlusion) {
   const c10::cuda::CUDAGuard guard(target_depth.device());
   const auto in = detail::consistency_backward_inputs(kind, grad_loss, selection, target_depth, target_normals,
                                                       source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups,
-                                                      target_mask, source_mask, eps, prebuilt_plan);
+                                                      target_mask, source_mask, eps, prebuilt_plan, occlusion);
   const bool fixed_point = deterministic || at::globalContext().deterministicAlgorithms();
   if (source_grad && !fixed_point)
     at::globalContext().alertNotDeterministic(kind == cs::kNormal

@@ -12,8 +12,11 @@
 //   normal: the source normals sampled bilinearly, renormalised, rotated back:
 //           n~ = R^T S / |S|,  S = sum_k w_k N_s(q_k);  error 1 - |N_t . n~|.
 // A candidate is invalid where the warp is (context.h), where a tap of positive
-// weight has an unusable depth / undefined normal (|n|^2 <= 1/4), where |S|^2 <= 1/4,
-// or where the target normal is undefined.
+// weight has an unusable depth / undefined normal (|n|^2 <= 1/4) or is cleared in the
+// taps mask, where |S|^2 <= 1/4, or where the target normal is undefined. A depth
+// candidate against the target is also invalid where the source sees another surface:
+// occluded (z~ < (1 - occluded_rel) D_t) or seen through (z~ > (1 + seen_through_rel) D_t);
+// a negative bound is off. The same test in the forward and the backward.
 #pragma once
 
 #include "articu/context.h"
@@ -45,6 +48,8 @@ struct Data {
   const unsigned char* source_mask;  // (M, H, W) or null
   int H, W, kind;
   scalar_t eps;
+  const unsigned char* taps_mask;    // (M, H, W) or null: every tap of positive weight must be set
+  scalar_t occluded_rel, seen_through_rel;  // depth against the target only; < 0: off
   ARTICU_HD int channels() const { return kind == kDepth ? 1 : 3; }
 };
 
@@ -147,7 +152,7 @@ ARTICU_HD void sample_context(const Data<scalar_t>& d, const context::Plan& plan
         if (usable) q[0] = n.x, q[1] = n.y, q[2] = n.z;
       }
       if (!(w > acc_t(0))) continue;
-      if (!usable) s.value.valid = false;
+      if (!usable || (d.taps_mask && d.taps_mask[static_cast<long>(src) * plane + idx] == 0)) s.value.valid = false;
       sum = sum + w * Vec3<acc_t>{q[0], q[1], q[2]};
     }
   if (!s.value.valid) return;
@@ -163,6 +168,18 @@ ARTICU_HD void sample_context(const Data<scalar_t>& d, const context::Plan& plan
   s.inv_norm = acc_t(1) / sqrt(sq);
   s.unit = s.inv_norm * sum;
   s.value.v = matvec3_t(T, 4, s.unit);  // R^T S / |S|
+}
+
+// Whether the pair (a sampled value, b the target's own value if against_target, else a
+// second sampled value) counts: both valid and, for depth against the target, the source
+// sees the target's surface (neither occluded nor seen through).
+template <typename scalar_t, typename acc_t>
+ARTICU_HD bool comparable(const Data<scalar_t>& d, const Value<acc_t>& a, const Value<acc_t>& b, bool against_target) {
+  if (!a.valid || !b.valid) return false;
+  if (!against_target || d.kind != kDepth) return true;
+  const acc_t near = static_cast<acc_t>(d.occluded_rel), far = static_cast<acc_t>(d.seen_through_rel);
+  if (near >= acc_t(0) && a.v.x < (acc_t(1) - near) * b.v.x) return false;
+  return !(far >= acc_t(0) && a.v.x > (acc_t(1) + far) * b.v.x);
 }
 
 // Error of the pair (a sampled value, b the target's or a second sampled value).
@@ -275,7 +292,7 @@ ARTICU_HD bool candidate_error(const Data<scalar_t>& d, const context::Plan& pla
     sample_context<scalar_t, acc_t>(d, plan, plan.mvrc_b[row], x, y, second);
     b = second.value;
   }
-  if (!a.value.valid || !b.valid) return false;
+  if (!comparable(d, a.value, b, member >= 0)) return false;
   error = pair_error(d.kind, a.value.v, b.v);
   return true;
 }
@@ -367,7 +384,7 @@ ARTICU_HD void backward_tile(const Exec& ex, const ReducePose& reduce_pose, cons
         } else {
           b = target_value<scalar_t, acc_t>(d, n, x, y);
         }
-        if (!a.value.valid || !b.valid) return;  // mean groups: this candidate did not count
+        if (!comparable(d, a.value, b, ctx_b < 0)) return;  // mean groups: this candidate did not count
         const acc_t G = is_min ? up : up / acc_t(sel);
         Vec3<acc_t> ga, gb;
         pair_error_vjp(d.kind, a.value.v, b.v, G, ga, gb);

@@ -25,10 +25,18 @@ inline const char* consistency_op_name(int64_t kind) {
   return kind == consistency::kNormal ? "articu::normal_consistency" : "articu::depth_consistency";
 }
 
+// The depth kind's source-visibility options (articu_ops.depth_consistency): a taps mask
+// over the source pool and the occluded / seen-through bounds (unset: off).
+struct DepthOcclusion {
+  std::optional<at::Tensor> taps_mask;
+  std::optional<double> occluded_rel, seen_through_rel;
+};
+
 struct ConsistencyInputs {
   int kind;
   at::Tensor target_depth, target_normals, source_field, src_T_tgt, K_src, K_tgt_inv;
-  at::Tensor target_mask, source_mask;  // uint8 (N|M, 1, H, W) or undefined
+  at::Tensor target_mask, source_mask, taps_mask;  // uint8 (N|M, 1, H, W) or undefined
+  double occluded_rel = -1, seen_through_rel = -1;  // depth kind only; < 0: off
   ContextPlan plan;
   at::Tensor grad_loss, selection;  // backward only
   int64_t N, M, H, W;
@@ -40,13 +48,14 @@ ConsistencyInputs consistency_inputs(int64_t kind, const at::Tensor& target_dept
                                      const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups,
                                      const std::optional<at::Tensor>& target_mask,
                                      const std::optional<at::Tensor>& source_mask, double eps,
-                                     const std::optional<at::Tensor>& plan);
+                                     const std::optional<at::Tensor>& plan, const DepthOcclusion& occlusion = {});
 ConsistencyInputs consistency_backward_inputs(
     int64_t kind, const at::Tensor& grad_loss, const at::Tensor& selection, const at::Tensor& target_depth,
     const std::optional<at::Tensor>& target_normals, const at::Tensor& source_field, const at::Tensor& contexts,
     const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
     const at::Tensor& groups, const std::optional<at::Tensor>& target_mask,
-    const std::optional<at::Tensor>& source_mask, double eps, const std::optional<at::Tensor>& plan);
+    const std::optional<at::Tensor>& source_mask, double eps, const std::optional<at::Tensor>& plan,
+    const DepthOcclusion& occlusion = {});
 // Upper bound of sum |dL/d source_field| over all contributions (0-dim, on the device):
 // the scale of the fixed-point accumulation of the deterministic scatter.
 at::Tensor consistency_scatter_bound(const ConsistencyInputs& in);
@@ -64,7 +73,10 @@ consistency::Data<scalar_t> consistency_data(const ConsistencyInputs& in) {
           static_cast<int>(in.H),
           static_cast<int>(in.W),
           in.kind,
-          static_cast<scalar_t>(in.eps)};
+          static_cast<scalar_t>(in.eps),
+          in.taps_mask.defined() ? in.taps_mask.data_ptr<unsigned char>() : nullptr,
+          static_cast<scalar_t>(in.occluded_rel),
+          static_cast<scalar_t>(in.seen_through_rel)};
 }
 
 // The forward's outputs, allocated.
@@ -105,9 +117,9 @@ struct ConsistencyGrads {
 // The dispatcher entry points of one backend (depth_consistency, normal_consistency
 // and their backwards) over its kernels of either kind:
 //   Forward(kind, target_depth, target_normals, source_field, contexts, src_T_tgt, K_src,
-//           K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic, plan)
+//           K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic, plan, occlusion)
 //   Backward(kind, grad_loss, selection, <the forward's arguments but plan>, normals_grad,
-//            source_grad, plan)
+//            source_grad, plan, occlusion)
 //     -> (grad_target_depth, grad_target_normals, grad_source_field, grad_src_T_tgt)
 template <auto Forward, auto Backward>
 struct ConsistencySchemas {
@@ -117,9 +129,12 @@ struct ConsistencySchemas {
   static Outputs depth(const at::Tensor& target_depth, const at::Tensor& source_depth, const at::Tensor& contexts,
                        const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv,
                        const at::Tensor& mvrc, const at::Tensor& groups, const OptTensor& target_mask,
-                       const OptTensor& source_mask, double eps, bool deterministic, const OptTensor& plan) {
+                       const OptTensor& source_mask, double eps, bool deterministic, const OptTensor& plan,
+                       const OptTensor& taps_mask, std::optional<double> occluded_rel,
+                       std::optional<double> seen_through_rel) {
     return Forward(consistency::kDepth, target_depth, std::nullopt, source_depth, contexts, src_T_tgt, K_src, K_tgt_inv,
-                   mvrc, groups, target_mask, source_mask, eps, deterministic, plan);
+                   mvrc, groups, target_mask, source_mask, eps, deterministic, plan,
+                   DepthOcclusion{taps_mask, occluded_rel, seen_through_rel});
   }
 
   static Outputs normal(const at::Tensor& target_normals, const at::Tensor& target_depth,
@@ -128,7 +143,7 @@ struct ConsistencySchemas {
                         const at::Tensor& groups, const OptTensor& target_mask, const OptTensor& source_mask,
                         double eps, bool deterministic, const OptTensor& plan) {
     return Forward(consistency::kNormal, target_depth, target_normals, source_normals, contexts, src_T_tgt, K_src,
-                   K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic, plan);
+                   K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic, plan, DepthOcclusion{});
   }
 
   static Outputs depth_backward(const at::Tensor& grad_loss, const at::Tensor& selection,
@@ -136,11 +151,13 @@ struct ConsistencySchemas {
                                 const at::Tensor& contexts, const at::Tensor& src_T_tgt, const at::Tensor& K_src,
                                 const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups,
                                 const OptTensor& target_mask, const OptTensor& source_mask, double eps,
-                                bool deterministic, bool source_grad, const OptTensor& plan) {
+                                bool deterministic, bool source_grad, const OptTensor& plan,
+                                const OptTensor& taps_mask, std::optional<double> occluded_rel,
+                                std::optional<double> seen_through_rel) {
     auto [grad_depth, grad_normals, grad_source, grad_pose] =
         Backward(consistency::kDepth, grad_loss, selection, target_depth, std::nullopt, source_depth, contexts,
                  src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic,
-                 /*normals_grad=*/false, source_grad, plan);
+                 /*normals_grad=*/false, source_grad, plan, DepthOcclusion{taps_mask, occluded_rel, seen_through_rel});
     return {grad_depth, grad_source, grad_pose};
   }
 
@@ -152,7 +169,8 @@ struct ConsistencySchemas {
       bool deterministic, bool normals_grad, bool source_grad, const OptTensor& plan) {
     auto [grad_depth, grad_normals, grad_source, grad_pose] = Backward(
         consistency::kNormal, grad_loss, selection, target_depth, target_normals, source_normals, contexts, src_T_tgt,
-        K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic, normals_grad, source_grad, plan);
+        K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic, normals_grad, source_grad, plan,
+        DepthOcclusion{});
     return {grad_normals, grad_depth, grad_source, grad_pose};
   }
 };

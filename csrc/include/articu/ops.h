@@ -43,13 +43,15 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> photometric_loss(
     const std::optional<at::Tensor>& plan = std::nullopt);
 // Fused depth consistency (SDC) of context rows: per group the loss map (G,1,H,W),
 // its validity (bool) and the selection (int32), as photometric_loss. Gradients
-// reach both depths and src_T_tgt. See articu_ops.depth_consistency.
+// reach both depths and src_T_tgt. Optional source visibility: a taps mask (M,1,H,W) and
+// the occluded / seen-through bounds. See articu_ops.depth_consistency.
 std::tuple<at::Tensor, at::Tensor, at::Tensor> depth_consistency(
     const at::Tensor& target_depth, const at::Tensor& source_depth, const at::Tensor& contexts,
     const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
     const at::Tensor& groups, const std::optional<at::Tensor>& target_mask = std::nullopt,
     const std::optional<at::Tensor>& source_mask = std::nullopt, double eps = 1e-3, bool deterministic = false,
-    const std::optional<at::Tensor>& plan = std::nullopt);
+    const std::optional<at::Tensor>& plan = std::nullopt, const std::optional<at::Tensor>& taps_mask = std::nullopt,
+    std::optional<double> occluded_rel = std::nullopt, std::optional<double> seen_through_rel = std::nullopt);
 // Fused normal consistency (SNC / PNC) of context rows: target normals (N,3,H,W)
 // against the source normals (M,3,H,W) sampled through target_depth; outputs as
 // depth_consistency. See articu_ops.normal_consistency.
