@@ -31,13 +31,12 @@ Outputs call_forward(int64_t kind, const at::Tensor& target_depth, const OptTens
                      const at::Tensor& groups, const OptTensor& target_mask, const OptTensor& source_mask, double eps,
                      bool deterministic, const OptTensor& plan, const detail::DepthOcclusion& occlusion) {
   if (kind == consistency::kDepth) {
-    static auto op =
-        c10::Dispatcher::singleton()
-            .findSchemaOrThrow("articu::depth_consistency", "")
-            .typed<Outputs(const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
-                           const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&, const OptTensor&,
-                           const OptTensor&, double, bool, const OptTensor&, const OptTensor&, std::optional<double>,
-                           std::optional<double>)>();
+    static auto op = c10::Dispatcher::singleton()
+                         .findSchemaOrThrow("articu::depth_consistency", "")
+                         .typed<Outputs(const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                                        const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                                        const OptTensor&, const OptTensor&, double, bool, const OptTensor&,
+                                        const OptTensor&, std::optional<double>, std::optional<double>)>();
     return op.call(target_depth, source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask,
                    source_mask, eps, deterministic, plan, occlusion.taps_mask, occlusion.occluded_rel,
                    occlusion.seen_through_rel);
@@ -61,14 +60,13 @@ Grads call_backward(int64_t kind, const at::Tensor& grad_loss, const at::Tensor&
                     bool normals_grad, bool source_grad, const OptTensor& plan,
                     const detail::DepthOcclusion& occlusion) {
   if (kind == consistency::kDepth) {
-    static auto op =
-        c10::Dispatcher::singleton()
-            .findSchemaOrThrow("articu::_depth_consistency_backward", "")
-            .typed<std::tuple<at::Tensor, at::Tensor, at::Tensor>(
-                const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
-                const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
-                const OptTensor&, const OptTensor&, double, bool, bool, const OptTensor&, const OptTensor&,
-                std::optional<double>, std::optional<double>)>();
+    static auto op = c10::Dispatcher::singleton()
+                         .findSchemaOrThrow("articu::_depth_consistency_backward", "")
+                         .typed<std::tuple<at::Tensor, at::Tensor, at::Tensor>(
+                             const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                             const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                             const at::Tensor&, const at::Tensor&, const OptTensor&, const OptTensor&, double, bool,
+                             bool, const OptTensor&, const OptTensor&, std::optional<double>, std::optional<double>)>();
     auto [grad_depth, grad_source, grad_pose] =
         op.call(grad_loss, selection, target_depth, source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups,
                 target_mask, source_mask, eps, deterministic, source_grad, plan, occlusion.taps_mask,
@@ -90,16 +88,13 @@ Grads call_backward(int64_t kind, const at::Tensor& grad_loss, const at::Tensor&
 // One autograd function for both kinds; `kind` is not an op argument but picks the schema.
 class ConsistencyFunction : public torch::autograd::Function<ConsistencyFunction> {
  public:
-  static torch::autograd::variable_list forward(torch::autograd::AutogradContext* ctx, int64_t kind,
-                                                const at::Tensor& target_depth, const OptTensor& target_normals,
-                                                const at::Tensor& source_field, const at::Tensor& contexts,
-                                                const at::Tensor& src_T_tgt, const at::Tensor& K_src,
-                                                const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
-                                                const at::Tensor& groups, const OptTensor& target_mask,
-                                                const OptTensor& source_mask, double eps, bool deterministic,
-                                                const OptTensor& plan, const OptTensor& taps_mask,
-                                                std::optional<double> occluded_rel,
-                                                std::optional<double> seen_through_rel) {
+  static torch::autograd::variable_list forward(
+      torch::autograd::AutogradContext* ctx, int64_t kind, const at::Tensor& target_depth,
+      const OptTensor& target_normals, const at::Tensor& source_field, const at::Tensor& contexts,
+      const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
+      const at::Tensor& groups, const OptTensor& target_mask, const OptTensor& source_mask, double eps,
+      bool deterministic, const OptTensor& plan, const OptTensor& taps_mask, std::optional<double> occluded_rel,
+      std::optional<double> seen_through_rel) {
     for (const auto& [name, t] :
          {std::pair<const char*, const at::Tensor*>{"K_src", &K_src}, {"K_tgt_inv", &K_tgt_inv}})
       TORCH_CHECK(!t->requires_grad(), detail::consistency_op_name(kind), ": argument '", name,
@@ -171,10 +166,10 @@ Outputs normal_consistency_autograd(const at::Tensor& target_normals, const at::
                                     const at::Tensor& mvrc, const at::Tensor& groups, const OptTensor& target_mask,
                                     const OptTensor& source_mask, double eps, bool deterministic,
                                     const OptTensor& plan) {
-  auto out = ConsistencyFunction::apply(int64_t(consistency::kNormal), target_depth, OptTensor(target_normals),
-                                        source_normals, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups,
-                                        target_mask, source_mask, eps, deterministic, plan, OptTensor(),
-                                        std::optional<double>(), std::optional<double>());
+  auto out =
+      ConsistencyFunction::apply(int64_t(consistency::kNormal), target_depth, OptTensor(target_normals), source_normals,
+                                 contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask, eps,
+                                 deterministic, plan, OptTensor(), std::optional<double>(), std::optional<double>());
   return {out[0], out[1], out[2]};
 }
 
@@ -237,10 +232,9 @@ ConsistencyInputs consistency_inputs(int64_t kind, const at::Tensor& target_dept
   in.source_mask = to_mask(source_mask, "source_mask", M, "M", normal ? "source_normals" : "source_depth");
   if (!normal) {
     in.taps_mask = to_mask(occlusion.taps_mask, "taps_mask", M, "M", "source_depth");
-    for (const auto& [name, bound, field] :
-         {std::tuple<const char*, std::optional<double>, double*>{"occluded_rel", occlusion.occluded_rel,
-                                                                  &in.occluded_rel},
-          {"seen_through_rel", occlusion.seen_through_rel, &in.seen_through_rel}}) {
+    for (const auto& [name, bound, field] : {std::tuple<const char*, std::optional<double>, double*>{
+                                                 "occluded_rel", occlusion.occluded_rel, &in.occluded_rel},
+                                             {"seen_through_rel", occlusion.seen_through_rel, &in.seen_through_rel}}) {
       if (!bound.has_value()) continue;
       TORCH_CHECK(*bound >= 0 && std::isfinite(*bound), kOp, ": argument '", name,
                   "' must be a finite number >= 0 (or None: off), got ", *bound);

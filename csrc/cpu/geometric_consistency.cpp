@@ -282,8 +282,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> consistency_backward_
     const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
     const at::Tensor& groups, const std::optional<at::Tensor>& target_mask,
     const std::optional<at::Tensor>& source_mask, double eps, bool /*deterministic*/, bool normals_grad,
-    bool source_grad, const std::optional<at::Tensor>& prebuilt_plan,
-    const detail::DepthOcclusion& occlusion) {
+    bool source_grad, const std::optional<at::Tensor>& prebuilt_plan, const detail::DepthOcclusion& occlusion) {
   const auto in = detail::consistency_backward_inputs(kind, grad_loss, selection, target_depth, target_normals,
                                                       source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups,
                                                       target_mask, source_mask, eps, prebuilt_plan, occlusion);

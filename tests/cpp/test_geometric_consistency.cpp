@@ -84,6 +84,32 @@ TEST_P(GeometricConsistency, DepthConsistencyOfAPlaneIsZeroAndItsGradientsMatchD
   EXPECT_TRUE(all_close(grads[1].slice(1, 0, 3), fd_pose.slice(1, 0, 3), 1e-4, 1e-6));
 }
 
+// The source-visibility options: the true plane is visible; a target depth 1.5x too far is
+// occluded by the source's own surface, 0.5x seen through; a cleared taps mask leaves nothing.
+TEST_P(GeometricConsistency, DepthConsistencyVisibilityOptionsMaskWhatTheSourceCannotSee) {
+  const double n[3] = {0, 0, 1};
+  const auto s = two_views(n, 6.0);
+  const auto o = f64(dev());
+  const auto d_src = s.d_src.to(o), T = s.T.to(o), K = s.K.to(o), K_inv = at::linalg_inv(s.K).to(o);
+  const auto ctx = s.contexts.to(dev()), grp = s.groups.to(dev()), mvrc = s.mvrc.to(dev());
+  const auto taps = at::ones({1, 1, H, W}, at::TensorOptions().dtype(at::kBool).device(dev()));
+  auto count = [&](double scale, const at::Tensor& taps_mask, std::optional<double> near, std::optional<double> far) {
+    const auto d_tgt = (s.d_tgt * scale).to(o);
+    return std::get<1>(articu::depth_consistency(d_tgt, d_src, ctx, T, K, K_inv, mvrc, grp, std::nullopt, std::nullopt,
+                                                 1e-3, false, std::nullopt, taps_mask, near, far))
+        .sum()
+        .item<int64_t>();
+  };
+  const auto plain = count(1.0, at::Tensor(), std::nullopt, std::nullopt);
+  ASSERT_GT(plain, H * W / 4);
+  EXPECT_EQ(count(1.0, taps, 0.05, 0.3), plain);
+  EXPECT_GT(count(1.5, at::Tensor(), std::nullopt, std::nullopt), H * W / 8);
+  EXPECT_EQ(count(1.5, at::Tensor(), 0.05, std::nullopt), 0);
+  EXPECT_GT(count(0.5, at::Tensor(), std::nullopt, std::nullopt), H * W / 8);
+  EXPECT_EQ(count(0.5, at::Tensor(), std::nullopt, 0.3), 0);
+  EXPECT_EQ(count(1.0, at::zeros_like(taps), std::nullopt, std::nullopt), 0);
+}
+
 TEST_P(GeometricConsistency, NormalConsistencyOfAPlaneIsZeroWithTheTrueRotationOnly) {
   const double n[3] = {0.3 / 1.0, -0.8, 0.5};
   const double norm = std::sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2]);

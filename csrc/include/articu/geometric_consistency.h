@@ -48,7 +48,7 @@ struct Data {
   const unsigned char* source_mask;  // (M, H, W) or null
   int H, W, kind;
   scalar_t eps;
-  const unsigned char* taps_mask;    // (M, H, W) or null: every tap of positive weight must be set
+  const unsigned char* taps_mask;           // (M, H, W) or null: every tap of positive weight must be set
   scalar_t occluded_rel, seen_through_rel;  // depth against the target only; < 0: off
   ARTICU_HD int channels() const { return kind == kDepth ? 1 : 3; }
 };

@@ -35,7 +35,7 @@ struct DepthOcclusion {
 struct ConsistencyInputs {
   int kind;
   at::Tensor target_depth, target_normals, source_field, src_T_tgt, K_src, K_tgt_inv;
-  at::Tensor target_mask, source_mask, taps_mask;  // uint8 (N|M, 1, H, W) or undefined
+  at::Tensor target_mask, source_mask, taps_mask;   // uint8 (N|M, 1, H, W) or undefined
   double occluded_rel = -1, seen_through_rel = -1;  // depth kind only; < 0: off
   ContextPlan plan;
   at::Tensor grad_loss, selection;  // backward only
@@ -151,9 +151,8 @@ struct ConsistencySchemas {
                                 const at::Tensor& contexts, const at::Tensor& src_T_tgt, const at::Tensor& K_src,
                                 const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups,
                                 const OptTensor& target_mask, const OptTensor& source_mask, double eps,
-                                bool deterministic, bool source_grad, const OptTensor& plan,
-                                const OptTensor& taps_mask, std::optional<double> occluded_rel,
-                                std::optional<double> seen_through_rel) {
+                                bool deterministic, bool source_grad, const OptTensor& plan, const OptTensor& taps_mask,
+                                std::optional<double> occluded_rel, std::optional<double> seen_through_rel) {
     auto [grad_depth, grad_normals, grad_source, grad_pose] =
         Backward(consistency::kDepth, grad_loss, selection, target_depth, std::nullopt, source_depth, contexts,
                  src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic,
@@ -167,10 +166,10 @@ struct ConsistencySchemas {
       const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
       const at::Tensor& groups, const OptTensor& target_mask, const OptTensor& source_mask, double eps,
       bool deterministic, bool normals_grad, bool source_grad, const OptTensor& plan) {
-    auto [grad_depth, grad_normals, grad_source, grad_pose] = Backward(
-        consistency::kNormal, grad_loss, selection, target_depth, target_normals, source_normals, contexts, src_T_tgt,
-        K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic, normals_grad, source_grad, plan,
-        DepthOcclusion{});
+    auto [grad_depth, grad_normals, grad_source, grad_pose] =
+        Backward(consistency::kNormal, grad_loss, selection, target_depth, target_normals, source_normals, contexts,
+                 src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic, normals_grad,
+                 source_grad, plan, DepthOcclusion{});
     return {grad_normals, grad_depth, grad_source, grad_pose};
   }
 };
