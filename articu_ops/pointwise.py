@@ -213,21 +213,23 @@ def fit_prior_affine(prior: Tensor, disp: Tensor, valid: Optional[Tensor] = None
         y, x = torch.where(ok, y, 0.0), torch.where(ok, x, 0.0)
         g = group.to(prior.device, torch.int64)
         w = ok.to(torch.float64)
-
-        def sums(v):   # per row along the pixels, then rows into their images
-            return torch.zeros(num_groups, dtype=torch.float64, device=prior.device).index_add_(0, g, v.sum(1))
+        # The five weighted sums of an iteration are one product: the per-sample terms (1, x, y, x^2, xy) stacked
+        # once, times the weights, so an iteration costs a few kernels (this fit runs in every training step).
+        terms = torch.stack([w, x, y, x * x, x * y], 1)                       # (R, 5, P)
+        zeros = torch.zeros(num_groups, 5, dtype=torch.float64, device=prior.device)
 
         for it in range(iterations + 1):
-            wx = w * x
-            Sw, Sx, Sy, Sxx, Sxy = sums(w), sums(wx), sums(w * y), sums(wx * x), sums(wx * y)
+            S = zeros.index_add(0, g, torch.bmm(terms, w.unsqueeze(-1)).squeeze(-1))   # rows into their images
+            Sw, Sx, Sy, Sxx, Sxy = S.unbind(1)
             det = Sw * Sxx - Sx * Sx
             good = (Sw >= 3) & (det > 1e-12 * Sxx.clamp_min(1e-300) * Sw)
             scale = torch.where(good, (Sw * Sxy - Sx * Sy) / torch.where(good, det, 1.0), 1.0)
             shift = torch.where(good, (Sy - scale * Sx) / Sw.clamp_min(1), 0.0)
             if it == iterations:
                 break
-            r = (y - scale[g, None] * x - shift[g, None]).abs()
-            k = (1.5 * sums(w * r) / Sw.clamp_min(1))[g, None]
+            fit = torch.stack([scale, shift], 1)[g]                             # (R, 2)
+            r = (y - torch.addcmul(fit[:, 1:], fit[:, :1], x)).abs()
+            k = (1.5 * zeros[:, 0].index_add(0, g, (w * r).sum(1)) / Sw.clamp_min(1))[g, None]
             w = torch.where(r > k, k / r.clamp_min(1e-30), 1.0) * ok
         return scale.to(prior.dtype), shift.to(prior.dtype)
 

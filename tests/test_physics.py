@@ -190,6 +190,28 @@ def test_fit_prior_affine_recovers_the_map_and_matches_reference():
         pointwise.fit_prior_affine(y, x[:, :, :5])
 
 
+def test_fit_prior_affine_of_grouped_rows_matches_reference():
+    """Rows fitted into their images (several rows per image, any order) give the fit of each
+    image's samples taken together."""
+    g = torch.Generator().manual_seed(3)
+    rows, P = 6, 150
+    group = torch.tensor([2, 0, 1, 0, 2, 1])
+    x = 0.05 + torch.rand(rows, P, generator=g, dtype=torch.float64)
+    true = torch.tensor([[0.8, 0.05], [1.4, -0.1], [2.2, 0.3]], dtype=torch.float64)[group]
+    y = true[:, :1] * x + true[:, 1:] + 0.01 * torch.randn(rows, P, generator=g, dtype=torch.float64)
+    y[:, :12] += 2.0
+    valid = torch.rand(rows, P, generator=g) > 0.1
+    scale, shift = pointwise.fit_prior_affine(y, x, valid, group, 4)
+    per_image = [torch.nonzero(group == i).flatten() for i in range(3)]
+    ref_scale, ref_shift = reference.fit_prior_affine(torch.stack([y[r].flatten() for r in per_image]),
+                                                      torch.stack([x[r].flatten() for r in per_image]),
+                                                      torch.stack([valid[r].flatten() for r in per_image]))
+    torch.testing.assert_close(scale[:3], ref_scale, atol=1e-9, rtol=1e-9)
+    torch.testing.assert_close(shift[:3], ref_shift, atol=1e-9, rtol=1e-9)
+    # An image without rows keeps the zero-shift convention.
+    assert float(scale[3]) == 1.0 and float(shift[3]) == 0.0
+
+
 def test_pool_prior_affine_of_generated_priors(cases):
     """The shift fitted against the true depth (targets directly, temporal sources through the
     warp) is the generator's hidden one, up to the prior's structured noise."""
