@@ -3,6 +3,8 @@
 The 10-camera articulated rig of benchmarks.photometric_loss (384x640):
   sdc: every spatial context (2 ring neighbours + the paper's cross-vehicle partners) at t,
        source depth = the targets' own depths; one mean group per camera.
+  sdc_vis: sdc with the objective's source-visibility tests (taps mask of the source depth's
+       3x3 edges, occluded / seen-through bounds 0.05 / 1.0).
   snc: the same rows on normal maps of the estimated depth (gradients to both normal maps).
   pnc: the full photometric context set (temporal, WV/CV spatial, spatial-temporal, MVRC)
        on prior normals (no grad; gradients to depth and poses only).
@@ -12,6 +14,7 @@ with its per-context block (sample_depth / sample_normals) torch.compile'd.
     python -m benchmarks.geometric_consistency --device cuda --out DIR   # deterministic vs float atomics
 """
 import argparse
+import functools
 import os
 import time
 import types
@@ -69,7 +72,7 @@ def workload(kind: str, H: int, W: int, device, dtype=torch.float32) -> dict:
                     contexts=a["contexts"], src_T_tgt=a["src_T_tgt"], K_src=a["K_src"], K_tgt_inv=a["K_tgt_inv"],
                     mvrc=a["mvrc"], groups=groups)
     rows = spatial_rows(a)
-    if kind == "sdc":
+    if kind in ("sdc", "sdc_vis"):
         return dict(target_depth=depth, source_depth=depth.clone(), contexts=rows["contexts"],
                     src_T_tgt=rows["src_T_tgt"], K_src=rows["K_src"], K_tgt_inv=rows["K_tgt_inv"],
                     groups=rows["groups"])
@@ -80,6 +83,7 @@ def workload(kind: str, H: int, W: int, device, dtype=torch.float32) -> dict:
 
 
 GRAD_ARGS = {"sdc": ("target_depth", "source_depth", "src_T_tgt"),
+             "sdc_vis": ("target_depth", "source_depth", "src_T_tgt"),
              "snc": ("target_normals", "target_depth", "source_normals", "src_T_tgt"),
              "pnc": ("target_depth", "src_T_tgt")}
 
@@ -93,24 +97,33 @@ def compiled_reference(fn_name: str):
     return types.FunctionType(f.__code__, g, f.__name__, f.__defaults__, f.__closure__)
 
 
+def visibility(a: dict) -> dict:
+    """The objective's SDC visibility options (train.config: sdc_edge, sdc_occlusion, sdc_seen_through)."""
+    from articu_ops import pointwise
+    return dict(taps_mask=~pointwise.source_depth_edges(a["source_depth"], 0.1), occluded_rel=0.05,
+                seen_through_rel=1.0)
+
+
 def make_case(kind: str, H: int, W: int, device) -> Case:
     a = workload(kind, H, W, device)
-    fn_name = "depth_consistency" if kind == "sdc" else "normal_consistency"
+    fn_name = "depth_consistency" if kind.startswith("sdc") else "normal_consistency"
+    options = visibility(a) if kind == "sdc_vis" else {}
     names = list(a)
     C, G = a["contexts"].shape[0], a["groups"].shape[0]
     R = a["mvrc"].shape[0] if "mvrc" in a else 0
     return Case(
         op=f"{OP}:{kind}", shape=f"{N_CAMS}cam-{H}x{W}-C{C}-R{R}-G{G}", inputs=tuple(a.values()),
         grad_args=tuple(names.index(n) for n in GRAD_ARGS[kind]),
-        impls={"articu": getattr(articu_ops, fn_name), "eager": getattr(reference, fn_name),
-               "compiled": compiled_reference(fn_name)},
+        impls={"articu": functools.partial(getattr(articu_ops, fn_name), **options),
+               "eager": functools.partial(getattr(reference, fn_name), **options),
+               "compiled": functools.partial(compiled_reference(fn_name), **options)},
         loss=_loss_fn(G, H, W, device), check=_check, extra={"compiled_impl": COMPILED_NOTE},
     )
 
 
 def cases(device: str, quick: bool):
     H, W = (96, 160) if (quick or device == "cpu") else (384, 640)
-    for kind in ("sdc", "snc", "pnc"):
+    for kind in ("sdc", "sdc_vis", "snc", "pnc"):
         yield make_case(kind, H, W, device)
 
 
