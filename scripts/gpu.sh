@@ -233,7 +233,8 @@ step_determinism() {
   local rc=$?; show "$RES/determinism.log" 8; keep_dir "$RES/ops_determinism" ops; return $rc
 }
 
-#: ncu             Nsight Compute counters of the photometric kernels (benchmarks.profile_photometric); NCU_TIMEOUT=240
+#: ncu             Nsight Compute counters of the photometric kernels (benchmarks.profile_photometric); then what limits
+#:                 the backward kernel (sections, stall reasons: benchmarks.ncu_limits); NCU_TIMEOUT=240, NCU_LIMITS_TIMEOUT=300
 step_ncu() {
   ensure_built || return 1
   [ -n "$DRY" ] || command -v ncu > /dev/null || { echo "   no ncu on this machine"; return 1; }
@@ -242,7 +243,18 @@ step_ncu() {
     "$PY" -m benchmarks.profile_photometric
   local rc=$? csv; csv="$RES/photometric_loss-$(slug)-ncu.csv"
   [ -z "$DRY" ] && grep '^"' "$RES/ncu.log" > "$csv"
-  keep "$csv" "$(basename "$csv")" ops; return $rc
+  keep "$csv" "$(basename "$csv")" ops
+  local sections=() s
+  for s in SpeedOfLight Occupancy LaunchStats WarpStateStats SchedulerStats; do sections+=(--section "$s"); done
+  run "${NCU_LIMITS_TIMEOUT:-300}" "$RES/ncu-limits.log" ncu -k regex:photometric_backward --csv --page details \
+    "${sections[@]}" --metrics "$("$PY" -m benchmarks.ncu_limits --metrics)" "$PY" -m benchmarks.profile_photometric
+  local rc2=$? md; md="$RES/photometric_loss-$(slug)-ncu-limits.md"
+  if [ -z "$DRY" ]; then
+    { echo "# What limits the photometric backward kernel, $(slug) (ncu sections and stall reasons)"; echo
+      "$PY" -m benchmarks.ncu_limits "$RES/ncu-limits.log"; } > "$md" && cat "$md"
+  fi
+  keep "$md" "$(basename "$md")" ops
+  [ $rc -eq 0 ] && return $rc2; return $rc
 }
 
 #: profile         kernel time vs wall time per case (benchmarks.profile_cases --ops PROFILE_OPS, default smoothness,normal_terms)

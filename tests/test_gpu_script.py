@@ -97,3 +97,23 @@ def test_what_comes_back(tmp_path):
     with tarfile.open(out / "gpu-logs.tgz") as t:
         members = {m.name for m in t.getmembers() if m.isfile()}
     assert members == {"res/a.md", "res/b.json", "res/c.md", "res/empty.md", "res/summary.txt"}   # no checkpoints, caches, TensorBoard
+
+
+def test_ncu_limits_reads_the_details_page():
+    """benchmarks.ncu_limits: the rows of ncu's details CSV per kernel, stall reasons ranked."""
+    from benchmarks import ncu_limits
+    head = '"ID","Kernel Name","Section Name","Metric Name","Metric Unit","Metric Value"'
+    kern = '"3","void ns::photometric_backward_kernel<float>(Data<T1>, Plan)"'
+    text = "\n".join(["==PROF== Connected", head,
+                      f'{kern},"Occupancy","Achieved Occupancy","%","31.5"',
+                      f'{kern},"Occupancy","Registers Per Thread","register/thread","168"',
+                      f'{kern},"Command line profiler metrics","{ncu_limits.STALL_METRICS[0]}","","1,204.5"',
+                      f'{kern},"Command line profiler metrics","{ncu_limits.STALL_METRICS[3]}","","9.5"',
+                      f'{kern},"Command line profiler metrics","{ncu_limits.STALL_METRICS[1]}","","0"'])
+    kernels = ncu_limits.read(text)
+    assert list(kernels) == ["3: ns::photometric_backward_kernel<float>"]
+    md = ncu_limits.report(kernels)
+    assert "| Registers Per Thread | 168 register/thread |" in md
+    lines = [line for line in md.splitlines() if line.startswith("| long_scoreboard") or line.startswith("| barrier")]
+    assert lines == ["| long_scoreboard | 1204.50 | 99% |", "| barrier | 9.50 | 1% |"]   # ranked; zero rows dropped
+    assert "short_scoreboard" not in md
