@@ -234,7 +234,8 @@ step_determinism() {
 }
 
 #: ncu             Nsight Compute counters of the photometric kernels (benchmarks.profile_photometric); then what limits
-#:                 the backward kernel (sections, stall reasons: benchmarks.ncu_limits); NCU_TIMEOUT=240, NCU_LIMITS_TIMEOUT=300
+#:                 the photometric and PNC backward kernels (sections, stall reasons: benchmarks.ncu_limits);
+#:                 NCU_TIMEOUT=240, NCU_LIMITS_TIMEOUT=300
 step_ncu() {
   ensure_built || return 1
   [ -n "$DRY" ] || command -v ncu > /dev/null || { echo "   no ncu on this machine"; return 1; }
@@ -246,11 +247,12 @@ step_ncu() {
   keep "$csv" "$(basename "$csv")" ops
   local sections=() s
   for s in SpeedOfLight Occupancy LaunchStats WarpStateStats SchedulerStats; do sections+=(--section "$s"); done
-  run "${NCU_LIMITS_TIMEOUT:-300}" "$RES/ncu-limits.log" ncu -k regex:photometric_backward --csv --page details \
-    "${sections[@]}" --metrics "$("$PY" -m benchmarks.ncu_limits --metrics)" "$PY" -m benchmarks.profile_photometric
+  run "${NCU_LIMITS_TIMEOUT:-300}" "$RES/ncu-limits.log" ncu -k 'regex:photometric_backward|consistency_backward' \
+    --csv --page details "${sections[@]}" --metrics "$("$PY" -m benchmarks.ncu_limits --metrics)" \
+    "$PY" -m benchmarks.profile_photometric --pnc
   local rc2=$? md; md="$RES/photometric_loss-$(slug)-ncu-limits.md"
   if [ -z "$DRY" ]; then
-    { echo "# What limits the photometric backward kernel, $(slug) (ncu sections and stall reasons)"; echo
+    { echo "# What limits the photometric and PNC backward kernels, $(slug) (ncu sections, stall reasons)"; echo
       "$PY" -m benchmarks.ncu_limits "$RES/ncu-limits.log"; } > "$md" && cat "$md"
   fi
   keep "$md" "$(basename "$md")" ops
