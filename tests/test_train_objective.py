@@ -321,3 +321,6 @@ def test_step_benchmark_times_and_counts_each_variant(tmp_path):
     assert any(k.startswith("bwd ") for k in parts) and all(v > 0 for v in parts.values())
     assert list(parts.values()) == sorted(parts.values(), reverse=True)
     assert "fwd+bwd by call" in (tmp_path / "benchmark.md").read_text()
+    # operators by call: they add up to the whole objective's count
+    launches = r["objective_launches_by_call"]
+    assert sum(launches.values()) == r["objective_aten_ops"] and launches["fwd photometric"] > 0

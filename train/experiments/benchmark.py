@@ -98,18 +98,43 @@ def count_launches(fn, cuda: bool) -> dict:
         if cuda:
             torch.cuda.synchronize()
     events = prof.events()
-    by_call = time_by_call(events, cuda)
+    by_call, launches = time_by_call(events, cuda), launches_by_call(events, cuda)
     if not cuda:
         aten = [e for e in events if e.name.startswith("aten::")]
-        return {"aten_ops": len(aten), "top": _top([(e.name, 0.0) for e in aten], by_time=False), "by_call": by_call}
+        return {"aten_ops": len(aten), "top": _top([(e.name, 0.0) for e in aten], by_time=False), "by_call": by_call,
+                "launches_by_call": launches}
     kernels = [e for e in events if e.device_type == torch.autograd.DeviceType.CUDA
                and not e.name.startswith("Memcpy") and not e.name.startswith("Memset")]
     return {"launch_calls": sum(1 for e in events if e.name in LAUNCH_CALLS), "kernels": len(kernels),
             "kernel_ms": sum(e.time_range.elapsed_us() for e in kernels) / 1e3,
-            "top": _top([(e.name, e.time_range.elapsed_us() / 1e3) for e in kernels], by_time=True), "by_call": by_call}
+            "top": _top([(e.name, e.time_range.elapsed_us() / 1e3) for e in kernels], by_time=True), "by_call": by_call,
+            "launches_by_call": launches}
 
 
 BACKWARD_RANGE = "autograd::engine::evaluate_function: "
+
+
+def _call_part(e) -> str:
+    """The objective call (``fwd <call>``) or autograd node (``bwd <Node>``) an event runs under."""
+    node = None
+    while e is not None:
+        if e.name.startswith(CALL_RANGE):
+            return "fwd " + e.name[len(CALL_RANGE):]
+        if node is None and e.name.startswith(BACKWARD_RANGE):
+            node = "bwd " + re.sub(r"^torch::autograd::CppNode<(?:.*::)?(\w+)>$", r"\1", e.name[len(BACKWARD_RANGE):])
+        e = e.cpu_parent
+    return node or "other"
+
+
+def launches_by_call(events, cuda: bool) -> dict:
+    """``{part: n}`` (parts as :func:`time_by_call`): host launch calls on a GPU, ATen operators on a CPU."""
+    counted: dict = {}
+    for e in events:
+        if e.device_type == torch.autograd.DeviceType.CPU and (e.name in LAUNCH_CALLS if cuda else
+                                                                e.name.startswith("aten::")):
+            key = _call_part(e)
+            counted[key] = counted.get(key, 0) + 1
+    return counted
 
 
 def time_by_call(events, cuda: bool) -> list:
@@ -117,23 +142,13 @@ def time_by_call(events, cuda: bool) -> list:
     on a CPU) charged to the objective call whose range (``objective.<call>``) holds it in the
     forward, or to the autograd node it runs under in the backward (``bwd <Node>``); anything
     else is ``other``. The parts sum to the profiled total."""
-    def part(e):
-        node = None
-        while e is not None:
-            if e.name.startswith(CALL_RANGE):
-                return "fwd " + e.name[len(CALL_RANGE):]
-            if node is None and e.name.startswith(BACKWARD_RANGE):
-                node = "bwd " + re.sub(r"^torch::autograd::CppNode<(?:.*::)?(\w+)>$", r"\1", e.name[len(BACKWARD_RANGE):])
-            e = e.cpu_parent
-        return node or "other"
-
     agg: dict = {}
     for e in events:
         if e.device_type != torch.autograd.DeviceType.CPU:
             continue
         us = e.self_device_time_total if cuda else e.self_cpu_time_total
         if us:
-            key = part(e)
+            key = _call_part(e)
             agg[key] = agg.get(key, 0.0) + us / 1e3
     return sorted(([k, round(v, 4)] for k, v in agg.items()), key=lambda kv: -kv[1])
 
@@ -318,9 +333,12 @@ def main(argv=None):
     if calls:
         r = max(calls, key=lambda r: r["batch"])
         what = "device time of its kernels" if device.type == "cuda" else "CPU time of its operators"
-        lines += ["", f"The objective's fwd+bwd by call, {r['objective_variant']} at batch {r['batch']} ({what}; "
-                  "fwd = the call's forward, bwd = the autograd node's backward):", "", "| part | ms |", "|---|---|"]
-        lines += [f"| {n} | {t:.3f} |" for n, t in r["objective_by_call"][:16]]
+        count = "host launch calls" if device.type == "cuda" else "ATen operators"
+        launches = r.get("objective_launches_by_call", {})
+        lines += ["", f"The objective's fwd+bwd by call, {r['objective_variant']} at batch {r['batch']} ({what}, and "
+                  f"its {count}; fwd = the call's forward, bwd = the autograd node's backward):", "",
+                  f"| part | ms | {count} |", "|---|---|---|"]
+        lines += [f"| {n} | {t:.3f} | {launches.get(n, '-')} |" for n, t in r["objective_by_call"][:24]]
     if any("compile_s" in r for r in rows):
         lines.append("\nCompile time of the first compiled call (s): " + ", ".join(
             f"batch {r['batch']} {r['compile_s']:.0f}" for r in rows if "compile_s" in r))
