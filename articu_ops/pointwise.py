@@ -215,11 +215,11 @@ def fit_prior_affine(prior: Tensor, disp: Tensor, valid: Optional[Tensor] = None
         w = ok.to(torch.float64)
         # The five weighted sums of an iteration are one product: the per-sample terms (1, x, y, x^2, xy) stacked
         # once, times the weights, so an iteration costs a few kernels (this fit runs in every training step).
-        terms = torch.stack([w, x, y, x * x, x * y], 1)                       # (R, 5, P)
+        terms = torch.stack([w, x, y, x * x, x * y], -1)                      # (R, P, 5): P the inner GEMM axis
         zeros = torch.zeros(num_groups, 5, dtype=torch.float64, device=prior.device)
 
         for it in range(iterations + 1):
-            S = zeros.index_add(0, g, torch.bmm(terms, w.unsqueeze(-1)).squeeze(-1))   # rows into their images
+            S = zeros.index_add(0, g, torch.bmm(w.unsqueeze(1), terms).squeeze(1))   # rows into their images
             Sw, Sx, Sy, Sxx, Sxy = S.unbind(1)
             det = Sw * Sxx - Sx * Sx
             good = (Sw >= 3) & (det > 1e-12 * Sxx.clamp_min(1e-300) * Sw)
