@@ -3,8 +3,8 @@
 The 10-camera articulated rig of benchmarks.photometric_loss (384x640):
   sdc: every spatial context (2 ring neighbours + the paper's cross-vehicle partners) at t,
        source depth = the targets' own depths; one mean group per camera.
-  sdc_vis: sdc with the objective's source-visibility tests (taps mask of the source depth's
-       3x3 edges, occluded / seen-through bounds 0.05 / 1.0).
+  sdc_vis: sdc with the objective's default source-visibility tests (taps mask of the source
+       depth's 3x3 edges, occluded / seen-through bounds).
   snc: the same rows on normal maps of the estimated depth (gradients to both normal maps).
   pnc: the full photometric context set (temporal, WV/CV spatial, spatial-temporal, MVRC)
        on prior normals (no grad; gradients to depth and poses only).
@@ -98,10 +98,12 @@ def compiled_reference(fn_name: str):
 
 
 def visibility(a: dict) -> dict:
-    """The objective's SDC visibility options (train.config: sdc_edge, sdc_occlusion, sdc_seen_through)."""
+    """The objective's default SDC visibility options (ObjectiveConfig: sdc_edge, sdc_occlusion, sdc_seen_through)."""
     from articu_ops import pointwise
-    return dict(taps_mask=~pointwise.source_depth_edges(a["source_depth"], 0.1), occluded_rel=0.05,
-                seen_through_rel=1.0)
+    from train.config import ObjectiveConfig
+    cfg = ObjectiveConfig()
+    return dict(taps_mask=~pointwise.source_depth_edges(a["source_depth"], cfg.sdc_edge),
+                occluded_rel=cfg.sdc_occlusion, seen_through_rel=cfg.sdc_seen_through)
 
 
 def make_case(kind: str, H: int, W: int, device) -> Case:
