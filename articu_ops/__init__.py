@@ -15,12 +15,13 @@ from articu_ops import _fake  # noqa: E402,F401  (registers fake kernels)
 from articu_ops.losses import masked_mean  # noqa: E402
 from articu_ops.ops import (  # noqa: E402
     IcpResult, context_plan, depth_consistency, depth_to_normals, estimate_normals, icp_multiscale, icp_point_to_plane,
-    normal_consistency, normal_terms, photometric_loss, reproject, smoothness,
+    normal_consistency, normal_terms, photometric_loss, reproject, smoothness, spatial_consistency, SpatialConsistency,
 )
 
 __all__ = [
     "depth_to_normals", "reproject", "photometric_loss", "context_plan", "depth_consistency", "normal_consistency", "masked_mean", "icp_point_to_plane", "icp_multiscale",
-    "estimate_normals", "smoothness", "normal_terms", "IcpResult", "build_info", "cuda_built",
+    "estimate_normals", "smoothness", "normal_terms", "IcpResult", "spatial_consistency", "SpatialConsistency",
+    "build_info", "cuda_built",
 ]
 
 

@@ -136,6 +136,28 @@ def _normal_consistency_backward_fake(grad_loss, selection, target_normals, targ
     )
 
 
+@torch.library.register_fake("articu::spatial_consistency")
+def _spatial_consistency_fake(target_depth, source_depth, target_normals, source_normals, contexts, src_T_tgt, K_src,
+                              K_tgt_inv, mvrc, groups, target_mask=None, source_mask=None, eps=1e-3,
+                              deterministic=False, plan=None, taps_mask=None, occluded_rel=None,
+                              seen_through_rel=None):
+    op = "articu::spatial_consistency"
+    torch._check(target_depth.dim() == 4 and target_depth.size(1) == 1, lambda: f"{op}: 'target_depth' must be (N, 1, H, W)")
+    return _group_maps(op, target_depth, groups) + _group_maps(op, target_depth, groups)
+
+
+@torch.library.register_fake("articu::_spatial_consistency_backward")
+def _spatial_consistency_backward_fake(grad_depth_loss, depth_selection, grad_normal_loss, normal_selection,
+                                       target_depth, source_depth, target_normals, source_normals, contexts, src_T_tgt,
+                                       K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic,
+                                       normals_grad, source_depth_grad, source_normals_grad, plan=None, taps_mask=None,
+                                       occluded_rel=None, seen_through_rel=None):
+    def like(t, wanted):
+        return torch.empty_like(t, memory_format=torch.contiguous_format) if wanted else target_depth.new_empty((0,))
+    return (like(target_depth, True), like(source_depth, source_depth_grad), like(target_normals, normals_grad),
+            like(source_normals, source_normals_grad), like(src_T_tgt, True))
+
+
 @torch.library.register_fake("articu::smoothness")
 def _smoothness_fake(disp, image, prior_disp=None, edge_scale=1.0):
     op = "articu::smoothness"

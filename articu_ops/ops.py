@@ -312,6 +312,82 @@ def normal_consistency(
         source_mask, eps, deterministic, plan)
 
 
+class SpatialConsistency(NamedTuple):
+    """The outputs of :func:`spatial_consistency`: those of :func:`depth_consistency` and
+    :func:`normal_consistency` of the same rows."""
+    depth_loss: Tensor
+    depth_valid: Tensor
+    depth_selection: Tensor
+    normal_loss: Tensor
+    normal_valid: Tensor
+    normal_selection: Tensor
+
+
+def spatial_consistency(
+    target_depth: Tensor,
+    source_depth: Tensor,
+    target_normals: Tensor,
+    source_normals: Tensor,
+    contexts: Tensor,
+    src_T_tgt: Tensor,
+    K_src: Tensor,
+    K_tgt_inv: Tensor,
+    groups: Tensor,
+    mvrc: Optional[Tensor] = None,
+    target_mask: Optional[Tensor] = None,
+    source_mask: Optional[Tensor] = None,
+    eps: float = 1e-3,
+    deterministic: bool = False,
+    plan: Optional[Tensor] = None,
+    taps_mask: Optional[Tensor] = None,
+    occluded_rel: Optional[float] = None,
+    seen_through_rel: Optional[float] = None,
+) -> SpatialConsistency:
+    """SDC and SNC of the same context rows in one pass: :func:`depth_consistency` and
+    :func:`normal_consistency`, each candidate projected once for both fields.
+
+    The objective's SDC and SNC share their rows (the spatial contexts, sources at t) and the
+    depth that projects the target pixels; computed apart, every pixel is projected through
+    every row twice and each backward reduces its own pose gradients. Here one forward and one
+    backward kernel serve both. Each field's outputs are those of its own op (the same
+    validity rules, visibility options for the depth field only, reduction and selection:
+    bitwise the same forward); the gradients are the sum of both ops' (pose and depth
+    gradients summed in another order).
+
+    Args:
+        target_depth: ``(N, 1, H, W)``: projects the target pixels and is the depth compared.
+        source_depth: ``(M, 1, H, W)`` depth pool (for spatial rows the targets' own depths).
+        target_normals: ``(N, 3, H, W)``, normalised here as in :func:`normal_consistency`.
+        source_normals: ``(M, 3, H, W)`` normal pool.
+        contexts, src_T_tgt, K_src, K_tgt_inv, groups, mvrc, target_mask, source_mask, eps,
+            deterministic, plan: as for :func:`depth_consistency` (one ``mvrc``, both fields).
+        taps_mask, occluded_rel, seen_through_rel: the depth field's visibility options, as
+            for :func:`depth_consistency`.
+
+    Returns:
+        :class:`SpatialConsistency`: ``depth_loss, depth_valid, depth_selection`` as
+        :func:`depth_consistency`, ``normal_loss, normal_valid, normal_selection`` as
+        :func:`normal_consistency`, each ``(G, 1, H, W)``.
+
+    Example:
+        >>> import torch, articu_ops
+        >>> contexts = torch.tensor([[0, 1, 0], [1, 0, 1]])   # two cameras seeing each other
+        >>> groups = torch.tensor([[1, 0, 0], [1, 0, 0]])     # one mean group per target
+        >>> depth = torch.full((2, 1, 8, 8), 4.0)
+        >>> normals = articu_ops.depth_to_normals(depth, torch.eye(3).expand(2, 3, 3))
+        >>> T, K = torch.eye(4).expand(2, 4, 4), torch.eye(3).expand(2, 3, 3)
+        >>> out = articu_ops.spatial_consistency(depth, depth, normals, normals, contexts, T, K, K, groups)
+        >>> out.depth_loss.shape, float(out.depth_loss.abs().max()), float(out.normal_loss.abs().max())
+        (torch.Size([2, 1, 8, 8]), 0.0, 0.0)
+    """
+    if mvrc is None:
+        mvrc = contexts.new_zeros((0, 3))
+    return SpatialConsistency(*torch.ops.articu.spatial_consistency(
+        target_depth, source_depth, _unit_where_defined(target_normals), source_normals, contexts, src_T_tgt, K_src,
+        K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic, plan, taps_mask, occluded_rel,
+        seen_through_rel))
+
+
 class IcpResult(NamedTuple):
     target_T_source: Tensor   # (4, 4) float64
     fitness: float            # fraction of source points with a target point within the gate

@@ -321,6 +321,17 @@ def normal_consistency(target_normals, target_depth, source_normals, contexts, s
                                mvrc, groups, target_mask, target_depth)
 
 
+def spatial_consistency(target_depth, source_depth, target_normals, source_normals, contexts, src_T_tgt, K_src,
+                        K_tgt_inv, groups, mvrc=None, target_mask=None, source_mask=None, eps: float = 1e-3,
+                        taps_mask=None, occluded_rel=None, seen_through_rel=None):
+    """Reference of :func:`articu_ops.spatial_consistency`: the two references, each on its own."""
+    depth = depth_consistency(target_depth, source_depth, contexts, src_T_tgt, K_src, K_tgt_inv, groups, target_mask,
+                              source_mask, eps, mvrc, taps_mask, occluded_rel, seen_through_rel)
+    normal = normal_consistency(target_normals, target_depth, source_normals, contexts, src_T_tgt, K_src, K_tgt_inv,
+                                mvrc, groups, target_mask, source_mask, eps)
+    return (*depth, *normal)
+
+
 def _consistency_groups(sample, target_value, error, contexts, mvrc, groups, target_mask, like, visible=None):
     """The group loop of the consistency references: candidates are (sampled, target)
     pairs for context rows and (sampled a, sampled b) pairs for MVRC rows; ``sample(k, t, s)``

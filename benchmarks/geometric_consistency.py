@@ -6,12 +6,13 @@ The 10-camera articulated rig of benchmarks.photometric_loss (384x640):
   sdc_vis: sdc with the objective's default source-visibility tests (taps mask of the source
        depth's 3x3 edges, occluded / seen-through bounds).
   snc: the same rows on normal maps of the estimated depth (gradients to both normal maps).
+  sdc_snc: sdc_vis and snc of the objective in one pass (articu_ops.spatial_consistency).
   pnc: the full photometric context set (temporal, WV/CV spatial, spatial-temporal, MVRC)
        on prior normals (no grad; gradients to depth and poses only).
 Baselines: the eager reference (whole-image grid_sample per context) and the same reference
 with its per-context block (sample_depth / sample_normals) torch.compile'd.
 
-    python -m benchmarks.geometric_consistency --device cuda --out DIR   # deterministic vs float atomics
+    python -m benchmarks.geometric_consistency --device cuda --out DIR   # determinism cost, one pass vs two
 """
 import argparse
 import functools
@@ -26,6 +27,7 @@ from articu_ops import reference
 from benchmarks import harness
 from benchmarks.harness import Case
 from benchmarks.photometric_loss import N_CAMS, _check, _loss_fn, paper_workload
+from train.experiments import tree_commit
 
 OP = "geometric_consistency"
 BUDGETS = {
@@ -72,6 +74,11 @@ def workload(kind: str, H: int, W: int, device, dtype=torch.float32) -> dict:
                     contexts=a["contexts"], src_T_tgt=a["src_T_tgt"], K_src=a["K_src"], K_tgt_inv=a["K_tgt_inv"],
                     mvrc=a["mvrc"], groups=groups)
     rows = spatial_rows(a)
+    if kind == "sdc_snc":
+        n = normals_of(depth, a["K_tgt_inv"])
+        return dict(target_depth=depth, source_depth=depth.clone(), target_normals=n, source_normals=n.clone(),
+                    contexts=rows["contexts"], src_T_tgt=rows["src_T_tgt"], K_src=rows["K_src"],
+                    K_tgt_inv=rows["K_tgt_inv"], groups=rows["groups"])
     if kind in ("sdc", "sdc_vis"):
         return dict(target_depth=depth, source_depth=depth.clone(), contexts=rows["contexts"],
                     src_T_tgt=rows["src_T_tgt"], K_src=rows["K_src"], K_tgt_inv=rows["K_tgt_inv"],
@@ -85,7 +92,10 @@ def workload(kind: str, H: int, W: int, device, dtype=torch.float32) -> dict:
 GRAD_ARGS = {"sdc": ("target_depth", "source_depth", "src_T_tgt"),
              "sdc_vis": ("target_depth", "source_depth", "src_T_tgt"),
              "snc": ("target_normals", "target_depth", "source_normals", "src_T_tgt"),
-             "pnc": ("target_depth", "src_T_tgt")}
+             "pnc": ("target_depth", "src_T_tgt"),
+             "sdc_snc": ("target_depth", "source_depth", "target_normals", "source_normals", "src_T_tgt")}
+FN = {"sdc": "depth_consistency", "sdc_vis": "depth_consistency", "snc": "normal_consistency",
+      "pnc": "normal_consistency", "sdc_snc": "spatial_consistency"}
 
 
 def compiled_reference(fn_name: str):
@@ -93,8 +103,14 @@ def compiled_reference(fn_name: str):
     torch._dynamo.reset()
     g = dict(vars(reference), sample_depth=torch.compile(reference.sample_depth),
              sample_normals=torch.compile(reference.sample_normals))
-    f = getattr(reference, fn_name)
-    return types.FunctionType(f.__code__, g, f.__name__, f.__defaults__, f.__closure__)
+
+    def rebind(name):
+        f = getattr(reference, name)
+        g[name] = types.FunctionType(f.__code__, g, f.__name__, f.__defaults__, f.__closure__)
+        return g[name]
+    for name in ("depth_consistency", "normal_consistency"):   # the pair's reference calls both
+        rebind(name)
+    return g[fn_name] if fn_name in ("depth_consistency", "normal_consistency") else rebind(fn_name)
 
 
 def visibility(a: dict) -> dict:
@@ -106,10 +122,20 @@ def visibility(a: dict) -> dict:
                 occluded_rel=cfg.sdc_occlusion, seen_through_rel=cfg.sdc_seen_through)
 
 
+def _pair_loss_fn(G: int, H: int, W: int, device):
+    one = _loss_fn(G, H, W, device)
+    return lambda out: one(out) + one(out[3:])
+
+
+def _pair_check(a, r):
+    return max(_check(a[:3], r[:3]), _check(a[3:], r[3:]))
+
+
 def make_case(kind: str, H: int, W: int, device) -> Case:
     a = workload(kind, H, W, device)
-    fn_name = "depth_consistency" if kind.startswith("sdc") else "normal_consistency"
-    options = visibility(a) if kind == "sdc_vis" else {}
+    fn_name = FN[kind]
+    options = visibility(a) if kind in ("sdc_vis", "sdc_snc") else {}
+    pair = kind == "sdc_snc"
     names = list(a)
     C, G = a["contexts"].shape[0], a["groups"].shape[0]
     R = a["mvrc"].shape[0] if "mvrc" in a else 0
@@ -119,13 +145,14 @@ def make_case(kind: str, H: int, W: int, device) -> Case:
         impls={"articu": functools.partial(getattr(articu_ops, fn_name), **options),
                "eager": functools.partial(getattr(reference, fn_name), **options),
                "compiled": functools.partial(compiled_reference(fn_name), **options)},
-        loss=_loss_fn(G, H, W, device), check=_check, extra={"compiled_impl": COMPILED_NOTE},
+        loss=(_pair_loss_fn if pair else _loss_fn)(G, H, W, device), check=_pair_check if pair else _check,
+        extra={"compiled_impl": COMPILED_NOTE},
     )
 
 
 def cases(device: str, quick: bool):
     H, W = (96, 160) if (quick or device == "cpu") else (384, 640)
-    for kind in ("sdc", "sdc_vis", "snc", "pnc"):
+    for kind in ("sdc", "sdc_vis", "snc", "pnc", "sdc_snc"):
         yield make_case(kind, H, W, device)
 
 
@@ -156,6 +183,52 @@ def determinism_cost(device: str, H: int, W: int) -> str:
     return "\n".join(lines)
 
 
+def _launches(fn, device) -> int:
+    """Kernel launches (CUDA) or dispatched ATen operators (CPU) of one call of fn."""
+    from torch.profiler import ProfilerActivity, profile
+    acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device == "cuda" else [])
+    with profile(activities=acts) as prof:
+        fn()
+        harness._sync(device)
+    events = prof.events()
+    if device == "cuda":
+        return sum(1 for e in events if e.device_type == torch.autograd.DeviceType.CUDA)
+    return sum(1 for e in events if e.name.startswith("aten::") and e.cpu_parent is None)
+
+
+def one_pass_gain(device: str, H: int, W: int) -> str:
+    """The objective's SDC (with its visibility options) and SNC: one spatial_consistency
+    call against depth_consistency + normal_consistency, fwd+bwd ms and launches."""
+    a = workload("sdc_snc", H, W, device)
+    vis = visibility(a)
+    leaves = {k: a[k].detach().clone().requires_grad_() for k in GRAD_ARGS["sdc_snc"]}
+    weight = _pair_loss_fn(a["groups"].shape[0], H, W, device)
+    no_mvrc = torch.zeros(0, 3, dtype=torch.int64, device=device)
+
+    def fused():
+        x = {**a, **leaves}
+        out = articu_ops.spatial_consistency(**x, **vis)
+        return torch.autograd.grad(weight(out), list(leaves.values()))
+
+    def apart():
+        x = {**a, **leaves}
+        rows = {k: x[k] for k in ("contexts", "src_T_tgt", "K_src", "K_tgt_inv", "groups")}
+        d = articu_ops.depth_consistency(x["target_depth"], x["source_depth"], **rows, **vis)
+        n = articu_ops.normal_consistency(x["target_normals"], x["target_depth"], x["source_normals"], mvrc=no_mvrc,
+                                          **rows)
+        return torch.autograd.grad(weight((*d, *n)), list(leaves.values()))
+
+    for g, h in zip(fused(), apart()):   # the same gradients, summed in another order
+        torch.testing.assert_close(g, h, atol=1e-3, rtol=1e-3)
+    t_f, t_a = _time(fused, device), _time(apart, device)
+    l_f, l_a = _launches(fused, device), _launches(apart, device)
+    unit = "kernel launches" if device == "cuda" else "ATen operators"
+    return "\n".join([f"| SDC + SNC fwd+bwd | ms | {unit} |", "|---|---|---|",
+                      f"| depth_consistency + normal_consistency | {t_a:.3f} | {l_a} |",
+                      f"| spatial_consistency (one pass) | {t_f:.3f} | {l_f} |",
+                      f"| gain | {t_a / t_f:.2f}x | {l_a - l_f} fewer |"])
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--device", default="cuda")
@@ -163,8 +236,10 @@ def main(argv=None):
     args = p.parse_args(argv)
     harness.set_threads()
     H, W = (384, 640) if args.device == "cuda" else (96, 160)
-    text = (f"# geometric_consistency: deterministic scatter cost, {harness.device_name(args.device)}, "
-            f"10 cams {H}x{W}\n\n" + determinism_cost(args.device, H, W) + "\n")
+    text = (f"# geometric_consistency: deterministic scatter cost and one pass for SDC + SNC, "
+            f"{harness.device_name(args.device)}, 10 cams {H}x{W}, tree {tree_commit()}\n\n"
+            f"Command: `python -m benchmarks.geometric_consistency --device {args.device}`\n\n"
+            + determinism_cost(args.device, H, W) + "\n\n" + one_pass_gain(args.device, H, W) + "\n")
     print(text)
     os.makedirs(args.out, exist_ok=True)
     harness.write_text_atomic(harness.result_stem(args.out, "geometric_consistency", args.device, "determinism") + ".md",

@@ -1,6 +1,7 @@
-// articu::depth_consistency and articu::normal_consistency: schemas, argument checks,
-// C++ autograd and C++ API of the fused depth (SDC) and normal (SNC / PNC) consistency
-// of context rows, one implementation for both.
+// articu::depth_consistency, articu::normal_consistency and their one-pass pair
+// articu::spatial_consistency: schemas, argument checks, C++ autograd and C++ API of the
+// fused depth (SDC) and normal (SNC / PNC) consistency of context rows, one
+// implementation for both.
 #include "articu/checks.h"
 #include "articu/geometric_consistency_host.h"
 #include "articu/ops.h"
@@ -173,6 +174,113 @@ Outputs normal_consistency_autograd(const at::Tensor& target_normals, const at::
   return {out[0], out[1], out[2]};
 }
 
+using SpatialOutputs = std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor>;
+
+SpatialOutputs call_spatial_forward(const at::Tensor& target_depth, const at::Tensor& source_depth,
+                                    const at::Tensor& target_normals, const at::Tensor& source_normals,
+                                    const at::Tensor& contexts, const at::Tensor& src_T_tgt, const at::Tensor& K_src,
+                                    const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups,
+                                    const OptTensor& target_mask, const OptTensor& source_mask, double eps,
+                                    bool deterministic, const OptTensor& plan, const OptTensor& taps_mask,
+                                    std::optional<double> occluded_rel, std::optional<double> seen_through_rel) {
+  static auto op = c10::Dispatcher::singleton()
+                       .findSchemaOrThrow("articu::spatial_consistency", "")
+                       .typed<SpatialOutputs(const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                                             const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                                             const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                                             const at::Tensor&, const OptTensor&, const OptTensor&, double, bool,
+                                             const OptTensor&, const OptTensor&, std::optional<double>,
+                                             std::optional<double>)>();
+  return op.call(target_depth, source_depth, target_normals, source_normals, contexts, src_T_tgt, K_src, K_tgt_inv,
+                 mvrc, groups, target_mask, source_mask, eps, deterministic, plan, taps_mask, occluded_rel,
+                 seen_through_rel);
+}
+
+// Autograd of articu::spatial_consistency: its forward's arguments in order, so that
+// input i's gradient is out[i].
+class SpatialConsistencyFunction : public torch::autograd::Function<SpatialConsistencyFunction> {
+ public:
+  static torch::autograd::variable_list forward(
+      torch::autograd::AutogradContext* ctx, const at::Tensor& target_depth, const at::Tensor& source_depth,
+      const at::Tensor& target_normals, const at::Tensor& source_normals, const at::Tensor& contexts,
+      const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
+      const at::Tensor& groups, const OptTensor& target_mask, const OptTensor& source_mask, double eps,
+      bool deterministic, const OptTensor& plan, const OptTensor& taps_mask, std::optional<double> occluded_rel,
+      std::optional<double> seen_through_rel) {
+    for (const auto& [name, t] :
+         {std::pair<const char*, const at::Tensor*>{"K_src", &K_src}, {"K_tgt_inv", &K_tgt_inv}})
+      TORCH_CHECK(!t->requires_grad(), detail::kSpatialOp, ": argument '", name,
+                  "' requires grad, but intrinsics are data here; pass it detached");
+    at::AutoDispatchBelowADInplaceOrView guard;
+    auto [loss_d, valid_d, sel_d, loss_n, valid_n, sel_n] =
+        call_spatial_forward(target_depth, source_depth, target_normals, source_normals, contexts, src_T_tgt, K_src,
+                             K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic, plan, taps_mask,
+                             occluded_rel, seen_through_rel);
+    ctx->save_for_backward({target_depth, source_depth, target_normals, source_normals, contexts, src_T_tgt, K_src,
+                            K_tgt_inv, mvrc, groups, sel_d, sel_n});
+    ctx->saved_data["target_mask"] = target_mask;
+    ctx->saved_data["source_mask"] = source_mask;
+    ctx->saved_data["eps"] = eps;
+    ctx->saved_data["deterministic"] = deterministic;
+    ctx->saved_data["plan"] = plan;
+    ctx->saved_data["taps_mask"] = taps_mask;
+    ctx->saved_data["occluded_rel"] = occluded_rel;
+    ctx->saved_data["seen_through_rel"] = seen_through_rel;
+    ctx->mark_non_differentiable({valid_d, sel_d, valid_n, sel_n});
+    return {loss_d, valid_d, sel_d, loss_n, valid_n, sel_n};
+  }
+
+  static torch::autograd::variable_list backward(torch::autograd::AutogradContext* ctx,
+                                                 torch::autograd::variable_list grads) {
+    torch::autograd::variable_list out(18);
+    if (!grads[0].defined() && !grads[3].defined()) return out;
+    const auto s = ctx->get_saved_variables();
+    // A loss nobody used has no gradient: zeros, which the kernels skip pixel by pixel.
+    auto upstream = [&](const at::Tensor& g, const at::Tensor& sel) {
+      return g.defined() ? g : at::zeros(sel.sizes(), s[0].options());
+    };
+    static auto op =
+        c10::Dispatcher::singleton()
+            .findSchemaOrThrow("articu::_spatial_consistency_backward", "")
+            .typed<std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor>(
+                const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&, const OptTensor&,
+                const OptTensor&, double, bool, bool, bool, bool, const OptTensor&, const OptTensor&,
+                std::optional<double>, std::optional<double>)>();
+    auto [grad_target_depth, grad_source_depth, grad_target_normals, grad_source_normals, grad_pose] =
+        op.call(upstream(grads[0], s[10]), s[10], upstream(grads[3], s[11]), s[11], s[0], s[1], s[2], s[3], s[4],
+                s[5], s[6], s[7], s[8], s[9], ctx->saved_data["target_mask"].toOptional<at::Tensor>(),
+                ctx->saved_data["source_mask"].toOptional<at::Tensor>(), ctx->saved_data["eps"].toDouble(),
+                ctx->saved_data["deterministic"].toBool(), ctx->needs_input_grad(2), ctx->needs_input_grad(1),
+                ctx->needs_input_grad(3), ctx->saved_data["plan"].toOptional<at::Tensor>(),
+                ctx->saved_data["taps_mask"].toOptional<at::Tensor>(),
+                ctx->saved_data["occluded_rel"].toOptional<double>(),
+                ctx->saved_data["seen_through_rel"].toOptional<double>());
+    if (ctx->needs_input_grad(0)) out[0] = grad_target_depth;
+    if (ctx->needs_input_grad(1)) out[1] = grad_source_depth;
+    if (ctx->needs_input_grad(2)) out[2] = grad_target_normals;
+    if (ctx->needs_input_grad(3)) out[3] = grad_source_normals;
+    if (ctx->needs_input_grad(5)) out[5] = grad_pose;
+    return out;
+  }
+};
+
+SpatialOutputs spatial_consistency_autograd(const at::Tensor& target_depth, const at::Tensor& source_depth,
+                                            const at::Tensor& target_normals, const at::Tensor& source_normals,
+                                            const at::Tensor& contexts, const at::Tensor& src_T_tgt,
+                                            const at::Tensor& K_src, const at::Tensor& K_tgt_inv,
+                                            const at::Tensor& mvrc, const at::Tensor& groups,
+                                            const OptTensor& target_mask, const OptTensor& source_mask, double eps,
+                                            bool deterministic, const OptTensor& plan, const OptTensor& taps_mask,
+                                            std::optional<double> occluded_rel,
+                                            std::optional<double> seen_through_rel) {
+  auto out = SpatialConsistencyFunction::apply(target_depth, source_depth, target_normals, source_normals, contexts,
+                                               src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask,
+                                               eps, deterministic, plan, taps_mask, occluded_rel, seen_through_rel);
+  return {out[0], out[1], out[2], out[3], out[4], out[5]};
+}
+
 }  // namespace
 
 namespace detail {
@@ -182,10 +290,10 @@ ConsistencyInputs consistency_inputs(int64_t kind, const at::Tensor& target_dept
                                      const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv,
                                      const at::Tensor& mvrc, const at::Tensor& groups, const OptTensor& target_mask,
                                      const OptTensor& source_mask, double eps, const OptTensor& plan,
-                                     const DepthOcclusion& occlusion) {
+                                     const DepthOcclusion& occlusion, const char* op) {
   TORCH_CHECK(kind == consistency::kDepth || kind == consistency::kNormal,
               "articu consistency ops: argument 'kind' must be 0 (depth) or 1 (normal), got ", kind);
-  const char* const kOp = consistency_op_name(kind);
+  const char* const kOp = op ? op : consistency_op_name(kind);
   const bool normal = kind == consistency::kNormal;
   TORCH_CHECK(target_depth.defined() && target_depth.dim() == 4 && target_depth.size(1) == 1, kOp,
               ": argument 'target_depth' must have shape (N, 1, H, W), got ",
@@ -256,11 +364,11 @@ ConsistencyInputs consistency_backward_inputs(int64_t kind, const at::Tensor& gr
                                               const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
                                               const at::Tensor& groups, const OptTensor& target_mask,
                                               const OptTensor& source_mask, double eps, const OptTensor& plan,
-                                              const DepthOcclusion& occlusion) {
+                                              const DepthOcclusion& occlusion, const char* op) {
   auto in = consistency_inputs(kind, target_depth, target_normals, source_field, contexts, src_T_tgt, K_src, K_tgt_inv,
-                               mvrc, groups, target_mask, source_mask, eps, plan, occlusion);
+                               mvrc, groups, target_mask, source_mask, eps, plan, occlusion, op);
   const int64_t G = in.plan.G;
-  const char* const kOp = consistency_op_name(kind);
+  const char* const kOp = op ? op : consistency_op_name(kind);
   TORCH_CHECK(grad_loss.sizes() == at::IntArrayRef({G, 1, in.H, in.W}), kOp,
               "_backward: 'grad_loss' must have shape (G, 1, H, W), got ", grad_loss.sizes());
   TORCH_CHECK(selection.sizes() == at::IntArrayRef({G, 1, in.H, in.W}) && selection.scalar_type() == at::kInt, kOp,
@@ -318,9 +426,21 @@ Outputs normal_consistency(const at::Tensor& target_normals, const at::Tensor& t
                       detail::DepthOcclusion{});
 }
 
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> spatial_consistency(
+    const at::Tensor& target_depth, const at::Tensor& source_depth, const at::Tensor& target_normals,
+    const at::Tensor& source_normals, const at::Tensor& contexts, const at::Tensor& src_T_tgt, const at::Tensor& K_src,
+    const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups, const OptTensor& target_mask,
+    const OptTensor& source_mask, double eps, bool deterministic, const OptTensor& plan, const OptTensor& taps_mask,
+    std::optional<double> occluded_rel, std::optional<double> seen_through_rel) {
+  return call_spatial_forward(target_depth, source_depth, target_normals, source_normals, contexts, src_T_tgt, K_src,
+                              K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic, plan, taps_mask,
+                              occluded_rel, seen_through_rel);
+}
+
 }  // namespace articu
 
-// Two schemas over one implementation (the kind picks the compared field).
+// Two schemas over one implementation (the kind picks the compared field), and their
+// one-pass pair.
 TORCH_LIBRARY_FRAGMENT(articu, m) {
   m.def(
       "depth_consistency(Tensor target_depth, Tensor source_depth, Tensor contexts, Tensor src_T_tgt, Tensor K_src, "
@@ -344,9 +464,26 @@ TORCH_LIBRARY_FRAGMENT(articu, m) {
       "Tensor groups, Tensor? target_mask, Tensor? source_mask, float eps, bool deterministic, bool normals_grad, "
       "bool source_grad, Tensor? plan=None) "
       "-> (Tensor grad_target_normals, Tensor grad_target_depth, Tensor grad_source_normals, Tensor grad_src_T_tgt)");
+  m.def(
+      "spatial_consistency(Tensor target_depth, Tensor source_depth, Tensor target_normals, Tensor source_normals, "
+      "Tensor contexts, Tensor src_T_tgt, Tensor K_src, Tensor K_tgt_inv, Tensor mvrc, Tensor groups, "
+      "Tensor? target_mask=None, Tensor? source_mask=None, float eps=1e-3, bool deterministic=False, "
+      "Tensor? plan=None, Tensor? taps_mask=None, float? occluded_rel=None, float? seen_through_rel=None) "
+      "-> (Tensor depth_loss, Tensor depth_valid, Tensor depth_selection, Tensor normal_loss, Tensor normal_valid, "
+      "Tensor normal_selection)");
+  m.def(
+      "_spatial_consistency_backward(Tensor grad_depth_loss, Tensor depth_selection, Tensor grad_normal_loss, "
+      "Tensor normal_selection, Tensor target_depth, Tensor source_depth, Tensor target_normals, "
+      "Tensor source_normals, Tensor contexts, Tensor src_T_tgt, Tensor K_src, Tensor K_tgt_inv, Tensor mvrc, "
+      "Tensor groups, Tensor? target_mask, Tensor? source_mask, float eps, bool deterministic, bool normals_grad, "
+      "bool source_depth_grad, bool source_normals_grad, Tensor? plan=None, Tensor? taps_mask=None, "
+      "float? occluded_rel=None, float? seen_through_rel=None) "
+      "-> (Tensor grad_target_depth, Tensor grad_source_depth, Tensor grad_target_normals, "
+      "Tensor grad_source_normals, Tensor grad_src_T_tgt)");
 }
 
 TORCH_LIBRARY_IMPL(articu, Autograd, m) {
   m.impl("depth_consistency", &articu::depth_consistency_autograd);
   m.impl("normal_consistency", &articu::normal_consistency_autograd);
+  m.impl("spatial_consistency", &articu::spatial_consistency_autograd);
 }

@@ -16,7 +16,8 @@ def test_build_info_matches_running_torch():
 def test_every_op_has_cpu_and_cuda_kernels_when_built():
     for name in ["depth_to_normals", "_depth_to_normals_backward", "reproject", "_reproject_backward",
                  "photometric_loss", "_photometric_loss_backward", "depth_consistency", "_depth_consistency_backward",
-                 "normal_consistency", "_normal_consistency_backward"]:
+                 "normal_consistency", "_normal_consistency_backward", "spatial_consistency",
+                 "_spatial_consistency_backward"]:
         keys = torch._C._dispatch_dump(f"articu::{name}")
         assert "CPU:" in keys, name
         if articu_ops.cuda_built():

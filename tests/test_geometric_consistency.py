@@ -376,3 +376,148 @@ def test_normal_consistency_of_non_unit_target_normals_stays_in_range():
     assert float(got[0].min()) >= 0 and float(got[0].max()) <= 1
     ref = reference.normal_consistency(**{k: v for k, v in longer.items() if k not in ("deterministic", "plan")})
     torch.testing.assert_close(got[0], ref[0], rtol=1e-5, atol=1e-6)
+
+
+# ---- SDC and SNC in one pass (articu::spatial_consistency) ---------------------------
+
+PAIR_DIFF = ("target_depth", "source_depth", "target_normals", "source_normals", "src_T_tgt")
+
+
+def pair_scene(seed=0, visibility=False, grad=True, device="cpu", dtype=torch.float64, **opts):
+    """The depth scene with the normal scene's maps of the same rows (one target depth)."""
+    depth = consistency_scene("depth", seed=seed, visibility=visibility, grad=False, device=device, dtype=dtype, **opts)
+    normal = consistency_scene("normal", seed=seed, grad=False, device=device, dtype=dtype, **opts)
+    args = {**depth, "target_normals": normal["target_normals"], "source_normals": normal["source_normals"]}
+    if grad:
+        args.update({k: args[k].clone().requires_grad_() for k in PAIR_DIFF})
+    return args
+
+
+def _apart(fn_module, a):
+    """Both fields by their own ops (or references), the pair op's argument names."""
+    common = {k: a[k] for k in ("contexts", "src_T_tgt", "K_src", "K_tgt_inv", "groups", "mvrc") if k in a}
+    masks = {k: a[k] for k in ("target_mask", "source_mask") if k in a}
+    visibility = {k: a[k] for k in ("taps_mask", "occluded_rel", "seen_through_rel") if k in a}
+    extra = {k: a[k] for k in ("deterministic",) if k in a and fn_module is articu_ops}
+    depth = fn_module.depth_consistency(a["target_depth"], a["source_depth"], **common, **masks, **visibility, **extra)
+    normal = fn_module.normal_consistency(a["target_normals"], a["target_depth"], a["source_normals"], **common,
+                                          **masks, **extra)
+    return (*depth, *normal)
+
+
+def _pair_grads(outputs, a, w_depth, w_normal):
+    loss = (outputs[0] * w_depth).sum() + (outputs[3] * w_normal).sum()
+    return torch.autograd.grad(loss, [a[k] for k in PAIR_DIFF])
+
+
+@pytest.mark.parametrize("option", list(OPTIONS))
+def test_spatial_consistency_equals_both_ops_and_references(device, option):
+    args = pair_scene(device=device, **OPTIONS[option])
+    fused = articu_ops.spatial_consistency(**args)
+    apart, want = _apart(articu_ops, args), _apart(reference, args)
+    assert fused.depth_valid.any() and fused.normal_valid.any() and (fused.normal_loss > 0).any()
+    for got, own, ref in zip(fused, apart, want):
+        assert torch.equal(got, own)            # the same arithmetic per field
+        if got.is_floating_point():
+            torch.testing.assert_close(got, ref, atol=1e-11, rtol=1e-12)
+        else:
+            assert torch.equal(got, ref)
+    w_d, w_n = torch.randn_like(fused.depth_loss), torch.randn_like(fused.normal_loss)
+    for name, a, b, c in zip(PAIR_DIFF, _pair_grads(fused, args, w_d, w_n), _pair_grads(apart, args, w_d, w_n),
+                             _pair_grads(want, args, w_d, w_n)):
+        assert c.abs().sum() > 0, name
+        torch.testing.assert_close(a, b, atol=1e-12, rtol=1e-11, msg=lambda m: f"{name} vs the two ops: {m}")
+        torch.testing.assert_close(a, c, atol=1e-10, rtol=1e-8, msg=lambda m: f"{name} vs the references: {m}")
+
+
+def test_spatial_consistency_float32_and_one_used_loss(device):
+    args = pair_scene(device=device, dtype=torch.float32, mvrc=True, with_masks=True, visibility=True, seed=2)
+    fused = articu_ops.spatial_consistency(**args)
+    apart = _apart(articu_ops, args)
+    for got, own in zip(fused, apart):
+        assert torch.equal(got, own)
+    # Only the depth loss used: the gradients are depth_consistency's, none reach the normals.
+    w = torch.randn(fused.depth_loss.shape, generator=torch.Generator().manual_seed(0)).to(device)
+    leaves = [args[k] for k in ("target_depth", "source_depth", "src_T_tgt")]
+    got = torch.autograd.grad((fused.depth_loss * w).sum(), leaves + [args["target_normals"]], allow_unused=True)
+    want = torch.autograd.grad((apart[0] * w).sum(), leaves)
+    for a, b in zip(got, want):   # float32 sums of the pose gradient in another order
+        torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
+    assert got[3] is None or not got[3].any()
+
+
+def test_spatial_consistency_gradcheck(device):
+    scene = consistency_scene("depth", n_cams=3, H=5, W=7, seed=4, device=device, grad=False, mvrc=True,
+                              with_masks=True, visibility=True)
+    normal = consistency_scene("normal", n_cams=3, H=5, W=7, seed=4, device=device, grad=False, mvrc=True,
+                               with_masks=True)
+    args = {**scene, "target_normals": normal["target_normals"], "source_normals": normal["source_normals"]}
+    out = articu_ops.spatial_consistency(**args)
+    w_d, w_n = torch.randn_like(out.depth_loss), torch.randn_like(out.normal_loss)
+
+    def fn(*xs):
+        o = articu_ops.spatial_consistency(**{**args, **dict(zip(PAIR_DIFF, xs))})
+        return (o.depth_loss * w_d).sum() + (o.normal_loss * w_n).sum()
+
+    inputs = tuple(args[k].clone().requires_grad_() for k in PAIR_DIFF)
+    assert fn(*inputs).ne(0)
+    assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-6, rtol=1e-4)
+
+
+def test_spatial_consistency_deterministic_and_degenerate(device):
+    args = {**pair_scene(device=device, dtype=torch.float32, mvrc=True, seed=5), "deterministic": True}
+    out = articu_ops.spatial_consistency(**args)
+    w_d, w_n = torch.randn_like(out.depth_loss), torch.randn_like(out.normal_loss)
+    first = _pair_grads(articu_ops.spatial_consistency(**args), args, w_d, w_n)
+    for a, b in zip(first, _pair_grads(articu_ops.spatial_consistency(**args), args, w_d, w_n)):
+        assert torch.equal(a, b)
+    d = args["target_depth"].detach().clone()
+    d[0, 0, :3] = 0.0
+    d[0, 0, 3:5] = float("nan")
+    d[2] = -d[2]                                    # behind every camera
+    n = args["source_normals"].detach().clone()
+    n[:, :, :2] = float("nan")
+    bad = {**args, "target_depth": d.requires_grad_(), "source_normals": n.requires_grad_()}
+    out = articu_ops.spatial_consistency(**bad)
+    assert torch.isfinite(out.depth_loss).all() and torch.isfinite(out.normal_loss).all()
+    for g in _pair_grads(out, bad, w_d, w_n):
+        assert torch.isfinite(g).all()
+
+
+def test_spatial_consistency_bad_input_names_the_argument():
+    args = pair_scene(grad=False)
+    with pytest.raises(RuntimeError, match="articu::spatial_consistency: argument 'target_normals' must have shape"):
+        articu_ops.spatial_consistency(**{**args, "target_normals": args["target_normals"][:2]})
+    with pytest.raises(RuntimeError, match="articu::spatial_consistency: argument 'source_normals' must have shape"):
+        articu_ops.spatial_consistency(**{**args, "source_normals": args["source_normals"][:, :1]})
+    with pytest.raises(RuntimeError, match="articu::spatial_consistency: argument 'occluded_rel' must be"):
+        articu_ops.spatial_consistency(**{**args, "occluded_rel": -1.0})
+    with pytest.raises(RuntimeError, match="intrinsics are data"):
+        articu_ops.spatial_consistency(**{**args, "K_src": args["K_src"].clone().requires_grad_()})
+
+
+def test_spatial_consistency_opcheck(device):
+    args = pair_scene(device=device, mvrc=True, with_masks=True, visibility=True)
+    rows = [args[k] for k in ("contexts", "src_T_tgt", "K_src", "K_tgt_inv", "mvrc", "groups")]
+    torch.library.opcheck(
+        torch.ops.articu.spatial_consistency.default,
+        (args["target_depth"], args["source_depth"], args["target_normals"], args["source_normals"], *rows),
+        dict(target_mask=args["target_mask"], source_mask=args["source_mask"], taps_mask=args["taps_mask"],
+             **VISIBILITY))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_spatial_consistency_cuda_matches_cpu_and_atomics_agree():
+    cpu = pair_scene(mvrc=True, with_masks=True, visibility=True, seed=6)
+    gpu = {k: (v.detach().cuda().requires_grad_(v.requires_grad) if torch.is_tensor(v) else v) for k, v in cpu.items()}
+    a, b = articu_ops.spatial_consistency(**cpu), articu_ops.spatial_consistency(**gpu)
+    for x, y in zip(a, b):
+        torch.testing.assert_close(y.cpu(), x, atol=1e-12, rtol=1e-12)
+    w_d, w_n = torch.randn_like(a.depth_loss), torch.randn_like(a.normal_loss)
+    want = _pair_grads(a, cpu, w_d, w_n)
+    fast = _pair_grads(b, gpu, w_d.cuda(), w_n.cuda())
+    det_args = {**gpu, "deterministic": True}
+    det = _pair_grads(articu_ops.spatial_consistency(**det_args), det_args, w_d.cuda(), w_n.cuda())
+    for name, x, y, z in zip(PAIR_DIFF, want, fast, det):
+        torch.testing.assert_close(y.cpu(), x, atol=1e-10, rtol=1e-9, msg=lambda m: f"{name} atomics: {m}")
+        torch.testing.assert_close(z.cpu(), x, atol=1e-10, rtol=1e-9, msg=lambda m: f"{name} fixed point: {m}")

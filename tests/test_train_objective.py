@@ -317,7 +317,7 @@ def test_step_benchmark_times_and_counts_each_variant(tmp_path):
     assert "most dispatched ATen operators" in (tmp_path / "benchmark.md").read_text()
     # time by call: every forward call of the objective and the backward nodes, largest first
     parts = dict(r["objective_by_call"])
-    assert {"fwd photometric", "fwd depth_consistency", "fwd prior_normal_consistency"} <= set(parts)
+    assert {"fwd photometric", "fwd spatial_consistency", "fwd prior_normal_consistency"} <= set(parts)
     assert any(k.startswith("bwd ") for k in parts) and all(v > 0 for v in parts.values())
     assert list(parts.values()) == sorted(parts.values(), reverse=True)
     assert "fwd+bwd by call" in (tmp_path / "benchmark.md").read_text()

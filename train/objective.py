@@ -60,8 +60,8 @@ TERMS: Tuple[Term, ...] = (
     Term("prior_disp", "prior_disparity", (), "disparity vs prior, scale and shift removed; mean over images and scales",
          prior=True),
     Term("nc", "normal_terms", (), f"1 - |N . N_prior| at the target; {_CAM}", prior=True),
-    Term("sdc", "depth_consistency", SPATIAL, f"|z moved - z sampled| in metres, WV + CV spatial; {_CAM}"),
-    Term("snc", "normal_consistency", SPATIAL, f"estimated normals across spatial contexts; {_CAM}"),
+    Term("sdc", "spatial_consistency", SPATIAL, f"|z moved - z sampled| in metres, WV + CV spatial; {_CAM}"),
+    Term("snc", "spatial_consistency", SPATIAL, f"estimated normals across spatial contexts; {_CAM}"),
     Term("pnc_t", "prior_normal_consistency", (Kind.TEMPORAL,), f"prior normals, min over tau; {_CAM}", prior=True),
     Term("pnc_s", "prior_normal_consistency", SPATIAL, f"prior normals; {_CAM}", prior=True),
     Term("pnc_st", "prior_normal_consistency", SPATIAL_TEMPORAL, f"prior normals, min over tau; {_CAM}", prior=True),
@@ -81,6 +81,7 @@ class Backend:
     photometric_loss: Callable
     depth_consistency: Callable
     normal_consistency: Callable
+    spatial_consistency: Callable   # depth_consistency and normal_consistency of one rows -> SpatialConsistency
     depth_to_normals: Callable
     smoothness: Callable            # (disp, image, prior) -> (smoothness (N,), dsc (N,)); (0,) for a None input
     normal_terms: Callable          # (n_est, n_prior, mask, depth, K_inv, ground, h) -> nc, nc_valid, ch, ch_valid
@@ -101,6 +102,10 @@ def _eager_normal_terms(n_est, n_prior=None, nc_mask=None, depth=None, K_inv=Non
     return nc, nc_valid, ch, ch_valid
 
 
+def _eager_spatial_consistency(*args, **kw):
+    return articu_ops.SpatialConsistency(*reference.spatial_consistency(*args, **kw))
+
+
 def _without_plan(fn: Callable) -> Callable:
     def call(*args, plan=None, **kw):
         return fn(*args, **kw)
@@ -109,10 +114,12 @@ def _without_plan(fn: Callable) -> Callable:
 
 BACKENDS = {
     "articu": Backend("articu", articu_ops.photometric_loss, articu_ops.depth_consistency, articu_ops.normal_consistency,
+                      articu_ops.spatial_consistency,
                       articu_ops.depth_to_normals, articu_ops.smoothness, articu_ops.normal_terms,
                       pointwise.target_normal_consistency, pointwise.camera_height_loss),
     "eager": Backend("eager", _without_plan(reference.photometric_loss), _without_plan(reference.depth_consistency),
-                     _without_plan(reference.normal_consistency), reference.depth_to_normals, _eager_smoothness,
+                     _without_plan(reference.normal_consistency), _without_plan(_eager_spatial_consistency),
+                     reference.depth_to_normals, _eager_smoothness,
                      _eager_normal_terms, reference.target_normal_consistency, reference.camera_height_loss),
 }
 
@@ -353,43 +360,48 @@ class Objective:
             nc, nc_valid = self.ops.target_normal_consistency(st.normals, st.prior_normals_t, st.tmask)
         values["nc"] = articu_ops.masked_mean(nc, nc_valid, cams, st.n_targets, num_rigs=st.B)
 
-    def _depth_consistency(self, st: Step, values, aux) -> None:
-        if not self.enabled("sdc"):
+    def _spatial_consistency(self, st: Step, values, aux) -> None:
+        sdc, snc = self.enabled("sdc"), self.enabled("snc")
+        if not (sdc or snc):
             return
         D0 = st.depth[0]
-        plan = self._plan("depth_consistency", st.B, D0.device)
+        plan = self._plan("spatial_consistency", st.B, D0.device)
         src_T_tgt, K_src, K_tgt_inv = plan.select(st.rows)
+        rows = (plan.contexts, src_T_tgt, K_src, K_tgt_inv)
         visibility = {}
-        if self.cfg.sdc_occlusion is not None:   # the source sees another surface: the error says nothing about the depth
+        if sdc and self.cfg.sdc_occlusion is not None:   # the source sees another surface: no word on the depth
             visibility = dict(occluded_rel=self.cfg.sdc_occlusion, seen_through_rel=self.cfg.sdc_seen_through)
             if self.cfg.sdc_edge is not None:
                 visibility["taps_mask"] = ~pointwise.source_depth_edges(D0.detach(), self.cfg.sdc_edge)
-        loss, valid, _ = self.ops.depth_consistency(D0, D0, plan.contexts, src_T_tgt, K_src, K_tgt_inv, plan.groups,
-                                                      st.tmask, st.tmask, plan=plan.op_plan, **visibility)
+        if sdc and snc and self.cfg.snc_mode == "direct":   # one pass: both share the rows and the projection
+            out = self.ops.spatial_consistency(D0, D0, st.normals, st.normals, *rows, plan.groups, plan.mvrc, st.tmask,
+                                               st.tmask, plan=plan.op_plan, **visibility)
+            values["sdc"] = self._sdc_value(st, plan, out.depth_loss, out.depth_valid)
+            values["snc"] = plan.reduce(out.normal_loss, out.normal_valid)["spatial"]
+            return
+        if sdc:
+            loss, valid, _ = self.ops.depth_consistency(D0, D0, *rows, plan.groups, st.tmask, st.tmask,
+                                                          plan=plan.op_plan, **visibility)
+            values["sdc"] = self._sdc_value(st, plan, loss, valid)
+        if not snc:
+            return
+        if self.cfg.snc_mode == "direct":
+            loss, valid, _ = self.ops.normal_consistency(st.normals, D0, st.normals, *rows, plan.mvrc, plan.groups,
+                                                         st.tmask, st.tmask, plan=plan.op_plan)
+            values["snc"] = plan.reduce(loss, valid)["spatial"]
+        else:   # GeoSurDepth's ~L_NC: one row per spatial group, reduced per target camera
+            loss, valid = pointwise.depth_interpolation_normal_consistency(D0, D0, st.pseudo_t, st.pseudo_t, *rows)
+            if st.tmask is not None:
+                valid = valid & (st.tmask[plan.contexts[:, 0]] != 0)
+            values["snc"] = articu_ops.masked_mean(loss, valid, plan.contexts[:, 0], st.n_targets, num_rigs=st.B)
+
+    def _sdc_value(self, st: Step, plan: ContextPlan, loss: Tensor, valid: Tensor) -> Tensor:
         if st.prior_far_t is not None:   # sky / far background by the fitted prior: no metric information
             # Spatial groups hold one row each, so a group's row is its target's context.
             row_of_group = plan.contexts[:, 2].argsort()
             valid = valid & ~st.prior_far_t[plan.contexts[row_of_group, 0]]
         valid = articu_ops.losses.trimmed_valid(loss, valid, self.cfg.sdc_keep)   # edge blends: a robust mean
-        values["sdc"] = plan.reduce(loss, valid, self.cfg.sdc_min_support * st.H * st.W)["spatial"]
-
-    def _normal_consistency(self, st: Step, values, aux) -> None:
-        if not self.enabled("snc"):
-            return
-        D0 = st.depth[0]
-        plan = self._plan("normal_consistency", st.B, D0.device)
-        src_T_tgt, K_src, K_tgt_inv = plan.select(st.rows)
-        if self.cfg.snc_mode == "direct":
-            loss, valid, _ = self.ops.normal_consistency(
-                st.normals, D0, st.normals, plan.contexts, src_T_tgt, K_src, K_tgt_inv, plan.mvrc, plan.groups,
-                st.tmask, st.tmask, plan=plan.op_plan)
-            values["snc"] = plan.reduce(loss, valid)["spatial"]
-        else:   # GeoSurDepth's ~L_NC: one row per spatial group, reduced per target camera
-            loss, valid = pointwise.depth_interpolation_normal_consistency(
-                D0, D0, st.pseudo_t, st.pseudo_t, plan.contexts, src_T_tgt, K_src, K_tgt_inv)
-            if st.tmask is not None:
-                valid = valid & (st.tmask[plan.contexts[:, 0]] != 0)
-            values["snc"] = articu_ops.masked_mean(loss, valid, plan.contexts[:, 0], st.n_targets, num_rigs=st.B)
+        return plan.reduce(loss, valid, self.cfg.sdc_min_support * st.H * st.W)["spatial"]
 
     def _prior_normal_consistency(self, st: Step, values, aux) -> None:
         if not self._enabled("prior_normal_consistency"):
@@ -449,8 +461,7 @@ CALLS: Dict[str, Callable[[Objective, Step, Dict[str, Tensor], Dict[str, Tensor]
     "smoothness": Objective._smoothness,
     "prior_disparity": Objective._prior_disparity,
     "normal_terms": Objective._normal_terms,
-    "depth_consistency": Objective._depth_consistency,
-    "normal_consistency": Objective._normal_consistency,
+    "spatial_consistency": Objective._spatial_consistency,
     "prior_normal_consistency": Objective._prior_normal_consistency,
     "camera_height": Objective._camera_height,
     "vpc": Objective._vpc,

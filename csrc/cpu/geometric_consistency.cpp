@@ -1,4 +1,5 @@
-// CPU kernels of articu::depth_consistency and articu::normal_consistency: pixels of a
+// CPU kernels of articu::depth_consistency, articu::normal_consistency and their pair
+// articu::spatial_consistency: pixels of a
 // group (forward) or of a target tile (backward) spread with at::parallel_for. The source
 // field's scattered gradient always accumulates in fixed point (int64) in buffers private
 // to each worker, summed at the end: deterministic for any thread count.
@@ -337,6 +338,104 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> consistency_backward_
   return grads.finish(scale);
 }
 
+// articu::spatial_consistency: both fields group by group (forward) and tile by tile
+// (backward), each candidate projected once; flattened as the single-field loops.
+template <typename scalar_t>
+ARTICU_CPU_FLATTEN void forward_pairs(const cs::PairData<scalar_t>& data, const context::Plan& plan, int64_t pixels,
+                                      int64_t begin, int64_t end, scalar_t* ld, bool* vd, int* sd, scalar_t* ln,
+                                      bool* vn, int* sn) {
+  for (int64_t task = begin; task < end; ++task)
+    cs::forward_pixel_pair<scalar_t, scalar_t>(data, plan, static_cast<int>(task / pixels), task % pixels, ld, vd, sd,
+                                               ln, vn, sn);
+}
+
+template <typename scalar_t>
+ARTICU_CPU_FLATTEN void backward_pair_tile(const FixedPointScatter& scatter_d, const FixedPointScatter& scatter_n,
+                                           const cs::PairData<scalar_t>& data, const context::Plan& plan, int n,
+                                           int64_t p0, int64_t count, int tile, int num_tiles, const scalar_t* g_d,
+                                           const int* s_d, const scalar_t* g_n, const int* s_n, scalar_t* depth_tile,
+                                           scalar_t* normal_tile, scalar_t* grad_depth, scalar_t* grad_normals,
+                                           scalar_t* pose_partials) {
+  cs::backward_tile_pair<scalar_t, scalar_t>(CpuExec{}, CpuPoseReduce{}, scatter_d, scatter_n, data, plan, n, p0,
+                                             static_cast<int>(count), tile, num_tiles, g_d, s_d, g_n, s_n, depth_tile,
+                                             normal_tile, grad_depth, grad_normals, pose_partials);
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> spatial_consistency_cpu(
+    const detail::SpatialInputs& in) {
+  auto [loss_d, valid_d, sel_d] = detail::empty_consistency_outputs(in.depth);
+  auto [loss_n, valid_n, sel_n] = detail::empty_consistency_outputs(in.normal);
+  if (loss_d.numel() > 0) {
+    const auto plan = detail::plan_view(in.depth.plan);
+    const int64_t pixels = in.depth.H * in.depth.W;
+    AT_DISPATCH_FLOATING_TYPES(in.depth.target_depth.scalar_type(), "spatial_consistency_cpu", [&] {
+      const auto data = detail::pair_data<scalar_t>(in);
+      scalar_t *ld = loss_d.data_ptr<scalar_t>(), *ln = loss_n.data_ptr<scalar_t>();
+      bool *vd = valid_d.data_ptr<bool>(), *vn = valid_n.data_ptr<bool>();
+      int *sd = sel_d.data_ptr<int>(), *sn = sel_n.data_ptr<int>();
+      at::parallel_for(0, in.depth.plan.G * pixels, 1024, [&](int64_t begin, int64_t end) {
+        forward_pairs(data, plan, pixels, begin, end, ld, vd, sd, ln, vn, sn);
+      });
+    });
+  }
+  return {loss_d, valid_d, sel_d, loss_n, valid_n, sel_n};
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> spatial_consistency_backward_cpu(
+    const detail::SpatialInputs& in, bool /*deterministic*/, bool normals_grad, bool source_depth_grad,
+    bool source_normals_grad) {
+  const int64_t pixels = in.depth.H * in.depth.W, tiles = (pixels + kTile - 1) / kTile;
+  detail::ConsistencyGrads gd(in.depth, tiles, false, source_depth_grad, /*fixed_point=*/true);
+  detail::ConsistencyGrads gn(in.normal, tiles, normals_grad, source_normals_grad, /*fixed_point=*/true,
+                              /*with_depth_and_pose=*/false);
+  const auto scale_d = detail::fixed_point_scale(detail::consistency_scatter_bound(in.depth));
+  const auto scale_n = detail::fixed_point_scale(detail::consistency_scatter_bound(in.normal));
+  const int64_t tasks = in.depth.N * tiles;
+  if (tasks > 0 && in.depth.plan.C > 0) {
+    const auto plan = detail::plan_view(in.depth.plan);
+    // Private fixed-point buffers of both fields per worker, as consistency_backward_cpu.
+    const int64_t numel_d = source_depth_grad ? in.depth.source_field.numel() : 0;
+    const int64_t numel_n = source_normals_grad ? in.normal.source_field.numel() : 0;
+    const int64_t bytes = (numel_d + numel_n) * static_cast<int64_t>(sizeof(int64_t));
+    const int64_t workers = std::max<int64_t>(
+        1, std::min<int64_t>({at::get_num_threads(), tasks, bytes ? kScatterBudget / bytes : tasks}));
+    auto private_buffer = [&](bool wanted, at::Tensor& fixed) {
+      if (!wanted) return at::Tensor();
+      return workers > 1 ? at::zeros({workers, fixed.numel()}, fixed.options()) : fixed.view({1, -1});
+    };
+    at::Tensor private_d = private_buffer(source_depth_grad, gd.source_fixed);
+    at::Tensor private_n = private_buffer(source_normals_grad, gn.source_fixed);
+    int64_t* base_d = source_depth_grad ? private_d.data_ptr<int64_t>() : nullptr;
+    int64_t* base_n = source_normals_grad ? private_n.data_ptr<int64_t>() : nullptr;
+    const double fixed_d = scale_d.item<double>(), fixed_n = scale_n.item<double>();
+    AT_DISPATCH_FLOATING_TYPES(in.depth.target_depth.scalar_type(), "spatial_consistency_backward_cpu", [&] {
+      const auto data = detail::pair_data<scalar_t>(in);
+      const scalar_t *g_d = in.depth.grad_loss.data_ptr<scalar_t>(), *g_n = in.normal.grad_loss.data_ptr<scalar_t>();
+      const int *s_d = in.depth.selection.data_ptr<int>(), *s_n = in.normal.selection.data_ptr<int>();
+      scalar_t* grad_depth = gd.depth.data_ptr<scalar_t>();
+      scalar_t* grad_normals = gn.normals.numel() ? gn.normals.data_ptr<scalar_t>() : nullptr;
+      scalar_t* part = gd.partials.data_ptr<scalar_t>();
+      at::parallel_for(0, workers, 1, [&](int64_t begin, int64_t end) {
+        std::vector<scalar_t> depth_tile(kTile), normal_tile(3 * kTile);
+        for (int64_t b = begin; b < end; ++b) {
+          const FixedPointScatter scatter_d{base_d ? base_d + b * numel_d : nullptr, fixed_d};
+          const FixedPointScatter scatter_n{base_n ? base_n + b * numel_n : nullptr, fixed_n};
+          for (int64_t task = b; task < tasks; task += workers) {
+            const int64_t tile = task % tiles, p0 = tile * kTile, count = std::min<int64_t>(kTile, pixels - p0);
+            backward_pair_tile(scatter_d, scatter_n, data, plan, static_cast<int>(task / tiles), p0, count,
+                               static_cast<int>(tile), static_cast<int>(tiles), g_d, s_d, g_n, s_n, depth_tile.data(),
+                               normal_tile.data(), grad_depth, grad_normals, part);
+          }
+        }
+      });
+    });
+    if (source_depth_grad && workers > 1) gd.source_fixed = private_d.sum(0).view(in.depth.source_field.sizes());
+    if (source_normals_grad && workers > 1) gn.source_fixed = private_n.sum(0).view(in.normal.source_field.sizes());
+  }
+  auto [grad_depth, unused, grad_source_d, grad_pose] = gd.finish(scale_d);
+  return {grad_depth, grad_source_d, gn.normals, gn.finish_source(scale_n), grad_pose};
+}
+
 }  // namespace
 }  // namespace articu
 
@@ -346,4 +445,8 @@ TORCH_LIBRARY_IMPL(articu, CPU, m) {
   m.impl("_depth_consistency_backward", &Schemas::depth_backward);
   m.impl("normal_consistency", &Schemas::normal);
   m.impl("_normal_consistency_backward", &Schemas::normal_backward);
+  using Spatial = articu::detail::SpatialSchemas<&articu::spatial_consistency_cpu,
+                                                 &articu::spatial_consistency_backward_cpu>;
+  m.impl("spatial_consistency", &Spatial::forward);
+  m.impl("_spatial_consistency_backward", &Spatial::backward);
 }

@@ -1,4 +1,5 @@
-// CUDA kernels of articu::depth_consistency and articu::normal_consistency. Forward:
+// CUDA kernels of articu::depth_consistency, articu::normal_consistency and their pair
+// articu::spatial_consistency. Forward:
 // one thread per (group, pixel). Backward: one block per (target, tile of kThreads
 // pixels), one thread per pixel; pose gradients summed per block in a fixed order. The
 // source field's scattered gradient goes through float atomics (the default: the
@@ -151,6 +152,98 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> consistency_backward_
   return grads.finish(scale);
 }
 
+// articu::spatial_consistency: the kernels of both fields, laid out as those of one.
+template <typename scalar_t>
+__global__ void __launch_bounds__(cuda::kThreads)
+    spatial_forward_kernel(cs::PairData<scalar_t> d, context::Plan plan, scalar_t* loss_d, bool* valid_d, int* sel_d,
+                           scalar_t* loss_n, bool* valid_n, int* sel_n) {
+  const long pixels = static_cast<long>(d.depth.H) * d.depth.W;
+  for (long i = blockIdx.x * static_cast<long>(blockDim.x) + threadIdx.x; i < pixels;
+       i += static_cast<long>(gridDim.x) * blockDim.x)
+    cs::forward_pixel_pair<scalar_t, scalar_t>(d, plan, blockIdx.y, i, loss_d, valid_d, sel_d, loss_n, valid_n, sel_n);
+}
+
+template <typename scalar_t, typename Scatter>
+__global__ void __launch_bounds__(cuda::kThreads)
+    spatial_backward_kernel(cs::PairData<scalar_t> d, context::Plan plan, int num_tiles, const scalar_t* grad_d,
+                            const int* sel_d, const scalar_t* grad_n, const int* sel_n, Scatter scatter_d,
+                            Scatter scatter_n, scalar_t* grad_depth, scalar_t* grad_normals, scalar_t* pose_partials) {
+  __shared__ scalar_t depth_tile[cuda::kThreads], normal_tile[3 * cuda::kThreads];
+  const long pixels = static_cast<long>(d.depth.H) * d.depth.W, p0 = static_cast<long>(blockIdx.x) * cuda::kThreads;
+  const int count = static_cast<int>(pixels - p0 < cuda::kThreads ? pixels - p0 : cuda::kThreads);
+  cs::backward_tile_pair<scalar_t, scalar_t>(CudaExec{}, CudaPoseReduce{}, scatter_d, scatter_n, d, plan, blockIdx.y,
+                                             p0, count, blockIdx.x, num_tiles, grad_d, sel_d, grad_n, sel_n,
+                                             depth_tile, normal_tile, grad_depth, grad_normals, pose_partials);
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> spatial_consistency_cuda(
+    const detail::SpatialInputs& in) {
+  const c10::cuda::CUDAGuard guard(in.depth.target_depth.device());
+  at::Tensor loss_d, valid_d, sel_d, loss_n, valid_n, sel_n;  // not structured bindings: the kernel lambda captures them
+  std::tie(loss_d, valid_d, sel_d) = detail::empty_consistency_outputs(in.depth);
+  std::tie(loss_n, valid_n, sel_n) = detail::empty_consistency_outputs(in.normal);
+  if (loss_d.numel() == 0) return {loss_d, valid_d, sel_d, loss_n, valid_n, sel_n};
+  TORCH_CHECK(in.depth.plan.G <= 65535, detail::kSpatialOp, ": at most 65535 groups per call on CUDA, got ",
+              in.depth.plan.G);
+  const auto plan = detail::plan_view(in.depth.plan);
+  const unsigned int blocks = std::min<int64_t>((in.depth.H * in.depth.W + cuda::kThreads - 1) / cuda::kThreads, 65535);
+  auto stream = at::cuda::getCurrentCUDAStream();
+  AT_DISPATCH_FLOATING_TYPES(in.depth.target_depth.scalar_type(), "spatial_consistency_cuda", [&] {
+    spatial_forward_kernel<scalar_t><<<dim3(blocks, in.depth.plan.G), cuda::kThreads, 0, stream>>>(
+        detail::pair_data<scalar_t>(in), plan, loss_d.data_ptr<scalar_t>(), valid_d.data_ptr<bool>(),
+        sel_d.data_ptr<int>(), loss_n.data_ptr<scalar_t>(), valid_n.data_ptr<bool>(), sel_n.data_ptr<int>());
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  });
+  return {loss_d, valid_d, sel_d, loss_n, valid_n, sel_n};
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> spatial_consistency_backward_cuda(
+    const detail::SpatialInputs& in, bool deterministic, bool normals_grad, bool source_depth_grad,
+    bool source_normals_grad) {
+  const c10::cuda::CUDAGuard guard(in.depth.target_depth.device());
+  const bool fixed_point = deterministic || at::globalContext().deterministicAlgorithms();
+  if ((source_depth_grad || source_normals_grad) && !fixed_point)
+    at::globalContext().alertNotDeterministic("articu::spatial_consistency backward with deterministic=False");
+  const int64_t pixels = in.depth.H * in.depth.W;
+  const int tiles = static_cast<int>((pixels + cuda::kThreads - 1) / cuda::kThreads);
+  detail::ConsistencyGrads gd(in.depth, tiles, false, source_depth_grad, fixed_point);
+  detail::ConsistencyGrads gn(in.normal, tiles, normals_grad, source_normals_grad, fixed_point,
+                              /*with_depth_and_pose=*/false);
+  const auto ones = at::ones({}, in.depth.target_depth.options().dtype(at::kDouble));
+  const auto scale_d = fixed_point ? detail::fixed_point_scale(detail::consistency_scatter_bound(in.depth)) : ones;
+  const auto scale_n = fixed_point ? detail::fixed_point_scale(detail::consistency_scatter_bound(in.normal)) : ones;
+  if (in.depth.N * pixels > 0 && in.depth.plan.C > 0) {
+    TORCH_CHECK(in.depth.N <= 65535, detail::kSpatialOp, ": at most 65535 targets per call on CUDA, got ",
+                in.depth.N);
+    const auto plan = detail::plan_view(in.depth.plan);
+    auto stream = at::cuda::getCurrentCUDAStream();
+    AT_DISPATCH_FLOATING_TYPES(in.depth.target_depth.scalar_type(), "spatial_consistency_backward_cuda", [&] {
+      const auto data = detail::pair_data<scalar_t>(in);
+      scalar_t* gnorm = gn.normals.numel() ? gn.normals.data_ptr<scalar_t>() : nullptr;
+      const dim3 grid(tiles, in.depth.N);
+      auto launch = [&](const auto& scatter_d, const auto& scatter_n) {
+        spatial_backward_kernel<scalar_t><<<grid, cuda::kThreads, 0, stream>>>(
+            data, plan, tiles, in.depth.grad_loss.data_ptr<scalar_t>(), in.depth.selection.data_ptr<int>(),
+            in.normal.grad_loss.data_ptr<scalar_t>(), in.normal.selection.data_ptr<int>(), scatter_d, scatter_n,
+            gd.depth.data_ptr<scalar_t>(), gnorm, gd.partials.data_ptr<scalar_t>());
+      };
+      if (fixed_point) {
+        auto fixed = [](bool wanted, at::Tensor& t) {
+          return wanted ? reinterpret_cast<unsigned long long*>(t.data_ptr<int64_t>()) : nullptr;
+        };
+        launch(FixedPointScatter{fixed(source_depth_grad, gd.source_fixed), scale_d.data_ptr<double>()},
+               FixedPointScatter{fixed(source_normals_grad, gn.source_fixed), scale_n.data_ptr<double>()});
+      } else {
+        launch(FloatScatter<scalar_t>{source_depth_grad ? gd.source.data_ptr<scalar_t>() : nullptr},
+               FloatScatter<scalar_t>{source_normals_grad ? gn.source.data_ptr<scalar_t>() : nullptr});
+      }
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    });
+  }
+  auto [grad_depth, unused, grad_source_d, grad_pose] = gd.finish(scale_d);
+  return {grad_depth, grad_source_d, gn.normals, gn.finish_source(scale_n), grad_pose};
+}
+
 }  // namespace
 }  // namespace articu
 
@@ -160,4 +253,8 @@ TORCH_LIBRARY_IMPL(articu, CUDA, m) {
   m.impl("_depth_consistency_backward", &Schemas::depth_backward);
   m.impl("normal_consistency", &Schemas::normal);
   m.impl("_normal_consistency_backward", &Schemas::normal_backward);
+  using Spatial = articu::detail::SpatialSchemas<&articu::spatial_consistency_cuda,
+                                                 &articu::spatial_consistency_backward_cuda>;
+  m.impl("spatial_consistency", &Spatial::forward);
+  m.impl("_spatial_consistency_backward", &Spatial::backward);
 }

@@ -114,12 +114,9 @@ struct Sample {
   acc_t inv_norm;    // normal only: 1 / |S|
 };
 
-// Samples context k's source value at target pixel (x, y).
+// Samples source image src's value at the projection s.p (already set).
 template <typename scalar_t, typename acc_t>
-ARTICU_HD void sample_context(const Data<scalar_t>& d, const context::Plan& plan, int k, int x, int y,
-                              Sample<acc_t>& s) {
-  const int src = plan.ctx_source[k];
-  context::project<acc_t>(d, k, plan.ctx_target[k], src, x, y, s.p);
+ARTICU_HD void sample_projected(const Data<scalar_t>& d, int src, Sample<acc_t>& s) {
   s.value.valid = s.p.valid;
   s.value.v = {0, 0, 0};
   if (!s.p.valid) return;
@@ -168,6 +165,14 @@ ARTICU_HD void sample_context(const Data<scalar_t>& d, const context::Plan& plan
   s.inv_norm = acc_t(1) / sqrt(sq);
   s.unit = s.inv_norm * sum;
   s.value.v = matvec3_t(T, 4, s.unit);  // R^T S / |S|
+}
+
+// Samples context k's source value at target pixel (x, y).
+template <typename scalar_t, typename acc_t>
+ARTICU_HD void sample_context(const Data<scalar_t>& d, const context::Plan& plan, int k, int x, int y,
+                              Sample<acc_t>& s) {
+  context::project<acc_t>(d, k, plan.ctx_target[k], plan.ctx_source[k], x, y, s.p);
+  sample_projected<scalar_t, acc_t>(d, plan.ctx_source[k], s);
 }
 
 // Whether the pair (a sampled value, b the target's own value if against_target, else a
@@ -411,6 +416,156 @@ ARTICU_HD void backward_tile(const Exec& ex, const ReducePose& reduce_pose, cons
       for (int c = 0; c < 3; ++c)
         grad_field[(static_cast<long>(n) * 3 + c) * plane + p0 + i] =
             static_cast<scalar_t>(grad_field_tile[c * count + i]);
+  });
+}
+
+// ---------------------------------------------------------------- SDC and SNC in one pass
+// articu::spatial_consistency: the depth and the normal consistency of the same rows and
+// groups. Each candidate is projected once for both fields; every per-field rule
+// (validity, visibility, reduction, selection) is that of the op of its kind, so each
+// field's outputs equal those of its own op.
+template <typename scalar_t>
+struct PairData {
+  Data<scalar_t> depth, normal;  // one geometry, masks and eps; kinds kDepth and kNormal
+};
+
+// The samples of context k at (x, y) that are wanted, from one projection.
+template <typename scalar_t, typename acc_t>
+ARTICU_HD void sample_pair(const PairData<scalar_t>& d, const context::Plan& plan, int k, int x, int y, bool want_depth,
+                           bool want_normal, Sample<acc_t>& sd, Sample<acc_t>& sn) {
+  context::project<acc_t>(d.depth, k, plan.ctx_target[k], plan.ctx_source[k], x, y, sd.p);
+  if (want_normal) {
+    sn.p = sd.p;
+    sample_projected<scalar_t, acc_t>(d.normal, plan.ctx_source[k], sn);
+  }
+  if (want_depth) sample_projected<scalar_t, acc_t>(d.depth, plan.ctx_source[k], sd);
+}
+
+// Forward of group g at pixel index i for both fields.
+template <typename scalar_t, typename acc_t>
+ARTICU_HD void forward_pixel_pair(const PairData<scalar_t>& d, const context::Plan& plan, int g, long i,
+                                  scalar_t* loss_depth, bool* valid_depth, int* sel_depth, scalar_t* loss_normal,
+                                  bool* valid_normal, int* sel_normal) {
+  const int x = static_cast<int>(i % d.depth.W), y = static_cast<int>(i / d.depth.W);
+  const int n = plan.group_target[g], first = plan.group_offsets[g], last = plan.group_offsets[g + 1];
+  const bool is_min = plan.group_reduce[g] == kMin;
+  GroupReduction<acc_t> depth(is_min), normal(is_min);
+  const Value<acc_t> target_depth = target_value<scalar_t, acc_t>(d.depth, n, x, y);
+  const Value<acc_t> target_normal = target_value<scalar_t, acc_t>(d.normal, n, x, y);
+  for (int j = first; j < last; ++j) {
+    const int member = plan.group_members[j];
+    Sample<acc_t> ad, an, bd, bn;
+    Value<acc_t> vd = target_depth, vn = target_normal;
+    if (member >= 0) {
+      sample_pair<scalar_t, acc_t>(d, plan, member, x, y, true, true, ad, an);
+    } else {
+      const int row = -(member + 1);
+      sample_pair<scalar_t, acc_t>(d, plan, plan.mvrc_a[row], x, y, true, true, ad, an);
+      sample_pair<scalar_t, acc_t>(d, plan, plan.mvrc_b[row], x, y, true, true, bd, bn);
+      vd = bd.value, vn = bn.value;
+    }
+    if (comparable(d.depth, ad.value, vd, member >= 0)) depth.add(pair_error(kDepth, ad.value.v, vd.v), j - first);
+    if (comparable(d.normal, an.value, vn, member >= 0)) normal.add(pair_error(kNormal, an.value.v, vn.v), j - first);
+  }
+  depth.write(d.depth, g, n, i, loss_depth, valid_depth, sel_depth);
+  normal.write(d.normal, g, n, i, loss_normal, valid_normal, sel_normal);
+}
+
+// Whether candidate j (index in its group) of a group carries the upstream gradient
+// `up` of a field at this pixel, and the factor of its error.
+template <typename acc_t>
+ARTICU_HD bool selected(bool is_min, int sel, int j, acc_t up, acc_t& G) {
+  if (up == acc_t(0) || (is_min ? sel != j : sel <= 0)) return false;
+  G = is_min ? up : up / acc_t(sel);
+  return true;
+}
+
+// One field's share of a selected candidate's backward: dL/dD_t (returned), the pose
+// gradients of its rows and the scattered source gradient; dL/d(target value) into gt.
+template <typename scalar_t, typename acc_t, typename Scatter>
+ARTICU_HD acc_t candidate_backward(const Data<scalar_t>& d, const context::Plan& plan, int ctx_a, int ctx_b, int x,
+                                   int y, const Sample<acc_t>& a, const Sample<acc_t>& b, const Value<acc_t>& vb,
+                                   acc_t G, acc_t pose_a[kPoseGrads], acc_t pose_b[kPoseGrads],
+                                   const Scatter& scatter, Vec3<acc_t>& gt) {
+  if (!comparable(d, a.value, vb, ctx_b < 0)) return acc_t(0);  // mean groups: this candidate did not count
+  Vec3<acc_t> ga, gb;
+  pair_error_vjp(d.kind, a.value.v, vb.v, G, ga, gb);
+  acc_t gd = sample_backward<scalar_t, acc_t>(d, plan, ctx_a, x, y, a, ga, pose_a, scatter);
+  if (ctx_b >= 0) gd += sample_backward<scalar_t, acc_t>(d, plan, ctx_b, x, y, b, gb, pose_b, scatter);
+  else gt = gt + gb;
+  return gd;
+}
+
+// Backward of every group of target n over one tile for both fields, as backward_tile:
+// dL/dD_t of both fields summed per pixel, dL/dN_t gathered, the pose gradients of both
+// fields summed per row and tile through reduce_pose, the source depth and normals
+// receiving scatter_depth / scatter_normal.
+ARTICU_EXEC_TEMPLATE
+template <typename scalar_t, typename acc_t, typename Exec, typename ReducePose, typename Scatter>
+ARTICU_HD void backward_tile_pair(const Exec& ex, const ReducePose& reduce_pose, const Scatter& scatter_depth,
+                                  const Scatter& scatter_normal, const PairData<scalar_t>& d,
+                                  const context::Plan& plan, int n, long p0, int count, int tile, int num_tiles,
+                                  const scalar_t* grad_loss_depth, const int* sel_depth,
+                                  const scalar_t* grad_loss_normal, const int* sel_normal, acc_t* grad_depth_tile,
+                                  acc_t* grad_normal_tile, scalar_t* grad_depth, scalar_t* grad_normals,
+                                  acc_t* pose_partials) {
+  const long plane = static_cast<long>(d.depth.H) * d.depth.W;
+  ex.for_each(count, [&](int i) {
+    grad_depth_tile[i] = 0;
+    for (int c = 0; c < 3; ++c) grad_normal_tile[c * count + i] = 0;
+  });
+  for (int gi = plan.target_offsets[n]; gi < plan.target_offsets[n + 1]; ++gi) {
+    const int g = plan.target_groups[gi];
+    const bool is_min = plan.group_reduce[g] == kMin;
+    const int first = plan.group_offsets[g], last = plan.group_offsets[g + 1];
+    for (int j = first; j < last; ++j) {
+      const int member = plan.group_members[j];
+      const int ctx_a = member >= 0 ? member : plan.mvrc_a[-(member + 1)];
+      const int ctx_b = member >= 0 ? -1 : plan.mvrc_b[-(member + 1)];
+      acc_t pose_a[kPoseGrads], pose_b[kPoseGrads];
+      for (int q = 0; q < kPoseGrads; ++q) pose_a[q] = pose_b[q] = 0;
+      ex.for_each(count, [&](int i) {
+        const long pix = p0 + i, out = g * plane + pix;
+        acc_t Gd = 0, Gn = 0;
+        const bool use_depth = selected(is_min, sel_depth[out], j - first, static_cast<acc_t>(grad_loss_depth[out]), Gd);
+        const bool use_normal =
+            selected(is_min, sel_normal[out], j - first, static_cast<acc_t>(grad_loss_normal[out]), Gn);
+        if (!use_depth && !use_normal) return;
+        const int x = static_cast<int>(pix % d.depth.W), y = static_cast<int>(pix / d.depth.W);
+        Sample<acc_t> ad, an, bd, bn;
+        sample_pair<scalar_t, acc_t>(d, plan, ctx_a, x, y, use_depth, use_normal, ad, an);
+        Value<acc_t> vd, vn;
+        if (ctx_b >= 0) {
+          sample_pair<scalar_t, acc_t>(d, plan, ctx_b, x, y, use_depth, use_normal, bd, bn);
+          vd = bd.value, vn = bn.value;
+        } else {
+          if (use_depth) vd = target_value<scalar_t, acc_t>(d.depth, n, x, y);
+          if (use_normal) vn = target_value<scalar_t, acc_t>(d.normal, n, x, y);
+        }
+        acc_t gd = 0;
+        Vec3<acc_t> gt_depth{0, 0, 0}, gt_normal{0, 0, 0};
+        if (use_depth)
+          gd += candidate_backward<scalar_t, acc_t>(d.depth, plan, ctx_a, ctx_b, x, y, ad, bd, vd, Gd, pose_a, pose_b,
+                                                    scatter_depth, gt_depth);
+        if (use_normal)
+          gd += candidate_backward<scalar_t, acc_t>(d.normal, plan, ctx_a, ctx_b, x, y, an, bn, vn, Gn, pose_a,
+                                                    pose_b, scatter_normal, gt_normal);
+        grad_depth_tile[i] += gd + gt_depth.x;  // the target depth compared directly
+        grad_normal_tile[i] += gt_normal.x;
+        grad_normal_tile[count + i] += gt_normal.y;
+        grad_normal_tile[2 * count + i] += gt_normal.z;
+      });
+      reduce_pose(pose_a, pose_partials + (static_cast<long>(ctx_a) * num_tiles + tile) * kPoseGrads);
+      if (ctx_b >= 0) reduce_pose(pose_b, pose_partials + (static_cast<long>(ctx_b) * num_tiles + tile) * kPoseGrads);
+    }
+  }
+  ex.sync();
+  ex.for_each(count, [&](int i) {
+    grad_depth[n * plane + p0 + i] = static_cast<scalar_t>(grad_depth_tile[i]);
+    if (grad_normals)
+      for (int c = 0; c < 3; ++c)
+        grad_normals[(static_cast<long>(n) * 3 + c) * plane + p0 + i] =
+            static_cast<scalar_t>(grad_normal_tile[c * count + i]);
   });
 }
 

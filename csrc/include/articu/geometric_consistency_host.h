@@ -1,5 +1,6 @@
-// Host side of the depth and normal consistency ops: the checked inputs, their device
-// views and the output / gradient buffers, shared by both backends.
+// Host side of the depth and normal consistency ops and of their one-pass pair
+// (articu::spatial_consistency): the checked inputs, their device views and the output /
+// gradient buffers, shared by both backends.
 #pragma once
 
 #include "articu/context_plan_host.h"
@@ -16,6 +17,7 @@
 
 #include <optional>
 #include <tuple>
+#include <vector>
 
 namespace articu {
 namespace detail {
@@ -48,14 +50,15 @@ ConsistencyInputs consistency_inputs(int64_t kind, const at::Tensor& target_dept
                                      const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups,
                                      const std::optional<at::Tensor>& target_mask,
                                      const std::optional<at::Tensor>& source_mask, double eps,
-                                     const std::optional<at::Tensor>& plan, const DepthOcclusion& occlusion = {});
+                                     const std::optional<at::Tensor>& plan, const DepthOcclusion& occlusion = {},
+                                     const char* op = nullptr);
 ConsistencyInputs consistency_backward_inputs(
     int64_t kind, const at::Tensor& grad_loss, const at::Tensor& selection, const at::Tensor& target_depth,
     const std::optional<at::Tensor>& target_normals, const at::Tensor& source_field, const at::Tensor& contexts,
     const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
     const at::Tensor& groups, const std::optional<at::Tensor>& target_mask,
     const std::optional<at::Tensor>& source_mask, double eps, const std::optional<at::Tensor>& plan,
-    const DepthOcclusion& occlusion = {});
+    const DepthOcclusion& occlusion = {}, const char* op = nullptr);
 // Upper bound of sum |dL/d source_field| over all contributions (0-dim, on the device):
 // the scale of the fixed-point accumulation of the deterministic scatter.
 at::Tensor consistency_scatter_bound(const ConsistencyInputs& in);
@@ -98,21 +101,82 @@ inline at::Tensor fixed_point_scale(const at::Tensor& bound) {
 // on the deterministic path, in the output dtype with float atomics otherwise.
 struct ConsistencyGrads {
   at::Tensor depth, normals, source, source_fixed, partials;
-  ConsistencyGrads(const ConsistencyInputs& in, int64_t tiles, bool normals_grad, bool source_grad, bool fixed_point) {
+  // with_depth_and_pose false: the second field of articu::spatial_consistency, whose
+  // depth and pose gradients go to the first field's buffers.
+  ConsistencyGrads(const ConsistencyInputs& in, int64_t tiles, bool normals_grad, bool source_grad, bool fixed_point,
+                   bool with_depth_and_pose = true) {
     const auto opts = in.target_depth.options();
-    depth = at::zeros_like(in.target_depth);
+    depth = with_depth_and_pose ? at::zeros_like(in.target_depth) : at::empty({0}, opts);
     normals =
         normals_grad && in.kind == consistency::kNormal ? at::zeros_like(in.target_normals) : at::empty({0}, opts);
     source = source_grad && !fixed_point ? at::zeros_like(in.source_field) : at::empty({0}, opts);
     if (source_grad && fixed_point) source_fixed = at::zeros(in.source_field.sizes(), opts.dtype(at::kLong));
-    partials = at::zeros({in.plan.C, tiles, photometric::kPoseGrads}, opts);
+    partials = at::zeros({with_depth_and_pose ? in.plan.C : 0, tiles, photometric::kPoseGrads}, opts);
   }
-  // grad = fixed / scale (scale is a power of two: the multiply is exact), pose partials summed in tile order.
+  // grad = fixed / scale (scale is a power of two: the multiply is exact).
+  at::Tensor finish_source(const at::Tensor& scale) {
+    if (source_fixed.defined()) source = source_fixed.to(source.scalar_type()).mul_(scale.reciprocal());
+    return source;
+  }
+  // The pose partials summed in tile order.
   std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> finish(const at::Tensor& scale) {
-    if (source_fixed.defined()) source = source_fixed.to(depth.scalar_type()).mul_(scale.reciprocal());
+    finish_source(scale);
     return {depth, normals, source, pose_grad_from_partials(partials, partials.size(0))};
   }
 };
+
+// articu::spatial_consistency: the checked inputs of both fields (one rows, masks and eps).
+struct SpatialInputs {
+  ConsistencyInputs depth, normal;
+};
+constexpr const char* kSpatialOp = "articu::spatial_consistency";
+
+inline SpatialInputs spatial_inputs(const at::Tensor& target_depth, const at::Tensor& source_depth,
+                                    const at::Tensor& target_normals, const at::Tensor& source_normals,
+                                    const at::Tensor& contexts, const at::Tensor& src_T_tgt, const at::Tensor& K_src,
+                                    const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups,
+                                    const std::optional<at::Tensor>& target_mask,
+                                    const std::optional<at::Tensor>& source_mask, double eps,
+                                    const std::optional<at::Tensor>& plan, const DepthOcclusion& occlusion) {
+  SpatialInputs in{consistency_inputs(consistency::kDepth, target_depth, std::nullopt, source_depth, contexts,
+                                      src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, plan,
+                                      occlusion, kSpatialOp),
+                   consistency_inputs(consistency::kNormal, target_depth, target_normals, source_normals, contexts,
+                                      src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, plan,
+                                      DepthOcclusion{}, kSpatialOp)};
+  return in;
+}
+
+// The backward's inputs: the forward's, with each field's upstream gradient and selection.
+inline SpatialInputs spatial_backward_inputs(
+    const at::Tensor& grad_depth_loss, const at::Tensor& depth_selection, const at::Tensor& grad_normal_loss,
+    const at::Tensor& normal_selection, const at::Tensor& target_depth, const at::Tensor& source_depth,
+    const at::Tensor& target_normals, const at::Tensor& source_normals, const at::Tensor& contexts,
+    const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
+    const at::Tensor& groups, const std::optional<at::Tensor>& target_mask,
+    const std::optional<at::Tensor>& source_mask, double eps, const std::optional<at::Tensor>& plan,
+    const DepthOcclusion& occlusion) {
+  auto in = spatial_inputs(target_depth, source_depth, target_normals, source_normals, contexts, src_T_tgt, K_src,
+                           K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, plan, occlusion);
+  const std::vector<int64_t> shape{in.depth.plan.G, 1, in.depth.H, in.depth.W};
+  for (auto [field, grad, grad_name, sel, sel_name] :
+       {std::tuple<ConsistencyInputs*, const at::Tensor*, const char*, const at::Tensor*, const char*>{
+            &in.depth, &grad_depth_loss, "grad_depth_loss", &depth_selection, "depth_selection"},
+        {&in.normal, &grad_normal_loss, "grad_normal_loss", &normal_selection, "normal_selection"}}) {
+    TORCH_CHECK(grad->sizes() == at::IntArrayRef(shape), kSpatialOp, "_backward: argument '", grad_name,
+                "' must have shape (G, 1, H, W), got ", grad->sizes());
+    TORCH_CHECK(sel->sizes() == at::IntArrayRef(shape) && sel->scalar_type() == at::kInt, kSpatialOp, "_backward: argument '",
+                sel_name, "' must be int32 of shape (G, 1, H, W) (an output of the forward)");
+    field->grad_loss = grad->to(target_depth.scalar_type()).contiguous();
+    field->selection = sel->contiguous();
+  }
+  return in;
+}
+
+template <typename scalar_t>
+consistency::PairData<scalar_t> pair_data(const SpatialInputs& in) {
+  return {consistency_data<scalar_t>(in.depth), consistency_data<scalar_t>(in.normal)};
+}
 
 // The dispatcher entry points of one backend (depth_consistency, normal_consistency
 // and their backwards) over its kernels of either kind:
@@ -171,6 +235,41 @@ struct ConsistencySchemas {
                  src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic, normals_grad,
                  source_grad, plan, DepthOcclusion{});
     return {grad_normals, grad_depth, grad_source, grad_pose};
+  }
+};
+
+// The dispatcher entry points of articu::spatial_consistency on one backend:
+//   Forward(SpatialInputs) -> (depth loss, valid, selection, normal loss, valid, selection)
+//   Backward(SpatialInputs with grads, deterministic, normals_grad, source_depth_grad,
+//            source_normals_grad)
+//     -> (grad_target_depth, grad_source_depth, grad_target_normals, grad_source_normals, grad_src_T_tgt)
+template <auto Forward, auto Backward>
+struct SpatialSchemas {
+  using OptTensor = std::optional<at::Tensor>;
+  static std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> forward(
+      const at::Tensor& target_depth, const at::Tensor& source_depth, const at::Tensor& target_normals,
+      const at::Tensor& source_normals, const at::Tensor& contexts, const at::Tensor& src_T_tgt,
+      const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups,
+      const OptTensor& target_mask, const OptTensor& source_mask, double eps, bool /*deterministic: the forward is*/,
+      const OptTensor& plan, const OptTensor& taps_mask, std::optional<double> occluded_rel,
+      std::optional<double> seen_through_rel) {
+    return Forward(spatial_inputs(target_depth, source_depth, target_normals, source_normals, contexts, src_T_tgt,
+                                  K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, plan,
+                                  DepthOcclusion{taps_mask, occluded_rel, seen_through_rel}));
+  }
+  static std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> backward(
+      const at::Tensor& grad_depth_loss, const at::Tensor& depth_selection, const at::Tensor& grad_normal_loss,
+      const at::Tensor& normal_selection, const at::Tensor& target_depth, const at::Tensor& source_depth,
+      const at::Tensor& target_normals, const at::Tensor& source_normals, const at::Tensor& contexts,
+      const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
+      const at::Tensor& groups, const OptTensor& target_mask, const OptTensor& source_mask, double eps,
+      bool deterministic, bool normals_grad, bool source_depth_grad, bool source_normals_grad, const OptTensor& plan,
+      const OptTensor& taps_mask, std::optional<double> occluded_rel, std::optional<double> seen_through_rel) {
+    return Backward(spatial_backward_inputs(grad_depth_loss, depth_selection, grad_normal_loss, normal_selection,
+                                            target_depth, source_depth, target_normals, source_normals, contexts,
+                                            src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask, eps,
+                                            plan, DepthOcclusion{taps_mask, occluded_rel, seen_through_rel}),
+                    deterministic, normals_grad, source_depth_grad, source_normals_grad);
   }
 };
 

@@ -61,6 +61,17 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> normal_consistency(
     const at::Tensor& mvrc, const at::Tensor& groups, const std::optional<at::Tensor>& target_mask = std::nullopt,
     const std::optional<at::Tensor>& source_mask = std::nullopt, double eps = 1e-3, bool deterministic = false,
     const std::optional<at::Tensor>& plan = std::nullopt);
+// depth_consistency and normal_consistency of the same rows in one pass (each candidate
+// projected once): (depth loss, valid, selection, normal loss, valid, selection), each
+// equal to its own op's. See articu_ops.spatial_consistency.
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> spatial_consistency(
+    const at::Tensor& target_depth, const at::Tensor& source_depth, const at::Tensor& target_normals,
+    const at::Tensor& source_normals, const at::Tensor& contexts, const at::Tensor& src_T_tgt, const at::Tensor& K_src,
+    const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups,
+    const std::optional<at::Tensor>& target_mask = std::nullopt,
+    const std::optional<at::Tensor>& source_mask = std::nullopt, double eps = 1e-3, bool deterministic = false,
+    const std::optional<at::Tensor>& plan = std::nullopt, const std::optional<at::Tensor>& taps_mask = std::nullopt,
+    std::optional<double> occluded_rel = std::nullopt, std::optional<double> seen_through_rel = std::nullopt);
 
 // Per-image edge-aware smoothness (monodepth2, `image` given) and disparity
 // smoothness consistency (`prior_disp` given) of the mean-normalised disparity
