@@ -183,14 +183,13 @@ SpatialOutputs call_spatial_forward(const at::Tensor& target_depth, const at::Te
                                     const OptTensor& target_mask, const OptTensor& source_mask, double eps,
                                     bool deterministic, const OptTensor& plan, const OptTensor& taps_mask,
                                     std::optional<double> occluded_rel, std::optional<double> seen_through_rel) {
-  static auto op = c10::Dispatcher::singleton()
-                       .findSchemaOrThrow("articu::spatial_consistency", "")
-                       .typed<SpatialOutputs(const at::Tensor&, const at::Tensor&, const at::Tensor&,
-                                             const at::Tensor&, const at::Tensor&, const at::Tensor&,
-                                             const at::Tensor&, const at::Tensor&, const at::Tensor&,
-                                             const at::Tensor&, const OptTensor&, const OptTensor&, double, bool,
-                                             const OptTensor&, const OptTensor&, std::optional<double>,
-                                             std::optional<double>)>();
+  static auto op =
+      c10::Dispatcher::singleton()
+          .findSchemaOrThrow("articu::spatial_consistency", "")
+          .typed<SpatialOutputs(const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                                const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                                const at::Tensor&, const at::Tensor&, const OptTensor&, const OptTensor&, double, bool,
+                                const OptTensor&, const OptTensor&, std::optional<double>, std::optional<double>)>();
   return op.call(target_depth, source_depth, target_normals, source_normals, contexts, src_T_tgt, K_src, K_tgt_inv,
                  mvrc, groups, target_mask, source_mask, eps, deterministic, plan, taps_mask, occluded_rel,
                  seen_through_rel);
@@ -212,10 +211,9 @@ class SpatialConsistencyFunction : public torch::autograd::Function<SpatialConsi
       TORCH_CHECK(!t->requires_grad(), detail::kSpatialOp, ": argument '", name,
                   "' requires grad, but intrinsics are data here; pass it detached");
     at::AutoDispatchBelowADInplaceOrView guard;
-    auto [loss_d, valid_d, sel_d, loss_n, valid_n, sel_n] =
-        call_spatial_forward(target_depth, source_depth, target_normals, source_normals, contexts, src_T_tgt, K_src,
-                             K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, deterministic, plan, taps_mask,
-                             occluded_rel, seen_through_rel);
+    auto [loss_d, valid_d, sel_d, loss_n, valid_n, sel_n] = call_spatial_forward(
+        target_depth, source_depth, target_normals, source_normals, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups,
+        target_mask, source_mask, eps, deterministic, plan, taps_mask, occluded_rel, seen_through_rel);
     ctx->save_for_backward({target_depth, source_depth, target_normals, source_normals, contexts, src_T_tgt, K_src,
                             K_tgt_inv, mvrc, groups, sel_d, sel_n});
     ctx->saved_data["target_mask"] = target_mask;
@@ -248,15 +246,14 @@ class SpatialConsistencyFunction : public torch::autograd::Function<SpatialConsi
                 const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&, const OptTensor&,
                 const OptTensor&, double, bool, bool, bool, bool, const OptTensor&, const OptTensor&,
                 std::optional<double>, std::optional<double>)>();
-    auto [grad_target_depth, grad_source_depth, grad_target_normals, grad_source_normals, grad_pose] =
-        op.call(upstream(grads[0], s[10]), s[10], upstream(grads[3], s[11]), s[11], s[0], s[1], s[2], s[3], s[4],
-                s[5], s[6], s[7], s[8], s[9], ctx->saved_data["target_mask"].toOptional<at::Tensor>(),
-                ctx->saved_data["source_mask"].toOptional<at::Tensor>(), ctx->saved_data["eps"].toDouble(),
-                ctx->saved_data["deterministic"].toBool(), ctx->needs_input_grad(2), ctx->needs_input_grad(1),
-                ctx->needs_input_grad(3), ctx->saved_data["plan"].toOptional<at::Tensor>(),
-                ctx->saved_data["taps_mask"].toOptional<at::Tensor>(),
-                ctx->saved_data["occluded_rel"].toOptional<double>(),
-                ctx->saved_data["seen_through_rel"].toOptional<double>());
+    auto [grad_target_depth, grad_source_depth, grad_target_normals, grad_source_normals, grad_pose] = op.call(
+        upstream(grads[0], s[10]), s[10], upstream(grads[3], s[11]), s[11], s[0], s[1], s[2], s[3], s[4], s[5], s[6],
+        s[7], s[8], s[9], ctx->saved_data["target_mask"].toOptional<at::Tensor>(),
+        ctx->saved_data["source_mask"].toOptional<at::Tensor>(), ctx->saved_data["eps"].toDouble(),
+        ctx->saved_data["deterministic"].toBool(), ctx->needs_input_grad(2), ctx->needs_input_grad(1),
+        ctx->needs_input_grad(3), ctx->saved_data["plan"].toOptional<at::Tensor>(),
+        ctx->saved_data["taps_mask"].toOptional<at::Tensor>(), ctx->saved_data["occluded_rel"].toOptional<double>(),
+        ctx->saved_data["seen_through_rel"].toOptional<double>());
     if (ctx->needs_input_grad(0)) out[0] = grad_target_depth;
     if (ctx->needs_input_grad(1)) out[1] = grad_source_depth;
     if (ctx->needs_input_grad(2)) out[2] = grad_target_normals;
@@ -266,18 +263,15 @@ class SpatialConsistencyFunction : public torch::autograd::Function<SpatialConsi
   }
 };
 
-SpatialOutputs spatial_consistency_autograd(const at::Tensor& target_depth, const at::Tensor& source_depth,
-                                            const at::Tensor& target_normals, const at::Tensor& source_normals,
-                                            const at::Tensor& contexts, const at::Tensor& src_T_tgt,
-                                            const at::Tensor& K_src, const at::Tensor& K_tgt_inv,
-                                            const at::Tensor& mvrc, const at::Tensor& groups,
-                                            const OptTensor& target_mask, const OptTensor& source_mask, double eps,
-                                            bool deterministic, const OptTensor& plan, const OptTensor& taps_mask,
-                                            std::optional<double> occluded_rel,
-                                            std::optional<double> seen_through_rel) {
+SpatialOutputs spatial_consistency_autograd(
+    const at::Tensor& target_depth, const at::Tensor& source_depth, const at::Tensor& target_normals,
+    const at::Tensor& source_normals, const at::Tensor& contexts, const at::Tensor& src_T_tgt, const at::Tensor& K_src,
+    const at::Tensor& K_tgt_inv, const at::Tensor& mvrc, const at::Tensor& groups, const OptTensor& target_mask,
+    const OptTensor& source_mask, double eps, bool deterministic, const OptTensor& plan, const OptTensor& taps_mask,
+    std::optional<double> occluded_rel, std::optional<double> seen_through_rel) {
   auto out = SpatialConsistencyFunction::apply(target_depth, source_depth, target_normals, source_normals, contexts,
-                                               src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask,
-                                               eps, deterministic, plan, taps_mask, occluded_rel, seen_through_rel);
+                                               src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask, eps,
+                                               deterministic, plan, taps_mask, occluded_rel, seen_through_rel);
   return {out[0], out[1], out[2], out[3], out[4], out[5]};
 }
 

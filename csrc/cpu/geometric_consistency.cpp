@@ -397,8 +397,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> spatial_c
     const int64_t numel_d = source_depth_grad ? in.depth.source_field.numel() : 0;
     const int64_t numel_n = source_normals_grad ? in.normal.source_field.numel() : 0;
     const int64_t bytes = (numel_d + numel_n) * static_cast<int64_t>(sizeof(int64_t));
-    const int64_t workers = std::max<int64_t>(
-        1, std::min<int64_t>({at::get_num_threads(), tasks, bytes ? kScatterBudget / bytes : tasks}));
+    const int64_t workers =
+        std::max<int64_t>(1, std::min<int64_t>({at::get_num_threads(), tasks, bytes ? kScatterBudget / bytes : tasks}));
     auto private_buffer = [&](bool wanted, at::Tensor& fixed) {
       if (!wanted) return at::Tensor();
       return workers > 1 ? at::zeros({workers, fixed.numel()}, fixed.options()) : fixed.view({1, -1});
@@ -445,8 +445,8 @@ TORCH_LIBRARY_IMPL(articu, CPU, m) {
   m.impl("_depth_consistency_backward", &Schemas::depth_backward);
   m.impl("normal_consistency", &Schemas::normal);
   m.impl("_normal_consistency_backward", &Schemas::normal_backward);
-  using Spatial = articu::detail::SpatialSchemas<&articu::spatial_consistency_cpu,
-                                                 &articu::spatial_consistency_backward_cpu>;
+  using Spatial =
+      articu::detail::SpatialSchemas<&articu::spatial_consistency_cpu, &articu::spatial_consistency_backward_cpu>;
   m.impl("spatial_consistency", &Spatial::forward);
   m.impl("_spatial_consistency_backward", &Spatial::backward);
 }

@@ -172,14 +172,15 @@ __global__ void __launch_bounds__(cuda::kThreads)
   const long pixels = static_cast<long>(d.depth.H) * d.depth.W, p0 = static_cast<long>(blockIdx.x) * cuda::kThreads;
   const int count = static_cast<int>(pixels - p0 < cuda::kThreads ? pixels - p0 : cuda::kThreads);
   cs::backward_tile_pair<scalar_t, scalar_t>(CudaExec{}, CudaPoseReduce{}, scatter_d, scatter_n, d, plan, blockIdx.y,
-                                             p0, count, blockIdx.x, num_tiles, grad_d, sel_d, grad_n, sel_n,
-                                             depth_tile, normal_tile, grad_depth, grad_normals, pose_partials);
+                                             p0, count, blockIdx.x, num_tiles, grad_d, sel_d, grad_n, sel_n, depth_tile,
+                                             normal_tile, grad_depth, grad_normals, pose_partials);
 }
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> spatial_consistency_cuda(
     const detail::SpatialInputs& in) {
   const c10::cuda::CUDAGuard guard(in.depth.target_depth.device());
-  at::Tensor loss_d, valid_d, sel_d, loss_n, valid_n, sel_n;  // not structured bindings: the kernel lambda captures them
+  at::Tensor loss_d, valid_d, sel_d, loss_n, valid_n,
+      sel_n;  // not structured bindings: the kernel lambda captures them
   std::tie(loss_d, valid_d, sel_d) = detail::empty_consistency_outputs(in.depth);
   std::tie(loss_n, valid_n, sel_n) = detail::empty_consistency_outputs(in.normal);
   if (loss_d.numel() == 0) return {loss_d, valid_d, sel_d, loss_n, valid_n, sel_n};
@@ -213,8 +214,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> spatial_c
   const auto scale_d = fixed_point ? detail::fixed_point_scale(detail::consistency_scatter_bound(in.depth)) : ones;
   const auto scale_n = fixed_point ? detail::fixed_point_scale(detail::consistency_scatter_bound(in.normal)) : ones;
   if (in.depth.N * pixels > 0 && in.depth.plan.C > 0) {
-    TORCH_CHECK(in.depth.N <= 65535, detail::kSpatialOp, ": at most 65535 targets per call on CUDA, got ",
-                in.depth.N);
+    TORCH_CHECK(in.depth.N <= 65535, detail::kSpatialOp, ": at most 65535 targets per call on CUDA, got ", in.depth.N);
     const auto plan = detail::plan_view(in.depth.plan);
     auto stream = at::cuda::getCurrentCUDAStream();
     AT_DISPATCH_FLOATING_TYPES(in.depth.target_depth.scalar_type(), "spatial_consistency_backward_cuda", [&] {
@@ -253,8 +253,8 @@ TORCH_LIBRARY_IMPL(articu, CUDA, m) {
   m.impl("_depth_consistency_backward", &Schemas::depth_backward);
   m.impl("normal_consistency", &Schemas::normal);
   m.impl("_normal_consistency_backward", &Schemas::normal_backward);
-  using Spatial = articu::detail::SpatialSchemas<&articu::spatial_consistency_cuda,
-                                                 &articu::spatial_consistency_backward_cuda>;
+  using Spatial =
+      articu::detail::SpatialSchemas<&articu::spatial_consistency_cuda, &articu::spatial_consistency_backward_cuda>;
   m.impl("spatial_consistency", &Spatial::forward);
   m.impl("_spatial_consistency_backward", &Spatial::backward);
 }

@@ -1,5 +1,5 @@
-// articu::depth_consistency and articu::normal_consistency from C++ (dispatcher API and
-// C++ autograd): SDC of a
+// articu::depth_consistency, articu::normal_consistency and their pair
+// articu::spatial_consistency from C++ (dispatcher API and C++ autograd): SDC of a
 // plane fronto-parallel to the target is zero with the true depths and pose and its
 // gradients match central differences of the op itself; SNC of an oblique plane is
 // zero with the true rotation and positive with a wrong one.
@@ -148,6 +148,33 @@ TEST_P(GeometricConsistency, APrebuiltPlanGivesTheResultsOfThePlanBuiltPerCall) 
   EXPECT_TRUE(at::equal(std::get<0>(per_call), std::get<0>(prebuilt)));
   EXPECT_TRUE(at::equal(std::get<1>(per_call), std::get<1>(prebuilt)));
   EXPECT_TRUE(at::equal(std::get<2>(per_call), std::get<2>(prebuilt)));
+}
+
+// The one-pass pair from C++: each field's outputs equal its own op's, on a plane seen
+// with a wrong rotation (both losses positive), and the pair's gradients reach the pose.
+TEST_P(GeometricConsistency, SpatialConsistencyEqualsBothOpsFromCpp) {
+  const double n[3] = {0.3, -0.8, 0.5};
+  const auto s = two_views(n, 3.0);
+  const auto o = f64(dev());
+  const auto K = s.K.to(o), K_inv = at::linalg_inv(s.K).to(o), d_tgt = s.d_tgt.to(o), d_src = s.d_src.to(o);
+  const auto n_tgt = articu::depth_to_normals(d_tgt, K_inv), n_src = articu::depth_to_normals(d_src, K_inv);
+  const auto ctx = s.contexts.to(dev()), mvrc = s.mvrc.to(dev()), grp = s.groups.to(dev());
+  const double w[3] = {0.0, 0.05, 0.0}, zero[3] = {0, 0, 0};
+  const auto T = articu_test::pose(w, zero).matmul(s.T).to(o).requires_grad_();
+  const auto pair = articu::spatial_consistency(d_tgt, d_src, n_tgt, n_src, ctx, T, K, K_inv, mvrc, grp);
+  const auto depth = articu::depth_consistency(d_tgt, d_src, ctx, T, K, K_inv, mvrc, grp);
+  const auto normal = articu::normal_consistency(n_tgt, d_tgt, n_src, ctx, T, K, K_inv, mvrc, grp);
+  ASSERT_GT(std::get<1>(pair).sum().item<int64_t>(), H * W / 8);
+  EXPECT_GT(std::get<0>(pair).sum().item<double>(), 0.0);
+  EXPECT_GT(std::get<3>(pair).sum().item<double>(), 0.0);
+  EXPECT_TRUE(at::equal(std::get<0>(pair), std::get<0>(depth)));
+  EXPECT_TRUE(at::equal(std::get<2>(pair), std::get<2>(depth)));
+  EXPECT_TRUE(at::equal(std::get<3>(pair), std::get<0>(normal)));
+  EXPECT_TRUE(at::equal(std::get<5>(pair), std::get<2>(normal)));
+  const auto g_pair = torch::autograd::grad({std::get<0>(pair).sum() + std::get<3>(pair).sum()}, {T});
+  const auto g_apart = torch::autograd::grad({std::get<0>(depth).sum() + std::get<0>(normal).sum()}, {T});
+  EXPECT_GT(g_pair[0].abs().sum().item<double>(), 0.0);
+  EXPECT_TRUE(all_close(g_pair[0], g_apart[0], 1e-9, 1e-11));
 }
 
 // Both schemas share one implementation, which checks the kind it is given.

@@ -485,8 +485,8 @@ ARTICU_HD bool selected(bool is_min, int sel, int j, acc_t up, acc_t& G) {
 template <typename scalar_t, typename acc_t, typename Scatter>
 ARTICU_HD acc_t candidate_backward(const Data<scalar_t>& d, const context::Plan& plan, int ctx_a, int ctx_b, int x,
                                    int y, const Sample<acc_t>& a, const Sample<acc_t>& b, const Value<acc_t>& vb,
-                                   acc_t G, acc_t pose_a[kPoseGrads], acc_t pose_b[kPoseGrads],
-                                   const Scatter& scatter, Vec3<acc_t>& gt) {
+                                   acc_t G, acc_t pose_a[kPoseGrads], acc_t pose_b[kPoseGrads], const Scatter& scatter,
+                                   Vec3<acc_t>& gt) {
   if (!comparable(d, a.value, vb, ctx_b < 0)) return acc_t(0);  // mean groups: this candidate did not count
   Vec3<acc_t> ga, gb;
   pair_error_vjp(d.kind, a.value.v, vb.v, G, ga, gb);
@@ -503,12 +503,11 @@ ARTICU_HD acc_t candidate_backward(const Data<scalar_t>& d, const context::Plan&
 ARTICU_EXEC_TEMPLATE
 template <typename scalar_t, typename acc_t, typename Exec, typename ReducePose, typename Scatter>
 ARTICU_HD void backward_tile_pair(const Exec& ex, const ReducePose& reduce_pose, const Scatter& scatter_depth,
-                                  const Scatter& scatter_normal, const PairData<scalar_t>& d,
-                                  const context::Plan& plan, int n, long p0, int count, int tile, int num_tiles,
-                                  const scalar_t* grad_loss_depth, const int* sel_depth,
-                                  const scalar_t* grad_loss_normal, const int* sel_normal, acc_t* grad_depth_tile,
-                                  acc_t* grad_normal_tile, scalar_t* grad_depth, scalar_t* grad_normals,
-                                  acc_t* pose_partials) {
+                                  const Scatter& scatter_normal, const PairData<scalar_t>& d, const context::Plan& plan,
+                                  int n, long p0, int count, int tile, int num_tiles, const scalar_t* grad_loss_depth,
+                                  const int* sel_depth, const scalar_t* grad_loss_normal, const int* sel_normal,
+                                  acc_t* grad_depth_tile, acc_t* grad_normal_tile, scalar_t* grad_depth,
+                                  scalar_t* grad_normals, acc_t* pose_partials) {
   const long plane = static_cast<long>(d.depth.H) * d.depth.W;
   ex.for_each(count, [&](int i) {
     grad_depth_tile[i] = 0;
@@ -527,7 +526,8 @@ ARTICU_HD void backward_tile_pair(const Exec& ex, const ReducePose& reduce_pose,
       ex.for_each(count, [&](int i) {
         const long pix = p0 + i, out = g * plane + pix;
         acc_t Gd = 0, Gn = 0;
-        const bool use_depth = selected(is_min, sel_depth[out], j - first, static_cast<acc_t>(grad_loss_depth[out]), Gd);
+        const bool use_depth =
+            selected(is_min, sel_depth[out], j - first, static_cast<acc_t>(grad_loss_depth[out]), Gd);
         const bool use_normal =
             selected(is_min, sel_normal[out], j - first, static_cast<acc_t>(grad_loss_normal[out]), Gn);
         if (!use_depth && !use_normal) return;
@@ -548,8 +548,8 @@ ARTICU_HD void backward_tile_pair(const Exec& ex, const ReducePose& reduce_pose,
           gd += candidate_backward<scalar_t, acc_t>(d.depth, plan, ctx_a, ctx_b, x, y, ad, bd, vd, Gd, pose_a, pose_b,
                                                     scatter_depth, gt_depth);
         if (use_normal)
-          gd += candidate_backward<scalar_t, acc_t>(d.normal, plan, ctx_a, ctx_b, x, y, an, bn, vn, Gn, pose_a,
-                                                    pose_b, scatter_normal, gt_normal);
+          gd += candidate_backward<scalar_t, acc_t>(d.normal, plan, ctx_a, ctx_b, x, y, an, bn, vn, Gn, pose_a, pose_b,
+                                                    scatter_normal, gt_normal);
         grad_depth_tile[i] += gd + gt_depth.x;  // the target depth compared directly
         grad_normal_tile[i] += gt_normal.x;
         grad_normal_tile[count + i] += gt_normal.y;

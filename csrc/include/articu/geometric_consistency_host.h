@@ -138,24 +138,25 @@ inline SpatialInputs spatial_inputs(const at::Tensor& target_depth, const at::Te
                                     const std::optional<at::Tensor>& target_mask,
                                     const std::optional<at::Tensor>& source_mask, double eps,
                                     const std::optional<at::Tensor>& plan, const DepthOcclusion& occlusion) {
-  SpatialInputs in{consistency_inputs(consistency::kDepth, target_depth, std::nullopt, source_depth, contexts,
-                                      src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, plan,
-                                      occlusion, kSpatialOp),
-                   consistency_inputs(consistency::kNormal, target_depth, target_normals, source_normals, contexts,
-                                      src_T_tgt, K_src, K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, plan,
-                                      DepthOcclusion{}, kSpatialOp)};
+  SpatialInputs in{
+      consistency_inputs(consistency::kDepth, target_depth, std::nullopt, source_depth, contexts, src_T_tgt, K_src,
+                         K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, plan, occlusion, kSpatialOp),
+      consistency_inputs(consistency::kNormal, target_depth, target_normals, source_normals, contexts, src_T_tgt, K_src,
+                         K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, plan, DepthOcclusion{}, kSpatialOp)};
   return in;
 }
 
 // The backward's inputs: the forward's, with each field's upstream gradient and selection.
-inline SpatialInputs spatial_backward_inputs(
-    const at::Tensor& grad_depth_loss, const at::Tensor& depth_selection, const at::Tensor& grad_normal_loss,
-    const at::Tensor& normal_selection, const at::Tensor& target_depth, const at::Tensor& source_depth,
-    const at::Tensor& target_normals, const at::Tensor& source_normals, const at::Tensor& contexts,
-    const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv, const at::Tensor& mvrc,
-    const at::Tensor& groups, const std::optional<at::Tensor>& target_mask,
-    const std::optional<at::Tensor>& source_mask, double eps, const std::optional<at::Tensor>& plan,
-    const DepthOcclusion& occlusion) {
+inline SpatialInputs spatial_backward_inputs(const at::Tensor& grad_depth_loss, const at::Tensor& depth_selection,
+                                             const at::Tensor& grad_normal_loss, const at::Tensor& normal_selection,
+                                             const at::Tensor& target_depth, const at::Tensor& source_depth,
+                                             const at::Tensor& target_normals, const at::Tensor& source_normals,
+                                             const at::Tensor& contexts, const at::Tensor& src_T_tgt,
+                                             const at::Tensor& K_src, const at::Tensor& K_tgt_inv,
+                                             const at::Tensor& mvrc, const at::Tensor& groups,
+                                             const std::optional<at::Tensor>& target_mask,
+                                             const std::optional<at::Tensor>& source_mask, double eps,
+                                             const std::optional<at::Tensor>& plan, const DepthOcclusion& occlusion) {
   auto in = spatial_inputs(target_depth, source_depth, target_normals, source_normals, contexts, src_T_tgt, K_src,
                            K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, plan, occlusion);
   const std::vector<int64_t> shape{in.depth.plan.G, 1, in.depth.H, in.depth.W};
@@ -165,8 +166,8 @@ inline SpatialInputs spatial_backward_inputs(
         {&in.normal, &grad_normal_loss, "grad_normal_loss", &normal_selection, "normal_selection"}}) {
     TORCH_CHECK(grad->sizes() == at::IntArrayRef(shape), kSpatialOp, "_backward: argument '", grad_name,
                 "' must have shape (G, 1, H, W), got ", grad->sizes());
-    TORCH_CHECK(sel->sizes() == at::IntArrayRef(shape) && sel->scalar_type() == at::kInt, kSpatialOp, "_backward: argument '",
-                sel_name, "' must be int32 of shape (G, 1, H, W) (an output of the forward)");
+    TORCH_CHECK(sel->sizes() == at::IntArrayRef(shape) && sel->scalar_type() == at::kInt, kSpatialOp,
+                "_backward: argument '", sel_name, "' must be int32 of shape (G, 1, H, W) (an output of the forward)");
     field->grad_loss = grad->to(target_depth.scalar_type()).contiguous();
     field->selection = sel->contiguous();
   }
