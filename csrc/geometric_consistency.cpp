@@ -86,6 +86,37 @@ Grads call_backward(int64_t kind, const at::Tensor& grad_loss, const at::Tensor&
   return {grad_depth, grad_normals, grad_source, grad_pose};
 }
 
+// Intrinsics are data: a K that requires grad is refused rather than silently given none.
+void check_intrinsics_are_data(const char* op, const at::Tensor& K_src, const at::Tensor& K_tgt_inv) {
+  for (const auto& [name, t] : {std::pair<const char*, const at::Tensor*>{"K_src", &K_src}, {"K_tgt_inv", &K_tgt_inv}})
+    TORCH_CHECK(!t->requires_grad(), op, ": argument '", name,
+                "' requires grad, but intrinsics are data here; pass it detached");
+}
+
+// The non-tensor arguments both autograd functions keep for their backward (the backward
+// takes the same plan: it never reads the rows either).
+void save_options(torch::autograd::AutogradContext* ctx, const OptTensor& target_mask, const OptTensor& source_mask,
+                  double eps, bool deterministic, const OptTensor& plan, const OptTensor& taps_mask,
+                  std::optional<double> occluded_rel, std::optional<double> seen_through_rel) {
+  ctx->saved_data["target_mask"] = target_mask;
+  ctx->saved_data["source_mask"] = source_mask;
+  ctx->saved_data["eps"] = eps;
+  ctx->saved_data["deterministic"] = deterministic;
+  ctx->saved_data["plan"] = plan;
+  ctx->saved_data["taps_mask"] = taps_mask;
+  ctx->saved_data["occluded_rel"] = occluded_rel;
+  ctx->saved_data["seen_through_rel"] = seen_through_rel;
+}
+
+OptTensor saved_tensor(torch::autograd::AutogradContext* ctx, const char* key) {
+  return ctx->saved_data[key].toOptional<at::Tensor>();
+}
+
+detail::DepthOcclusion saved_occlusion(torch::autograd::AutogradContext* ctx) {
+  return {saved_tensor(ctx, "taps_mask"), ctx->saved_data["occluded_rel"].toOptional<double>(),
+          ctx->saved_data["seen_through_rel"].toOptional<double>()};
+}
+
 // One autograd function for both kinds; `kind` is not an op argument but picks the schema.
 class ConsistencyFunction : public torch::autograd::Function<ConsistencyFunction> {
  public:
@@ -96,10 +127,7 @@ class ConsistencyFunction : public torch::autograd::Function<ConsistencyFunction
       const at::Tensor& groups, const OptTensor& target_mask, const OptTensor& source_mask, double eps,
       bool deterministic, const OptTensor& plan, const OptTensor& taps_mask, std::optional<double> occluded_rel,
       std::optional<double> seen_through_rel) {
-    for (const auto& [name, t] :
-         {std::pair<const char*, const at::Tensor*>{"K_src", &K_src}, {"K_tgt_inv", &K_tgt_inv}})
-      TORCH_CHECK(!t->requires_grad(), detail::consistency_op_name(kind), ": argument '", name,
-                  "' requires grad, but intrinsics are data here; pass it detached");
+    check_intrinsics_are_data(detail::consistency_op_name(kind), K_src, K_tgt_inv);
     at::AutoDispatchBelowADInplaceOrView guard;
     const detail::DepthOcclusion occlusion{taps_mask, occluded_rel, seen_through_rel};
     auto [loss, valid, selection] =
@@ -108,16 +136,8 @@ class ConsistencyFunction : public torch::autograd::Function<ConsistencyFunction
     ctx->save_for_backward(
         {target_depth, source_field, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups, selection});
     ctx->saved_data["target_normals"] = target_normals;
-    ctx->saved_data["target_mask"] = target_mask;
-    ctx->saved_data["source_mask"] = source_mask;
     ctx->saved_data["kind"] = kind;
-    ctx->saved_data["eps"] = eps;
-    ctx->saved_data["deterministic"] = deterministic;
-    // The backward takes the same plan: it never reads the rows either.
-    ctx->saved_data["plan"] = plan;
-    ctx->saved_data["taps_mask"] = taps_mask;
-    ctx->saved_data["occluded_rel"] = occluded_rel;
-    ctx->saved_data["seen_through_rel"] = seen_through_rel;
+    save_options(ctx, target_mask, source_mask, eps, deterministic, plan, taps_mask, occluded_rel, seen_through_rel);
     ctx->mark_non_differentiable({valid, selection});
     return {loss, valid, selection};
   }
@@ -134,13 +154,9 @@ class ConsistencyFunction : public torch::autograd::Function<ConsistencyFunction
     const bool need_normals = shift && ctx->needs_input_grad(1), need_source = ctx->needs_input_grad(1 + shift);
     auto [grad_depth, grad_normals, grad_source, grad_pose] =
         call_backward(ctx->saved_data["kind"].toInt(), grads[0], s[8], s[0], normals, s[1], s[2], s[3], s[4], s[5],
-                      s[6], s[7], ctx->saved_data["target_mask"].toOptional<at::Tensor>(),
-                      ctx->saved_data["source_mask"].toOptional<at::Tensor>(), ctx->saved_data["eps"].toDouble(),
-                      ctx->saved_data["deterministic"].toBool(), need_normals, need_source,
-                      ctx->saved_data["plan"].toOptional<at::Tensor>(),
-                      detail::DepthOcclusion{ctx->saved_data["taps_mask"].toOptional<at::Tensor>(),
-                                             ctx->saved_data["occluded_rel"].toOptional<double>(),
-                                             ctx->saved_data["seen_through_rel"].toOptional<double>()});
+                      s[6], s[7], saved_tensor(ctx, "target_mask"), saved_tensor(ctx, "source_mask"),
+                      ctx->saved_data["eps"].toDouble(), ctx->saved_data["deterministic"].toBool(), need_normals,
+                      need_source, saved_tensor(ctx, "plan"), saved_occlusion(ctx));
     if (ctx->needs_input_grad(0)) out[1] = grad_depth;
     if (need_normals) out[2] = grad_normals;
     if (need_source) out[3] = grad_source;
@@ -206,24 +222,14 @@ class SpatialConsistencyFunction : public torch::autograd::Function<SpatialConsi
       const at::Tensor& groups, const OptTensor& target_mask, const OptTensor& source_mask, double eps,
       bool deterministic, const OptTensor& plan, const OptTensor& taps_mask, std::optional<double> occluded_rel,
       std::optional<double> seen_through_rel) {
-    for (const auto& [name, t] :
-         {std::pair<const char*, const at::Tensor*>{"K_src", &K_src}, {"K_tgt_inv", &K_tgt_inv}})
-      TORCH_CHECK(!t->requires_grad(), detail::kSpatialOp, ": argument '", name,
-                  "' requires grad, but intrinsics are data here; pass it detached");
+    check_intrinsics_are_data(detail::kSpatialOp, K_src, K_tgt_inv);
     at::AutoDispatchBelowADInplaceOrView guard;
     auto [loss_d, valid_d, sel_d, loss_n, valid_n, sel_n] = call_spatial_forward(
         target_depth, source_depth, target_normals, source_normals, contexts, src_T_tgt, K_src, K_tgt_inv, mvrc, groups,
         target_mask, source_mask, eps, deterministic, plan, taps_mask, occluded_rel, seen_through_rel);
     ctx->save_for_backward({target_depth, source_depth, target_normals, source_normals, contexts, src_T_tgt, K_src,
                             K_tgt_inv, mvrc, groups, sel_d, sel_n});
-    ctx->saved_data["target_mask"] = target_mask;
-    ctx->saved_data["source_mask"] = source_mask;
-    ctx->saved_data["eps"] = eps;
-    ctx->saved_data["deterministic"] = deterministic;
-    ctx->saved_data["plan"] = plan;
-    ctx->saved_data["taps_mask"] = taps_mask;
-    ctx->saved_data["occluded_rel"] = occluded_rel;
-    ctx->saved_data["seen_through_rel"] = seen_through_rel;
+    save_options(ctx, target_mask, source_mask, eps, deterministic, plan, taps_mask, occluded_rel, seen_through_rel);
     ctx->mark_non_differentiable({valid_d, sel_d, valid_n, sel_n});
     return {loss_d, valid_d, sel_d, loss_n, valid_n, sel_n};
   }
@@ -246,14 +252,13 @@ class SpatialConsistencyFunction : public torch::autograd::Function<SpatialConsi
                 const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&, const OptTensor&,
                 const OptTensor&, double, bool, bool, bool, bool, const OptTensor&, const OptTensor&,
                 std::optional<double>, std::optional<double>)>();
-    auto [grad_target_depth, grad_source_depth, grad_target_normals, grad_source_normals, grad_pose] = op.call(
-        upstream(grads[0], s[10]), s[10], upstream(grads[3], s[11]), s[11], s[0], s[1], s[2], s[3], s[4], s[5], s[6],
-        s[7], s[8], s[9], ctx->saved_data["target_mask"].toOptional<at::Tensor>(),
-        ctx->saved_data["source_mask"].toOptional<at::Tensor>(), ctx->saved_data["eps"].toDouble(),
-        ctx->saved_data["deterministic"].toBool(), ctx->needs_input_grad(2), ctx->needs_input_grad(1),
-        ctx->needs_input_grad(3), ctx->saved_data["plan"].toOptional<at::Tensor>(),
-        ctx->saved_data["taps_mask"].toOptional<at::Tensor>(), ctx->saved_data["occluded_rel"].toOptional<double>(),
-        ctx->saved_data["seen_through_rel"].toOptional<double>());
+    const auto occlusion = saved_occlusion(ctx);
+    auto [grad_target_depth, grad_source_depth, grad_target_normals, grad_source_normals, grad_pose] =
+        op.call(upstream(grads[0], s[10]), s[10], upstream(grads[3], s[11]), s[11], s[0], s[1], s[2], s[3], s[4], s[5],
+                s[6], s[7], s[8], s[9], saved_tensor(ctx, "target_mask"), saved_tensor(ctx, "source_mask"),
+                ctx->saved_data["eps"].toDouble(), ctx->saved_data["deterministic"].toBool(), ctx->needs_input_grad(2),
+                ctx->needs_input_grad(1), ctx->needs_input_grad(3), saved_tensor(ctx, "plan"), occlusion.taps_mask,
+                occlusion.occluded_rel, occlusion.seen_through_rel);
     if (ctx->needs_input_grad(0)) out[0] = grad_target_depth;
     if (ctx->needs_input_grad(1)) out[1] = grad_source_depth;
     if (ctx->needs_input_grad(2)) out[2] = grad_target_normals;

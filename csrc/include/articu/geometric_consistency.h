@@ -347,6 +347,23 @@ ARTICU_HD void forward_pixel(const Data<scalar_t>& d, const context::Plan& plan,
   group.write(d, g, n, i, loss, valid, selection);
 }
 
+// Calls f(g, is_min, j, ctx_a, ctx_b) for every member of every group of target n: j its
+// index in group g, ctx_a its (first) context row, ctx_b the second row of an MVRC member
+// or -1.
+ARTICU_EXEC_TEMPLATE
+template <typename F>
+ARTICU_HD void for_each_member(const context::Plan& plan, int n, F&& f) {
+  for (int gi = plan.target_offsets[n]; gi < plan.target_offsets[n + 1]; ++gi) {
+    const int g = plan.target_groups[gi];
+    const bool is_min = plan.group_reduce[g] == kMin;
+    for (int j = plan.group_offsets[g]; j < plan.group_offsets[g + 1]; ++j) {
+      const int member = plan.group_members[j];
+      f(g, is_min, j - plan.group_offsets[g], member >= 0 ? member : plan.mvrc_a[-(member + 1)],
+        member >= 0 ? -1 : plan.mvrc_b[-(member + 1)]);
+    }
+  }
+}
+
 // Backward of every group of target n over the pixels [p0, p0 + count) of one tile
 // (thread i of the executor owns pixel p0 + i). Gathers dL/dD_t and dL/dN_t per
 // pixel; dL/dT of each context goes to pose_partials[(k * num_tiles + tile) * 12]
@@ -364,51 +381,43 @@ ARTICU_HD void backward_tile(const Exec& ex, const ReducePose& reduce_pose, cons
     grad_depth_tile[i] = 0;
     for (int c = 0; c < ch; ++c) grad_field_tile[c * count + i] = 0;
   });
-  for (int gi = plan.target_offsets[n]; gi < plan.target_offsets[n + 1]; ++gi) {
-    const int g = plan.target_groups[gi];
-    const bool is_min = plan.group_reduce[g] == kMin;
-    const int first = plan.group_offsets[g], last = plan.group_offsets[g + 1];
-    for (int j = first; j < last; ++j) {
-      const int member = plan.group_members[j];
-      const int ctx_a = member >= 0 ? member : plan.mvrc_a[-(member + 1)];
-      const int ctx_b = member >= 0 ? -1 : plan.mvrc_b[-(member + 1)];
-      acc_t pose_a[kPoseGrads], pose_b[kPoseGrads];
-      for (int q = 0; q < kPoseGrads; ++q) pose_a[q] = pose_b[q] = 0;
-      ex.for_each(count, [&](int i) {
-        const long pix = p0 + i, out = g * plane + pix;
-        const int sel = selection[out];
-        const acc_t up = static_cast<acc_t>(grad_loss[out]);
-        if (up == acc_t(0) || (is_min ? sel != j - first : sel <= 0)) return;
-        const int x = static_cast<int>(pix % d.W), y = static_cast<int>(pix / d.W);
-        Sample<acc_t> a, second;
-        Value<acc_t> b;
-        sample_context<scalar_t, acc_t>(d, plan, ctx_a, x, y, a);
-        if (ctx_b >= 0) {
-          sample_context<scalar_t, acc_t>(d, plan, ctx_b, x, y, second);
-          b = second.value;
-        } else {
-          b = target_value<scalar_t, acc_t>(d, n, x, y);
-        }
-        if (!comparable(d, a.value, b, ctx_b < 0)) return;  // mean groups: this candidate did not count
-        const acc_t G = is_min ? up : up / acc_t(sel);
-        Vec3<acc_t> ga, gb;
-        pair_error_vjp(d.kind, a.value.v, b.v, G, ga, gb);
-        acc_t gd = sample_backward<scalar_t, acc_t>(d, plan, ctx_a, x, y, a, ga, pose_a, scatter);
-        if (ctx_b >= 0) {
-          gd += sample_backward<scalar_t, acc_t>(d, plan, ctx_b, x, y, second, gb, pose_b, scatter);
-        } else if (d.kind == kDepth) {
-          gd += gb.x;  // the target depth compared directly
-        } else {
-          grad_field_tile[i] += gb.x;
-          grad_field_tile[count + i] += gb.y;
-          grad_field_tile[2 * count + i] += gb.z;
-        }
-        grad_depth_tile[i] += gd;
-      });
-      reduce_pose(pose_a, pose_partials + (static_cast<long>(ctx_a) * num_tiles + tile) * kPoseGrads);
-      if (ctx_b >= 0) reduce_pose(pose_b, pose_partials + (static_cast<long>(ctx_b) * num_tiles + tile) * kPoseGrads);
-    }
-  }
+  for_each_member(plan, n, [&](int g, bool is_min, int j, int ctx_a, int ctx_b) {
+    acc_t pose_a[kPoseGrads], pose_b[kPoseGrads];
+    for (int q = 0; q < kPoseGrads; ++q) pose_a[q] = pose_b[q] = 0;
+    ex.for_each(count, [&](int i) {
+      const long pix = p0 + i, out = g * plane + pix;
+      const int sel = selection[out];
+      const acc_t up = static_cast<acc_t>(grad_loss[out]);
+      if (up == acc_t(0) || (is_min ? sel != j : sel <= 0)) return;
+      const int x = static_cast<int>(pix % d.W), y = static_cast<int>(pix / d.W);
+      Sample<acc_t> a, second;
+      Value<acc_t> b;
+      sample_context<scalar_t, acc_t>(d, plan, ctx_a, x, y, a);
+      if (ctx_b >= 0) {
+        sample_context<scalar_t, acc_t>(d, plan, ctx_b, x, y, second);
+        b = second.value;
+      } else {
+        b = target_value<scalar_t, acc_t>(d, n, x, y);
+      }
+      if (!comparable(d, a.value, b, ctx_b < 0)) return;  // mean groups: this candidate did not count
+      const acc_t G = is_min ? up : up / acc_t(sel);
+      Vec3<acc_t> ga, gb;
+      pair_error_vjp(d.kind, a.value.v, b.v, G, ga, gb);
+      acc_t gd = sample_backward<scalar_t, acc_t>(d, plan, ctx_a, x, y, a, ga, pose_a, scatter);
+      if (ctx_b >= 0) {
+        gd += sample_backward<scalar_t, acc_t>(d, plan, ctx_b, x, y, second, gb, pose_b, scatter);
+      } else if (d.kind == kDepth) {
+        gd += gb.x;  // the target depth compared directly
+      } else {
+        grad_field_tile[i] += gb.x;
+        grad_field_tile[count + i] += gb.y;
+        grad_field_tile[2 * count + i] += gb.z;
+      }
+      grad_depth_tile[i] += gd;
+    });
+    reduce_pose(pose_a, pose_partials + (static_cast<long>(ctx_a) * num_tiles + tile) * kPoseGrads);
+    if (ctx_b >= 0) reduce_pose(pose_b, pose_partials + (static_cast<long>(ctx_b) * num_tiles + tile) * kPoseGrads);
+  });
   ex.sync();
   ex.for_each(count, [&](int i) {
     grad_depth[n * plane + p0 + i] = static_cast<scalar_t>(grad_depth_tile[i]);
@@ -481,17 +490,19 @@ ARTICU_HD bool selected(bool is_min, int sel, int j, acc_t up, acc_t& G) {
 }
 
 // One field's share of a selected candidate's backward: dL/dD_t (returned), the pose
-// gradients of its rows and the scattered source gradient; dL/d(target value) into gt.
+// gradients of its rows and the scattered source gradient. b: the second sample of an
+// MVRC member (row ctx_b), or null against the target, whose value vb then is and
+// whose gradient goes to gt.
 template <typename scalar_t, typename acc_t, typename Scatter>
 ARTICU_HD acc_t candidate_backward(const Data<scalar_t>& d, const context::Plan& plan, int ctx_a, int ctx_b, int x,
-                                   int y, const Sample<acc_t>& a, const Sample<acc_t>& b, const Value<acc_t>& vb,
+                                   int y, const Sample<acc_t>& a, const Sample<acc_t>* b, const Value<acc_t>& vb,
                                    acc_t G, acc_t pose_a[kPoseGrads], acc_t pose_b[kPoseGrads], const Scatter& scatter,
                                    Vec3<acc_t>& gt) {
-  if (!comparable(d, a.value, vb, ctx_b < 0)) return acc_t(0);  // mean groups: this candidate did not count
+  if (!comparable(d, a.value, vb, b == nullptr)) return acc_t(0);  // mean groups: this candidate did not count
   Vec3<acc_t> ga, gb;
   pair_error_vjp(d.kind, a.value.v, vb.v, G, ga, gb);
   acc_t gd = sample_backward<scalar_t, acc_t>(d, plan, ctx_a, x, y, a, ga, pose_a, scatter);
-  if (ctx_b >= 0) gd += sample_backward<scalar_t, acc_t>(d, plan, ctx_b, x, y, b, gb, pose_b, scatter);
+  if (b) gd += sample_backward<scalar_t, acc_t>(d, plan, ctx_b, x, y, *b, gb, pose_b, scatter);
   else gt = gt + gb;
   return gd;
 }
@@ -513,52 +524,38 @@ ARTICU_HD void backward_tile_pair(const Exec& ex, const ReducePose& reduce_pose,
     grad_depth_tile[i] = 0;
     for (int c = 0; c < 3; ++c) grad_normal_tile[c * count + i] = 0;
   });
-  for (int gi = plan.target_offsets[n]; gi < plan.target_offsets[n + 1]; ++gi) {
-    const int g = plan.target_groups[gi];
-    const bool is_min = plan.group_reduce[g] == kMin;
-    const int first = plan.group_offsets[g], last = plan.group_offsets[g + 1];
-    for (int j = first; j < last; ++j) {
-      const int member = plan.group_members[j];
-      const int ctx_a = member >= 0 ? member : plan.mvrc_a[-(member + 1)];
-      const int ctx_b = member >= 0 ? -1 : plan.mvrc_b[-(member + 1)];
-      acc_t pose_a[kPoseGrads], pose_b[kPoseGrads];
-      for (int q = 0; q < kPoseGrads; ++q) pose_a[q] = pose_b[q] = 0;
-      ex.for_each(count, [&](int i) {
-        const long pix = p0 + i, out = g * plane + pix;
-        acc_t Gd = 0, Gn = 0;
-        const bool use_depth =
-            selected(is_min, sel_depth[out], j - first, static_cast<acc_t>(grad_loss_depth[out]), Gd);
-        const bool use_normal =
-            selected(is_min, sel_normal[out], j - first, static_cast<acc_t>(grad_loss_normal[out]), Gn);
-        if (!use_depth && !use_normal) return;
-        const int x = static_cast<int>(pix % d.depth.W), y = static_cast<int>(pix / d.depth.W);
-        Sample<acc_t> ad, an, bd, bn;
-        sample_pair<scalar_t, acc_t>(d, plan, ctx_a, x, y, use_depth, use_normal, ad, an);
-        Value<acc_t> vd, vn;
-        if (ctx_b >= 0) {
-          sample_pair<scalar_t, acc_t>(d, plan, ctx_b, x, y, use_depth, use_normal, bd, bn);
-          vd = bd.value, vn = bn.value;
-        } else {
-          if (use_depth) vd = target_value<scalar_t, acc_t>(d.depth, n, x, y);
-          if (use_normal) vn = target_value<scalar_t, acc_t>(d.normal, n, x, y);
-        }
-        acc_t gd = 0;
-        Vec3<acc_t> gt_depth{0, 0, 0}, gt_normal{0, 0, 0};
-        if (use_depth)
-          gd += candidate_backward<scalar_t, acc_t>(d.depth, plan, ctx_a, ctx_b, x, y, ad, bd, vd, Gd, pose_a, pose_b,
-                                                    scatter_depth, gt_depth);
-        if (use_normal)
-          gd += candidate_backward<scalar_t, acc_t>(d.normal, plan, ctx_a, ctx_b, x, y, an, bn, vn, Gn, pose_a, pose_b,
-                                                    scatter_normal, gt_normal);
-        grad_depth_tile[i] += gd + gt_depth.x;  // the target depth compared directly
-        grad_normal_tile[i] += gt_normal.x;
-        grad_normal_tile[count + i] += gt_normal.y;
-        grad_normal_tile[2 * count + i] += gt_normal.z;
-      });
-      reduce_pose(pose_a, pose_partials + (static_cast<long>(ctx_a) * num_tiles + tile) * kPoseGrads);
-      if (ctx_b >= 0) reduce_pose(pose_b, pose_partials + (static_cast<long>(ctx_b) * num_tiles + tile) * kPoseGrads);
-    }
-  }
+  for_each_member(plan, n, [&](int g, bool is_min, int j, int ctx_a, int ctx_b) {
+    acc_t pose_a[kPoseGrads], pose_b[kPoseGrads];
+    for (int q = 0; q < kPoseGrads; ++q) pose_a[q] = pose_b[q] = 0;
+    ex.for_each(count, [&](int i) {
+      const long pix = p0 + i, out = g * plane + pix;
+      acc_t Gd = 0, Gn = 0;
+      const bool use_depth = selected(is_min, sel_depth[out], j, static_cast<acc_t>(grad_loss_depth[out]), Gd);
+      const bool use_normal = selected(is_min, sel_normal[out], j, static_cast<acc_t>(grad_loss_normal[out]), Gn);
+      if (!use_depth && !use_normal) return;
+      const int x = static_cast<int>(pix % d.depth.W), y = static_cast<int>(pix / d.depth.W);
+      Sample<acc_t> ad, an, bd, bn;
+      sample_pair<scalar_t, acc_t>(d, plan, ctx_a, x, y, use_depth, use_normal, ad, an);
+      Value<acc_t> vd, vn;  // what a is compared with: the second sample or the target's value
+      if (ctx_b >= 0) sample_pair<scalar_t, acc_t>(d, plan, ctx_b, x, y, use_depth, use_normal, bd, bn);
+      if (use_depth) vd = ctx_b >= 0 ? bd.value : target_value<scalar_t, acc_t>(d.depth, n, x, y);
+      if (use_normal) vn = ctx_b >= 0 ? bn.value : target_value<scalar_t, acc_t>(d.normal, n, x, y);
+      acc_t gd = 0;
+      Vec3<acc_t> gt_depth{0, 0, 0}, gt_normal{0, 0, 0};
+      if (use_depth)
+        gd += candidate_backward<scalar_t, acc_t>(d.depth, plan, ctx_a, ctx_b, x, y, ad, ctx_b >= 0 ? &bd : nullptr, vd,
+                                                  Gd, pose_a, pose_b, scatter_depth, gt_depth);
+      if (use_normal)
+        gd += candidate_backward<scalar_t, acc_t>(d.normal, plan, ctx_a, ctx_b, x, y, an, ctx_b >= 0 ? &bn : nullptr,
+                                                  vn, Gn, pose_a, pose_b, scatter_normal, gt_normal);
+      grad_depth_tile[i] += gd + gt_depth.x;  // the target depth compared directly
+      grad_normal_tile[i] += gt_normal.x;
+      grad_normal_tile[count + i] += gt_normal.y;
+      grad_normal_tile[2 * count + i] += gt_normal.z;
+    });
+    reduce_pose(pose_a, pose_partials + (static_cast<long>(ctx_a) * num_tiles + tile) * kPoseGrads);
+    if (ctx_b >= 0) reduce_pose(pose_b, pose_partials + (static_cast<long>(ctx_b) * num_tiles + tile) * kPoseGrads);
+  });
   ex.sync();
   ex.for_each(count, [&](int i) {
     grad_depth[n * plane + p0 + i] = static_cast<scalar_t>(grad_depth_tile[i]);
