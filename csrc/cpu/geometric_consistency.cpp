@@ -355,10 +355,14 @@ ARTICU_CPU_FLATTEN void backward_pair_tile(const FixedPointScatter& scatter_d, c
                                            int64_t p0, int64_t count, int tile, int num_tiles, const scalar_t* g_d,
                                            const int* s_d, const scalar_t* g_n, const int* s_n, scalar_t* depth_tile,
                                            scalar_t* normal_tile, scalar_t* grad_depth, scalar_t* grad_normals,
-                                           scalar_t* pose_partials) {
-  cs::backward_tile_pair<scalar_t, scalar_t>(CpuExec{}, CpuPoseReduce{}, scatter_d, scatter_n, data, plan, n, p0,
-                                             static_cast<int>(count), tile, num_tiles, g_d, s_d, g_n, s_n, depth_tile,
-                                             normal_tile, grad_depth, grad_normals, pose_partials);
+                                           scalar_t* pose_partials, bool with_mvrc) {
+  auto run = [&](auto mvrc) {
+    cs::backward_tile_pair<scalar_t, scalar_t, decltype(mvrc)::value>(
+        CpuExec{}, CpuPoseReduce{}, scatter_d, scatter_n, data, plan, n, p0, static_cast<int>(count), tile, num_tiles,
+        g_d, s_d, g_n, s_n, depth_tile, normal_tile, grad_depth, grad_normals, pose_partials);
+  };
+  if (with_mvrc) run(std::true_type{});
+  else run(std::false_type{});
 }
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> spatial_consistency_cpu(
@@ -424,7 +428,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> spatial_c
             const int64_t tile = task % tiles, p0 = tile * kTile, count = std::min<int64_t>(kTile, pixels - p0);
             backward_pair_tile(scatter_d, scatter_n, data, plan, static_cast<int>(task / tiles), p0, count,
                                static_cast<int>(tile), static_cast<int>(tiles), g_d, s_d, g_n, s_n, depth_tile.data(),
-                               normal_tile.data(), grad_depth, grad_normals, part);
+                               normal_tile.data(), grad_depth, grad_normals, part, in.depth.plan.R > 0);
           }
         }
       });

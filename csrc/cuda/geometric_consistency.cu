@@ -163,7 +163,7 @@ __global__ void __launch_bounds__(cuda::kThreads)
     cs::forward_pixel_pair<scalar_t, scalar_t>(d, plan, blockIdx.y, i, loss_d, valid_d, sel_d, loss_n, valid_n, sel_n);
 }
 
-template <typename scalar_t, typename Scatter>
+template <typename scalar_t, bool kMvrc, typename Scatter>
 __global__ void __launch_bounds__(cuda::kThreads)
     spatial_backward_kernel(cs::PairData<scalar_t> d, context::Plan plan, int num_tiles, const scalar_t* grad_d,
                             const int* sel_d, const scalar_t* grad_n, const int* sel_n, Scatter scatter_d,
@@ -171,9 +171,9 @@ __global__ void __launch_bounds__(cuda::kThreads)
   __shared__ scalar_t depth_tile[cuda::kThreads], normal_tile[3 * cuda::kThreads];
   const long pixels = static_cast<long>(d.depth.H) * d.depth.W, p0 = static_cast<long>(blockIdx.x) * cuda::kThreads;
   const int count = static_cast<int>(pixels - p0 < cuda::kThreads ? pixels - p0 : cuda::kThreads);
-  cs::backward_tile_pair<scalar_t, scalar_t>(CudaExec{}, CudaPoseReduce{}, scatter_d, scatter_n, d, plan, blockIdx.y,
-                                             p0, count, blockIdx.x, num_tiles, grad_d, sel_d, grad_n, sel_n, depth_tile,
-                                             normal_tile, grad_depth, grad_normals, pose_partials);
+  cs::backward_tile_pair<scalar_t, scalar_t, kMvrc>(
+      CudaExec{}, CudaPoseReduce{}, scatter_d, scatter_n, d, plan, blockIdx.y, p0, count, blockIdx.x, num_tiles, grad_d,
+      sel_d, grad_n, sel_n, depth_tile, normal_tile, grad_depth, grad_normals, pose_partials);
 }
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> spatial_consistency_cuda(
@@ -222,7 +222,10 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> spatial_c
       scalar_t* gnorm = gn.normals.numel() ? gn.normals.data_ptr<scalar_t>() : nullptr;
       const dim3 grid(tiles, in.depth.N);
       auto launch = [&](const auto& scatter_d, const auto& scatter_n) {
-        spatial_backward_kernel<scalar_t><<<grid, cuda::kThreads, 0, stream>>>(
+        // Without MVRC rows (the objective's SDC + SNC) the kernel holds one sample per field.
+        auto kernel = in.depth.plan.R > 0 ? spatial_backward_kernel<scalar_t, true, std::decay_t<decltype(scatter_d)>>
+                                          : spatial_backward_kernel<scalar_t, false, std::decay_t<decltype(scatter_d)>>;
+        kernel<<<grid, cuda::kThreads, 0, stream>>>(
             data, plan, tiles, in.depth.grad_loss.data_ptr<scalar_t>(), in.depth.selection.data_ptr<int>(),
             in.normal.grad_loss.data_ptr<scalar_t>(), in.normal.selection.data_ptr<int>(), scatter_d, scatter_n,
             gd.depth.data_ptr<scalar_t>(), gnorm, gd.partials.data_ptr<scalar_t>());

@@ -491,18 +491,18 @@ ARTICU_HD bool selected(bool is_min, int sel, int j, acc_t up, acc_t& G) {
 
 // One field's share of a selected candidate's backward: dL/dD_t (returned), the pose
 // gradients of its rows and the scattered source gradient. b: the second sample of an
-// MVRC member (row ctx_b), or null against the target, whose value vb then is and
-// whose gradient goes to gt.
+// MVRC member (row ctx_b >= 0; read only then); against the target (ctx_b < 0) vb is
+// the target's value and its gradient goes to gt.
 template <typename scalar_t, typename acc_t, typename Scatter>
 ARTICU_HD acc_t candidate_backward(const Data<scalar_t>& d, const context::Plan& plan, int ctx_a, int ctx_b, int x,
-                                   int y, const Sample<acc_t>& a, const Sample<acc_t>* b, const Value<acc_t>& vb,
+                                   int y, const Sample<acc_t>& a, const Sample<acc_t>& b, const Value<acc_t>& vb,
                                    acc_t G, acc_t pose_a[kPoseGrads], acc_t pose_b[kPoseGrads], const Scatter& scatter,
                                    Vec3<acc_t>& gt) {
-  if (!comparable(d, a.value, vb, b == nullptr)) return acc_t(0);  // mean groups: this candidate did not count
+  if (!comparable(d, a.value, vb, ctx_b < 0)) return acc_t(0);  // mean groups: this candidate did not count
   Vec3<acc_t> ga, gb;
   pair_error_vjp(d.kind, a.value.v, vb.v, G, ga, gb);
   acc_t gd = sample_backward<scalar_t, acc_t>(d, plan, ctx_a, x, y, a, ga, pose_a, scatter);
-  if (b) gd += sample_backward<scalar_t, acc_t>(d, plan, ctx_b, x, y, *b, gb, pose_b, scatter);
+  if (ctx_b >= 0) gd += sample_backward<scalar_t, acc_t>(d, plan, ctx_b, x, y, b, gb, pose_b, scatter);
   else gt = gt + gb;
   return gd;
 }
@@ -510,9 +510,10 @@ ARTICU_HD acc_t candidate_backward(const Data<scalar_t>& d, const context::Plan&
 // Backward of every group of target n over one tile for both fields, as backward_tile:
 // dL/dD_t of both fields summed per pixel, dL/dN_t gathered, the pose gradients of both
 // fields summed per row and tile through reduce_pose, the source depth and normals
-// receiving scatter_depth / scatter_normal.
+// receiving scatter_depth / scatter_normal. kMvrc false: the plan has no MVRC rows (the
+// second samples' registers are then not needed, which the GPU kernel's occupancy needs).
 ARTICU_EXEC_TEMPLATE
-template <typename scalar_t, typename acc_t, typename Exec, typename ReducePose, typename Scatter>
+template <typename scalar_t, typename acc_t, bool kMvrc, typename Exec, typename ReducePose, typename Scatter>
 ARTICU_HD void backward_tile_pair(const Exec& ex, const ReducePose& reduce_pose, const Scatter& scatter_depth,
                                   const Scatter& scatter_normal, const PairData<scalar_t>& d, const context::Plan& plan,
                                   int n, long p0, int count, int tile, int num_tiles, const scalar_t* grad_loss_depth,
@@ -524,7 +525,8 @@ ARTICU_HD void backward_tile_pair(const Exec& ex, const ReducePose& reduce_pose,
     grad_depth_tile[i] = 0;
     for (int c = 0; c < 3; ++c) grad_normal_tile[c * count + i] = 0;
   });
-  for_each_member(plan, n, [&](int g, bool is_min, int j, int ctx_a, int ctx_b) {
+  for_each_member(plan, n, [&](int g, bool is_min, int j, int ctx_a, int mvrc_b) {
+    const int ctx_b = kMvrc ? mvrc_b : -1;
     acc_t pose_a[kPoseGrads], pose_b[kPoseGrads];
     for (int q = 0; q < kPoseGrads; ++q) pose_a[q] = pose_b[q] = 0;
     ex.for_each(count, [&](int i) {
@@ -543,11 +545,11 @@ ARTICU_HD void backward_tile_pair(const Exec& ex, const ReducePose& reduce_pose,
       acc_t gd = 0;
       Vec3<acc_t> gt_depth{0, 0, 0}, gt_normal{0, 0, 0};
       if (use_depth)
-        gd += candidate_backward<scalar_t, acc_t>(d.depth, plan, ctx_a, ctx_b, x, y, ad, ctx_b >= 0 ? &bd : nullptr, vd,
-                                                  Gd, pose_a, pose_b, scatter_depth, gt_depth);
+        gd += candidate_backward<scalar_t, acc_t>(d.depth, plan, ctx_a, ctx_b, x, y, ad, bd, vd, Gd, pose_a, pose_b,
+                                                  scatter_depth, gt_depth);
       if (use_normal)
-        gd += candidate_backward<scalar_t, acc_t>(d.normal, plan, ctx_a, ctx_b, x, y, an, ctx_b >= 0 ? &bn : nullptr,
-                                                  vn, Gn, pose_a, pose_b, scatter_normal, gt_normal);
+        gd += candidate_backward<scalar_t, acc_t>(d.normal, plan, ctx_a, ctx_b, x, y, an, bn, vn, Gn, pose_a, pose_b,
+                                                  scatter_normal, gt_normal);
       grad_depth_tile[i] += gd + gt_depth.x;  // the target depth compared directly
       grad_normal_tile[i] += gt_normal.x;
       grad_normal_tile[count + i] += gt_normal.y;
