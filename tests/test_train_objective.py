@@ -324,3 +324,30 @@ def test_step_benchmark_times_and_counts_each_variant(tmp_path):
     # operators by call: they add up to the whole objective's count
     launches = r["objective_launches_by_call"]
     assert sum(launches.values()) == r["objective_aten_ops"] and launches["fwd photometric"] > 0
+
+
+def test_sdc_and_snc_in_one_pass_equal_the_two_calls():
+    import articu_ops
+    from train.experiments.benchmark import synthetic_batch
+    cfg = Config()
+    rig = load_rig(cfg.data.rig)
+    batch = synthetic_batch(rig, 1, 24, 40, cfg.objective.taus)
+    torch.manual_seed(0)
+    depth = (5 + torch.rand(rig.n_cams, 1, 24, 40)).requires_grad_()
+    motion = batch["gt_body_motion"].float()
+
+    def two_calls(td, sd, tn, sn, contexts, T, Ks, Ki, groups, mvrc, tmask, smask, plan=None, **visibility):
+        d = articu_ops.depth_consistency(td, sd, contexts, T, Ks, Ki, groups, tmask, smask, mvrc=mvrc, plan=plan,
+                                         **visibility)
+        n = articu_ops.normal_consistency(tn, td, sn, contexts, T, Ks, Ki, mvrc, groups, tmask, smask, plan=plan)
+        return articu_ops.SpatialConsistency(*d, *n)
+
+    apart = Objective(rig, cfg.objective)
+    apart.ops = dataclasses.replace(apart.ops, spatial_consistency=two_calls)
+    out = {}
+    for name, obj in (("one pass", Objective(rig, cfg.objective)), ("apart", apart)):
+        _, terms, _ = obj(batch, {0: 1 / depth}, {0: depth}, motion)
+        out[name] = (terms["sdc"], terms["snc"], torch.autograd.grad(terms["sdc"] + terms["snc"], depth)[0])
+    assert float(out["apart"][0]) > 0 and float(out["apart"][1]) > 0 and out["apart"][2].abs().sum() > 0
+    assert torch.equal(out["one pass"][0], out["apart"][0]) and torch.equal(out["one pass"][1], out["apart"][1])
+    torch.testing.assert_close(out["one pass"][2], out["apart"][2], rtol=1e-4, atol=1e-7)
