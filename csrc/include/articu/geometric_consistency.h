@@ -364,6 +364,33 @@ ARTICU_HD void for_each_member(const context::Plan& plan, int n, F&& f) {
   }
 }
 
+// Whether candidate j (index in its group) of a group carries the upstream gradient
+// `up` of a field at this pixel, and the factor of its error.
+template <typename acc_t>
+ARTICU_HD bool selected(bool is_min, int sel, int j, acc_t up, acc_t& G) {
+  if (up == acc_t(0) || (is_min ? sel != j : sel <= 0)) return false;
+  G = is_min ? up : up / acc_t(sel);
+  return true;
+}
+
+// One field's share of a selected candidate's backward: dL/dD_t (returned), the pose
+// gradients of its rows and the scattered source gradient. b: the second sample of an
+// MVRC member (row ctx_b >= 0; read only then); against the target (ctx_b < 0) vb is
+// the target's value and its gradient goes to gt.
+template <typename scalar_t, typename acc_t, typename Scatter>
+ARTICU_HD acc_t candidate_backward(const Data<scalar_t>& d, const context::Plan& plan, int ctx_a, int ctx_b, int x,
+                                   int y, const Sample<acc_t>& a, const Sample<acc_t>& b, const Value<acc_t>& vb,
+                                   acc_t G, acc_t pose_a[kPoseGrads], acc_t pose_b[kPoseGrads], const Scatter& scatter,
+                                   Vec3<acc_t>& gt) {
+  if (!comparable(d, a.value, vb, ctx_b < 0)) return acc_t(0);  // mean groups: this candidate did not count
+  Vec3<acc_t> ga, gb;
+  pair_error_vjp(d.kind, a.value.v, vb.v, G, ga, gb);
+  acc_t gd = sample_backward<scalar_t, acc_t>(d, plan, ctx_a, x, y, a, ga, pose_a, scatter);
+  if (ctx_b >= 0) gd += sample_backward<scalar_t, acc_t>(d, plan, ctx_b, x, y, b, gb, pose_b, scatter);
+  else gt = gt + gb;
+  return gd;
+}
+
 // Backward of every group of target n over the pixels [p0, p0 + count) of one tile
 // (thread i of the executor owns pixel p0 + i). Gathers dL/dD_t and dL/dN_t per
 // pixel; dL/dT of each context goes to pose_partials[(k * num_tiles + tile) * 12]
@@ -386,34 +413,24 @@ ARTICU_HD void backward_tile(const Exec& ex, const ReducePose& reduce_pose, cons
     for (int q = 0; q < kPoseGrads; ++q) pose_a[q] = pose_b[q] = 0;
     ex.for_each(count, [&](int i) {
       const long pix = p0 + i, out = g * plane + pix;
-      const int sel = selection[out];
-      const acc_t up = static_cast<acc_t>(grad_loss[out]);
-      if (up == acc_t(0) || (is_min ? sel != j : sel <= 0)) return;
+      acc_t G;
+      if (!selected(is_min, selection[out], j, static_cast<acc_t>(grad_loss[out]), G)) return;
       const int x = static_cast<int>(pix % d.W), y = static_cast<int>(pix / d.W);
       Sample<acc_t> a, second;
-      Value<acc_t> b;
       sample_context<scalar_t, acc_t>(d, plan, ctx_a, x, y, a);
-      if (ctx_b >= 0) {
-        sample_context<scalar_t, acc_t>(d, plan, ctx_b, x, y, second);
-        b = second.value;
+      if (ctx_b >= 0) sample_context<scalar_t, acc_t>(d, plan, ctx_b, x, y, second);
+      const Value<acc_t> b = ctx_b >= 0 ? second.value : target_value<scalar_t, acc_t>(d, n, x, y);
+      Vec3<acc_t> gt{0, 0, 0};  // dL/d(the target's own value)
+      const acc_t gd = candidate_backward<scalar_t, acc_t>(d, plan, ctx_a, ctx_b, x, y, a, second, b, G, pose_a, pose_b,
+                                                           scatter, gt);
+      if (d.kind == kDepth) {
+        grad_depth_tile[i] += gd + gt.x;  // the target depth compared directly
       } else {
-        b = target_value<scalar_t, acc_t>(d, n, x, y);
+        grad_depth_tile[i] += gd;
+        grad_field_tile[i] += gt.x;
+        grad_field_tile[count + i] += gt.y;
+        grad_field_tile[2 * count + i] += gt.z;
       }
-      if (!comparable(d, a.value, b, ctx_b < 0)) return;  // mean groups: this candidate did not count
-      const acc_t G = is_min ? up : up / acc_t(sel);
-      Vec3<acc_t> ga, gb;
-      pair_error_vjp(d.kind, a.value.v, b.v, G, ga, gb);
-      acc_t gd = sample_backward<scalar_t, acc_t>(d, plan, ctx_a, x, y, a, ga, pose_a, scatter);
-      if (ctx_b >= 0) {
-        gd += sample_backward<scalar_t, acc_t>(d, plan, ctx_b, x, y, second, gb, pose_b, scatter);
-      } else if (d.kind == kDepth) {
-        gd += gb.x;  // the target depth compared directly
-      } else {
-        grad_field_tile[i] += gb.x;
-        grad_field_tile[count + i] += gb.y;
-        grad_field_tile[2 * count + i] += gb.z;
-      }
-      grad_depth_tile[i] += gd;
     });
     reduce_pose(pose_a, pose_partials + (static_cast<long>(ctx_a) * num_tiles + tile) * kPoseGrads);
     if (ctx_b >= 0) reduce_pose(pose_b, pose_partials + (static_cast<long>(ctx_b) * num_tiles + tile) * kPoseGrads);
@@ -478,33 +495,6 @@ ARTICU_HD void forward_pixel_pair(const PairData<scalar_t>& d, const context::Pl
   }
   depth.write(d.depth, g, n, i, loss_depth, valid_depth, sel_depth);
   normal.write(d.normal, g, n, i, loss_normal, valid_normal, sel_normal);
-}
-
-// Whether candidate j (index in its group) of a group carries the upstream gradient
-// `up` of a field at this pixel, and the factor of its error.
-template <typename acc_t>
-ARTICU_HD bool selected(bool is_min, int sel, int j, acc_t up, acc_t& G) {
-  if (up == acc_t(0) || (is_min ? sel != j : sel <= 0)) return false;
-  G = is_min ? up : up / acc_t(sel);
-  return true;
-}
-
-// One field's share of a selected candidate's backward: dL/dD_t (returned), the pose
-// gradients of its rows and the scattered source gradient. b: the second sample of an
-// MVRC member (row ctx_b >= 0; read only then); against the target (ctx_b < 0) vb is
-// the target's value and its gradient goes to gt.
-template <typename scalar_t, typename acc_t, typename Scatter>
-ARTICU_HD acc_t candidate_backward(const Data<scalar_t>& d, const context::Plan& plan, int ctx_a, int ctx_b, int x,
-                                   int y, const Sample<acc_t>& a, const Sample<acc_t>& b, const Value<acc_t>& vb,
-                                   acc_t G, acc_t pose_a[kPoseGrads], acc_t pose_b[kPoseGrads], const Scatter& scatter,
-                                   Vec3<acc_t>& gt) {
-  if (!comparable(d, a.value, vb, ctx_b < 0)) return acc_t(0);  // mean groups: this candidate did not count
-  Vec3<acc_t> ga, gb;
-  pair_error_vjp(d.kind, a.value.v, vb.v, G, ga, gb);
-  acc_t gd = sample_backward<scalar_t, acc_t>(d, plan, ctx_a, x, y, a, ga, pose_a, scatter);
-  if (ctx_b >= 0) gd += sample_backward<scalar_t, acc_t>(d, plan, ctx_b, x, y, b, gb, pose_b, scatter);
-  else gt = gt + gb;
-  return gd;
 }
 
 // Backward of every group of target n over one tile for both fields, as backward_tile:
