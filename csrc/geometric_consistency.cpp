@@ -284,6 +284,36 @@ SpatialOutputs spatial_consistency_autograd(
 
 namespace detail {
 
+namespace {
+
+// Checks the sampled field of one kind (source_field; the target normals too for the
+// normal kind) against target_depth and stores it in `in`; M < 0 takes M from the field.
+int64_t set_field(ConsistencyInputs& in, int64_t kind, const at::Tensor& target_depth, const OptTensor& target_normals,
+                  const at::Tensor& source_field, int64_t M, const char* kOp) {
+  const bool normal = kind == consistency::kNormal;
+  const int64_t N = target_depth.size(0), H = target_depth.size(2), W = target_depth.size(3), ch = normal ? 3 : 1;
+  TORCH_CHECK(source_field.defined() && source_field.dim() == 4, kOp, ": argument '",
+              normal ? "source_normals" : "source_depth", "' must have shape (M, ", ch, ", H, W)");
+  if (M < 0) M = source_field.size(0);
+  check_arg(kOp, normal ? "source_normals" : "source_depth", source_field, {M, ch, H, W},
+            normal ? "(M, 3, H, W) with H, W of 'target_depth'" : "(M, 1, H, W) with H, W of 'target_depth'",
+            target_depth, "target_depth");
+  in.target_normals = at::Tensor();
+  if (normal) {
+    TORCH_CHECK(target_normals.has_value() && target_normals->defined(), kOp,
+                ": the normal kind needs 'target_normals' (N, 3, H, W)");
+    check_arg(kOp, "target_normals", *target_normals, {N, 3, H, W}, "(N, 3, H, W) like 'target_depth'", target_depth,
+              "target_depth");
+    in.target_normals = target_normals->contiguous();
+  }
+  check_index_range(kOp, source_field);
+  in.kind = static_cast<int>(kind);
+  in.source_field = source_field.contiguous();
+  return M;
+}
+
+}  // namespace
+
 ConsistencyInputs consistency_inputs(int64_t kind, const at::Tensor& target_depth, const OptTensor& target_normals,
                                      const at::Tensor& source_field, const at::Tensor& contexts,
                                      const at::Tensor& src_T_tgt, const at::Tensor& K_src, const at::Tensor& K_tgt_inv,
@@ -299,21 +329,8 @@ ConsistencyInputs consistency_inputs(int64_t kind, const at::Tensor& target_dept
               target_depth.defined() ? c10::str(target_depth.sizes()) : "undefined");
   check_floating(kOp, "target_depth", target_depth, /*allow_reduced_precision=*/false);
   const int64_t N = target_depth.size(0), H = target_depth.size(2), W = target_depth.size(3);
-  const int64_t ch = normal ? 3 : 1;
-  TORCH_CHECK(source_field.defined() && source_field.dim() == 4, kOp, ": argument '",
-              normal ? "source_normals" : "source_depth", "' must have shape (M, ", ch, ", H, W)");
-  const int64_t M = source_field.size(0);
-  check_arg(kOp, normal ? "source_normals" : "source_depth", source_field, {M, ch, H, W},
-            normal ? "(M, 3, H, W) with H, W of 'target_depth'" : "(M, 1, H, W) with H, W of 'target_depth'",
-            target_depth, "target_depth");
   ConsistencyInputs in;
-  if (normal) {
-    TORCH_CHECK(target_normals.has_value() && target_normals->defined(), kOp,
-                ": the normal kind needs 'target_normals' (N, 3, H, W)");
-    check_arg(kOp, "target_normals", *target_normals, {N, 3, H, W}, "(N, 3, H, W) like 'target_depth'", target_depth,
-              "target_depth");
-    in.target_normals = target_normals->contiguous();
-  }
+  const int64_t M = set_field(in, kind, target_depth, target_normals, source_field, -1, kOp);
   in.plan = context_plan_of(kOp, plan, contexts, mvrc, groups, N, M, target_depth.device(), /*allow_automask=*/false);
   const int64_t C = in.plan.C;
   check_arg(kOp, "src_T_tgt", src_T_tgt, {C, 4, 4}, "(C, 4, 4), one per row of 'contexts'", target_depth,
@@ -322,16 +339,13 @@ ConsistencyInputs consistency_inputs(int64_t kind, const at::Tensor& target_dept
   check_arg(kOp, "K_tgt_inv", K_tgt_inv, {C, 3, 3}, "(C, 3, 3), one per row of 'contexts'", target_depth,
             "target_depth");
   TORCH_CHECK(eps >= 0, kOp, ": argument 'eps' must be >= 0, got ", eps);
-  check_index_range(kOp, source_field);
   check_index_range(kOp, target_depth);
   auto to_mask = [&](const OptTensor& m, const char* name, int64_t count, const char* count_name, const char* like) {
     if (!m.has_value() || !m->defined()) return at::Tensor();
     check_context_mask(kOp, name, *m, count, count_name, like, target_depth);
     return m->ne(0).to(at::kByte).contiguous();
   };
-  in.kind = static_cast<int>(kind);
   in.target_depth = target_depth.contiguous();
-  in.source_field = source_field.contiguous();
   in.src_T_tgt = src_T_tgt.contiguous();
   in.K_src = K_src.contiguous();
   in.K_tgt_inv = K_tgt_inv.contiguous();
@@ -353,6 +367,15 @@ ConsistencyInputs consistency_inputs(int64_t kind, const at::Tensor& target_dept
   in.H = H;
   in.W = W;
   in.eps = eps;
+  return in;
+}
+
+ConsistencyInputs with_normal_field(const ConsistencyInputs& depth, const at::Tensor& target_normals,
+                                    const at::Tensor& source_normals, const char* op) {
+  ConsistencyInputs in = depth;  // rows, plan and masks are shared (tensor handles, no copy)
+  in.taps_mask = at::Tensor();
+  in.occluded_rel = in.seen_through_rel = -1;
+  set_field(in, consistency::kNormal, depth.target_depth, target_normals, source_normals, depth.M, op);
   return in;
 }
 

@@ -59,6 +59,10 @@ ConsistencyInputs consistency_backward_inputs(
     const at::Tensor& groups, const std::optional<at::Tensor>& target_mask,
     const std::optional<at::Tensor>& source_mask, double eps, const std::optional<at::Tensor>& plan,
     const DepthOcclusion& occlusion = {}, const char* op = nullptr);
+// The normal field of articu::spatial_consistency from its checked depth field: the same
+// rows, plan and masks, only the normals checked.
+ConsistencyInputs with_normal_field(const ConsistencyInputs& depth, const at::Tensor& target_normals,
+                                    const at::Tensor& source_normals, const char* op);
 // Upper bound of sum |dL/d source_field| over all contributions (0-dim, on the device):
 // the scale of the fixed-point accumulation of the deterministic scatter.
 at::Tensor consistency_scatter_bound(const ConsistencyInputs& in);
@@ -138,11 +142,11 @@ inline SpatialInputs spatial_inputs(const at::Tensor& target_depth, const at::Te
                                     const std::optional<at::Tensor>& target_mask,
                                     const std::optional<at::Tensor>& source_mask, double eps,
                                     const std::optional<at::Tensor>& plan, const DepthOcclusion& occlusion) {
-  SpatialInputs in{
+  SpatialInputs in;
+  in.depth =
       consistency_inputs(consistency::kDepth, target_depth, std::nullopt, source_depth, contexts, src_T_tgt, K_src,
-                         K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, plan, occlusion, kSpatialOp),
-      consistency_inputs(consistency::kNormal, target_depth, target_normals, source_normals, contexts, src_T_tgt, K_src,
-                         K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, plan, DepthOcclusion{}, kSpatialOp)};
+                         K_tgt_inv, mvrc, groups, target_mask, source_mask, eps, plan, occlusion, kSpatialOp);
+  in.normal = with_normal_field(in.depth, target_normals, source_normals, kSpatialOp);
   return in;
 }
 
