@@ -49,8 +49,14 @@ __global__ void __launch_bounds__(cuda::kThreads)
                                        loss, valid, selection);
 }
 
+// Blocks per SM the float backward is compiled for: 3 caps it at 80 registers (sm_90: 12 B
+// of spill), which the shared memory of 3 blocks allows; at the default 1 it takes 121, and
+// the register file holds only 2 blocks. Double keeps 1: capped it would spill heavily.
 template <typename scalar_t>
-__global__ void __launch_bounds__(cuda::kThreads)
+constexpr int kBackwardMinBlocks = sizeof(scalar_t) == 4 ? 3 : 1;
+
+template <typename scalar_t>
+__global__ void __launch_bounds__(cuda::kThreads, kBackwardMinBlocks<scalar_t>)
     photometric_backward_kernel(ph::Data<scalar_t> d, context::Plan plan, int tiles_x, int num_tiles,
                                 const scalar_t* grad_loss, const int* selection, scalar_t* grad_depth,
                                 scalar_t* pose_partials) {

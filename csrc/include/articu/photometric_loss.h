@@ -443,10 +443,16 @@ struct Coeffs {
   acc_t ka[3], kaa[3], kab[3], kb[3], kbb[3], l1[3];
 };
 
+// Backward scratch: region 2 samples, region 1 coefficients, the `active` flag (16 bytes),
+// then the colour gradients of one member's two sides (used without a warp cache).
+template <typename acc_t>
+ARTICU_HD long backward_member_grads_offset(int TH, int TW) {
+  return static_cast<long>(TH + 4) * (TW + 4) * sizeof(PixelSample<acc_t>) +
+         static_cast<long>(TH + 2) * (TW + 2) * sizeof(Coeffs<acc_t>) + 16;
+}
 template <typename acc_t>
 ARTICU_HD long backward_scratch_bytes(int TH, int TW) {
-  return static_cast<long>(TH + 4) * (TW + 4) * sizeof(PixelSample<acc_t>) +
-         static_cast<long>(TH + 2) * (TW + 2) * sizeof(Coeffs<acc_t>) + 16;  // + the `active` flag
+  return backward_member_grads_offset<acc_t>(TH, TW) + 2L * TH * TW * 3 * sizeof(acc_t);
 }
 
 // Pose-gradient accumulator of one thread for one tile (12 = top 3x4 of src_T_tgt).
@@ -489,6 +495,20 @@ ARTICU_HD void backward_tile(const Exec& ex, const ReducePose& reduce_pose, cons
   // Warp gradients summed per cached warp and chained once at the end (the chain is linear).
   const bool deferred = cache && cache->grads;
   const int pixels = tile.TH * tile.TW;
+  acc_t* member_grads = reinterpret_cast<acc_t*>(static_cast<unsigned char*>(scratch) +
+                                                 backward_member_grads_offset<acc_t>(tile.TH, tile.TW));
+  // Chains the colour gradients `grads` (pixels x 3) of context k's warp into dL/dD and
+  // the tile's pose partial of k.
+  auto chain = [&](int k, int padding, const acc_t* grads) {
+    acc_t pose[kPoseGrads];
+    for (int i = 0; i < kPoseGrads; ++i) pose[i] = 0;
+    ex.for_each(pixels, [&](int i) {
+      const int y = tile.y0 + i / tile.TW, x = tile.x0 + i % tile.TW;
+      if (y >= H || x >= W) return;
+      grad_depth_tile[i] += warp_backward<scalar_t, acc_t>(d, plan, k, padding, x, y, grads + i * 3, pose);
+    });
+    reduce_pose(pose, pose_partials + (static_cast<long>(k) * num_tiles + tile_id) * kPoseGrads);
+  };
   if (deferred) ex.for_each(cache->num_slots * pixels * 3, [&](int i) { cache->grads[i] = acc_t(0); });
   for (int gi = plan.target_offsets[n]; gi < plan.target_offsets[n + 1]; ++gi) {
     const int g = plan.target_groups[gi];
@@ -539,10 +559,16 @@ ARTICU_HD void backward_tile(const Exec& ex, const ReducePose& reduce_pose, cons
         }
       });
       ex.sync();
-      acc_t pose_a[kPoseGrads], pose_b[kPoseGrads];
-      for (int i = 0; i < kPoseGrads; ++i) pose_a[i] = pose_b[i] = 0;
       const int ctx_a = member >= 0 ? member : plan.mvrc_a[-(member + 1)];
       const int ctx_b = member >= 0 ? -1 : plan.mvrc_b[-(member + 1)];
+      // The colour gradients of both sides go to the cache's per-warp sums, or to this
+      // member's buffers, chained below: the chain through the warp runs in a stage of its
+      // own, which keeps the registers of this stage and of the chain apart.
+      acc_t* sum_a =
+          deferred ? cache->grads + static_cast<long>(cache->slot[2 * ctx_a + padding]) * pixels * 3 : member_grads;
+      acc_t* sum_b = ctx_b < 0  ? nullptr
+                     : deferred ? cache->grads + static_cast<long>(cache->slot[2 * ctx_b + padding]) * pixels * 3
+                                : member_grads + pixels * 3;
       ex.for_each(tile.TH * tile.TW, [&](int i) {
         const int ty = i / tile.TW, tx = i % tile.TW, y = tile.y0 + ty, x = tile.x0 + tx;
         if (y >= H || x >= W) return;
@@ -571,38 +597,22 @@ ARTICU_HD void backward_tile(const Exec& ex, const ReducePose& reduce_pose, cons
           grad_a[c] += own.l1[c];
           grad_b[c] -= own.l1[c];
         }
-        if (deferred) {
-          acc_t* ga = cache->grads + (static_cast<long>(cache->slot[2 * ctx_a + padding]) * pixels + i) * 3;
-          for (int c = 0; c < 3; ++c) ga[c] += grad_a[c];
-          if (ctx_b >= 0) {
-            acc_t* gb = cache->grads + (static_cast<long>(cache->slot[2 * ctx_b + padding]) * pixels + i) * 3;
-            for (int c = 0; c < 3; ++c) gb[c] += grad_b[c];
-          }
-          return;
+        acc_t* ga = sum_a + i * 3;
+        for (int c = 0; c < 3; ++c) ga[c] = (deferred ? ga[c] : acc_t(0)) + grad_a[c];
+        if (sum_b) {
+          acc_t* gb = sum_b + i * 3;
+          for (int c = 0; c < 3; ++c) gb[c] = (deferred ? gb[c] : acc_t(0)) + grad_b[c];
         }
-        acc_t gd = warp_backward<scalar_t, acc_t>(d, plan, ctx_a, padding, x, y, grad_a, pose_a);
-        if (ctx_b >= 0) gd += warp_backward<scalar_t, acc_t>(d, plan, ctx_b, padding, x, y, grad_b, pose_b);
-        grad_depth_tile[i] += gd;
       });
       if (deferred) continue;
-      reduce_pose(pose_a, pose_partials + (static_cast<long>(ctx_a) * num_tiles + tile_id) * kPoseGrads);
-      if (ctx_b >= 0)
-        reduce_pose(pose_b, pose_partials + (static_cast<long>(ctx_b) * num_tiles + tile_id) * kPoseGrads);
+      ex.sync();
+      chain(ctx_a, padding, sum_a);
+      if (sum_b) chain(ctx_b, padding, sum_b);
     }
   }
   ex.sync();
-  for (int s = 0; deferred && s < cache->num_slots; ++s) {
-    const int k = cache->keys[s] / 2, padding = cache->keys[s] % 2;
-    acc_t pose[kPoseGrads];
-    for (int i = 0; i < kPoseGrads; ++i) pose[i] = 0;
-    ex.for_each(pixels, [&](int i) {
-      const int y = tile.y0 + i / tile.TW, x = tile.x0 + i % tile.TW;
-      if (y >= H || x >= W) return;
-      grad_depth_tile[i] += warp_backward<scalar_t, acc_t>(
-          d, plan, k, padding, x, y, cache->grads + (static_cast<long>(s) * pixels + i) * 3, pose);
-    });
-    reduce_pose(pose, pose_partials + (static_cast<long>(k) * num_tiles + tile_id) * kPoseGrads);
-  }
+  for (int s = 0; deferred && s < cache->num_slots; ++s)
+    chain(cache->keys[s] / 2, cache->keys[s] % 2, cache->grads + static_cast<long>(s) * pixels * 3);
   ex.sync();
   ex.for_each(tile.TH * tile.TW, [&](int i) {
     const int y = tile.y0 + i / tile.TW, x = tile.x0 + i % tile.TW;

@@ -1,0 +1,136 @@
+// articu::photometric_loss: the tile backward without a warp cache (the GPU's path: each
+// member's colour gradients chained through its warps at once) equals the CPU op's
+// backward (warp cache, gradients summed per warp and chained once per tile), on 8 x 32
+// tiles as on the GPU, over temporal (border padding, auto-mask), spatial mean,
+// spatial-temporal and MVRC groups, with masks and clipped tiles.
+#include "test_util.h"
+
+#include <articu/ops.h>
+#include <articu/photometric_host.h>
+#include <articu/photometric_loss.h>
+
+#include <ATen/core/dispatch/Dispatcher.h>
+
+#include <vector>
+
+namespace {
+
+using articu_test::all_close;
+using articu_test::f64;
+namespace ph = articu::photometric;
+
+struct SequentialExec {
+  template <typename F>
+  void for_each(int n, F&& f) const {
+    for (int i = 0; i < n; ++i) f(i);
+  }
+  void sync() const {}
+  int thread_rank() const { return 0; }
+};
+
+struct AddPose {
+  void operator()(const double (&acc)[ph::kPoseGrads], double* out) const {
+    for (int i = 0; i < ph::kPoseGrads; ++i) out[i] += acc[i];
+  }
+};
+
+at::Tensor smooth(int64_t n, int64_t c, int64_t H, int64_t W, double lo, double hi) {
+  const auto coarse = at::rand({n, c, 4, 6}, at::kDouble);
+  return lo + (hi - lo) * at::upsample_bilinear2d(coarse, {H, W}, /*align_corners=*/true);
+}
+
+at::Tensor translation(double x, double y, double z, double yaw) {
+  const double w[3] = {0.0, yaw, 0.0}, t[3] = {x, y, z};
+  return articu_test::pose(w, t)[0];
+}
+
+TEST(PhotometricLoss, TileBackwardWithoutCacheEqualsTheCachedBackward) {
+  at::manual_seed(3);
+  const int64_t n_cams = 2, H = 13, W = 70;  // 2 x 3 tiles of 8 x 32, the last row and column clipped
+  const auto K = articu_test::intrinsics(40.0, 40.0, 35.0, 6.5)[0];
+  const auto target_images = smooth(n_cams, 3, H, W, 0.0, 1.0);
+  const auto depth = smooth(n_cams, 1, H, W, 3.0, 12.0);
+  // Pool: slot (t-1, t, t+1) * n_cams + camera; the targets are the cameras at t.
+  auto pool = smooth(3 * n_cams, 3, H, W, 0.0, 1.0);
+  pool.slice(0, n_cams, 2 * n_cams).copy_(target_images);
+  std::vector<std::vector<int64_t>> contexts, groups, mvrc;
+  std::vector<at::Tensor> poses;
+  auto ctx = [&](int64_t target, int64_t source, int64_t group, const at::Tensor& T) {
+    contexts.push_back({target, source, group});
+    poses.push_back(T);
+    return static_cast<int64_t>(contexts.size()) - 1;
+  };
+  for (int64_t i = 0; i < n_cams; ++i) {
+    const int64_t j = 1 - i, side = i == 0 ? 1 : -1;
+    const int64_t gt = groups.size();
+    groups.push_back({ph::kMin, 1, ph::kBorder});
+    ctx(i, i, gt, translation(0.02, 0.0, 0.4, 0.01));
+    ctx(i, 2 * n_cams + i, gt, translation(-0.02, 0.01, -0.4, -0.01));
+    const int64_t gs = groups.size();
+    groups.push_back({ph::kMean, 0, ph::kZeros});
+    const int64_t spatial = ctx(i, n_cams + j, gs, translation(0.3 * side, 0.0, 0.0, 0.05 * side));
+    const int64_t gst = groups.size();
+    groups.push_back({ph::kMin, 0, ph::kZeros});
+    const int64_t st0 = ctx(i, j, gst, translation(0.3 * side, 0.0, 0.4, 0.05 * side));
+    const int64_t st1 = ctx(i, 2 * n_cams + j, gst, translation(0.3 * side, 0.0, -0.4, 0.05 * side));
+    const int64_t gm = groups.size();
+    groups.push_back({ph::kMin, 0, ph::kZeros});
+    mvrc.push_back({spatial, st0, gm});
+    mvrc.push_back({spatial, st1, gm});
+  }
+  auto rows = [](const std::vector<std::vector<int64_t>>& r) {
+    auto t = at::empty({static_cast<int64_t>(r.size()), 3}, at::kLong);
+    for (size_t a = 0; a < r.size(); ++a)
+      for (int b = 0; b < 3; ++b) t[a][b] = r[a][b];
+    return t;
+  };
+  const auto contexts_t = rows(contexts), groups_t = rows(groups), mvrc_t = rows(mvrc);
+  const int64_t C = contexts_t.size(0);
+  const auto src_T_tgt = at::stack(poses);
+  const auto K_src = K.expand({C, 3, 3}).contiguous(), K_tgt_inv = at::linalg_inv(K).expand({C, 3, 3}).contiguous();
+  auto target_mask = at::ones({n_cams, 1, H, W}, at::kDouble);
+  target_mask.slice(2, 0, 3).slice(3, 0, 9).zero_();
+  const auto source_mask = at::rand({3 * n_cams, 1, H, W}) > 0.15;
+
+  const auto [loss, valid, selection] = articu::photometric_loss(
+      target_images, depth, pool, contexts_t, src_T_tgt, K_src, K_tgt_inv, mvrc_t, groups_t, target_mask, source_mask);
+  ASSERT_GT(valid.sum().item<int64_t>(), loss.numel() / 3);
+  const auto grad_loss = at::rand(loss.sizes(), f64(c10::kCPU)) * valid;
+  static auto backward =
+      c10::Dispatcher::singleton()
+          .findSchemaOrThrow("articu::_photometric_loss_backward", "")
+          .typed<std::tuple<at::Tensor, at::Tensor>(
+              const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
+              const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
+              const at::Tensor&, const std::optional<at::Tensor>&, const std::optional<at::Tensor>&, double,
+              const std::optional<at::Tensor>&)>();
+  const auto [want_depth, want_pose] =
+      backward.call(grad_loss, selection, target_images, depth, pool, contexts_t, src_T_tgt, K_src, K_tgt_inv, mvrc_t,
+                    groups_t, target_mask, source_mask, 1e-3, std::nullopt);
+
+  const auto in = articu::detail::photometric_backward_inputs(grad_loss, selection, target_images, depth, pool,
+                                                              contexts_t, src_T_tgt, K_src, K_tgt_inv, mvrc_t, groups_t,
+                                                              target_mask, source_mask, 1e-3, std::nullopt);
+  const auto data = articu::detail::photometric_data<double>(in);
+  const auto plan = articu::detail::plan_view(in.plan);
+  constexpr int TH = 8, TW = 32;
+  const int tiles_x = (W + TW - 1) / TW, tiles = tiles_x * ((H + TH - 1) / TH);
+  auto grad_depth = at::zeros_like(depth);
+  auto partials = at::zeros({C, tiles, ph::kPoseGrads}, at::kDouble);
+  std::vector<unsigned char> scratch(ph::backward_scratch_bytes<double>(TH, TW));
+  std::vector<double> tile_grad(TH * TW);
+  for (int n = 0; n < n_cams; ++n)
+    for (int t = 0; t < tiles; ++t)
+      ph::backward_tile<double, double>(SequentialExec{}, AddPose{}, data, plan, n,
+                                        ph::clipped_tile((t / tiles_x) * TH, (t % tiles_x) * TW, TH, TW, H, W), t,
+                                        tiles, scratch.data(), in.grad_loss.data_ptr<double>(),
+                                        in.selection.data_ptr<int>(), tile_grad.data(), grad_depth.data_ptr<double>(),
+                                        partials.data_ptr<double>());
+  const auto got_pose = articu::detail::pose_grad_from_partials(partials, C);
+  EXPECT_GT(want_depth.abs().sum().item<double>(), 0.0);
+  EXPECT_GT(want_pose.abs().sum().item<double>(), 0.0);
+  EXPECT_TRUE(all_close(grad_depth, want_depth, 1e-12, 1e-12));
+  EXPECT_TRUE(all_close(got_pose, want_pose, 1e-12, 1e-12));
+}
+
+}  // namespace
