@@ -259,6 +259,27 @@ step_ncu() {
   [ $rc -eq 0 ] && return $rc2; return $rc
 }
 
+#: ab              the photometric op in two builds (benchmarks.ab_builds --device cuda, alternating processes):
+#:                 the base is AB_SRC (build/ab_src.tgz, made here by `git archive -o build/ab_src.tgz REV csrc
+#:                 setup.py articu_ops` and carried), built in build/ab_base (kept between calls on one machine);
+#:                 AB_SIZES (384x640), AB_LABEL (ab); AB_BUILD_TIMEOUT=300, AB_TIMEOUT=240
+step_ab() {
+  ensure_built || return 1
+  local src="${AB_SRC:-build/ab_src.tgz}" base=build/ab_base sizes=() s
+  if [ -z "$DRY" ] && [ ! -f "$src" ]; then
+    echo "   no $src: make it before the call (git archive -o $src REV csrc setup.py articu_ops) and carry it"; return 1
+  fi
+  if [ -n "$DRY" ] || ! compgen -G "$base/articu_ops/_C*.so" > /dev/null; then
+    [ -n "$DRY" ] || { rm -rf "$base" && mkdir -p "$base" && tar xzf "$src" -C "$base"; } || return 1
+    run "${AB_BUILD_TIMEOUT:-300}" "$RES/ab-build.log" bash -c "cd $base && $PY setup.py build_ext --inplace" \
+      || { show "$RES/ab-build.log" 20; return 1; }
+  fi
+  for s in ${AB_SIZES:-384x640}; do sizes+=(--size "$s"); done
+  run "${AB_TIMEOUT:-240}" "$RES/ab.log" "$PY" -m benchmarks.ab_builds --a "$base" --device cuda \
+    --label "${AB_LABEL:-ab}" "${sizes[@]}" --out "$RES/ab"
+  local rc=$?; show "$RES/ab.log" 14; keep_dir "$RES/ab" ops; return $rc
+}
+
 #: profile         kernel time vs wall time per case (benchmarks.profile_cases --ops PROFILE_OPS, default smoothness,normal_terms)
 step_profile() {
   ensure_built || return 1
