@@ -117,3 +117,24 @@ def test_ncu_limits_reads_the_details_page():
     lines = [line for line in md.splitlines() if line.startswith("| long_scoreboard") or line.startswith("| barrier")]
     assert lines == ["| long_scoreboard | 1204.50 | 99% |", "| barrier | 9.50 | 1% |"]   # ranked; zero rows dropped
     assert "short_scoreboard" not in md
+
+
+def test_kernel_registers_reads_ptxas_and_counts_blocks():
+    from benchmarks import kernel_registers as kr
+
+    log = """ptxas info    : Compiling entry function '_ZN6articu12_GLOBAL__N_127photometric_backward_kernelIfEEvNS_4DataIT_EE' for 'sm_90'
+ptxas info    : Function properties for _ZN6articu12_GLOBAL__N_127photometric_backward_kernelIfEEvNS_4DataIT_EE
+    16 bytes stack frame, 12 bytes spill stores, 16 bytes spill loads
+ptxas info    : Used 80 registers, used 1 barriers, 384 bytes smem, 400 bytes cmem[0]
+ptxas info    : Compiling entry function '_ZN6articu12_GLOBAL__N_126consistency_forward_kernelIdEEvNS_4DataIT_EE' for 'sm_90'
+ptxas info    : Function properties for _ZN6articu12_GLOBAL__N_126consistency_forward_kernelIdEEvNS_4DataIT_EE
+    0 bytes stack frame, 0 bytes spill stores, 0 bytes spill loads
+ptxas info    : Used 218 registers, used 0 barriers, 400 bytes cmem[0]
+"""
+    rows = kr.parse(log)
+    assert [(r["kernel"], r["dtype"], r["registers"], r["spill_stores"], r["spill_loads"], r["smem"]) for r in rows] == [
+        ("photometric_backward_kernel", "float", 80, 12, 16, 384), ("consistency_forward_kernel", "double", 218, 0, 0, 0)]
+    # 80 registers: 2560 a warp, 25 warps of 64, 3 blocks of 8 warps; 218: 7168 a warp, 9 warps, 1 block.
+    assert [r["blocks_per_sm"] for r in rows] == [3, 1]
+    assert kr.blocks_by_registers(121) == 2 and kr.blocks_by_registers(64) == 4 and kr.blocks_by_registers(32) == 8
+    assert "| 3 | 38% |" in kr.markdown(rows, "90")
