@@ -20,7 +20,7 @@ from typing import List
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 REGS_PER_SM, WARPS_PER_SM, ALLOC_UNIT, THREADS = 65536, 64, 256, 256
-DTYPES = {"f": "float", "d": "double"}
+DTYPES = {"f": "float", "d": "double", "i": "int", "b": "bool"}
 
 
 def nvcc() -> str:
@@ -49,6 +49,29 @@ def blocks_by_registers(regs: int, threads: int = THREADS) -> int:
     return min(warps, WARPS_PER_SM) // (threads // 32)
 
 
+def template_args(mangled_args: str) -> List[str]:
+    """The leading template arguments of an Itanium-mangled kernel name: scalar types and
+    boolean / integer constants (enough for this project's kernels); the rest is dropped."""
+    out, s = [], mangled_args
+    while s:
+        m = re.match(r"N3c10(\d+)", s)
+        if m:   # c10::Half, c10::BFloat16
+            n = int(m.group(1))
+            name = s[m.end():m.end() + n]
+            out.append(name.lower())
+            s = s[m.end() + n + 1:]
+        elif s[0] in DTYPES:
+            out.append(DTYPES[s[0]])
+            s = s[1:]
+        elif re.match(r"L[bi]\d+E", s):
+            m = re.match(r"L([bi])(\d+)E", s)
+            out.append(("true" if m.group(2) != "0" else "false") if m.group(1) == "b" else m.group(2))
+            s = s[m.end():]
+        else:
+            break
+    return out
+
+
 def parse(ptxas_log: str) -> List[dict]:
     """ptxas -v output -> one row per compiled entry function."""
     rows, cur = [], None
@@ -56,9 +79,10 @@ def parse(ptxas_log: str) -> List[dict]:
         m = re.search(r"Compiling entry function '(\S+)'", line)
         if m:
             mangled = m.group(1)
-            k = re.search(r"\d+([A-Za-z_]+_kernel)I([a-z])", mangled)
-            cur = {"kernel": k.group(1) if k else mangled, "dtype": DTYPES.get(k.group(2), "?") if k else "?",
-                   "mangled": mangled, "spill_stores": 0, "spill_loads": 0, "smem": 0}
+            k = re.search(r"\d+([A-Za-z_]+_kernel)I(.*?)EvP?", mangled)
+            args = template_args(k.group(2)) if k else []
+            cur = {"kernel": k.group(1) if k else mangled, "dtype": args[0] if args else "?",
+                   "template": ", ".join(args[1:]), "mangled": mangled, "spill_stores": 0, "spill_loads": 0, "smem": 0}
             continue
         if cur is None:
             continue
@@ -94,10 +118,11 @@ def measure(files: List[str], arch: str, tree: str = ROOT) -> List[dict]:
 def markdown(rows: List[dict], arch: str) -> str:
     lines = [f"ptxas for sm_{arch}; blocks of {THREADS} threads per SM allowed by the register file "
              f"({REGS_PER_SM} registers, {WARPS_PER_SM} warps per SM).", "",
-             "| file | kernel | dtype | registers | spill stores / loads (B) | static smem (B) | blocks/SM by registers "
-             "| occupancy ceiling |", "|---|---|---|---|---|---|---|---|"]
+             "| file | kernel | dtype | other template arguments | registers | spill stores / loads (B) | static smem (B) "
+             "| blocks/SM by registers | occupancy ceiling |", "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| `{r.get('file', '?')}` | `{r['kernel']}` | {r['dtype']} | {r['registers']} | {r['spill_stores']} / "
+        lines.append(f"| `{r.get('file', '?')}` | `{r['kernel']}` | {r['dtype']} | {r.get('template', '')} | "
+                     f"{r['registers']} | {r['spill_stores']} / "
                      f"{r['spill_loads']} | {r['smem']} | {r['blocks_per_sm']} | {r['occupancy']:.0%} |")
     return "\n".join(lines) + "\n"
 
