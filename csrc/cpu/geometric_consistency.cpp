@@ -3,6 +3,7 @@
 // group (forward) or of a target tile (backward) spread with at::parallel_for. The source
 // field's scattered gradient always accumulates in fixed point (int64) in buffers private
 // to each worker, summed at the end: deterministic for any thread count.
+#include "articu/cpu_exec.h"
 #include "articu/geometric_consistency_host.h"
 
 #include <ATen/Dispatch.h>
@@ -26,21 +27,6 @@ namespace ph = photometric;
 constexpr int64_t kTile = 4096;                         // pixels per backward task
 constexpr int64_t kForwardChunk = 512;                  // pixels per forward task
 constexpr int64_t kScatterBudget = int64_t(256) << 20;  // bytes of private fixed-point buffers
-
-struct CpuExec {
-  template <typename F>
-  void for_each(int n, F&& f) const {
-    for (int i = 0; i < n; ++i) f(i);
-  }
-  void sync() const {}
-};
-
-struct CpuPoseReduce {
-  template <typename T>
-  void operator()(const T (&acc)[ph::kPoseGrads], T* out) const {
-    for (int i = 0; i < ph::kPoseGrads; ++i) out[i] += acc[i];
-  }
-};
 
 // The per-pixel maths inlined whole into the pixel loops: GCC otherwise keeps
 // sample_context / matvec3 as calls and passes their structs through memory.

@@ -3,6 +3,7 @@
 // target with all of its groups: each context is warped once per tile (a warp cache
 // that MVRC rows read too) and, in the backward, its colour gradients are summed over
 // the groups and chained through the warp once.
+#include "articu/cpu_exec.h"
 #include "articu/photometric_host.h"
 
 #include <ATen/Dispatch.h>
@@ -21,22 +22,6 @@ namespace ph = photometric;
 
 // Larger tiles than on the GPU: less halo recomputed, scratch lives in cache.
 constexpr int kTileH = 32, kTileW = 64;
-
-struct CpuExec {
-  template <typename F>
-  void for_each(int n, F&& f) const {
-    for (int i = 0; i < n; ++i) f(i);
-  }
-  void sync() const {}
-  int thread_rank() const { return 0; }
-};
-
-struct CpuPoseReduce {
-  template <typename T>
-  void operator()(const T (&acc)[ph::kPoseGrads], T* out) const {
-    for (int i = 0; i < ph::kPoseGrads; ++i) out[i] += acc[i];
-  }
-};
 
 ph::Tile tile_at(int64_t tile_id, int64_t H, int64_t W) {
   const int64_t tiles_x = (W + kTileW - 1) / kTileW;

@@ -5,6 +5,7 @@
 // spatial-temporal and MVRC groups, with masks and clipped tiles.
 #include "test_util.h"
 
+#include <articu/cpu_exec.h>
 #include <articu/ops.h>
 #include <articu/photometric_host.h>
 #include <articu/photometric_loss.h>
@@ -18,21 +19,6 @@ namespace {
 using articu_test::all_close;
 using articu_test::f64;
 namespace ph = articu::photometric;
-
-struct SequentialExec {
-  template <typename F>
-  void for_each(int n, F&& f) const {
-    for (int i = 0; i < n; ++i) f(i);
-  }
-  void sync() const {}
-  int thread_rank() const { return 0; }
-};
-
-struct AddPose {
-  void operator()(const double (&acc)[ph::kPoseGrads], double* out) const {
-    for (int i = 0; i < ph::kPoseGrads; ++i) out[i] += acc[i];
-  }
-};
 
 at::Tensor smooth(int64_t n, int64_t c, int64_t H, int64_t W, double lo, double hi) {
   const auto coarse = at::rand({n, c, 4, 6}, at::kDouble);
@@ -121,7 +107,7 @@ TEST(PhotometricLoss, TileBackwardWithoutCacheEqualsTheCachedBackward) {
   std::vector<double> tile_grad(TH * TW);
   for (int n = 0; n < n_cams; ++n)
     for (int t = 0; t < tiles; ++t)
-      ph::backward_tile<double, double>(SequentialExec{}, AddPose{}, data, plan, n,
+      ph::backward_tile<double, double>(articu::CpuExec{}, articu::CpuPoseReduce{}, data, plan, n,
                                         ph::clipped_tile((t / tiles_x) * TH, (t % tiles_x) * TW, TH, TW, H, W), t,
                                         tiles, scratch.data(), in.grad_loss.data_ptr<double>(),
                                         in.selection.data_ptr<int>(), tile_grad.data(), grad_depth.data_ptr<double>(),
