@@ -24,10 +24,11 @@ DTYPES = {"f": "float", "d": "double", "i": "int", "b": "bool"}
 
 
 def nvcc() -> str:
-    home = os.environ.get("CUDA_HOME", "/usr/local/cuda")
-    path = os.path.join(home, "bin", "nvcc")
-    if not os.path.exists(path):
-        raise SystemExit(f"no nvcc at {path} (set CUDA_HOME)")
+    from torch.utils.cpp_extension import CUDA_HOME   # the toolkit setup.py builds with
+
+    path = os.path.join(CUDA_HOME or "", "bin", "nvcc")
+    if not CUDA_HOME or not os.path.exists(path):
+        raise SystemExit(f"no nvcc (CUDA_HOME={CUDA_HOME}): set CUDA_HOME")
     return path
 
 
@@ -82,7 +83,7 @@ def parse(ptxas_log: str) -> List[dict]:
             k = re.search(r"\d+([A-Za-z_]+_kernel)I(.*?)EvP?", mangled)
             args = template_args(k.group(2)) if k else []
             cur = {"kernel": k.group(1) if k else mangled, "dtype": args[0] if args else "?",
-                   "template": ", ".join(args[1:]), "mangled": mangled, "spill_stores": 0, "spill_loads": 0, "smem": 0}
+                   "template": ", ".join(args[1:]), "spill_stores": 0, "spill_loads": 0, "smem": 0}
             continue
         if cur is None:
             continue
