@@ -20,7 +20,8 @@ from typing import List
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 REGS_PER_SM, WARPS_PER_SM, ALLOC_UNIT, THREADS = 65536, 64, 256, 256
-DTYPES = {"f": "float", "d": "double", "i": "int", "b": "bool"}
+# Enumerators of the kernels' enum template arguments, in declaration order (c++filt prints numbers).
+ENUMS = {"Members": ("all members", "members against the target", "MVRC members")}   # consistency::Members
 
 
 def nvcc() -> str:
@@ -50,39 +51,52 @@ def blocks_by_registers(regs: int, threads: int = THREADS) -> int:
     return min(warps, WARPS_PER_SM) // (threads // 32)
 
 
-def template_args(mangled_args: str) -> List[str]:
-    """The leading template arguments of an Itanium-mangled kernel name: scalar types and
-    boolean / integer constants (enough for this project's kernels); the rest is dropped."""
-    out, s = [], mangled_args
-    while s:
-        m = re.match(r"N3c10(\d+)", s)
-        if m:   # c10::Half, c10::BFloat16
-            n = int(m.group(1))
-            name = s[m.end():m.end() + n]
-            out.append(name.lower())
-            s = s[m.end() + n + 1:]
-        elif s[0] in DTYPES:
-            out.append(DTYPES[s[0]])
-            s = s[1:]
-        elif re.match(r"L[bi]\d+E", s):
-            m = re.match(r"L([bi])(\d+)E", s)
-            out.append(("true" if m.group(2) != "0" else "false") if m.group(1) == "b" else m.group(2))
-            s = s[m.end():]
-        else:
+def demangle(names: List[str]) -> List[str]:
+    """Itanium-mangled names -> C++ signatures (c++filt, binutils: where nvcc's host compiler is)."""
+    out = subprocess.run(["c++filt"], input="\n".join(names), capture_output=True, text=True, check=True)
+    return out.stdout.splitlines()
+
+
+def template_args(signature: str) -> List[str]:
+    """The template arguments of a demangled kernel `ns::name<a, b<c>, (E)1>(params)`, namespaces dropped;
+    an enumerator `(ns::Enum)k` of an enum in ENUMS as its name."""
+    start = signature.find("<")
+    args, depth, cur = [], 0, ""
+    for ch in signature[start + 1:] if start >= 0 else "":
+        if ch == ">" and depth == 0:
+            args.append(cur)
             break
+        if ch == "," and depth == 0:
+            args.append(cur)
+            cur = ""
+            continue
+        depth += (ch == "<") - (ch == ">")
+        cur += ch
+    out = []
+    for a in (x.strip() for x in args):
+        m = re.fullmatch(r"\((?:[\w:]+::)?(\w+)\)(-?\d+)", a)
+        if m:
+            names = ENUMS.get(m.group(1))
+            out.append(names[int(m.group(2))] if names else f"{m.group(1)} {m.group(2)}")
+        else:   # c10::Half -> half, as the dtype is named elsewhere
+            name = re.sub(r"\w+::|\(anonymous namespace\)::", "", a)
+            out.append(name.lower() if a.startswith("c10::") else name)
     return out
 
 
 def parse(ptxas_log: str) -> List[dict]:
     """ptxas -v output -> one row per compiled entry function."""
     rows, cur = [], None
-    for line in ptxas_log.splitlines():
+    lines = ptxas_log.splitlines()
+    entries = [m.group(1) for m in (re.search(r"Compiling entry function '(\S+)'", x) for x in lines) if m]
+    signatures = dict(zip(entries, demangle(entries))) if entries else {}
+    for line in lines:
         m = re.search(r"Compiling entry function '(\S+)'", line)
         if m:
-            mangled = m.group(1)
-            k = re.search(r"\d+([A-Za-z_]+_kernel)I(.*?)EvP?", mangled)
-            args = template_args(k.group(2)) if k else []
-            cur = {"kernel": k.group(1) if k else mangled, "dtype": args[0] if args else "?",
+            sig = signatures[m.group(1)]
+            k = re.search(r"(\w+_kernel)<", sig)
+            args = template_args(sig)
+            cur = {"kernel": k.group(1) if k else m.group(1), "dtype": args[0] if args else "?",
                    "template": ", ".join(args[1:]), "spill_stores": 0, "spill_loads": 0, "smem": 0}
             continue
         if cur is None:

@@ -138,3 +138,9 @@ ptxas info    : Used 218 registers, used 0 barriers, 400 bytes cmem[0]
     assert [r["blocks_per_sm"] for r in rows] == [3, 1]
     assert kr.blocks_by_registers(121) == 2 and kr.blocks_by_registers(64) == 4 and kr.blocks_by_registers(32) == 8
     assert "| 3 | 38% |" in kr.markdown(rows, "90")
+    # Template arguments from the demangled name: types without namespaces, enumerators by name.
+    sig = kr.demangle(["_ZN6articu12_GLOBAL__N_127consistency_backward_kernelIfLNS_11consistency7MembersE2ENS0_12"
+                       "FloatScatterIfEEEEvNS2_4DataIT_EENS_7context4PlanEiPKS7_PKiT1_PS7_SG_SG_",
+                       "_ZN6articu12_GLOBAL__N_132depth_to_normals_backward_kernelIN3c108BFloat16EfLb1EEEvPKT_"])
+    assert kr.template_args(sig[0]) == ["float", "MVRC members", "FloatScatter<float>"]
+    assert kr.template_args(sig[1]) == ["bfloat16", "float", "true"]

@@ -125,9 +125,9 @@ ARTICU_CPU_FLATTEN void backward_members(const Scatter& scatter, const cs::Data<
                                          int num_tiles, const scalar_t* grad_loss, const int* selection,
                                          scalar_t* depth_tile, scalar_t* field_tile, scalar_t* grad_depth,
                                          scalar_t* grad_normals, scalar_t* pose_partials) {
-  cs::backward_tile<scalar_t, scalar_t>(CpuExec{}, CpuPoseReduce{}, scatter, data, plan, n, p0, static_cast<int>(count),
-                                        tile, num_tiles, grad_loss, selection, depth_tile, field_tile, grad_depth,
-                                        grad_normals, pose_partials);
+  cs::backward_tile<scalar_t, scalar_t, cs::Members::kAgainstTarget>(
+      CpuExec{}, CpuPoseReduce{}, scatter, data, plan, n, p0, static_cast<int>(count), tile, num_tiles, grad_loss,
+      selection, depth_tile, field_tile, grad_depth, grad_normals, pose_partials);
 }
 
 // Per-worker scratch of the backward: one cached sample, its summed value gradient
@@ -342,13 +342,13 @@ ARTICU_CPU_FLATTEN void backward_pair_tile(const FixedPointScatter& scatter_d, c
                                            const int* s_d, const scalar_t* g_n, const int* s_n, scalar_t* depth_tile,
                                            scalar_t* normal_tile, scalar_t* grad_depth, scalar_t* grad_normals,
                                            scalar_t* pose_partials, bool with_mvrc) {
-  auto run = [&](auto mvrc) {
-    cs::backward_tile_pair<scalar_t, scalar_t, decltype(mvrc)::value>(
+  auto run = [&](auto which) {
+    cs::backward_tile_pair<scalar_t, scalar_t, decltype(which)::value>(
         CpuExec{}, CpuPoseReduce{}, scatter_d, scatter_n, data, plan, n, p0, static_cast<int>(count), tile, num_tiles,
         g_d, s_d, g_n, s_n, depth_tile, normal_tile, grad_depth, grad_normals, pose_partials);
   };
-  if (with_mvrc) run(std::true_type{});
-  else run(std::false_type{});
+  if (with_mvrc) run(std::integral_constant<cs::Members, cs::Members::kAll>{});
+  else run(std::integral_constant<cs::Members, cs::Members::kAgainstTarget>{});
 }
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> spatial_consistency_cpu(

@@ -1,7 +1,9 @@
 // CUDA kernels of articu::depth_consistency, articu::normal_consistency and their pair
 // articu::spatial_consistency. Forward:
 // one thread per (group, pixel). Backward: one block per (target, tile of kThreads
-// pixels), one thread per pixel; pose gradients summed per block in a fixed order. The
+// pixels), one thread per pixel; pose gradients summed per block in a fixed order. With
+// MVRC rows the members against the target and the MVRC members are two launches (the
+// first needs about half the registers: two blocks a SM instead of one). The
 // source field's scattered gradient goes through float atomics (the default: the
 // fixed-point path measured 31-47% slower on an H100) or, with deterministic=True or
 // torch.use_deterministic_algorithms(True), int64 fixed-point atomics (bitwise
@@ -63,7 +65,7 @@ __global__ void __launch_bounds__(cuda::kThreads)
     cs::forward_pixel<scalar_t, scalar_t>(d, plan, blockIdx.y, i, loss, valid, selection);
 }
 
-template <typename scalar_t, typename Scatter>
+template <typename scalar_t, cs::Members kWhich, typename Scatter>
 __global__ void __launch_bounds__(cuda::kThreads)
     consistency_backward_kernel(cs::Data<scalar_t> d, context::Plan plan, int num_tiles, const scalar_t* grad_loss,
                                 const int* selection, Scatter scatter, scalar_t* grad_depth, scalar_t* grad_normals,
@@ -71,9 +73,9 @@ __global__ void __launch_bounds__(cuda::kThreads)
   __shared__ scalar_t depth_tile[cuda::kThreads], field_tile[3 * cuda::kThreads];
   const long pixels = static_cast<long>(d.H) * d.W, p0 = static_cast<long>(blockIdx.x) * cuda::kThreads;
   const int count = static_cast<int>(pixels - p0 < cuda::kThreads ? pixels - p0 : cuda::kThreads);
-  cs::backward_tile<scalar_t, scalar_t>(CudaExec{}, CudaPoseReduce{}, scatter, d, plan, blockIdx.y, p0, count,
-                                        blockIdx.x, num_tiles, grad_loss, selection, depth_tile, field_tile, grad_depth,
-                                        grad_normals, pose_partials);
+  cs::backward_tile<scalar_t, scalar_t, kWhich>(CudaExec{}, CudaPoseReduce{}, scatter, d, plan, blockIdx.y, p0, count,
+                                                blockIdx.x, num_tiles, grad_loss, selection, depth_tile, field_tile,
+                                                grad_depth, grad_normals, pose_partials);
 }
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> consistency_cuda(
@@ -133,20 +135,22 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> consistency_backward_
       const auto data = detail::consistency_data<scalar_t>(in);
       scalar_t* gn = grads.normals.numel() ? grads.normals.data_ptr<scalar_t>() : nullptr;
       const dim3 grid(tiles, in.N);
-      if (fixed_point) {
-        const FixedPointScatter scatter{
+      auto launch = [&](const auto& scatter) {
+        using Scatter = std::decay_t<decltype(scatter)>;
+        auto pass = [&](auto kernel) {
+          kernel<<<grid, cuda::kThreads, 0, stream>>>(
+              data, plan, tiles, in.grad_loss.data_ptr<scalar_t>(), in.selection.data_ptr<int>(), scatter,
+              grads.depth.data_ptr<scalar_t>(), gn, grads.partials.data_ptr<scalar_t>());
+          C10_CUDA_KERNEL_LAUNCH_CHECK();
+        };
+        pass(consistency_backward_kernel<scalar_t, cs::Members::kAgainstTarget, Scatter>);
+        if (in.plan.R > 0) pass(consistency_backward_kernel<scalar_t, cs::Members::kMvrc, Scatter>);
+      };
+      if (fixed_point)
+        launch(FixedPointScatter{
             source_grad ? reinterpret_cast<unsigned long long*>(grads.source_fixed.data_ptr<int64_t>()) : nullptr,
-            scale.data_ptr<double>()};
-        consistency_backward_kernel<scalar_t><<<grid, cuda::kThreads, 0, stream>>>(
-            data, plan, tiles, in.grad_loss.data_ptr<scalar_t>(), in.selection.data_ptr<int>(), scatter,
-            grads.depth.data_ptr<scalar_t>(), gn, grads.partials.data_ptr<scalar_t>());
-      } else {
-        const FloatScatter<scalar_t> scatter{source_grad ? grads.source.data_ptr<scalar_t>() : nullptr};
-        consistency_backward_kernel<scalar_t><<<grid, cuda::kThreads, 0, stream>>>(
-            data, plan, tiles, in.grad_loss.data_ptr<scalar_t>(), in.selection.data_ptr<int>(), scatter,
-            grads.depth.data_ptr<scalar_t>(), gn, grads.partials.data_ptr<scalar_t>());
-      }
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
+            scale.data_ptr<double>()});
+      else launch(FloatScatter<scalar_t>{source_grad ? grads.source.data_ptr<scalar_t>() : nullptr});
     });
   }
   return grads.finish(scale);
@@ -163,7 +167,7 @@ __global__ void __launch_bounds__(cuda::kThreads)
     cs::forward_pixel_pair<scalar_t, scalar_t>(d, plan, blockIdx.y, i, loss_d, valid_d, sel_d, loss_n, valid_n, sel_n);
 }
 
-template <typename scalar_t, bool kMvrc, typename Scatter>
+template <typename scalar_t, cs::Members kWhich, typename Scatter>
 __global__ void __launch_bounds__(cuda::kThreads)
     spatial_backward_kernel(cs::PairData<scalar_t> d, context::Plan plan, int num_tiles, const scalar_t* grad_d,
                             const int* sel_d, const scalar_t* grad_n, const int* sel_n, Scatter scatter_d,
@@ -171,7 +175,7 @@ __global__ void __launch_bounds__(cuda::kThreads)
   __shared__ scalar_t depth_tile[cuda::kThreads], normal_tile[3 * cuda::kThreads];
   const long pixels = static_cast<long>(d.depth.H) * d.depth.W, p0 = static_cast<long>(blockIdx.x) * cuda::kThreads;
   const int count = static_cast<int>(pixels - p0 < cuda::kThreads ? pixels - p0 : cuda::kThreads);
-  cs::backward_tile_pair<scalar_t, scalar_t, kMvrc>(
+  cs::backward_tile_pair<scalar_t, scalar_t, kWhich>(
       CudaExec{}, CudaPoseReduce{}, scatter_d, scatter_n, d, plan, blockIdx.y, p0, count, blockIdx.x, num_tiles, grad_d,
       sel_d, grad_n, sel_n, depth_tile, normal_tile, grad_depth, grad_normals, pose_partials);
 }
@@ -222,13 +226,17 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> spatial_c
       scalar_t* gnorm = gn.normals.numel() ? gn.normals.data_ptr<scalar_t>() : nullptr;
       const dim3 grid(tiles, in.depth.N);
       auto launch = [&](const auto& scatter_d, const auto& scatter_n) {
-        // Without MVRC rows (the objective's SDC + SNC) the kernel holds one sample per field.
-        auto kernel = in.depth.plan.R > 0 ? spatial_backward_kernel<scalar_t, true, std::decay_t<decltype(scatter_d)>>
-                                          : spatial_backward_kernel<scalar_t, false, std::decay_t<decltype(scatter_d)>>;
-        kernel<<<grid, cuda::kThreads, 0, stream>>>(
-            data, plan, tiles, in.depth.grad_loss.data_ptr<scalar_t>(), in.depth.selection.data_ptr<int>(),
-            in.normal.grad_loss.data_ptr<scalar_t>(), in.normal.selection.data_ptr<int>(), scatter_d, scatter_n,
-            gd.depth.data_ptr<scalar_t>(), gnorm, gd.partials.data_ptr<scalar_t>());
+        using Scatter = std::decay_t<decltype(scatter_d)>;
+        auto pass = [&](auto kernel) {
+          kernel<<<grid, cuda::kThreads, 0, stream>>>(
+              data, plan, tiles, in.depth.grad_loss.data_ptr<scalar_t>(), in.depth.selection.data_ptr<int>(),
+              in.normal.grad_loss.data_ptr<scalar_t>(), in.normal.selection.data_ptr<int>(), scatter_d, scatter_n,
+              gd.depth.data_ptr<scalar_t>(), gnorm, gd.partials.data_ptr<scalar_t>());
+          C10_CUDA_KERNEL_LAUNCH_CHECK();
+        };
+        // Without MVRC rows (the objective's SDC + SNC) one launch.
+        pass(spatial_backward_kernel<scalar_t, cs::Members::kAgainstTarget, Scatter>);
+        if (in.depth.plan.R > 0) pass(spatial_backward_kernel<scalar_t, cs::Members::kMvrc, Scatter>);
       };
       if (fixed_point) {
         auto fixed = [](bool wanted, at::Tensor& t) {
@@ -240,7 +248,6 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> spatial_c
         launch(FloatScatter<scalar_t>{source_depth_grad ? gd.source.data_ptr<scalar_t>() : nullptr},
                FloatScatter<scalar_t>{source_normals_grad ? gn.source.data_ptr<scalar_t>() : nullptr});
       }
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
     });
   }
   auto [grad_depth, unused, grad_source_d, grad_pose] = gd.finish(scale_d);

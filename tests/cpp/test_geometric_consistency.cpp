@@ -2,21 +2,28 @@
 // articu::spatial_consistency from C++ (dispatcher API and C++ autograd): SDC of a
 // plane fronto-parallel to the target is zero with the true depths and pose and its
 // gradients match central differences of the op itself; SNC of an oblique plane is
-// zero with the true rotation and positive with a wrong one.
+// zero with the true rotation and positive with a wrong one. The GPU's two-pass tile
+// backward of rows with MVRC pairs, run on the CPU, equals the CPU's backward.
 #include "test_util.h"
 
+#include <articu/cpu_exec.h>
+#include <articu/geometric_consistency.h>
 #include <articu/geometric_consistency_host.h>
 #include <articu/ops.h>
 
+#include <ATen/core/dispatch/Dispatcher.h>
 #include <torch/autograd.h>
 
 #include <cmath>
 #include <string>
+#include <type_traits>
+#include <vector>
 
 namespace {
 
 using articu_test::all_close;
 using articu_test::f64;
+namespace cs = articu::consistency;
 
 class GeometricConsistency : public testing::TestWithParam<c10::DeviceType> {
  protected:
@@ -188,6 +195,156 @@ TEST(ConsistencyKind, TheSharedImplementationRejectsAnUnknownKind) {
     FAIL() << "kind 2 was accepted";
   } catch (const c10::Error& e) {
     EXPECT_NE(std::string(e.what()).find("'kind' must be 0 (depth) or 1 (normal)"), std::string::npos) << e.what();
+  }
+}
+
+// The GPU's backward of rows with MVRC pairs runs in two passes over each tile: the
+// members against the target, then the MVRC members adding to its outputs. Run
+// sequentially over tiles of 256 pixels (the last one clipped), the two passes equal the
+// CPU op's backward (one sample per row and pixel, value gradients summed per row) for
+// PNC over temporal, spatial mean, spatial-temporal and MVRC groups with masks; and for
+// the SDC + SNC pair, the one pass over every member that the CPU runs.
+struct TileScene {
+  int64_t n_cams = 2, H = 13, W = 70, C = 0;
+  at::Tensor depth, pool_depth, normals, pool_normals, K_src, K_inv, target_mask, source_mask;
+  articu_test::TwoCameraRows rows;
+  TileScene() {
+    at::manual_seed(5);
+    const auto K = articu_test::intrinsics(40.0, 40.0, 35.0, 6.5)[0];
+    depth = articu_test::smooth(n_cams, 1, H, W, 3.0, 12.0);
+    pool_depth = articu_test::smooth(3 * n_cams, 1, H, W, 3.0, 12.0);
+    pool_depth.slice(0, n_cams, 2 * n_cams).copy_(depth);
+    rows = articu_test::two_camera_rows({cs::kMin, 0, 0}, {articu::photometric::kMean, 0, 0}, {cs::kMin, 0, 0});
+    C = rows.contexts.size(0);
+    K_src = K.expand({C, 3, 3}).contiguous();
+    K_inv = at::linalg_inv(K).expand({C, 3, 3}).contiguous();
+    normals = articu::depth_to_normals(depth, K_inv.slice(0, 0, n_cams));
+    pool_normals = articu::depth_to_normals(pool_depth, K_inv.slice(0, 0, 3 * n_cams));
+    target_mask = at::ones({n_cams, 1, H, W}, at::kDouble);
+    target_mask.slice(2, 0, 3).slice(3, 0, 9).zero_();
+    source_mask = at::rand({3 * n_cams, 1, H, W}) > 0.15;
+  }
+  int tiles() const { return static_cast<int>((H * W + 255) / 256); }
+};
+
+// Adds a scattered source gradient (the passes of one test run one after another).
+struct AddScatter {
+  double* out;
+  template <typename T>
+  void operator()(long idx, T value) const {
+    out[idx] += value;
+  }
+};
+
+template <cs::Members kWhich>
+using MembersOf = std::integral_constant<cs::Members, kWhich>;
+
+TEST(ConsistencyTiles, TwoPassBackwardWithMvrcRowsEqualsTheCpuBackward) {
+  const TileScene s;
+  const auto& r = s.rows;
+  const auto [loss, valid, selection] =
+      articu::normal_consistency(s.normals, s.depth, s.pool_normals, r.contexts, r.src_T_tgt, s.K_src, s.K_inv, r.mvrc,
+                                 r.groups, s.target_mask, s.source_mask);
+  ASSERT_GT(valid.sum().item<int64_t>(), loss.numel() / 4);
+  const auto grad_loss = at::rand(loss.sizes(), f64(c10::kCPU)) * valid;
+  using Opt = std::optional<at::Tensor>;
+  static auto backward =
+      c10::Dispatcher::singleton()
+          .findSchemaOrThrow("articu::_normal_consistency_backward", "")
+          .typed<std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor>(
+              const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
+              const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&,
+              const at::Tensor&, const Opt&, const Opt&, double, bool, bool, bool, const Opt&)>();
+  const auto [want_normals, want_depth, want_source, want_pose] =
+      backward.call(grad_loss, selection, s.normals, s.depth, s.pool_normals, r.contexts, r.src_T_tgt, s.K_src, s.K_inv,
+                    r.mvrc, r.groups, s.target_mask, s.source_mask, 1e-3, true, true, true, std::nullopt);
+
+  const auto in = articu::detail::consistency_backward_inputs(
+      cs::kNormal, grad_loss, selection, s.depth, s.normals, s.pool_normals, r.contexts, r.src_T_tgt, s.K_src, s.K_inv,
+      r.mvrc, r.groups, s.target_mask, s.source_mask, 1e-3, std::nullopt);
+  const auto data = articu::detail::consistency_data<double>(in);
+  const auto plan = articu::detail::plan_view(in.plan);
+  const int tiles = s.tiles();
+  auto grad_depth = at::zeros_like(s.depth), grad_normals = at::zeros_like(s.normals);
+  auto grad_source = at::zeros_like(s.pool_normals);
+  auto partials = at::zeros({s.C, tiles, cs::kPoseGrads}, at::kDouble);
+  std::vector<double> depth_tile(256), field_tile(3 * 256);
+  auto pass = [&](auto which) {
+    for (int n = 0; n < s.n_cams; ++n)
+      for (int t = 0; t < tiles; ++t) {
+        const long p0 = 256L * t;
+        cs::backward_tile<double, double, decltype(which)::value>(
+            articu::CpuExec{}, articu::CpuPoseReduce{}, AddScatter{grad_source.data_ptr<double>()}, data, plan, n, p0,
+            static_cast<int>(std::min<long>(256, s.H * s.W - p0)), t, tiles, in.grad_loss.data_ptr<double>(),
+            in.selection.data_ptr<int>(), depth_tile.data(), field_tile.data(), grad_depth.data_ptr<double>(),
+            grad_normals.data_ptr<double>(), partials.data_ptr<double>());
+      }
+  };
+  pass(MembersOf<cs::Members::kAgainstTarget>{});
+  const auto first_pass_depth = grad_depth.clone();
+  pass(MembersOf<cs::Members::kMvrc>{});
+  const auto got_pose = articu::detail::pose_grad_from_partials(partials, s.C);
+  // The MVRC pass matters: without it the depth gradient is off.
+  EXPECT_GT((grad_depth - first_pass_depth).abs().max().item<double>(), 1e-3 * want_depth.abs().max().item<double>());
+  for (const auto& [got, want, name] :
+       {std::tuple<at::Tensor, at::Tensor, const char*>{grad_depth, want_depth, "depth"},
+        {grad_normals, want_normals, "target normals"},
+        {grad_source, want_source, "source normals"},
+        {got_pose, want_pose, "pose"}}) {
+    EXPECT_GT(want.abs().sum().item<double>(), 0.0) << name;
+    EXPECT_TRUE(all_close(got, want, 1e-12, 1e-12)) << name;
+  }
+}
+
+TEST(ConsistencyTiles, TwoPassPairBackwardEqualsTheOnePassOverEveryMember) {
+  const TileScene s;
+  const auto& r = s.rows;
+  const auto fwd =
+      articu::spatial_consistency(s.depth, s.pool_depth, s.normals, s.pool_normals, r.contexts, r.src_T_tgt, s.K_src,
+                                  s.K_inv, r.mvrc, r.groups, s.target_mask, s.source_mask);
+  ASSERT_GT(std::get<1>(fwd).sum().item<int64_t>(), std::get<1>(fwd).numel() / 4);
+  const auto grad_d = at::rand(std::get<0>(fwd).sizes(), f64(c10::kCPU)) * std::get<1>(fwd);
+  const auto grad_n = at::rand(std::get<3>(fwd).sizes(), f64(c10::kCPU)) * std::get<4>(fwd);
+  const auto in = articu::detail::spatial_backward_inputs(
+      grad_d, std::get<2>(fwd), grad_n, std::get<5>(fwd), s.depth, s.pool_depth, s.normals, s.pool_normals, r.contexts,
+      r.src_T_tgt, s.K_src, s.K_inv, r.mvrc, r.groups, s.target_mask, s.source_mask, 1e-3, std::nullopt, {});
+  const auto data = articu::detail::pair_data<double>(in);
+  const auto plan = articu::detail::plan_view(in.depth.plan);
+  const int tiles = s.tiles();
+  struct Grads {
+    at::Tensor depth, normals, source_depth, source_normals, partials;
+  };
+  auto run = [&](auto... passes) {
+    Grads g{at::zeros_like(s.depth), at::zeros_like(s.normals), at::zeros_like(s.pool_depth),
+            at::zeros_like(s.pool_normals), at::zeros({s.C, tiles, cs::kPoseGrads}, at::kDouble)};
+    std::vector<double> depth_tile(256), normal_tile(3 * 256);
+    auto pass = [&](auto which) {
+      for (int n = 0; n < s.n_cams; ++n)
+        for (int t = 0; t < tiles; ++t) {
+          const long p0 = 256L * t;
+          cs::backward_tile_pair<double, double, decltype(which)::value>(
+              articu::CpuExec{}, articu::CpuPoseReduce{}, AddScatter{g.source_depth.data_ptr<double>()},
+              AddScatter{g.source_normals.data_ptr<double>()}, data, plan, n, p0,
+              static_cast<int>(std::min<long>(256, s.H * s.W - p0)), t, tiles, in.depth.grad_loss.data_ptr<double>(),
+              in.depth.selection.data_ptr<int>(), in.normal.grad_loss.data_ptr<double>(),
+              in.normal.selection.data_ptr<int>(), depth_tile.data(), normal_tile.data(), g.depth.data_ptr<double>(),
+              g.normals.data_ptr<double>(), g.partials.data_ptr<double>());
+        }
+    };
+    (pass(passes), ...);
+    return g;
+  };
+  const auto want = run(MembersOf<cs::Members::kAll>{});
+  const auto got = run(MembersOf<cs::Members::kAgainstTarget>{}, MembersOf<cs::Members::kMvrc>{});
+  const auto first = run(MembersOf<cs::Members::kAgainstTarget>{});
+  EXPECT_GT((want.depth - first.depth).abs().max().item<double>(), 1e-3 * want.depth.abs().max().item<double>());
+  for (const auto& [a, b, name] : {std::tuple<at::Tensor, at::Tensor, const char*>{got.depth, want.depth, "depth"},
+                                   {got.normals, want.normals, "target normals"},
+                                   {got.source_depth, want.source_depth, "source depth"},
+                                   {got.source_normals, want.source_normals, "source normals"},
+                                   {got.partials, want.partials, "pose partials"}}) {
+    EXPECT_GT(b.abs().sum().item<double>(), 0.0) << name;
+    EXPECT_TRUE(all_close(a, b, 1e-12, 1e-12)) << name;
   }
 }
 

@@ -20,15 +20,7 @@ using articu_test::all_close;
 using articu_test::f64;
 namespace ph = articu::photometric;
 
-at::Tensor smooth(int64_t n, int64_t c, int64_t H, int64_t W, double lo, double hi) {
-  const auto coarse = at::rand({n, c, 4, 6}, at::kDouble);
-  return lo + (hi - lo) * at::upsample_bilinear2d(coarse, {H, W}, /*align_corners=*/true);
-}
-
-at::Tensor translation(double x, double y, double z, double yaw) {
-  const double w[3] = {0.0, yaw, 0.0}, t[3] = {x, y, z};
-  return articu_test::pose(w, t)[0];
-}
+using articu_test::smooth;
 
 TEST(PhotometricLoss, TileBackwardWithoutCacheEqualsTheCachedBackward) {
   at::manual_seed(3);
@@ -39,40 +31,10 @@ TEST(PhotometricLoss, TileBackwardWithoutCacheEqualsTheCachedBackward) {
   // Pool: slot (t-1, t, t+1) * n_cams + camera; the targets are the cameras at t.
   auto pool = smooth(3 * n_cams, 3, H, W, 0.0, 1.0);
   pool.slice(0, n_cams, 2 * n_cams).copy_(target_images);
-  std::vector<std::vector<int64_t>> contexts, groups, mvrc;
-  std::vector<at::Tensor> poses;
-  auto ctx = [&](int64_t target, int64_t source, int64_t group, const at::Tensor& T) {
-    contexts.push_back({target, source, group});
-    poses.push_back(T);
-    return static_cast<int64_t>(contexts.size()) - 1;
-  };
-  for (int64_t i = 0; i < n_cams; ++i) {
-    const int64_t j = 1 - i, side = i == 0 ? 1 : -1;
-    const int64_t gt = groups.size();
-    groups.push_back({ph::kMin, 1, ph::kBorder});
-    ctx(i, i, gt, translation(0.02, 0.0, 0.4, 0.01));
-    ctx(i, 2 * n_cams + i, gt, translation(-0.02, 0.01, -0.4, -0.01));
-    const int64_t gs = groups.size();
-    groups.push_back({ph::kMean, 0, ph::kZeros});
-    const int64_t spatial = ctx(i, n_cams + j, gs, translation(0.3 * side, 0.0, 0.0, 0.05 * side));
-    const int64_t gst = groups.size();
-    groups.push_back({ph::kMin, 0, ph::kZeros});
-    const int64_t st0 = ctx(i, j, gst, translation(0.3 * side, 0.0, 0.4, 0.05 * side));
-    const int64_t st1 = ctx(i, 2 * n_cams + j, gst, translation(0.3 * side, 0.0, -0.4, 0.05 * side));
-    const int64_t gm = groups.size();
-    groups.push_back({ph::kMin, 0, ph::kZeros});
-    mvrc.push_back({spatial, st0, gm});
-    mvrc.push_back({spatial, st1, gm});
-  }
-  auto rows = [](const std::vector<std::vector<int64_t>>& r) {
-    auto t = at::empty({static_cast<int64_t>(r.size()), 3}, at::kLong);
-    for (size_t a = 0; a < r.size(); ++a)
-      for (int b = 0; b < 3; ++b) t[a][b] = r[a][b];
-    return t;
-  };
-  const auto contexts_t = rows(contexts), groups_t = rows(groups), mvrc_t = rows(mvrc);
+  const auto r =
+      articu_test::two_camera_rows({ph::kMin, 1, ph::kBorder}, {ph::kMean, 0, ph::kZeros}, {ph::kMin, 0, ph::kZeros});
+  const auto &contexts_t = r.contexts, &groups_t = r.groups, &mvrc_t = r.mvrc, &src_T_tgt = r.src_T_tgt;
   const int64_t C = contexts_t.size(0);
-  const auto src_T_tgt = at::stack(poses);
   const auto K_src = K.expand({C, 3, 3}).contiguous(), K_tgt_inv = at::linalg_inv(K).expand({C, 3, 3}).contiguous();
   auto target_mask = at::ones({n_cams, 1, H, W}, at::kDouble);
   target_mask.slice(2, 0, 3).slice(3, 0, 9).zero_();

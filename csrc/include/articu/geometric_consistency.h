@@ -364,6 +364,28 @@ ARTICU_HD void for_each_member(const context::Plan& plan, int n, F&& f) {
   }
 }
 
+// The members one backward pass takes. The GPU runs a target's members in two passes
+// where the plan has MVRC rows: the pass against the target alone, without the MVRC
+// path's second sample and pose sums, needs about half the registers (2 blocks a SM
+// instead of 1).
+enum class Members {
+  kAll,
+  kAgainstTarget,  // members compared with the target's own value; writes the outputs
+  kMvrc,           // MVRC members only; adds to the outputs of a kAgainstTarget pass
+};
+
+// Whether a pass over kWhich takes a member whose second row is mvrc_b (-1: none).
+template <Members kWhich>
+ARTICU_HD bool takes(int mvrc_b) {
+  return kWhich == Members::kAll || (kWhich == Members::kMvrc) == (mvrc_b >= 0);
+}
+
+// A tile's sum written to out[idx], or added to it by the pass that completes another.
+template <Members kWhich, typename scalar_t, typename acc_t>
+ARTICU_HD void store(scalar_t* out, long idx, acc_t tile_sum) {
+  out[idx] = static_cast<scalar_t>(kWhich == Members::kMvrc ? static_cast<acc_t>(out[idx]) + tile_sum : tile_sum);
+}
+
 // Whether candidate j (index in its group) of a group carries the upstream gradient
 // `up` of a field at this pixel, and the factor of its error.
 template <typename acc_t>
@@ -392,12 +414,13 @@ ARTICU_HD acc_t candidate_backward(const Data<scalar_t>& d, const context::Plan&
 }
 
 // Backward of every group of target n over the pixels [p0, p0 + count) of one tile
-// (thread i of the executor owns pixel p0 + i). Gathers dL/dD_t and dL/dN_t per
-// pixel; dL/dT of each context goes to pose_partials[(k * num_tiles + tile) * 12]
-// through reduce_pose (each slot written by this tile only: fixed order); the
-// source field receives scatter(index, value).
+// (thread i of the executor owns pixel p0 + i), for the members kWhich. Gathers dL/dD_t
+// and dL/dN_t per pixel; dL/dT of each context goes to pose_partials[(k * num_tiles +
+// tile) * 12] through reduce_pose (each slot written by this tile only: fixed order);
+// the source field receives scatter(index, value).
 ARTICU_EXEC_TEMPLATE
-template <typename scalar_t, typename acc_t, typename Exec, typename ReducePose, typename Scatter>
+template <typename scalar_t, typename acc_t, Members kWhich = Members::kAll, typename Exec, typename ReducePose,
+          typename Scatter>
 ARTICU_HD void backward_tile(const Exec& ex, const ReducePose& reduce_pose, const Scatter& scatter,
                              const Data<scalar_t>& d, const context::Plan& plan, int n, long p0, int count, int tile,
                              int num_tiles, const scalar_t* grad_loss, const int* selection, acc_t* grad_depth_tile,
@@ -408,7 +431,9 @@ ARTICU_HD void backward_tile(const Exec& ex, const ReducePose& reduce_pose, cons
     grad_depth_tile[i] = 0;
     for (int c = 0; c < ch; ++c) grad_field_tile[c * count + i] = 0;
   });
-  for_each_member(plan, n, [&](int g, bool is_min, int j, int ctx_a, int ctx_b) {
+  for_each_member(plan, n, [&](int g, bool is_min, int j, int ctx_a, int mvrc_b) {
+    if (!takes<kWhich>(mvrc_b)) return;
+    const int ctx_b = kWhich == Members::kAgainstTarget ? -1 : mvrc_b;
     acc_t pose_a[kPoseGrads], pose_b[kPoseGrads];
     for (int q = 0; q < kPoseGrads; ++q) pose_a[q] = pose_b[q] = 0;
     ex.for_each(count, [&](int i) {
@@ -437,11 +462,10 @@ ARTICU_HD void backward_tile(const Exec& ex, const ReducePose& reduce_pose, cons
   });
   ex.sync();
   ex.for_each(count, [&](int i) {
-    grad_depth[n * plane + p0 + i] = static_cast<scalar_t>(grad_depth_tile[i]);
+    store<kWhich>(grad_depth, n * plane + p0 + i, grad_depth_tile[i]);
     if (grad_field && d.kind == kNormal)
       for (int c = 0; c < 3; ++c)
-        grad_field[(static_cast<long>(n) * 3 + c) * plane + p0 + i] =
-            static_cast<scalar_t>(grad_field_tile[c * count + i]);
+        store<kWhich>(grad_field, (static_cast<long>(n) * 3 + c) * plane + p0 + i, grad_field_tile[c * count + i]);
   });
 }
 
@@ -500,10 +524,9 @@ ARTICU_HD void forward_pixel_pair(const PairData<scalar_t>& d, const context::Pl
 // Backward of every group of target n over one tile for both fields, as backward_tile:
 // dL/dD_t of both fields summed per pixel, dL/dN_t gathered, the pose gradients of both
 // fields summed per row and tile through reduce_pose, the source depth and normals
-// receiving scatter_depth / scatter_normal. kMvrc false: the plan has no MVRC rows (the
-// second samples' registers are then not needed, which the GPU kernel's occupancy needs).
+// receiving scatter_depth / scatter_normal; the members kWhich.
 ARTICU_EXEC_TEMPLATE
-template <typename scalar_t, typename acc_t, bool kMvrc, typename Exec, typename ReducePose, typename Scatter>
+template <typename scalar_t, typename acc_t, Members kWhich, typename Exec, typename ReducePose, typename Scatter>
 ARTICU_HD void backward_tile_pair(const Exec& ex, const ReducePose& reduce_pose, const Scatter& scatter_depth,
                                   const Scatter& scatter_normal, const PairData<scalar_t>& d, const context::Plan& plan,
                                   int n, long p0, int count, int tile, int num_tiles, const scalar_t* grad_loss_depth,
@@ -516,7 +539,8 @@ ARTICU_HD void backward_tile_pair(const Exec& ex, const ReducePose& reduce_pose,
     for (int c = 0; c < 3; ++c) grad_normal_tile[c * count + i] = 0;
   });
   for_each_member(plan, n, [&](int g, bool is_min, int j, int ctx_a, int mvrc_b) {
-    const int ctx_b = kMvrc ? mvrc_b : -1;
+    if (!takes<kWhich>(mvrc_b)) return;
+    const int ctx_b = kWhich == Members::kAgainstTarget ? -1 : mvrc_b;
     acc_t pose_a[kPoseGrads], pose_b[kPoseGrads];
     for (int q = 0; q < kPoseGrads; ++q) pose_a[q] = pose_b[q] = 0;
     ex.for_each(count, [&](int i) {
@@ -550,11 +574,10 @@ ARTICU_HD void backward_tile_pair(const Exec& ex, const ReducePose& reduce_pose,
   });
   ex.sync();
   ex.for_each(count, [&](int i) {
-    grad_depth[n * plane + p0 + i] = static_cast<scalar_t>(grad_depth_tile[i]);
+    store<kWhich>(grad_depth, n * plane + p0 + i, grad_depth_tile[i]);
     if (grad_normals)
       for (int c = 0; c < 3; ++c)
-        grad_normals[(static_cast<long>(n) * 3 + c) * plane + p0 + i] =
-            static_cast<scalar_t>(grad_normal_tile[c * count + i]);
+        store<kWhich>(grad_normals, (static_cast<long>(n) * 3 + c) * plane + p0 + i, grad_normal_tile[c * count + i]);
   });
 }
 
