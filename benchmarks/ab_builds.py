@@ -1,4 +1,5 @@
-"""The photometric op in two builds of the extension, timed in alternating processes.
+"""One op in two builds of the extension, timed in alternating processes: the photometric
+loss (default) or PNC (``--op pnc``: normal_consistency over the full context set with MVRC).
 
 A kernel change is measured against the build before it on the same machine in one run: each
 round starts one process per build (order A B, then B A, ...), so load from other work on a
@@ -8,7 +9,7 @@ whether the two builds computed the same bits.
     python -m benchmarks.ab_builds --snapshot /tmp/base     # before the change: keep this build
     # ... change the kernels, rebuild ...
     python -m benchmarks.ab_builds --a /tmp/base --b . --label warp_cache --size 64x112 --size 128x224
-    # -> benchmarks/results/ops/photometric_loss-<device>-<N>threads-ab-<label>.{md,json}
+    # -> benchmarks/results/ops/<op>-<device>-<N>threads-ab-<label>.{md,json}
     # --device cuda: the same on the GPU (wall seconds after synchronising; no thread count in the name)
 
 A build is a folder holding an ``articu_ops`` package with its compiled ``_C*.so``. A snapshot
@@ -52,18 +53,33 @@ def snapshot(dest: str) -> None:
     print(f"snapshot of {src} in {target}")
 
 
-def worker(H: int, W: int, dtype: str, reps: int, threads: int, save: str = "", device: str = "cpu") -> dict:
-    import articu_ops
+# op -> (result name, the articu_ops function); both take the paper workload's arguments.
+OPS = {"photometric": ("photometric_loss", "photometric_loss"), "pnc": ("normal_consistency", "normal_consistency")}
+
+
+def workload(op: str, H: int, W: int, device: str, dt: torch.dtype) -> dict:
+    if op == "pnc":
+        from benchmarks.geometric_consistency import workload as consistency_workload
+
+        return consistency_workload("pnc", H, W, device, dt)
     from benchmarks.photometric_loss import paper_workload
+
+    return paper_workload(H, W, device, dt)
+
+
+def worker(H: int, W: int, dtype: str, reps: int, threads: int, save: str = "", device: str = "cpu",
+           op: str = "photometric") -> dict:
+    import articu_ops
 
     torch.set_num_threads(threads)
     dt = {"float32": torch.float32, "float64": torch.float64}[dtype]
-    a = paper_workload(H, W, device, dt)
+    a = workload(op, H, W, device, dt)
     a["target_depth"].requires_grad_()
     a["src_T_tgt"].requires_grad_()
+    op_fn = getattr(articu_ops, OPS[op][1])
 
     def forward():
-        return articu_ops.photometric_loss(*a.values())
+        return op_fn(**a)
 
     # Uneven weights, so that every pixel's gradient path is exercised; made once, on the loss's device.
     shape = forward()[0].shape
@@ -113,10 +129,11 @@ def max_rel_difference(path_a: str, path_b: str) -> dict:
 
 
 def run_worker(build: str, H: int, W: int, dtype: str, reps: int, threads: int, save: str = "",
-               device: str = "cpu") -> dict:
+               device: str = "cpu", op: str = "photometric") -> dict:
     env = {**os.environ, "PYTHONPATH": os.path.abspath(build) + os.pathsep + ROOT}
     cmd = [sys.executable, "-m", "benchmarks.ab_builds", "--worker", f"{H}x{W}", "--dtype", dtype,
-           "--reps", str(reps), "--threads", str(threads), "--device", device] + (["--save", save] if save else [])
+           "--reps", str(reps), "--threads", str(threads), "--device", device, "--op", op] + (
+               ["--save", save] if save else [])
     # cwd is the build: `python -m` puts it first on sys.path.
     out = subprocess.run(cmd, env=env, cwd=os.path.abspath(build), capture_output=True, text=True)
     if out.returncode != 0:
@@ -130,9 +147,13 @@ def run_worker(build: str, H: int, W: int, dtype: str, reps: int, threads: int, 
 
 def render(res: dict) -> str:
     e = res["env"]
-    lines = [f"# photometric_loss: build A vs build B ({res['label']}), {e['device_name']}, {e['threads']} thread(s)",
-             "", f"A: `{res['a']}`; B: `{res['b']}`. Paper workload (`benchmarks.photometric_loss.paper_workload`: "
-             f"10 cameras, every context type, MVRC), batch 1, {res['device']}. Seconds: "
+    op = res.get("op", "photometric")
+    what = ("the paper workload (`benchmarks.photometric_loss.paper_workload`: 10 cameras, every context type, "
+            "MVRC)") if op == "photometric" else (
+        "PNC on the paper workload's rows (`benchmarks.geometric_consistency.workload('pnc')`: 10 cameras, every "
+        "context type, MVRC; prior normals without gradient)")
+    lines = [f"# {OPS[op][0]}: build A vs build B ({res['label']}), {e['device_name']}, {e['threads']} thread(s)",
+             "", f"A: `{res['a']}`; B: `{res['b']}`. {what[0].upper() + what[1:]}, batch 1, {res['device']}. Seconds: "
              + ("wall seconds to the end of the call's kernels" if res["device"] == "cuda" else
                 "CPU seconds of the process") + ", the median "
              f"over rounds of each process's best of {res['reps']} calls; rounds alternate the order of A and B. "
@@ -165,6 +186,7 @@ def main(argv=None):
     p.add_argument("--reps", type=int, default=3)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    p.add_argument("--op", choices=sorted(OPS), default="photometric")
     p.add_argument("--out", default=harness.OPS_RESULTS)
     p.add_argument("--worker", metavar="HxW", help=argparse.SUPPRESS)
     p.add_argument("--save", default="", help=argparse.SUPPRESS)
@@ -174,7 +196,7 @@ def main(argv=None):
     if args.worker:
         H, W = (int(v) for v in args.worker.split("x"))
         print(json.dumps(worker(H, W, (args.dtype or ["float32"])[0], args.reps, args.threads, args.save,
-                                args.device)))
+                                args.device, args.op)))
         return None
     if not args.a:
         p.error("--a (the build to compare against) is required")
@@ -193,7 +215,7 @@ def main(argv=None):
                 for r in range(args.rounds):
                     for which in ("ab" if r % 2 == 0 else "ba"):
                         runs[which].append(run_worker(getattr(args, which), H, W, dtype, args.reps, args.threads,
-                                                      saved[which] if r == 0 else "", args.device))
+                                                      saved[which] if r == 0 else "", args.device, args.op))
                 diff = max_rel_difference(saved["a"], saved["b"])
             for pass_, part in (("forward", ("forward",)), ("forward+backward", ("forward", "gradients"))):
                 same = all(len({x["sha256"][p] for x in runs["a"] + runs["b"]}) == 1 for p in part)
@@ -209,10 +231,10 @@ def main(argv=None):
                              **{k: runs["a"][0][k] for k in ("groups", "contexts", "mvrc")}})
             print(f"{H}x{W} {dtype}: " + ", ".join(f"{r['pass']} {r['a_s']:.3f} -> {r['b_s']:.3f} s"
                                                    for r in rows[-2:]) + f", same bits: {same}", flush=True)
-    res = {"env": env, "device": args.device, "label": args.label, "a": args.a, "b": args.b, "rounds": args.rounds, "reps": args.reps,
+    res = {"env": env, "device": args.device, "op": args.op, "label": args.label, "a": args.a, "b": args.b, "rounds": args.rounds, "reps": args.reps,
            "rows": rows, "loadavg_end": os.getloadavg(),
            "command": "python -m benchmarks.ab_builds " + " ".join(argv if argv is not None else sys.argv[1:])}
-    stem = harness.result_stem(args.out, "photometric_loss", args.device, "ab", args.label, threads=args.threads)
+    stem = harness.result_stem(args.out, OPS[args.op][0], args.device, "ab", args.label, threads=args.threads)
     harness.write_results(stem, res, render(res), time.perf_counter() - start)
     return res
 

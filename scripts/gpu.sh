@@ -259,10 +259,10 @@ step_ncu() {
   [ $rc -eq 0 ] && return $rc2; return $rc
 }
 
-#: ab              the photometric op in two builds (benchmarks.ab_builds --device cuda, alternating processes):
-#:                 the base is AB_SRC (build/ab_src.tgz, made here by `git archive -o build/ab_src.tgz REV csrc
-#:                 setup.py articu_ops` and carried), built in build/ab_base (kept between calls on one machine);
-#:                 AB_SIZES (384x640), AB_LABEL (ab); AB_BUILD_TIMEOUT=300, AB_TIMEOUT=240
+#: ab              ops in two builds (benchmarks.ab_builds --device cuda, alternating processes), AB_OPS
+#:                 ("photometric pnc"): the base is AB_SRC (build/ab_src.tgz, made here by `git archive -o
+#:                 build/ab_src.tgz REV csrc setup.py articu_ops` and carried), built in build/ab_base (kept between
+#:                 calls on one machine); AB_SIZES (384x640), AB_LABEL (ab); AB_BUILD_TIMEOUT=300, AB_TIMEOUT=240 an op
 step_ab() {
   ensure_built || return 1
   local src="${AB_SRC:-build/ab_src.tgz}" base=build/ab_base sizes=() s
@@ -275,9 +275,13 @@ step_ab() {
       || { show "$RES/ab-build.log" 20; return 1; }
   fi
   for s in ${AB_SIZES:-384x640}; do sizes+=(--size "$s"); done
-  run "${AB_TIMEOUT:-240}" "$RES/ab.log" "$PY" -m benchmarks.ab_builds --a "$base" --device cuda \
-    --label "${AB_LABEL:-ab}" "${sizes[@]}" --out "$RES/ab"
-  local rc=$?; show "$RES/ab.log" 14; keep_dir "$RES/ab" ops; return $rc
+  local op rc=0
+  for op in ${AB_OPS:-photometric pnc}; do
+    run "${AB_TIMEOUT:-240}" "$RES/ab-$op.log" "$PY" -m benchmarks.ab_builds --a "$base" --device cuda --op "$op" \
+      --label "${AB_LABEL:-ab}" "${sizes[@]}" --out "$RES/ab" || rc=1
+    show "$RES/ab-$op.log" 14
+  done
+  keep_dir "$RES/ab" ops; return $rc
 }
 
 #: profile         kernel time vs wall time per case (benchmarks.profile_cases --ops PROFILE_OPS, default smoothness,normal_terms)
