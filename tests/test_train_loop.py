@@ -8,6 +8,7 @@ import sys
 import warnings
 from pathlib import Path
 
+import pytest
 import torch
 
 from train.train import epoch_batches, train
@@ -35,6 +36,24 @@ def test_epoch_batches_cover_each_sample_once_across_ranks():
     # Rank r's k-th batch is the r-th half of the single process's k-th global batch.
     assert [p + q for p, q in zip(*parts)] == one
     assert epoch_batches(10, 2, 1, 0, 3, 2) != one
+
+
+def test_learning_rate_schedule_ramps_up_then_decays_by_step_or_epoch():
+    from types import SimpleNamespace
+
+    from train.config import Config, ConfigError, apply_overrides
+    from train.train import lr_factor
+
+    t = SimpleNamespace(lr_step_unit="step", lr_step=10, lr_gamma=0.1, warmup_steps=4)
+    assert [lr_factor(t, s, 5) for s in range(6)] == pytest.approx([0.25, 0.5, 0.75, 1, 1, 1])
+    assert [lr_factor(t, s, 5) for s in (9, 10, 19, 20)] == pytest.approx([1, 0.1, 0.1, 0.01])
+    t.warmup_steps = 0   # the default: no ramp
+    assert lr_factor(t, 0, 5) == 1
+    t.lr_step_unit, t.lr_step = "epoch", 2   # x0.1 every 2 epochs of 5 steps
+    assert [lr_factor(t, s, 5) for s in (9, 10, 20)] == pytest.approx([1, 0.1, 0.01])
+    assert Config().train.warmup_steps == 0
+    with pytest.raises(ConfigError, match="train.warmup_steps"):
+        apply_overrides(Config(), ["train.warmup_steps=-1"]).validate()
 
 
 def _cli(out, extra, env_extra=None):

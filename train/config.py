@@ -142,6 +142,7 @@ class TrainConfig:
     lr_step: int = 15             # StepLR step in epochs (monodepth2 / CVCDepth StepLR(15, 0.1))
     lr_step_unit: str = "epoch"   # epoch | step
     lr_gamma: float = 0.1
+    warmup_steps: int = 0         # linear learning-rate ramp over the first steps; 0: none (paper, peers)
     amp: bool = False             # bf16/fp16 autocast on GPU for the networks (losses stay float32)
     channels_last: bool = False   # the networks' weights and inputs in channels-last memory order (GPU tensor cores)
     cudnn_benchmark: bool = True  # cuDNN autotuning on GPU (the shapes of a run do not change)
@@ -352,6 +353,7 @@ def validate(cfg: "Config") -> "Config":
     integer("train.lr_step", 1)
     choice("train.lr_step_unit", ("epoch", "step"))
     real("train.lr_gamma", 0, lo_open=True)
+    integer("train.warmup_steps", 0)
     boolean("train.amp")
     boolean("train.channels_last")
     boolean("train.cudnn_benchmark")

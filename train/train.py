@@ -1,6 +1,7 @@
 """Training loop: ``python -m train.train`` (one process) or ``torchrun --nproc_per_node=N -m train.train``.
 
-* Adam (0.9, 0.999), lr 1e-4, step decay by epoch or step (``train.lr_step``, ``lr_gamma``).
+* Adam (0.9, 0.999), lr 1e-4, step decay by epoch or step (``train.lr_step``, ``lr_gamma``), an optional
+  linear warm-up (``train.warmup_steps``, off by default as in the paper and its peers).
 * Mixed precision on GPU (``train.amp``): the networks run under bf16 autocast, the
   objective in float32.
 * A progress line with the loss terms every ``log_every`` steps; ``<out>/metrics.jsonl``
@@ -93,13 +94,17 @@ def build(cfg: Config, rig, d: Dist, steps_per_epoch: int):
     t = cfg.train
     if t.lr_step_unit not in ("epoch", "step"):
         raise ValueError(f"train.lr_step_unit must be 'epoch' or 'step', got {t.lr_step_unit!r}")
-
-    def factor(step: int) -> float:
-        unit = step // max(steps_per_epoch, 1) if t.lr_step_unit == "epoch" else step
-        return t.lr_gamma ** (unit // max(t.lr_step, 1))
-
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: lr_factor(t, step, steps_per_epoch))
     return model, opt, sched
+
+
+def lr_factor(t, step: int, steps_per_epoch: int) -> float:
+    """The learning rate of optimiser step `step` over train.lr: the step decay (lr_gamma every
+    lr_step epochs or steps) times a linear ramp over the first warmup_steps steps (none at 0).
+    A function of the step alone, so a resumed run continues the same schedule."""
+    unit = step // max(steps_per_epoch, 1) if t.lr_step_unit == "epoch" else step
+    ramp = min(1.0, (step + 1) / t.warmup_steps) if t.warmup_steps > 0 else 1.0
+    return ramp * t.lr_gamma ** (unit // max(t.lr_step, 1))
 
 
 # ---------------------------------------------------------------- logging
