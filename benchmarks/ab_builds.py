@@ -53,8 +53,8 @@ def snapshot(dest: str) -> None:
     print(f"snapshot of {src} in {target}")
 
 
-# op -> (result name, the articu_ops function); both take the paper workload's arguments.
-OPS = {"photometric": ("photometric_loss", "photometric_loss"), "pnc": ("normal_consistency", "normal_consistency")}
+# op -> the articu_ops function (also the result's name), called with its workload's arguments.
+OPS = {"photometric": "photometric_loss", "pnc": "normal_consistency"}
 
 
 def workload(op: str, H: int, W: int, device: str, dt: torch.dtype) -> dict:
@@ -76,7 +76,7 @@ def worker(H: int, W: int, dtype: str, reps: int, threads: int, save: str = "", 
     a = workload(op, H, W, device, dt)
     a["target_depth"].requires_grad_()
     a["src_T_tgt"].requires_grad_()
-    op_fn = getattr(articu_ops, OPS[op][1])
+    op_fn = getattr(articu_ops, OPS[op])
 
     def forward():
         return op_fn(**a)
@@ -152,7 +152,7 @@ def render(res: dict) -> str:
             "MVRC)") if op == "photometric" else (
         "PNC on the paper workload's rows (`benchmarks.geometric_consistency.workload('pnc')`: 10 cameras, every "
         "context type, MVRC; prior normals without gradient)")
-    lines = [f"# {OPS[op][0]}: build A vs build B ({res['label']}), {e['device_name']}, {e['threads']} thread(s)",
+    lines = [f"# {OPS[op]}: build A vs build B ({res['label']}), {e['device_name']}, {e['threads']} thread(s)",
              "", f"A: `{res['a']}`; B: `{res['b']}`. {what[0].upper() + what[1:]}, batch 1, {res['device']}. Seconds: "
              + ("wall seconds to the end of the call's kernels" if res["device"] == "cuda" else
                 "CPU seconds of the process") + ", the median "
@@ -234,7 +234,7 @@ def main(argv=None):
     res = {"env": env, "device": args.device, "op": args.op, "label": args.label, "a": args.a, "b": args.b, "rounds": args.rounds, "reps": args.reps,
            "rows": rows, "loadavg_end": os.getloadavg(),
            "command": "python -m benchmarks.ab_builds " + " ".join(argv if argv is not None else sys.argv[1:])}
-    stem = harness.result_stem(args.out, OPS[args.op][0], args.device, "ab", args.label, threads=args.threads)
+    stem = harness.result_stem(args.out, OPS[args.op], args.device, "ab", args.label, threads=args.threads)
     harness.write_results(stem, res, render(res), time.perf_counter() - start)
     return res
 

@@ -21,5 +21,5 @@ def test_two_builds_timed_and_compared(tmp_path, device, op):
     assert all(r["same"] and r["a_s"] > 0 and r["b_s"] > 0 for r in res["rows"])
     assert all(v == 0 for r in res["rows"] for v in r["max_rel_diff"].values())
     assert res["rows"][0]["mvrc"] > 0   # both workloads carry MVRC rows
-    written = list((tmp_path / "out").glob(f"{ab_builds.OPS[op][0]}-*-ab-same.json"))
+    written = list((tmp_path / "out").glob(f"{ab_builds.OPS[op]}-*-ab-same.json"))
     assert len(written) == 1 and json.loads(written[0].read_text())["rows"][0]["groups"] == res["rows"][0]["groups"]

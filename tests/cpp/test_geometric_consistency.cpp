@@ -225,6 +225,12 @@ struct TileScene {
     source_mask = at::rand({3 * n_cams, 1, H, W}) > 0.15;
   }
   int tiles() const { return static_cast<int>((H * W + 255) / 256); }
+  // f(target, tile, first pixel, pixels) for every 256-pixel tile of every target, in order.
+  template <typename F>
+  void for_each_tile(F&& f) const {
+    for (int n = 0; n < n_cams; ++n)
+      for (int t = 0; t < tiles(); ++t) f(n, t, 256L * t, static_cast<int>(std::min<long>(256, H * W - 256L * t)));
+  }
 };
 
 // Adds a scattered source gradient (the passes of one test run one after another).
@@ -270,15 +276,13 @@ TEST(ConsistencyTiles, TwoPassBackwardWithMvrcRowsEqualsTheCpuBackward) {
   auto partials = at::zeros({s.C, tiles, cs::kPoseGrads}, at::kDouble);
   std::vector<double> depth_tile(256), field_tile(3 * 256);
   auto pass = [&](auto which) {
-    for (int n = 0; n < s.n_cams; ++n)
-      for (int t = 0; t < tiles; ++t) {
-        const long p0 = 256L * t;
-        cs::backward_tile<double, double, decltype(which)::value>(
-            articu::CpuExec{}, articu::CpuPoseReduce{}, AddScatter{grad_source.data_ptr<double>()}, data, plan, n, p0,
-            static_cast<int>(std::min<long>(256, s.H * s.W - p0)), t, tiles, in.grad_loss.data_ptr<double>(),
-            in.selection.data_ptr<int>(), depth_tile.data(), field_tile.data(), grad_depth.data_ptr<double>(),
-            grad_normals.data_ptr<double>(), partials.data_ptr<double>());
-      }
+    s.for_each_tile([&](int n, int t, long p0, int count) {
+      cs::backward_tile<double, double, decltype(which)::value>(
+          articu::CpuExec{}, articu::CpuPoseReduce{}, AddScatter{grad_source.data_ptr<double>()}, data, plan, n, p0,
+          count, t, tiles, in.grad_loss.data_ptr<double>(), in.selection.data_ptr<int>(), depth_tile.data(),
+          field_tile.data(), grad_depth.data_ptr<double>(), grad_normals.data_ptr<double>(),
+          partials.data_ptr<double>());
+    });
   };
   pass(MembersOf<cs::Members::kAgainstTarget>{});
   const auto first_pass_depth = grad_depth.clone();
@@ -319,17 +323,15 @@ TEST(ConsistencyTiles, TwoPassPairBackwardEqualsTheOnePassOverEveryMember) {
             at::zeros_like(s.pool_normals), at::zeros({s.C, tiles, cs::kPoseGrads}, at::kDouble)};
     std::vector<double> depth_tile(256), normal_tile(3 * 256);
     auto pass = [&](auto which) {
-      for (int n = 0; n < s.n_cams; ++n)
-        for (int t = 0; t < tiles; ++t) {
-          const long p0 = 256L * t;
-          cs::backward_tile_pair<double, double, decltype(which)::value>(
-              articu::CpuExec{}, articu::CpuPoseReduce{}, AddScatter{g.source_depth.data_ptr<double>()},
-              AddScatter{g.source_normals.data_ptr<double>()}, data, plan, n, p0,
-              static_cast<int>(std::min<long>(256, s.H * s.W - p0)), t, tiles, in.depth.grad_loss.data_ptr<double>(),
-              in.depth.selection.data_ptr<int>(), in.normal.grad_loss.data_ptr<double>(),
-              in.normal.selection.data_ptr<int>(), depth_tile.data(), normal_tile.data(), g.depth.data_ptr<double>(),
-              g.normals.data_ptr<double>(), g.partials.data_ptr<double>());
-        }
+      s.for_each_tile([&](int n, int t, long p0, int count) {
+        cs::backward_tile_pair<double, double, decltype(which)::value>(
+            articu::CpuExec{}, articu::CpuPoseReduce{}, AddScatter{g.source_depth.data_ptr<double>()},
+            AddScatter{g.source_normals.data_ptr<double>()}, data, plan, n, p0, count, t, tiles,
+            in.depth.grad_loss.data_ptr<double>(), in.depth.selection.data_ptr<int>(),
+            in.normal.grad_loss.data_ptr<double>(), in.normal.selection.data_ptr<int>(), depth_tile.data(),
+            normal_tile.data(), g.depth.data_ptr<double>(), g.normals.data_ptr<double>(),
+            g.partials.data_ptr<double>());
+      });
     };
     (pass(passes), ...);
     return g;
