@@ -461,7 +461,9 @@ def test_spatial_consistency_gradcheck(device):
 
     inputs = tuple(args[k].clone().requires_grad_() for k in PAIR_DIFF)
     assert fn(*inputs).ne(0)
-    assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-6, rtol=1e-4)
+    # On CUDA the backward adds with atomics (the MVRC pass onto the first pass's sums): the order, and so the last
+    # bits, differ between two backward calls; gradcheck's reentrancy check needs that tolerance.
+    assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-6, rtol=1e-4, nondet_tol=1e-12)
 
 
 def test_spatial_consistency_deterministic_and_degenerate(device):

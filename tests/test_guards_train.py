@@ -147,7 +147,8 @@ class HostWaitSpy(torch.overrides.TorchFunctionMode):
             hit = sys._getframe(1).f_code is not constant.__code__
         if name in ("__getitem__", "__setitem__") and len(args) > 1:
             idx = args[1] if isinstance(args[1], tuple) else (args[1],)
-            hit = any(isinstance(i, torch.Tensor) and i.dtype == torch.bool for i in idx)
+            # a bool mask (nonzero) or a list (copied from the host into an index tensor)
+            hit = any(isinstance(i, list) or (isinstance(i, torch.Tensor) and i.dtype == torch.bool) for i in idx)
         if hit:
             self.seen.append(name + "\n" + "".join(traceback.format_stack(limit=7)[:-1]))
         return func(*args, **(kwargs or {}))

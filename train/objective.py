@@ -28,6 +28,7 @@ from torch import Tensor
 
 import articu_ops
 from articu_ops import pointwise, reference
+from articu_ops._constants import constant
 from articu_ops.contexts import MVRC_KIND, ContextConfig, ContextPlan, Kind, build_context_graph
 from articu_ops.poses import rig_vpc_loss
 from articu_ops.rig import Rig
@@ -428,8 +429,9 @@ class Objective:
         if not self.enabled("vpc"):
             return
         ref = st.batch["ref_T_body"].float()
-        tau_slots = [self.slots.index(t) for t in self.cfg.taus]
-        values["vpc"] = rig_vpc_loss(self.rig, st.body_motion.float(), ref[:, self.slot_t], ref[:, tau_slots],
+        # index_select with a kept device tensor: indexing with a list copies it from the host every step
+        tau_slots = constant(self, "tau_slots", [self.slots.index(t) for t in self.cfg.taus], torch.long, ref.device)
+        values["vpc"] = rig_vpc_loss(self.rig, st.body_motion.float(), ref[:, self.slot_t], ref.index_select(1, tau_slots),
                                      self.cfg.vpc_lambda_r, self.cfg.vpc_lambda_t)
 
     # ------------------------------------------------------------------ helpers
