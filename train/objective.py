@@ -430,7 +430,7 @@ class Objective:
             return
         ref = st.batch["ref_T_body"].float()
         # index_select with a kept device tensor: indexing with a list copies it from the host every step
-        tau_slots = constant(self, "tau_slots", [self.slots.index(t) for t in self.cfg.taus], torch.long, ref.device)
+        tau_slots = constant(self, "tau_slots", [self.graph.slot(t) for t in self.cfg.taus], torch.long, ref.device)
         values["vpc"] = rig_vpc_loss(self.rig, st.body_motion.float(), ref[:, self.slot_t], ref.index_select(1, tau_slots),
                                      self.cfg.vpc_lambda_r, self.cfg.vpc_lambda_t)
 
